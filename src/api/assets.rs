@@ -1,0 +1,240 @@
+//! `/v1/assets`: the structures under inspection, and their progress.
+
+use axum::extract::State;
+use axum::http::StatusCode;
+use axum::Json;
+use chrono::{DateTime, Utc};
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use super::auth::{scope, Authorized, Caller};
+use super::dto::{double_option, list_type, text, ts, PageQuery, TaskSummary};
+use super::extract::{ApiJson, ApiPath, ApiQuery};
+use super::AppState;
+use crate::error::{ApiError, ApiResult, ErrorCode};
+use crate::queue::purge::PurgePayload;
+use crate::queue::PURGE;
+use crate::store::{assets, begin_write, images, tasks};
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Asset {
+    pub id: i64,
+    pub name: String,
+    pub description: Option<String>,
+    pub created_at: DateTime<Utc>,
+    pub updated_at: DateTime<Utc>,
+}
+
+impl From<assets::Asset> for Asset {
+    fn from(a: assets::Asset) -> Self {
+        Self {
+            id: a.id,
+            name: a.name,
+            description: a.description,
+            created_at: ts(a.created_at),
+            updated_at: ts(a.updated_at),
+        }
+    }
+}
+
+list_type!(AssetList, Asset);
+
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CreateAsset {
+    /// E.g. "Bridge 17, north pier".
+    pub name: String,
+    pub description: Option<String>,
+}
+
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct UpdateAsset {
+    pub name: Option<String>,
+    /// `null` clears it.
+    #[serde(default, deserialize_with = "double_option")]
+    #[schema(value_type = Option<String>)]
+    pub description: Option<Option<String>>,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Progress {
+    pub asset_id: i64,
+    pub images_total: i64,
+    pub ingested: i64,
+    pub detected: i64,
+    pub indexed: i64,
+    pub matched: i64,
+    pub failed: i64,
+    /// Tasks of this asset still enqueued or processing.
+    pub tasks_pending: i64,
+    /// True when no task of this asset is left to run, so its results reflect every photo.
+    pub chains_up_to_date: bool,
+}
+
+const NAME_MAX: usize = 200;
+const DESCRIPTION_MAX: usize = 4000;
+
+fn not_found(id: i64) -> ApiError {
+    ApiError::new(
+        ErrorCode::AssetNotFound,
+        format!("asset {id} does not exist"),
+    )
+}
+
+/// The asset, if it exists and the caller may see it.
+pub async fn visible(state: &AppState, caller: &Caller, id: i64) -> ApiResult<assets::Asset> {
+    caller.check_asset(id, not_found(id))?;
+    assets::get(&state.queue.pool, id)
+        .await?
+        .ok_or_else(|| not_found(id))
+}
+
+#[utoipa::path(post, path = "/v1/assets", tag = "assets", request_body = CreateAsset,
+    responses((status = 201, description = "The new asset", body = Asset)),
+    security(("api_key" = ["assets.write"])))]
+pub async fn create_asset(
+    State(state): State<AppState>,
+    Authorized(caller, _): Authorized<scope::AssetsWrite>,
+    ApiJson(body): ApiJson<CreateAsset>,
+) -> ApiResult<(StatusCode, Json<Asset>)> {
+    if caller.assets.is_some() {
+        return Err(ApiError::new(
+            ErrorCode::AssetRestricted,
+            "a key restricted to listed assets cannot create assets",
+        ));
+    }
+    let name = text("name", &body.name, NAME_MAX)?;
+    let description = body
+        .description
+        .as_deref()
+        .map(|d| text("description", d, DESCRIPTION_MAX))
+        .transpose()?;
+    let mut tx = begin_write(&state.queue.pool).await?;
+    let asset = assets::create(&mut tx, &name, description.as_deref()).await?;
+    tx.commit().await?;
+    Ok((StatusCode::CREATED, Json(asset.into())))
+}
+
+#[utoipa::path(get, path = "/v1/assets", tag = "assets", params(PageQuery),
+    responses((status = 200, description = "The assets this key may see", body = AssetList)),
+    security(("api_key" = ["assets.read"])))]
+pub async fn list_assets(
+    State(state): State<AppState>,
+    Authorized(caller, _): Authorized<scope::AssetsRead>,
+    ApiQuery(query): ApiQuery<PageQuery>,
+) -> ApiResult<Json<AssetList>> {
+    let page = query.page()?;
+    let (rows, total) = assets::list(&state.queue.pool, caller.allowed_assets(), page).await?;
+    Ok(Json(AssetList::new(
+        rows.into_iter().map(Into::into).collect(),
+        total,
+        page,
+    )))
+}
+
+#[utoipa::path(get, path = "/v1/assets/{asset_id}", tag = "assets",
+    params(("asset_id" = i64, Path, description = "Asset id")),
+    responses((status = 200, body = Asset)),
+    security(("api_key" = ["assets.read"])))]
+pub async fn get_asset(
+    State(state): State<AppState>,
+    Authorized(caller, _): Authorized<scope::AssetsRead>,
+    ApiPath(id): ApiPath<i64>,
+) -> ApiResult<Json<Asset>> {
+    Ok(Json(visible(&state, &caller, id).await?.into()))
+}
+
+#[utoipa::path(patch, path = "/v1/assets/{asset_id}", tag = "assets", request_body = UpdateAsset,
+    params(("asset_id" = i64, Path, description = "Asset id")),
+    responses((status = 200, body = Asset)),
+    security(("api_key" = ["assets.write"])))]
+pub async fn update_asset(
+    State(state): State<AppState>,
+    Authorized(caller, _): Authorized<scope::AssetsWrite>,
+    ApiPath(id): ApiPath<i64>,
+    ApiJson(body): ApiJson<UpdateAsset>,
+) -> ApiResult<Json<Asset>> {
+    caller.check_asset(id, not_found(id))?;
+    let name = body
+        .name
+        .as_deref()
+        .map(|n| text("name", n, NAME_MAX))
+        .transpose()?;
+    let description = match &body.description {
+        None => None,
+        Some(None) => Some(None),
+        Some(Some(d)) => Some(Some(text("description", d, DESCRIPTION_MAX)?)),
+    };
+    let mut tx = begin_write(&state.queue.pool).await?;
+    let asset = assets::update(
+        &mut tx,
+        id,
+        name.as_deref(),
+        description.as_ref().map(|d| d.as_deref()),
+    )
+    .await?
+    .ok_or_else(|| not_found(id))?;
+    tx.commit().await?;
+    Ok(Json(asset.into()))
+}
+
+#[utoipa::path(delete, path = "/v1/assets/{asset_id}", tag = "assets",
+    params(("asset_id" = i64, Path, description = "Asset id")),
+    responses((status = 202, description = "Deleted; the task removes its files", body = TaskSummary)),
+    security(("api_key" = ["assets.write"])))]
+pub async fn delete_asset(
+    State(state): State<AppState>,
+    Authorized(caller, _): Authorized<scope::AssetsWrite>,
+    ApiPath(id): ApiPath<i64>,
+) -> ApiResult<(StatusCode, Json<TaskSummary>)> {
+    caller.check_asset(id, not_found(id))?;
+    let mut tx = begin_write(&state.queue.pool).await?;
+    tasks::cancel_owned(&mut tx, tasks::Owner::Asset(id)).await?;
+    let hashes = assets::delete(&mut tx, id)
+        .await?
+        .ok_or_else(|| not_found(id))?;
+    let task = purge_task(&state, &mut tx, Some(id), hashes).await?;
+    tx.commit().await?;
+    state.queue.wake_workers();
+    Ok((StatusCode::ACCEPTED, Json((&task).into())))
+}
+
+/// Queues the removal of files that deleted images held, in the deleting transaction.
+pub async fn purge_task(
+    state: &AppState,
+    tx: &mut crate::store::Tx,
+    asset_id: Option<i64>,
+    sha256: Vec<String>,
+) -> ApiResult<tasks::Task> {
+    let mut new = state.queue.new_task(PURGE);
+    new.priority = 20;
+    new.asset_id = asset_id;
+    new.payload = serde_json::to_value(PurgePayload { sha256 }).map_err(ApiError::internal)?;
+    Ok(tasks::enqueue(tx, &new).await?)
+}
+
+#[utoipa::path(get, path = "/v1/assets/{asset_id}/progress", tag = "assets",
+    params(("asset_id" = i64, Path, description = "Asset id")),
+    responses((status = 200, body = Progress)),
+    security(("api_key" = ["assets.read"])))]
+pub async fn asset_progress(
+    State(state): State<AppState>,
+    Authorized(caller, _): Authorized<scope::AssetsRead>,
+    ApiPath(id): ApiPath<i64>,
+) -> ApiResult<Json<Progress>> {
+    visible(&state, &caller, id).await?;
+    let p = images::progress(&state.queue.pool, id).await?;
+    let pending = tasks::unfinished(&state.queue.pool, Some(id)).await?;
+    Ok(Json(Progress {
+        asset_id: id,
+        images_total: p.images_total,
+        ingested: p.ingested,
+        detected: p.detected,
+        indexed: p.indexed,
+        matched: p.matched,
+        failed: p.failed,
+        tasks_pending: pending,
+        chains_up_to_date: pending == 0,
+    }))
+}

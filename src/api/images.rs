@@ -1,0 +1,534 @@
+//! Photos: upload (multipart, streamed), metadata, the original file and its thumbnail.
+
+use axum::body::Body;
+use axum::extract::multipart::{Multipart, MultipartError, MultipartRejection};
+use axum::extract::State;
+use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use chrono::{DateTime, Utc};
+use serde::Serialize;
+use utoipa::ToSchema;
+
+use super::assets::purge_task;
+use super::auth::{scope, Authorized, Caller};
+use super::dto::{list_type, ts, ts_opt, PageQuery, TaskSummary};
+use super::extract::{ApiPath, ApiQuery};
+use super::surveys::visible_survey;
+use super::AppState;
+use crate::error::{is_storage_full, ApiError, ApiResult, ErrorCode};
+use crate::queue::ingest::THUMBNAIL_SIDE;
+use crate::queue::intake::{self, Incoming, IntakeError, Outcome, Rejection, TempFiles};
+use crate::store::{begin_write, images, tasks};
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Gps {
+    pub lat: f64,
+    pub lon: f64,
+    pub alt: Option<f64>,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Gimbal {
+    pub yaw: f64,
+    pub pitch: f64,
+    pub roll: f64,
+}
+
+/// What the photo's EXIF and XMP say; null where absent or absurd.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ExifInfo {
+    /// Capture time as the camera recorded it (`YYYY-MM-DDTHH:MM:SS`, offset when known).
+    pub captured_at: Option<String>,
+    pub gps: Option<Gps>,
+    pub camera_make: Option<String>,
+    pub camera_model: Option<String>,
+    /// EXIF orientation, 1..=8.
+    pub orientation: Option<i64>,
+    /// DJI gimbal angles in degrees, from XMP.
+    pub gimbal: Option<Gimbal>,
+}
+
+/// Where the photo is in the pipeline; null steps have not run yet.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Pipeline {
+    pub ingested_at: Option<DateTime<Utc>>,
+    pub detected_at: Option<DateTime<Utc>>,
+    pub indexed_at: Option<DateTime<Utc>>,
+    pub matched_at: Option<DateTime<Utc>>,
+    pub failed_at: Option<DateTime<Utc>>,
+    pub last_error: Option<String>,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Image {
+    pub id: i64,
+    pub asset_id: i64,
+    pub survey_id: i64,
+    /// The name the file was uploaded with.
+    pub file_name: String,
+    pub sha256: String,
+    pub content_type: String,
+    pub byte_size: i64,
+    pub width: i64,
+    pub height: i64,
+    pub created_at: DateTime<Utc>,
+    pub exif: ExifInfo,
+    pub pipeline: Pipeline,
+}
+
+impl From<images::Image> for Image {
+    fn from(i: images::Image) -> Self {
+        let gps = match (i.gps_lat, i.gps_lon) {
+            (Some(lat), Some(lon)) => Some(Gps {
+                lat,
+                lon,
+                alt: i.gps_alt,
+            }),
+            _ => None,
+        };
+        let gimbal = match (i.gimbal_yaw, i.gimbal_pitch, i.gimbal_roll) {
+            (Some(yaw), Some(pitch), Some(roll)) => Some(Gimbal { yaw, pitch, roll }),
+            _ => None,
+        };
+        Self {
+            id: i.id,
+            asset_id: i.asset_id,
+            survey_id: i.survey_id,
+            file_name: i.file_name,
+            sha256: i.sha256,
+            content_type: i.content_type,
+            byte_size: i.byte_size,
+            width: i.width,
+            height: i.height,
+            created_at: ts(i.created_at),
+            exif: ExifInfo {
+                captured_at: i.captured_at,
+                gps,
+                camera_make: i.camera_make,
+                camera_model: i.camera_model,
+                orientation: i.orientation,
+                gimbal,
+            },
+            pipeline: Pipeline {
+                ingested_at: ts_opt(i.ingested_at),
+                detected_at: ts_opt(i.detected_at),
+                indexed_at: ts_opt(i.indexed_at),
+                matched_at: ts_opt(i.matched_at),
+                failed_at: ts_opt(i.failed_at),
+                last_error: i.last_error,
+            },
+        }
+    }
+}
+
+list_type!(ImageList, Image);
+
+#[derive(Debug, Clone, Copy, Serialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum UploadStatus {
+    Created,
+    Duplicate,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct UploadedFile {
+    pub file_name: String,
+    /// `duplicate`: the asset already holds these bytes; `image` is the existing one.
+    pub status: UploadStatus,
+    pub image_id: i64,
+    pub image: Image,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct UploadResult {
+    pub files: Vec<UploadedFile>,
+    pub created: usize,
+    pub duplicates: usize,
+}
+
+/// The multipart form: one or many `file` parts.
+#[derive(ToSchema)]
+#[allow(dead_code)]
+pub struct UploadForm {
+    #[schema(value_type = Vec<String>, format = Binary)]
+    file: Vec<Vec<u8>>,
+}
+
+fn not_found(id: i64) -> ApiError {
+    ApiError::new(
+        ErrorCode::ImageNotFound,
+        format!("image {id} does not exist"),
+    )
+}
+
+async fn visible_image(state: &AppState, caller: &Caller, id: i64) -> ApiResult<images::Image> {
+    let image = images::get(&state.queue.pool, id)
+        .await?
+        .ok_or_else(|| not_found(id))?;
+    caller.check_asset(image.asset_id, not_found(id))?;
+    Ok(image)
+}
+
+/// The name as uploaded, minus any directories and control characters, at most 255 bytes.
+pub fn clean_file_name(raw: Option<&str>) -> String {
+    let base = raw
+        .unwrap_or_default()
+        .rsplit(['/', '\\'])
+        .next()
+        .unwrap_or_default();
+    let mut name: String = base.chars().filter(|c| !c.is_control()).collect();
+    name = name.trim().to_string();
+    while name.len() > 255 {
+        name.pop();
+    }
+    if name.is_empty() || name == "." || name == ".." {
+        "unnamed".into()
+    } else {
+        name
+    }
+}
+
+fn multipart_error(e: MultipartError) -> ApiError {
+    if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+        ApiError::new(
+            ErrorCode::PayloadTooLarge,
+            "the upload is larger than the request limit",
+        )
+    } else {
+        ApiError::new(
+            ErrorCode::InvalidMultipart,
+            format!("malformed multipart body: {}", e.body_text()),
+        )
+    }
+}
+
+fn io_error(e: std::io::Error) -> ApiError {
+    if is_storage_full(&e) {
+        ApiError::new(
+            ErrorCode::InsufficientStorage,
+            "the server is out of storage",
+        )
+    } else {
+        ApiError::internal(e)
+    }
+}
+
+fn intake_error(e: IntakeError, limits: &crate::config::Limits) -> ApiError {
+    match e {
+        IntakeError::Rejected {
+            index,
+            file_name,
+            reason,
+        } => {
+            let which = format!("file {} ({file_name:?})", index + 1);
+            match reason {
+                Rejection::Empty => {
+                    ApiError::new(ErrorCode::EmptyFile, format!("{which} is empty"))
+                }
+                Rejection::Unsupported => ApiError::new(
+                    ErrorCode::UnsupportedMediaType,
+                    format!("{which} is not a JPEG, PNG or TIFF image"),
+                ),
+                Rejection::NameMismatch(format) => ApiError::new(
+                    ErrorCode::MediaTypeMismatch,
+                    format!(
+                        "{which} holds {} data but its name says otherwise",
+                        format.mime()
+                    ),
+                ),
+                Rejection::TooLarge {
+                    width,
+                    height,
+                    limit,
+                } => ApiError::new(
+                    ErrorCode::ImageTooLarge,
+                    format!("{which} is {width}x{height} pixels, over the limit of {limit} pixels"),
+                ),
+                Rejection::Corrupt(msg) => {
+                    ApiError::new(ErrorCode::UndecodableImage, format!("{which}: {msg}"))
+                }
+            }
+        }
+        IntakeError::QueueFull => ApiError::new(
+            ErrorCode::QueueFull,
+            format!(
+                "the task queue holds {} unfinished tasks; try again later",
+                limits.max_pending_tasks
+            ),
+        )
+        .retry_after(30),
+        IntakeError::Store(e) => e.into(),
+    }
+}
+
+#[utoipa::path(post, path = "/v1/surveys/{survey_id}/images", tag = "images",
+    params(("survey_id" = i64, Path, description = "Survey id")),
+    request_body(content = UploadForm, content_type = "multipart/form-data",
+        description = "One or many `file` parts; each keeps its file name. All-or-nothing: one bad file refuses the request."),
+    responses(
+        (status = 201, description = "At least one new image", body = UploadResult),
+        (status = 200, description = "Every file was already there", body = UploadResult),
+        (status = 413, description = "A file, the request or the number of files is over its limit", body = crate::error::ErrorBody),
+        (status = 415, description = "Not a supported image, or its name contradicts its content", body = crate::error::ErrorBody),
+        (status = 422, description = "Undecodable, or over the pixel limit", body = crate::error::ErrorBody),
+    ),
+    security(("api_key" = ["images.upload"])))]
+pub async fn upload_images(
+    State(state): State<AppState>,
+    Authorized(caller, _): Authorized<scope::ImagesUpload>,
+    ApiPath(survey_id): ApiPath<i64>,
+    multipart: Result<Multipart, MultipartRejection>,
+) -> ApiResult<Response> {
+    let survey = visible_survey(&state, &caller, survey_id).await?;
+    let mut multipart = multipart.map_err(|e| {
+        ApiError::new(
+            ErrorCode::UnsupportedMediaType,
+            format!("expected a multipart/form-data body: {}", e.body_text()),
+        )
+    })?;
+    let limits = &state.queue.config.limits;
+    let mut temps = TempFiles::default();
+    let mut incoming = Vec::new();
+    while let Some(mut field) = multipart.next_field().await.map_err(multipart_error)? {
+        if field.name() != Some("file") {
+            return Err(ApiError::new(
+                ErrorCode::InvalidMultipart,
+                format!(
+                    "unexpected form field {:?}: send each photo as a `file` part",
+                    field.name().unwrap_or("")
+                ),
+            ));
+        }
+        if incoming.len() >= limits.max_files_per_request {
+            return Err(ApiError::new(
+                ErrorCode::TooManyFiles,
+                format!("at most {} files per request", limits.max_files_per_request),
+            ));
+        }
+        let file_name = clean_file_name(field.file_name());
+        let mut blob = state.queue.blobs.begin().await.map_err(io_error)?;
+        temps.0.push(blob.path.clone());
+        while let Some(chunk) = field.chunk().await.map_err(multipart_error)? {
+            if blob.size + chunk.len() as u64 > limits.max_file_bytes {
+                return Err(ApiError::new(
+                    ErrorCode::PayloadTooLarge,
+                    format!(
+                        "{file_name:?} is larger than the file limit of {} bytes",
+                        limits.max_file_bytes
+                    ),
+                ));
+            }
+            blob.write(&chunk).await.map_err(io_error)?;
+        }
+        let written = blob.finish().await.map_err(io_error)?;
+        incoming.push(Incoming {
+            file_name,
+            blob: written,
+        });
+    }
+    if incoming.is_empty() {
+        return Err(ApiError::new(
+            ErrorCode::MissingFile,
+            "the form holds no `file` part",
+        ));
+    }
+    let accepted = intake::accept(&state.queue, &survey, incoming)
+        .await
+        .map_err(|e| intake_error(e, limits))?;
+    drop(temps);
+    let created = accepted
+        .iter()
+        .filter(|a| a.outcome == Outcome::Created)
+        .count();
+    let result = UploadResult {
+        duplicates: accepted.len() - created,
+        created,
+        files: accepted
+            .into_iter()
+            .map(|a| UploadedFile {
+                file_name: a.file_name,
+                status: match a.outcome {
+                    Outcome::Created => UploadStatus::Created,
+                    Outcome::Duplicate => UploadStatus::Duplicate,
+                },
+                image_id: a.image.id,
+                image: a.image.into(),
+            })
+            .collect(),
+    };
+    let status = if created > 0 {
+        StatusCode::CREATED
+    } else {
+        StatusCode::OK
+    };
+    Ok((status, Json(result)).into_response())
+}
+
+#[utoipa::path(get, path = "/v1/surveys/{survey_id}/images", tag = "images",
+    params(("survey_id" = i64, Path, description = "Survey id"), PageQuery),
+    responses((status = 200, body = ImageList)),
+    security(("api_key" = ["assets.read"])))]
+pub async fn list_images(
+    State(state): State<AppState>,
+    Authorized(caller, _): Authorized<scope::AssetsRead>,
+    ApiPath(survey_id): ApiPath<i64>,
+    ApiQuery(query): ApiQuery<PageQuery>,
+) -> ApiResult<Json<ImageList>> {
+    let page = query.page()?;
+    visible_survey(&state, &caller, survey_id).await?;
+    let (rows, total) = images::list_by_survey(&state.queue.pool, survey_id, page).await?;
+    Ok(Json(ImageList::new(
+        rows.into_iter().map(Into::into).collect(),
+        total,
+        page,
+    )))
+}
+
+#[utoipa::path(get, path = "/v1/images/{image_id}", tag = "images",
+    params(("image_id" = i64, Path, description = "Image id")),
+    responses((status = 200, body = Image)),
+    security(("api_key" = ["assets.read"])))]
+pub async fn get_image(
+    State(state): State<AppState>,
+    Authorized(caller, _): Authorized<scope::AssetsRead>,
+    ApiPath(id): ApiPath<i64>,
+) -> ApiResult<Json<Image>> {
+    Ok(Json(visible_image(&state, &caller, id).await?.into()))
+}
+
+#[utoipa::path(delete, path = "/v1/images/{image_id}", tag = "images",
+    params(("image_id" = i64, Path, description = "Image id")),
+    responses((status = 202, description = "Deleted; the task removes its files", body = TaskSummary)),
+    security(("api_key" = ["assets.write"])))]
+pub async fn delete_image(
+    State(state): State<AppState>,
+    Authorized(caller, _): Authorized<scope::AssetsWrite>,
+    ApiPath(id): ApiPath<i64>,
+) -> ApiResult<(StatusCode, Json<TaskSummary>)> {
+    let image = visible_image(&state, &caller, id).await?;
+    let mut tx = begin_write(&state.queue.pool).await?;
+    tasks::cancel_owned(&mut tx, tasks::Owner::Image(id)).await?;
+    let sha = images::delete(&mut tx, id)
+        .await?
+        .ok_or_else(|| not_found(id))?;
+    let task = purge_task(&state, &mut tx, Some(image.asset_id), vec![sha]).await?;
+    tx.commit().await?;
+    state.queue.wake_workers();
+    Ok((StatusCode::ACCEPTED, Json((&task).into())))
+}
+
+async fn send_file(
+    path: &std::path::Path,
+    content_type: &str,
+    etag: &str,
+    headers: &HeaderMap,
+    extra: &[(header::HeaderName, String)],
+) -> ApiResult<Response> {
+    let etag = format!("\"{etag}\"");
+    if headers
+        .get(header::IF_NONE_MATCH)
+        .and_then(|v| v.to_str().ok())
+        == Some(etag.as_str())
+    {
+        return Ok((StatusCode::NOT_MODIFIED, [(header::ETAG, etag)]).into_response());
+    }
+    let file = tokio::fs::File::open(path)
+        .await
+        .map_err(ApiError::internal)?;
+    let len = file.metadata().await.map_err(ApiError::internal)?.len();
+    let mut response = Body::from_stream(tokio_util::io::ReaderStream::new(file)).into_response();
+    let h = response.headers_mut();
+    h.insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_str(content_type).map_err(ApiError::internal)?,
+    );
+    h.insert(header::CONTENT_LENGTH, HeaderValue::from(len));
+    h.insert(
+        header::ETAG,
+        HeaderValue::from_str(&etag).map_err(ApiError::internal)?,
+    );
+    h.insert(
+        header::CACHE_CONTROL,
+        HeaderValue::from_static("private, max-age=31536000, immutable"),
+    );
+    for (name, value) in extra {
+        if let Ok(value) = HeaderValue::from_str(value) {
+            h.insert(name, value);
+        }
+    }
+    Ok(response)
+}
+
+#[utoipa::path(get, path = "/v1/images/{image_id}/file", tag = "images",
+    params(("image_id" = i64, Path, description = "Image id")),
+    responses((status = 200, description = "The original bytes, as uploaded", content_type = "application/octet-stream", body = Vec<u8>)),
+    security(("api_key" = ["assets.read"])))]
+pub async fn get_image_file(
+    State(state): State<AppState>,
+    Authorized(caller, _): Authorized<scope::AssetsRead>,
+    ApiPath(id): ApiPath<i64>,
+    headers: HeaderMap,
+) -> ApiResult<Response> {
+    let image = visible_image(&state, &caller, id).await?;
+    let path = state.queue.blobs.path(&image.sha256);
+    let ascii: String = image
+        .file_name
+        .chars()
+        .map(|c| {
+            if c.is_ascii_graphic() && c != '"' && c != '\\' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    let disposition = format!("attachment; filename=\"{ascii}\"");
+    send_file(
+        &path,
+        &image.content_type,
+        &image.sha256,
+        &headers,
+        &[(header::CONTENT_DISPOSITION, disposition)],
+    )
+    .await
+}
+
+#[utoipa::path(get, path = "/v1/images/{image_id}/thumbnail", tag = "images",
+    params(("image_id" = i64, Path, description = "Image id")),
+    responses((status = 200, description = "An upright JPEG, long side 320 px", content_type = "image/jpeg", body = Vec<u8>)),
+    security(("api_key" = ["assets.read"])))]
+pub async fn get_image_thumbnail(
+    State(state): State<AppState>,
+    Authorized(caller, _): Authorized<scope::AssetsRead>,
+    ApiPath(id): ApiPath<i64>,
+    headers: HeaderMap,
+) -> ApiResult<Response> {
+    let image = visible_image(&state, &caller, id).await?;
+    let blobs = &state.queue.blobs;
+    let path = blobs.thumbnail_path(&image.sha256);
+    if !tokio::fs::try_exists(&path).await.unwrap_or(false) {
+        // Not ingested yet: make it now rather than make the viewer wait.
+        let source = blobs.path(&image.sha256);
+        let max_pixels = state.queue.config.limits.max_pixels;
+        let jpeg = state
+            .queue
+            .cpu
+            .run(move || crate::queue::ingest::make_thumbnail(&source, max_pixels, THUMBNAIL_SIDE))
+            .await
+            .map_err(ApiError::internal)?
+            .map_err(|e| ApiError::new(ErrorCode::UndecodableImage, e.to_string()))?;
+        blobs
+            .write_thumbnail(&image.sha256, &jpeg)
+            .await
+            .map_err(io_error)?;
+    }
+    send_file(
+        &path,
+        "image/jpeg",
+        &format!("{}-t{THUMBNAIL_SIDE}", image.sha256),
+        &headers,
+        &[],
+    )
+    .await
+}

@@ -1,0 +1,308 @@
+//! HTTP only: routers per resource, extractors, DTOs, middleware and the OpenAPI document.
+
+pub mod assets;
+pub mod auth;
+pub mod dto;
+pub mod extract;
+pub mod images;
+pub mod keys;
+pub mod ops;
+pub mod request_id;
+pub mod surveys;
+pub mod tasks;
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, OnceLock};
+use std::time::{Duration, Instant};
+
+use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
+use axum::http::{header, Method, StatusCode};
+use axum::middleware::{from_fn, from_fn_with_state, Next};
+use axum::response::{IntoResponse, Response};
+use axum::Router;
+use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
+use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
+use utoipa::openapi::OpenApi as OpenApiDoc;
+use utoipa::{Modify, OpenApi};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
+use utoipa_swagger_ui::SwaggerUi;
+
+use crate::error::{ApiError, ErrorCode};
+use crate::queue::Queue;
+use crate::vision::runtime::RuntimeStatus;
+
+#[derive(Clone)]
+pub struct AppState {
+    pub queue: Queue,
+    pub runtime: Arc<RuntimeStatus>,
+    pub metrics: PrometheusHandle,
+    pub limiter: Arc<auth::RateLimiter>,
+    pub task_kinds: Arc<Vec<&'static str>>,
+    pub shutting_down: Arc<AtomicBool>,
+}
+
+impl AppState {
+    pub fn is_shutting_down(&self) -> bool {
+        self.shutting_down.load(Ordering::Relaxed)
+    }
+}
+
+/// One Prometheus recorder per process.
+pub fn metrics_handle() -> PrometheusHandle {
+    static HANDLE: OnceLock<PrometheusHandle> = OnceLock::new();
+    HANDLE
+        .get_or_init(|| {
+            let buckets = [
+                0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0,
+                300.0,
+            ];
+            let builder = PrometheusBuilder::new()
+                .set_buckets_for_metric(Matcher::Suffix("_seconds".into()), &buckets)
+                .expect("buckets are not empty");
+            let recorder = builder.build_recorder();
+            let handle = recorder.handle();
+            // Another recorder may already be installed (tests): keep ours readable either way.
+            let _ = metrics::set_global_recorder(recorder);
+            handle
+        })
+        .clone()
+}
+
+#[derive(OpenApi)]
+#[openapi(
+    info(
+        title = "Trestle",
+        description = "Bridge and structure inspection: photos in, every physical defect out once, with every photo it appears in.\n\nEvery `/v1` route needs `Authorization: Bearer <key>`; the scope each requires is listed under its security requirement. Errors are always `{\"error\": {\"code\", \"message\", \"type\", \"request_id\"}}`.",
+    ),
+    modifiers(&SecurityAndErrors),
+    tags(
+        (name = "assets", description = "Structures under inspection"),
+        (name = "surveys", description = "Inspections of an asset"),
+        (name = "images", description = "Photos"),
+        (name = "tasks", description = "Queued work"),
+        (name = "keys", description = "API keys"),
+        (name = "ops", description = "Health, readiness and metrics"),
+    ),
+    components(schemas(crate::error::ErrorBody))
+)]
+struct ApiDoc;
+
+/// Adds the bearer scheme, and to every authenticated operation the errors it can return.
+struct SecurityAndErrors;
+
+impl Modify for SecurityAndErrors {
+    fn modify(&self, openapi: &mut OpenApiDoc) {
+        use utoipa::openapi::{ContentBuilder, RefOr, ResponseBuilder};
+        let components = openapi.components.get_or_insert_with(Default::default);
+        components.add_security_scheme(
+            "api_key",
+            SecurityScheme::Http(
+                HttpBuilder::new()
+                    .scheme(HttpAuthScheme::Bearer)
+                    .bearer_format("trk_…")
+                    .build(),
+            ),
+        );
+        let error = |description: &str| -> RefOr<utoipa::openapi::Response> {
+            RefOr::T(
+                ResponseBuilder::new()
+                    .description(description)
+                    .content(
+                        "application/json",
+                        ContentBuilder::new()
+                            .schema(Some(utoipa::openapi::Ref::from_schema_name("ErrorBody")))
+                            .build(),
+                    )
+                    .build(),
+            )
+        };
+        let common = [
+            ("400", "Bad request: malformed JSON, parameter or form"),
+            ("401", "Missing, unknown, revoked or expired API key"),
+            (
+                "403",
+                "The key lacks the scope, or is restricted to other assets",
+            ),
+            ("404", "Not found (or on an asset the key may not see)"),
+            ("408", "The request ran past its deadline"),
+            ("413", "The body is over its limit"),
+            ("415", "Wrong content type"),
+            ("429", "Rate limited; see Retry-After"),
+            ("500", "Internal error"),
+            ("503", "Queue full or shutting down; see Retry-After"),
+            ("507", "Out of storage"),
+        ];
+        for item in openapi.paths.paths.values_mut() {
+            for op in [
+                &mut item.get,
+                &mut item.post,
+                &mut item.put,
+                &mut item.patch,
+                &mut item.delete,
+            ]
+            .into_iter()
+            .flatten()
+            {
+                if op.security.is_none() {
+                    continue;
+                }
+                for (code, description) in common {
+                    op.responses
+                        .responses
+                        .entry(code.to_string())
+                        .or_insert_with(|| error(description));
+                }
+            }
+        }
+    }
+}
+
+/// The v1 routes and their OpenAPI document.
+pub fn api_router() -> (Router<AppState>, OpenApiDoc) {
+    OpenApiRouter::with_openapi(ApiDoc::openapi())
+        .routes(routes!(assets::create_asset, assets::list_assets))
+        .routes(routes!(
+            assets::get_asset,
+            assets::update_asset,
+            assets::delete_asset
+        ))
+        .routes(routes!(assets::asset_progress))
+        .routes(routes!(surveys::create_survey, surveys::list_surveys))
+        .routes(routes!(surveys::get_survey, surveys::delete_survey))
+        .routes(routes!(images::upload_images, images::list_images))
+        .routes(routes!(images::get_image, images::delete_image))
+        .routes(routes!(images::get_image_file))
+        .routes(routes!(images::get_image_thumbnail))
+        .routes(routes!(tasks::list_tasks))
+        .routes(routes!(tasks::get_task))
+        .routes(routes!(tasks::cancel_task))
+        .routes(routes!(keys::create_key, keys::list_keys))
+        .routes(routes!(keys::delete_key))
+        .routes(routes!(ops::healthz))
+        .routes(routes!(ops::readyz))
+        .routes(routes!(ops::metrics))
+        .split_for_parts()
+}
+
+pub fn openapi() -> OpenApiDoc {
+    api_router().1
+}
+
+pub fn router(state: AppState) -> Router {
+    let (api, doc) = api_router();
+    let limits = state.queue.config.limits.clone();
+    api.merge(SwaggerUi::new("/docs").url("/openapi.json", doc))
+        .fallback(|| async { ApiError::new(ErrorCode::RouteNotFound, "no such route") })
+        .layer(DefaultBodyLimit::max(
+            usize::try_from(limits.max_request_bytes).unwrap_or(usize::MAX),
+        ))
+        .layer(from_fn_with_state(state.clone(), deadline))
+        .layer(from_fn_with_state(state.clone(), refuse_oversized))
+        .layer(tower_http::catch_panic::CatchPanicLayer::new())
+        .layer(from_fn(normalize_errors))
+        .layer(from_fn(record_metrics))
+        .layer(from_fn(request_id::layer))
+        .with_state(state)
+}
+
+fn is_upload(request: &Request) -> bool {
+    request.method() == Method::POST && request.uri().path().ends_with("/images")
+}
+
+/// Refuses a declared body over the limit before a byte of it is read.
+async fn refuse_oversized(State(state): State<AppState>, request: Request, next: Next) -> Response {
+    let limits = &state.queue.config.limits;
+    let declared = request
+        .headers()
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    let limit = if is_upload(&request) {
+        limits.max_request_bytes
+    } else {
+        JSON_BODY_LIMIT
+    };
+    if declared.is_some_and(|n| n > limit) {
+        return ApiError::new(
+            ErrorCode::PayloadTooLarge,
+            format!("the body is over the limit of {limit} bytes"),
+        )
+        .into_response();
+    }
+    next.run(request).await
+}
+
+/// JSON bodies are small; axum's default limit (2 MiB) applies to them.
+const JSON_BODY_LIMIT: u64 = 2 << 20;
+
+/// Every request has a deadline; uploads have their own, longer one.
+async fn deadline(State(state): State<AppState>, request: Request, next: Next) -> Response {
+    let limits = &state.queue.config.limits;
+    let secs = if is_upload(&request) {
+        limits.upload_timeout_secs
+    } else {
+        limits.request_timeout_secs
+    };
+    match tokio::time::timeout(Duration::from_secs(secs), next.run(request)).await {
+        Ok(response) => response,
+        Err(_) => ApiError::new(
+            ErrorCode::RequestTimeout,
+            format!("the request took longer than {secs} s"),
+        )
+        .into_response(),
+    }
+}
+
+/// Responses made outside the handlers (no route, wrong method, a panic) speak the error table too.
+async fn normalize_errors(request: Request, next: Next) -> Response {
+    let response = next.run(request).await;
+    let status = response.status();
+    if !(status.is_client_error() || status.is_server_error()) {
+        return response;
+    }
+    let is_json = response
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.starts_with("application/json"));
+    if is_json {
+        return response;
+    }
+    let code = match status {
+        StatusCode::NOT_FOUND => ErrorCode::RouteNotFound,
+        StatusCode::METHOD_NOT_ALLOWED => ErrorCode::MethodNotAllowed,
+        StatusCode::PAYLOAD_TOO_LARGE => ErrorCode::PayloadTooLarge,
+        StatusCode::REQUEST_TIMEOUT => ErrorCode::RequestTimeout,
+        StatusCode::UNSUPPORTED_MEDIA_TYPE => ErrorCode::UnsupportedMediaType,
+        s if s.is_client_error() => ErrorCode::BadRequest,
+        _ => ErrorCode::Internal,
+    };
+    let message = match code {
+        ErrorCode::MethodNotAllowed => "this route does not accept that method".to_string(),
+        ErrorCode::Internal => "an internal error occurred".to_string(),
+        _ => status.canonical_reason().unwrap_or("error").to_lowercase(),
+    };
+    let mut fixed = ApiError::new(code, message).into_response();
+    if let Some(allow) = response.headers().get(header::ALLOW) {
+        fixed.headers_mut().insert(header::ALLOW, allow.clone());
+    }
+    fixed
+}
+
+async fn record_metrics(request: Request, next: Next) -> Response {
+    let started = Instant::now();
+    let method = request.method().to_string();
+    let route = request
+        .extensions()
+        .get::<MatchedPath>()
+        .map(|p| p.as_str().to_string())
+        .unwrap_or_else(|| "unmatched".into());
+    let response = next.run(request).await;
+    let status = response.status().as_u16().to_string();
+    metrics::counter!("trestle_http_requests_total", "method" => method.clone(), "route" => route.clone(), "status" => status)
+        .increment(1);
+    metrics::histogram!("trestle_http_request_duration_seconds", "method" => method, "route" => route)
+        .record(started.elapsed().as_secs_f64());
+    response
+}

@@ -1,0 +1,108 @@
+//! Operations: liveness, readiness and Prometheus metrics.
+
+use axum::extract::State;
+use axum::http::{header, StatusCode};
+use axum::response::IntoResponse;
+use axum::Json;
+use serde::Serialize;
+use utoipa::ToSchema;
+
+use super::AppState;
+use crate::store::tasks;
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Health {
+    pub status: String,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ModelReadiness {
+    pub name: String,
+    pub task: String,
+    pub loaded: bool,
+    pub error: Option<String>,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Readiness {
+    /// `ready` or `not_ready`.
+    pub status: String,
+    pub database: String,
+    /// The ONNX Runtime build, or why it is not loaded.
+    pub onnxruntime: String,
+    pub models: Vec<ModelReadiness>,
+}
+
+#[utoipa::path(get, path = "/healthz", tag = "ops",
+    responses((status = 200, description = "The process is alive", body = Health)))]
+pub async fn healthz() -> Json<Health> {
+    Json(Health {
+        status: "ok".into(),
+    })
+}
+
+#[utoipa::path(get, path = "/readyz", tag = "ops",
+    responses(
+        (status = 200, description = "Database and models are ready", body = Readiness),
+        (status = 503, description = "Not ready; the body says what is missing", body = Readiness),
+    ))]
+pub async fn readyz(State(state): State<AppState>) -> (StatusCode, Json<Readiness>) {
+    let database = match sqlx::query_scalar::<_, i64>("SELECT 1")
+        .fetch_one(&state.queue.pool)
+        .await
+    {
+        Ok(_) => "ok".to_string(),
+        Err(e) => format!("error: {e}"),
+    };
+    let runtime = &state.runtime;
+    let ready = database == "ok" && runtime.ready() && !state.is_shutting_down();
+    let body = Readiness {
+        status: if ready { "ready" } else { "not_ready" }.into(),
+        database,
+        onnxruntime: match &runtime.onnxruntime {
+            Ok(info) => info.clone(),
+            Err(e) => format!("error: {e}"),
+        },
+        models: runtime
+            .models
+            .iter()
+            .map(|m| ModelReadiness {
+                name: m.name.clone(),
+                task: m.task.clone(),
+                loaded: m.loaded,
+                error: m.error.clone(),
+            })
+            .collect(),
+    };
+    let status = if ready {
+        StatusCode::OK
+    } else {
+        StatusCode::SERVICE_UNAVAILABLE
+    };
+    (status, Json(body))
+}
+
+#[utoipa::path(get, path = "/metrics", tag = "ops",
+    responses((status = 200, description = "Prometheus text format", content_type = "text/plain", body = String)))]
+pub async fn metrics(State(state): State<AppState>) -> impl IntoResponse {
+    let mut depth = std::collections::HashMap::new();
+    if let Ok(rows) = tasks::depth(&state.queue.pool).await {
+        for (kind, status, n) in rows {
+            depth.insert((kind, status), n);
+        }
+    }
+    for kind in state.task_kinds.iter() {
+        for status in [tasks::ENQUEUED, tasks::PROCESSING] {
+            let n = depth
+                .get(&(kind.to_string(), status.to_string()))
+                .copied()
+                .unwrap_or(0);
+            metrics::gauge!("trestle_queue_depth", "kind" => *kind, "status" => status)
+                .set(n as f64);
+        }
+    }
+    (
+        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
+        state.metrics.render(),
+    )
+}

@@ -1,0 +1,211 @@
+//! `/v1/assets/{asset_id}/surveys` and `/v1/surveys/{survey_id}`: inspections of an asset.
+
+use axum::extract::State;
+use axum::http::StatusCode;
+use axum::Json;
+use chrono::{DateTime, NaiveDate, Utc};
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use super::assets::{purge_task, visible};
+use super::auth::{scope, Authorized, Caller};
+use super::dto::{list_type, text, ts, PageQuery, TaskSummary};
+use super::extract::{ApiJson, ApiPath, ApiQuery};
+use super::AppState;
+use crate::error::{ApiError, ApiResult, ErrorCode};
+use crate::store::{begin_write, surveys, tasks};
+
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, ToSchema, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum Source {
+    /// A drone flight.
+    Uav,
+    /// Hand-held photos.
+    Manual,
+}
+
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, ToSchema, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Detection {
+    /// The bundled models detect defects.
+    #[default]
+    Model,
+    /// Detections are imported (COCO) instead.
+    External,
+}
+
+impl Source {
+    fn as_str(self) -> &'static str {
+        match self {
+            Source::Uav => "uav",
+            Source::Manual => "manual",
+        }
+    }
+}
+
+impl Detection {
+    fn as_str(self) -> &'static str {
+        match self {
+            Detection::Model => "model",
+            Detection::External => "external",
+        }
+    }
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Survey {
+    pub id: i64,
+    pub asset_id: i64,
+    pub name: String,
+    /// The inspection's date, `YYYY-MM-DD`.
+    pub captured_on: NaiveDate,
+    pub source: Source,
+    pub detection: Detection,
+    pub image_count: i64,
+    pub created_at: DateTime<Utc>,
+}
+
+impl From<surveys::Survey> for Survey {
+    fn from(s: surveys::Survey) -> Self {
+        Self {
+            id: s.id,
+            asset_id: s.asset_id,
+            name: s.name,
+            captured_on: NaiveDate::parse_from_str(&s.captured_on, "%Y-%m-%d").unwrap_or_default(),
+            source: if s.source == "manual" {
+                Source::Manual
+            } else {
+                Source::Uav
+            },
+            detection: if s.detection == "external" {
+                Detection::External
+            } else {
+                Detection::Model
+            },
+            image_count: s.image_count,
+            created_at: ts(s.created_at),
+        }
+    }
+}
+
+list_type!(SurveyList, Survey);
+
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CreateSurvey {
+    pub name: String,
+    /// `YYYY-MM-DD`.
+    pub captured_on: NaiveDate,
+    pub source: Source,
+    #[serde(default)]
+    pub detection: Detection,
+}
+
+fn not_found(id: i64) -> ApiError {
+    ApiError::new(
+        ErrorCode::SurveyNotFound,
+        format!("survey {id} does not exist"),
+    )
+}
+
+/// The survey, if it exists and the caller may see its asset.
+pub async fn visible_survey(
+    state: &AppState,
+    caller: &Caller,
+    id: i64,
+) -> ApiResult<surveys::Survey> {
+    let survey = surveys::get(&state.queue.pool, id)
+        .await?
+        .ok_or_else(|| not_found(id))?;
+    caller.check_asset(survey.asset_id, not_found(id))?;
+    Ok(survey)
+}
+
+#[utoipa::path(post, path = "/v1/assets/{asset_id}/surveys", tag = "surveys", request_body = CreateSurvey,
+    params(("asset_id" = i64, Path, description = "Asset id")),
+    responses((status = 201, body = Survey)),
+    security(("api_key" = ["assets.write"])))]
+pub async fn create_survey(
+    State(state): State<AppState>,
+    Authorized(caller, _): Authorized<scope::AssetsWrite>,
+    ApiPath(asset_id): ApiPath<i64>,
+    ApiJson(body): ApiJson<CreateSurvey>,
+) -> ApiResult<(StatusCode, Json<Survey>)> {
+    visible(&state, &caller, asset_id).await?;
+    let name = text("name", &body.name, 200)?;
+    let captured_on = body.captured_on.format("%Y-%m-%d").to_string();
+    let mut tx = begin_write(&state.queue.pool).await?;
+    let survey = surveys::create(
+        &mut tx,
+        &surveys::NewSurvey {
+            asset_id,
+            name: &name,
+            captured_on: &captured_on,
+            source: body.source.as_str(),
+            detection: body.detection.as_str(),
+        },
+    )
+    .await
+    .map_err(|e| match &e {
+        sqlx::Error::Database(d) if d.is_foreign_key_violation() => ApiError::new(
+            ErrorCode::AssetNotFound,
+            format!("asset {asset_id} does not exist"),
+        ),
+        _ => e.into(),
+    })?;
+    tx.commit().await?;
+    Ok((StatusCode::CREATED, Json(survey.into())))
+}
+
+#[utoipa::path(get, path = "/v1/assets/{asset_id}/surveys", tag = "surveys",
+    params(("asset_id" = i64, Path, description = "Asset id"), PageQuery),
+    responses((status = 200, body = SurveyList)),
+    security(("api_key" = ["assets.read"])))]
+pub async fn list_surveys(
+    State(state): State<AppState>,
+    Authorized(caller, _): Authorized<scope::AssetsRead>,
+    ApiPath(asset_id): ApiPath<i64>,
+    ApiQuery(query): ApiQuery<PageQuery>,
+) -> ApiResult<Json<SurveyList>> {
+    let page = query.page()?;
+    visible(&state, &caller, asset_id).await?;
+    let (rows, total) = surveys::list(&state.queue.pool, asset_id, page).await?;
+    Ok(Json(SurveyList::new(
+        rows.into_iter().map(Into::into).collect(),
+        total,
+        page,
+    )))
+}
+
+#[utoipa::path(get, path = "/v1/surveys/{survey_id}", tag = "surveys",
+    params(("survey_id" = i64, Path, description = "Survey id")),
+    responses((status = 200, body = Survey)),
+    security(("api_key" = ["assets.read"])))]
+pub async fn get_survey(
+    State(state): State<AppState>,
+    Authorized(caller, _): Authorized<scope::AssetsRead>,
+    ApiPath(id): ApiPath<i64>,
+) -> ApiResult<Json<Survey>> {
+    Ok(Json(visible_survey(&state, &caller, id).await?.into()))
+}
+
+#[utoipa::path(delete, path = "/v1/surveys/{survey_id}", tag = "surveys",
+    params(("survey_id" = i64, Path, description = "Survey id")),
+    responses((status = 202, description = "Deleted with its images; the task removes their files", body = TaskSummary)),
+    security(("api_key" = ["assets.write"])))]
+pub async fn delete_survey(
+    State(state): State<AppState>,
+    Authorized(caller, _): Authorized<scope::AssetsWrite>,
+    ApiPath(id): ApiPath<i64>,
+) -> ApiResult<(StatusCode, Json<TaskSummary>)> {
+    let survey = visible_survey(&state, &caller, id).await?;
+    let mut tx = begin_write(&state.queue.pool).await?;
+    tasks::cancel_owned(&mut tx, tasks::Owner::Survey(id)).await?;
+    let hashes = surveys::delete(&mut tx, id)
+        .await?
+        .ok_or_else(|| not_found(id))?;
+    let task = purge_task(&state, &mut tx, Some(survey.asset_id), hashes).await?;
+    tx.commit().await?;
+    state.queue.wake_workers();
+    Ok((StatusCode::ACCEPTED, Json((&task).into())))
+}

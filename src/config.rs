@@ -1,0 +1,209 @@
+//! Layered configuration: defaults < TOML file < `TRESTLE_*` environment < command-line flags.
+
+use std::path::{Path, PathBuf};
+
+use figment::providers::{Env, Format, Serialized, Toml};
+use figment::Figment;
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    /// Address the HTTP server binds (`127.0.0.1:0` picks a free port).
+    pub listen: String,
+    /// SQLite database, blobs and thumbnails live here.
+    pub data_dir: PathBuf,
+    /// Log lines as JSON objects instead of text.
+    pub log_json: bool,
+    /// `tracing` filter, e.g. `info` or `trestle=debug,tower_http=info`.
+    pub log_level: String,
+    pub models: ModelsConfig,
+    pub limits: Limits,
+    pub queue: QueueConfig,
+    pub rate_limit: RateLimit,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct ModelsConfig {
+    /// Folder holding `models.toml` and the ONNX files it names.
+    pub dir: PathBuf,
+    /// The ONNX Runtime shared library (fetched by `scripts/bootstrap`).
+    pub onnxruntime: PathBuf,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct Limits {
+    /// Largest request body accepted, in bytes (uploads of many photos included).
+    pub max_request_bytes: u64,
+    /// Largest single uploaded file, in bytes.
+    pub max_file_bytes: u64,
+    /// Largest image accepted, in pixels (width × height from the header, before decoding).
+    pub max_pixels: u64,
+    /// Most files in one upload request.
+    pub max_files_per_request: usize,
+    /// Deadline for every request but uploads.
+    pub request_timeout_secs: u64,
+    /// Deadline for an upload request, body included.
+    pub upload_timeout_secs: u64,
+    /// Most unfinished tasks before new work is refused with 503.
+    pub max_pending_tasks: i64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct QueueConfig {
+    /// Concurrent task workers.
+    pub workers: usize,
+    /// Threads of the bounded pool that runs CPU work (decoding, vision).
+    pub cpu_threads: usize,
+    /// A claimed task's lease; the worker renews it every third of this.
+    pub lease_secs: u64,
+    pub max_attempts: i64,
+    /// First retry delay; doubles with each attempt.
+    pub backoff_base_ms: u64,
+    /// On SIGTERM, running tasks get this long before they are requeued.
+    pub shutdown_grace_secs: u64,
+    /// Idle workers look for new work at least this often.
+    pub poll_interval_ms: u64,
+    /// Orphaned blobs and upload temp files older than this are swept.
+    pub orphan_grace_secs: u64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct RateLimit {
+    /// Sustained requests per second per API key (0 turns the limit off).
+    pub per_second: f64,
+    /// Requests a key may make in a burst.
+    pub burst: u32,
+}
+
+pub fn cores() -> usize {
+    std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(2)
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self {
+            listen: "127.0.0.1:8080".into(),
+            data_dir: PathBuf::from("data"),
+            log_json: false,
+            log_level: "info".into(),
+            models: ModelsConfig::default(),
+            limits: Limits::default(),
+            queue: QueueConfig::default(),
+            rate_limit: RateLimit::default(),
+        }
+    }
+}
+
+impl Default for ModelsConfig {
+    fn default() -> Self {
+        Self {
+            dir: PathBuf::from("models"),
+            onnxruntime: PathBuf::from(".deps/onnxruntime/libonnxruntime.so.1.31.1"),
+        }
+    }
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self {
+            max_request_bytes: 4 << 30,
+            max_file_bytes: 256 << 20,
+            max_pixels: 120_000_000,
+            max_files_per_request: 200,
+            request_timeout_secs: 30,
+            upload_timeout_secs: 900,
+            max_pending_tasks: 200_000,
+        }
+    }
+}
+
+impl Default for QueueConfig {
+    fn default() -> Self {
+        Self {
+            workers: cores(),
+            cpu_threads: cores(),
+            lease_secs: 60,
+            max_attempts: 5,
+            backoff_base_ms: 2_000,
+            shutdown_grace_secs: 20,
+            poll_interval_ms: 500,
+            orphan_grace_secs: 3_600,
+        }
+    }
+}
+
+impl Default for RateLimit {
+    fn default() -> Self {
+        Self {
+            per_second: 50.0,
+            burst: 500,
+        }
+    }
+}
+
+impl Config {
+    /// Merges the layers; `overrides` holds only the flags given on the command line.
+    pub fn load(file: Option<&Path>, overrides: serde_json::Value) -> Result<Self, figment::Error> {
+        let mut figment = Figment::from(Serialized::defaults(Config::default()));
+        if let Some(file) = file {
+            if !file.exists() {
+                return Err(figment::Error::from(format!(
+                    "config file {} does not exist",
+                    file.display()
+                )));
+            }
+            figment = figment.merge(Toml::file(file));
+        }
+        figment
+            .merge(Env::prefixed("TRESTLE_").split("__").ignore(&["config"]))
+            .merge(Serialized::defaults(overrides))
+            .extract()
+    }
+
+    pub fn db_path(&self) -> PathBuf {
+        self.data_dir.join("trestle.db")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn layers_override_in_order() {
+        figment::Jail::expect_with(|jail| {
+            jail.create_file(
+                "t.toml",
+                "listen = \"0.0.0.0:1\"\ndata_dir = \"/from/file\"\n[limits]\nmax_pixels = 10\n",
+            )?;
+            jail.set_env("TRESTLE_DATA_DIR", "/from/env");
+            jail.set_env("TRESTLE_LIMITS__MAX_FILE_BYTES", "77");
+            let cfg = Config::load(
+                Some(Path::new("t.toml")),
+                serde_json::json!({"listen": "127.0.0.1:9"}),
+            )?;
+            assert_eq!(cfg.listen, "127.0.0.1:9");
+            assert_eq!(cfg.data_dir, PathBuf::from("/from/env"));
+            assert_eq!(cfg.limits.max_pixels, 10);
+            assert_eq!(cfg.limits.max_file_bytes, 77);
+            assert_eq!(cfg.limits.max_files_per_request, 200);
+            Ok(())
+        });
+    }
+
+    #[test]
+    fn unknown_keys_are_refused() {
+        figment::Jail::expect_with(|jail| {
+            jail.create_file("t.toml", "lisen = \"x\"\n")?;
+            assert!(Config::load(Some(Path::new("t.toml")), serde_json::json!({})).is_err());
+            Ok(())
+        });
+    }
+}

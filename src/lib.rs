@@ -1,0 +1,134 @@
+//! Trestle: bridge and structure inspection as a long-running HTTP service.
+
+pub mod api;
+pub mod config;
+pub mod error;
+pub mod queue;
+pub mod store;
+pub mod vision;
+
+use std::os::unix::fs::OpenOptionsExt;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::Router;
+use tokio::sync::Notify;
+
+use crate::api::auth::{generate_key, hash_key, key_prefix, RateLimiter, Scope};
+use crate::api::AppState;
+use crate::config::Config;
+use crate::queue::{CpuPool, Queue, Workers};
+use crate::store::blobs::BlobStore;
+use crate::store::{begin_write, keys, tasks};
+
+/// A started service: state for the router, and the workers behind it.
+pub struct Service {
+    pub state: AppState,
+    pub workers: Workers,
+    /// Set on the first start only: the admin key, shown once.
+    pub new_admin_key: Option<String>,
+}
+
+impl Service {
+    /// Opens the store, recovers what a crash left behind, loads the models and starts the workers.
+    pub async fn start(config: Config) -> anyhow::Result<Self> {
+        let config = Arc::new(config);
+        std::fs::create_dir_all(&config.data_dir)?;
+        let pool = store::open(&config.db_path()).await?;
+        let blobs = BlobStore::open(&config.data_dir).await?;
+        let queue = Queue {
+            pool: pool.clone(),
+            blobs,
+            cpu: CpuPool::new(config.queue.cpu_threads),
+            config: config.clone(),
+            wake: Arc::new(Notify::new()),
+        };
+
+        // Nothing else runs yet: every `processing` task was orphaned by the last exit, and
+        // every file no row names is left over from an interrupted upload or deletion.
+        let requeued = tasks::recover(&pool, true).await?;
+        if requeued > 0 {
+            tracing::warn!(
+                tasks = requeued,
+                "requeued tasks left processing by the last run"
+            );
+        }
+        queue::sweep_orphans(&queue, Duration::ZERO).await?;
+
+        let new_admin_key = ensure_admin_key(&queue).await?;
+        let runtime_dir = config.models.dir.clone();
+        let library = config.models.onnxruntime.clone();
+        let runtime =
+            tokio::task::spawn_blocking(move || vision::runtime::load(&runtime_dir, &library))
+                .await?;
+        match &runtime.onnxruntime {
+            Ok(info) => {
+                tracing::info!(onnxruntime = %info, models = runtime.models.len(), "models loaded")
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "ONNX Runtime not loaded: /readyz reports not ready")
+            }
+        }
+        for model in runtime.models.iter().filter(|m| !m.loaded) {
+            tracing::warn!(model = %model.name, error = ?model.error, "model not loaded");
+        }
+
+        let handlers = queue::handlers();
+        let task_kinds = Arc::new(handlers.iter().map(|h| h.kind()).collect());
+        let workers = queue::start_workers(queue.clone(), handlers);
+        let state = AppState {
+            limiter: Arc::new(RateLimiter::new(
+                config.rate_limit.per_second,
+                config.rate_limit.burst,
+            )),
+            queue,
+            runtime: Arc::new(runtime),
+            metrics: api::metrics_handle(),
+            task_kinds,
+            shutting_down: Arc::new(AtomicBool::new(false)),
+        };
+        Ok(Self {
+            state,
+            workers,
+            new_admin_key,
+        })
+    }
+
+    pub fn router(&self) -> Router {
+        api::router(self.state.clone())
+    }
+}
+
+/// On the first start, creates an admin key (scope `*`) and writes it to `<data-dir>/admin.key` (mode 0600).
+async fn ensure_admin_key(queue: &Queue) -> anyhow::Result<Option<String>> {
+    let mut tx = begin_write(&queue.pool).await?;
+    if keys::count(&mut *tx).await? > 0 {
+        return Ok(None);
+    }
+    let secret = generate_key();
+    let scopes = vec![Scope::All.as_str().to_string()];
+    keys::create(
+        &mut tx,
+        &keys::NewKey {
+            name: "admin",
+            prefix: &key_prefix(&secret),
+            key_hash: &hash_key(&secret),
+            scopes: &scopes,
+            asset_ids: None,
+            expires_at: None,
+        },
+    )
+    .await?;
+    let path = queue.config.data_dir.join("admin.key");
+    let mut file = std::fs::OpenOptions::new()
+        .write(true)
+        .create(true)
+        .truncate(true)
+        .mode(0o600)
+        .open(&path)?;
+    std::io::Write::write_all(&mut file, format!("{secret}\n").as_bytes())?;
+    file.sync_all()?;
+    tx.commit().await?;
+    Ok(Some(secret))
+}

@@ -1,0 +1,134 @@
+use std::path::PathBuf;
+
+use clap::{Parser, Subcommand};
+use tracing_subscriber::EnvFilter;
+
+use trestle::config::Config;
+use trestle::Service;
+
+#[derive(Parser)]
+#[command(
+    name = "trestle",
+    version,
+    about = "Bridge and structure inspection service"
+)]
+struct Cli {
+    /// TOML config file (layered: defaults < file < TRESTLE_* env < flags).
+    #[arg(long, global = true, env = "TRESTLE_CONFIG")]
+    config: Option<PathBuf>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run the HTTP service and its workers.
+    Serve {
+        /// Address to bind, e.g. 127.0.0.1:8080 (env TRESTLE_LISTEN).
+        #[arg(long)]
+        listen: Option<String>,
+        /// Where the database and files live (env TRESTLE_DATA_DIR).
+        #[arg(long)]
+        data_dir: Option<PathBuf>,
+        /// Log as JSON lines.
+        #[arg(long)]
+        log_json: bool,
+    },
+    /// Print the OpenAPI document.
+    Openapi,
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Openapi => {
+            println!(
+                "{}",
+                serde_json::to_string_pretty(&trestle::api::openapi())?
+            );
+            Ok(())
+        }
+        Command::Serve {
+            listen,
+            data_dir,
+            log_json,
+        } => {
+            let mut overrides = serde_json::Map::new();
+            if let Some(listen) = listen {
+                overrides.insert("listen".into(), listen.into());
+            }
+            if let Some(dir) = data_dir {
+                overrides.insert("data_dir".into(), dir.to_string_lossy().into_owned().into());
+            }
+            if log_json {
+                overrides.insert("log_json".into(), true.into());
+            }
+            let config = Config::load(cli.config.as_deref(), overrides.into())?;
+            init_logging(&config);
+            tokio::runtime::Builder::new_multi_thread()
+                .enable_all()
+                .build()?
+                .block_on(serve(config))
+        }
+    }
+}
+
+fn init_logging(config: &Config) {
+    let filter =
+        EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(&config.log_level));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    if config.log_json {
+        builder
+            .json()
+            .flatten_event(true)
+            .with_current_span(true)
+            .init();
+    } else {
+        builder.init();
+    }
+}
+
+async fn serve(config: Config) -> anyhow::Result<()> {
+    tracing::info!(config = %serde_json::to_string(&config)?, "starting trestle {}", env!("CARGO_PKG_VERSION"));
+    let listener = tokio::net::TcpListener::bind(&config.listen).await?;
+    let service = Service::start(config).await?;
+    if let Some(key) = &service.new_admin_key {
+        println!(
+            "admin API key (shown once; also in {}): {key}",
+            service
+                .state
+                .queue
+                .config
+                .data_dir
+                .join("admin.key")
+                .display()
+        );
+    }
+    let addr = listener.local_addr()?;
+    println!("listening on http://{addr}");
+    tracing::info!(%addr, "listening");
+    let app = service.router();
+    let shutting_down = service.state.shutting_down.clone();
+    axum::serve(listener, app)
+        .with_graceful_shutdown(async move {
+            shutdown_signal().await;
+            shutting_down.store(true, std::sync::atomic::Ordering::Relaxed);
+            tracing::info!("shutting down: no new requests, running tasks get their grace period");
+        })
+        .await?;
+    service.workers.shutdown().await;
+    service.state.queue.pool.close().await;
+    tracing::info!("stopped");
+    Ok(())
+}
+
+async fn shutdown_signal() {
+    use tokio::signal::unix::{signal, SignalKind};
+    let mut term = signal(SignalKind::terminate()).expect("SIGTERM handler");
+    tokio::select! {
+        _ = term.recv() => {}
+        _ = tokio::signal::ctrl_c() => {}
+    }
+}

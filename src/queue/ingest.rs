@@ -1,0 +1,81 @@
+//! `ingest`: reads EXIF and DJI XMP, decodes the photo and writes its thumbnail.
+
+use std::path::Path;
+
+use async_trait::async_trait;
+
+use super::{TaskContext, TaskError, TaskHandler, INGEST};
+use crate::store::images;
+use crate::store::tasks::Task;
+use crate::vision::{decode, exif};
+
+pub const THUMBNAIL_SIDE: u32 = 320;
+
+pub struct Ingest;
+
+#[async_trait]
+impl TaskHandler for Ingest {
+    fn kind(&self) -> &'static str {
+        INGEST
+    }
+
+    async fn run(&self, ctx: &TaskContext, task: &Task) -> Result<(), TaskError> {
+        let queue = &ctx.queue;
+        let image_id = task
+            .image_id
+            .ok_or_else(|| TaskError::Input("ingest task without an image".into()))?;
+        let Some(image) = images::get(&queue.pool, image_id).await? else {
+            // Deleted since it was queued: nothing left to do.
+            let tx = ctx.begin().await?;
+            return ctx.succeed(tx, task).await;
+        };
+        let path = queue.blobs.path(&image.sha256);
+        let max_pixels = queue.config.limits.max_pixels;
+        let (meta, thumb) = queue
+            .cpu
+            .run(move || examine(&path, max_pixels, THUMBNAIL_SIDE))
+            .await
+            .map_err(|e| TaskError::Transient(format!("ingest worker: {e}")))?
+            .map_err(|e| match e {
+                decode::DecodeError::Io(e) => io_error(e),
+                other => TaskError::Input(other.to_string()),
+            })?;
+        queue
+            .blobs
+            .write_thumbnail(&image.sha256, &thumb)
+            .await
+            .map_err(|e| TaskError::Transient(format!("writing thumbnail: {e}")))?;
+        let mut tx = ctx.begin().await?;
+        images::set_ingested(&mut tx, image.id, &meta).await?;
+        ctx.succeed(tx, task).await
+    }
+}
+
+/// Reads the photo's metadata and makes its upright thumbnail.
+pub fn examine(
+    path: &Path,
+    max_pixels: u64,
+    side: u32,
+) -> Result<(exif::Exif, Vec<u8>), decode::DecodeError> {
+    let meta = exif::read(path)?;
+    let format = decode::sniff_file(path)?.ok_or(decode::DecodeError::Unsupported)?;
+    let picture = decode::decode(path, format, max_pixels)?;
+    let thumb = decode::thumbnail(&picture, meta.orientation, side)?;
+    Ok((meta, thumb))
+}
+
+pub fn make_thumbnail(
+    path: &Path,
+    max_pixels: u64,
+    side: u32,
+) -> Result<Vec<u8>, decode::DecodeError> {
+    examine(path, max_pixels, side).map(|(_, thumb)| thumb)
+}
+
+fn io_error(e: std::io::Error) -> TaskError {
+    if e.kind() == std::io::ErrorKind::NotFound {
+        TaskError::Input("the stored file is missing".into())
+    } else {
+        TaskError::Transient(format!("reading the stored file: {e}"))
+    }
+}

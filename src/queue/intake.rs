@@ -1,0 +1,184 @@
+//! Accepting uploaded photos: check each written file before any row exists, move the good
+//! ones into the blob store, then insert images and their ingest tasks in one transaction.
+//! An upload is all-or-nothing: one bad file refuses the whole request and stores nothing.
+
+use std::path::PathBuf;
+
+use super::{Queue, INGEST};
+use crate::store::blobs::WrittenBlob;
+use crate::store::images::{self, Image, NewImage};
+use crate::store::surveys::Survey;
+use crate::store::{begin_write, tasks, StoreError};
+use crate::vision::decode::{self, DecodeError, Format};
+
+/// One uploaded file, written and hashed, not yet accepted.
+pub struct Incoming {
+    pub file_name: String,
+    pub blob: WrittenBlob,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Outcome {
+    Created,
+    Duplicate,
+}
+
+pub struct Accepted {
+    pub file_name: String,
+    pub outcome: Outcome,
+    pub image: Image,
+}
+
+#[derive(Debug)]
+pub enum Rejection {
+    Empty,
+    Unsupported,
+    NameMismatch(Format),
+    TooLarge { width: u32, height: u32, limit: u64 },
+    Corrupt(String),
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum IntakeError {
+    #[error("file {index} ({file_name}) was refused: {reason:?}")]
+    Rejected {
+        index: usize,
+        file_name: String,
+        reason: Rejection,
+    },
+    #[error("the task queue is full")]
+    QueueFull,
+    #[error(transparent)]
+    Store(#[from] StoreError),
+}
+
+impl From<sqlx::Error> for IntakeError {
+    fn from(e: sqlx::Error) -> Self {
+        IntakeError::Store(StoreError::Sql(e))
+    }
+}
+
+/// Removes the upload's temp files on every path out, a dropped request included.
+#[derive(Default)]
+pub struct TempFiles(pub Vec<PathBuf>);
+
+impl Drop for TempFiles {
+    fn drop(&mut self) {
+        for path in &self.0 {
+            let _ = std::fs::remove_file(path);
+        }
+    }
+}
+
+/// The checks every file passes before it is stored: type by magic bytes, the name agrees
+/// with it, the header's pixel count is under the cap, and the whole image decodes.
+fn check(
+    file_name: &str,
+    blob: &WrittenBlob,
+    max_pixels: u64,
+) -> Result<(Format, u32, u32), Rejection> {
+    if blob.size == 0 {
+        return Err(Rejection::Empty);
+    }
+    let format = decode::sniff(&blob.head).ok_or(Rejection::Unsupported)?;
+    if !decode::extension_agrees(file_name, format) {
+        return Err(Rejection::NameMismatch(format));
+    }
+    let image = decode::decode(&blob.path, format, max_pixels).map_err(|e| match e {
+        DecodeError::TooLarge {
+            width,
+            height,
+            limit,
+            ..
+        } => Rejection::TooLarge {
+            width,
+            height,
+            limit,
+        },
+        DecodeError::Unsupported => Rejection::Unsupported,
+        other => Rejection::Corrupt(other.to_string()),
+    })?;
+    Ok((format, image.width(), image.height()))
+}
+
+pub async fn accept(
+    queue: &Queue,
+    survey: &Survey,
+    files: Vec<Incoming>,
+) -> Result<Vec<Accepted>, IntakeError> {
+    let max_pixels = queue.config.limits.max_pixels;
+    let mut checked = Vec::with_capacity(files.len());
+    for (index, file) in files.into_iter().enumerate() {
+        let (name, blob) = (file.file_name, file.blob);
+        let (verdict, blob) = queue
+            .cpu
+            .run(move || {
+                let verdict = check(&name, &blob, max_pixels);
+                (
+                    verdict.map(|v| (v, name.clone())).map_err(|r| (r, name)),
+                    blob,
+                )
+            })
+            .await
+            .map_err(|e| StoreError::Io(std::io::Error::other(e)))?;
+        match verdict {
+            Ok(((format, w, h), name)) => checked.push((name, blob, format, w, h)),
+            Err((reason, file_name)) => {
+                return Err(IntakeError::Rejected {
+                    index,
+                    file_name,
+                    reason,
+                })
+            }
+        }
+    }
+    if !queue.has_room().await? {
+        return Err(IntakeError::QueueFull);
+    }
+
+    let _uploading = queue.blobs.upload_guard().await;
+    for (_, blob, ..) in &checked {
+        queue.blobs.persist(blob).await.map_err(StoreError::Io)?;
+    }
+    let mut tx = begin_write(&queue.pool).await?;
+    let mut accepted = Vec::with_capacity(checked.len());
+    for (file_name, blob, format, width, height) in checked {
+        if let Some(image) = images::find_by_hash(&mut tx, survey.asset_id, &blob.sha256).await? {
+            accepted.push(Accepted {
+                file_name,
+                outcome: Outcome::Duplicate,
+                image,
+            });
+            continue;
+        }
+        let image = images::insert(
+            &mut tx,
+            &NewImage {
+                asset_id: survey.asset_id,
+                survey_id: survey.id,
+                sha256: &blob.sha256,
+                file_name: &file_name,
+                content_type: format.mime(),
+                byte_size: blob.size as i64,
+                width: i64::from(width),
+                height: i64::from(height),
+            },
+        )
+        .await?;
+        let mut task = queue.new_task(INGEST);
+        task.priority = 10;
+        task.asset_id = Some(image.asset_id);
+        task.survey_id = Some(image.survey_id);
+        task.image_id = Some(image.id);
+        tasks::enqueue(&mut tx, &task).await?;
+        accepted.push(Accepted {
+            file_name,
+            outcome: Outcome::Created,
+            image,
+        });
+    }
+    tx.commit().await?;
+    drop(_uploading);
+    queue.wake_workers();
+    Ok(accepted)
+}

@@ -1,0 +1,141 @@
+//! The durable task queue: a worker pool that claims tasks with a lease, renews it while the
+//! handler runs, retries with backoff, and gives work back on shutdown. Task handlers here are
+//! the only glue between stored rows and computation.
+
+pub mod ingest;
+pub mod intake;
+pub mod purge;
+mod worker;
+
+use std::sync::Arc;
+
+use async_trait::async_trait;
+use sqlx::SqlitePool;
+use tokio::sync::{Notify, Semaphore};
+
+use crate::config::Config;
+use crate::store::blobs::BlobStore;
+use crate::store::tasks::{self, NewTask, Task};
+use crate::store::Tx;
+
+pub use worker::{start_workers, sweep_orphans, Workers};
+
+/// Task kinds of this service. Each has exactly one handler.
+pub const INGEST: &str = "ingest";
+pub const PURGE: &str = "purge";
+
+/// Why an attempt failed, which decides what happens next.
+#[derive(Debug, thiserror::Error)]
+pub enum TaskError {
+    /// The task's input is bad: retrying cannot help, so it fails alone at once.
+    #[error("{0}")]
+    Input(String),
+    /// Something outside the input went wrong: retried with backoff.
+    #[error("{0}")]
+    Transient(String),
+    /// Another worker owns the task now, or it was canceled: the result was rolled back.
+    #[error("the task's lease was lost or it was canceled")]
+    LeaseLost,
+}
+
+impl From<sqlx::Error> for TaskError {
+    fn from(e: sqlx::Error) -> Self {
+        TaskError::Transient(format!("database: {e}"))
+    }
+}
+
+/// Work for the CPU runs here: `spawn_blocking` bounded by a semaphore, so the async runtime
+/// stays responsive and the cores are not oversubscribed.
+#[derive(Clone)]
+pub struct CpuPool {
+    permits: Arc<Semaphore>,
+}
+
+impl CpuPool {
+    pub fn new(threads: usize) -> Self {
+        Self {
+            permits: Arc::new(Semaphore::new(threads.max(1))),
+        }
+    }
+
+    pub async fn run<F, R>(&self, f: F) -> Result<R, tokio::task::JoinError>
+    where
+        F: FnOnce() -> R + Send + 'static,
+        R: Send + 'static,
+    {
+        let permit = self
+            .permits
+            .clone()
+            .acquire_owned()
+            .await
+            .expect("cpu pool is never closed");
+        tokio::task::spawn_blocking(move || {
+            let _permit = permit;
+            f()
+        })
+        .await
+    }
+}
+
+/// What the API and the handlers share to reach the queue.
+#[derive(Clone)]
+pub struct Queue {
+    pub pool: SqlitePool,
+    pub blobs: BlobStore,
+    pub config: Arc<Config>,
+    pub cpu: CpuPool,
+    pub wake: Arc<Notify>,
+}
+
+impl Queue {
+    /// Tells idle workers that new work was committed.
+    pub fn wake_workers(&self) {
+        self.wake.notify_waiters();
+    }
+
+    pub fn new_task(&self, kind: &'static str) -> NewTask {
+        NewTask {
+            kind,
+            max_attempts: self.config.queue.max_attempts,
+            ..NewTask::default()
+        }
+    }
+
+    /// Refuses new work when the backlog is at its bound.
+    pub async fn has_room(&self) -> Result<bool, sqlx::Error> {
+        Ok(tasks::unfinished(&self.pool, None).await? < self.config.limits.max_pending_tasks)
+    }
+}
+
+/// One running attempt: the handler's view of the queue.
+pub struct TaskContext {
+    pub queue: Queue,
+    pub owner: String,
+}
+
+impl TaskContext {
+    pub async fn begin(&self) -> Result<Tx, TaskError> {
+        Ok(crate::store::begin_write(&self.queue.pool).await?)
+    }
+
+    /// Marks the task succeeded in the same transaction as its result, then commits both.
+    pub async fn succeed(&self, mut tx: Tx, task: &Task) -> Result<(), TaskError> {
+        if !tasks::succeed(&mut tx, task.id, &self.owner).await? {
+            tx.rollback().await?;
+            return Err(TaskError::LeaseLost);
+        }
+        tx.commit().await?;
+        Ok(())
+    }
+}
+
+#[async_trait]
+pub trait TaskHandler: Send + Sync + 'static {
+    fn kind(&self) -> &'static str;
+    async fn run(&self, ctx: &TaskContext, task: &Task) -> Result<(), TaskError>;
+}
+
+/// The handlers this build registers.
+pub fn handlers() -> Vec<Arc<dyn TaskHandler>> {
+    vec![Arc::new(ingest::Ingest), Arc::new(purge::Purge)]
+}

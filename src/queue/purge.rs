@@ -1,0 +1,43 @@
+//! `purge`: after an image, survey or asset is deleted, removes the blobs and thumbnails that
+//! no remaining image refers to.
+
+use async_trait::async_trait;
+use serde::{Deserialize, Serialize};
+
+use super::{TaskContext, TaskError, TaskHandler, PURGE};
+use crate::store::images;
+use crate::store::tasks::Task;
+
+#[derive(Debug, Serialize, Deserialize)]
+pub struct PurgePayload {
+    pub sha256: Vec<String>,
+}
+
+pub struct Purge;
+
+#[async_trait]
+impl TaskHandler for Purge {
+    fn kind(&self) -> &'static str {
+        PURGE
+    }
+
+    async fn run(&self, ctx: &TaskContext, task: &Task) -> Result<(), TaskError> {
+        let payload: PurgePayload = serde_json::from_str(&task.payload)
+            .map_err(|e| TaskError::Input(format!("bad payload: {e}")))?;
+        let blobs = &ctx.queue.blobs;
+        let _gc = blobs.gc_guard().await;
+        for sha in &payload.sha256 {
+            if sha.len() != 64 || !sha.bytes().all(|b| b.is_ascii_hexdigit()) {
+                return Err(TaskError::Input(format!("not a content hash: {sha}")));
+            }
+            if !images::hash_is_referenced(&ctx.queue.pool, sha).await? {
+                blobs
+                    .remove(sha)
+                    .await
+                    .map_err(|e| TaskError::Transient(format!("removing blob {sha}: {e}")))?;
+            }
+        }
+        let tx = ctx.begin().await?;
+        ctx.succeed(tx, task).await
+    }
+}

@@ -1,0 +1,230 @@
+//! Worker loops: claim, run with a heartbeat, record the outcome; stop cleanly on shutdown.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use tokio::task::JoinSet;
+use tokio_util::sync::CancellationToken;
+
+use super::{Queue, TaskContext, TaskError, TaskHandler};
+use crate::store::tasks::{self, Lease, Task};
+use crate::store::{begin_write, images};
+
+/// The running worker pool and the background maintenance loops.
+pub struct Workers {
+    stop_claiming: CancellationToken,
+    abort_running: CancellationToken,
+    set: JoinSet<()>,
+    grace: Duration,
+}
+
+impl Workers {
+    /// Stops taking work, lets running tasks finish within the grace period, requeues the rest.
+    pub async fn shutdown(mut self) {
+        self.stop_claiming.cancel();
+        let drained = tokio::time::timeout(self.grace, async {
+            while self.set.join_next().await.is_some() {}
+        })
+        .await;
+        if drained.is_err() {
+            tracing::warn!("grace period over: requeueing the tasks still running");
+            self.abort_running.cancel();
+            while self.set.join_next().await.is_some() {}
+        }
+    }
+}
+
+enum Outcome {
+    Finished(Result<(), TaskError>),
+    Canceled,
+    LeaseLost,
+    Shutdown,
+}
+
+pub fn start_workers(queue: Queue, handlers: Vec<Arc<dyn TaskHandler>>) -> Workers {
+    let stop_claiming = CancellationToken::new();
+    let abort_running = CancellationToken::new();
+    let handlers: Arc<HashMap<&'static str, Arc<dyn TaskHandler>>> =
+        Arc::new(handlers.into_iter().map(|h| (h.kind(), h)).collect());
+    let mut set = JoinSet::new();
+    let instance = uuid::Uuid::new_v4().simple().to_string();
+    for n in 0..queue.config.queue.workers.max(1) {
+        let ctx = TaskContext {
+            queue: queue.clone(),
+            owner: format!("{}-{n}", &instance[..12]),
+        };
+        set.spawn(worker_loop(
+            ctx,
+            handlers.clone(),
+            stop_claiming.clone(),
+            abort_running.clone(),
+        ));
+    }
+    set.spawn(maintenance_loop(queue.clone(), stop_claiming.clone()));
+    Workers {
+        stop_claiming,
+        abort_running,
+        set,
+        grace: Duration::from_secs(queue.config.queue.shutdown_grace_secs),
+    }
+}
+
+async fn worker_loop(
+    ctx: TaskContext,
+    handlers: Arc<HashMap<&'static str, Arc<dyn TaskHandler>>>,
+    stop: CancellationToken,
+    abort: CancellationToken,
+) {
+    let kinds: Vec<&str> = handlers.keys().copied().collect();
+    let cfg = &ctx.queue.config.queue;
+    let lease_ms = (cfg.lease_secs * 1000) as i64;
+    let poll = Duration::from_millis(cfg.poll_interval_ms);
+    while !stop.is_cancelled() {
+        let wake = ctx.queue.wake.notified();
+        match tasks::claim(&ctx.queue.pool, &ctx.owner, lease_ms, &kinds).await {
+            Ok(Some(task)) => {
+                let handler = handlers[task.kind.as_str()].clone();
+                run_one(&ctx, handler.as_ref(), task, &abort).await;
+            }
+            Ok(None) => {
+                tokio::select! {
+                    _ = wake => {}
+                    _ = tokio::time::sleep(poll) => {}
+                    _ = stop.cancelled() => {}
+                }
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "claiming a task failed");
+                tokio::time::sleep(poll).await;
+            }
+        }
+    }
+}
+
+async fn run_one(
+    ctx: &TaskContext,
+    handler: &dyn TaskHandler,
+    task: Task,
+    abort: &CancellationToken,
+) {
+    let cfg = &ctx.queue.config.queue;
+    let lease_ms = (cfg.lease_secs * 1000) as i64;
+    let span =
+        tracing::info_span!("task", task_id = task.id, kind = %task.kind, attempt = task.attempts);
+    let _enter = span.enter();
+    drop(_enter);
+    let started = Instant::now();
+    let outcome = {
+        let work = handler.run(ctx, &task);
+        tokio::pin!(work);
+        let mut beat = tokio::time::interval(Duration::from_millis((lease_ms / 3).max(50) as u64));
+        beat.tick().await;
+        loop {
+            tokio::select! {
+                result = &mut work => break Outcome::Finished(result),
+                _ = beat.tick() => match tasks::heartbeat(&ctx.queue.pool, task.id, &ctx.owner, lease_ms).await {
+                    Ok(Lease::Held) => {}
+                    Ok(Lease::CancelRequested) => break Outcome::Canceled,
+                    Ok(Lease::Lost) => break Outcome::LeaseLost,
+                    Err(e) => tracing::warn!(parent: &span, error = %e, "heartbeat failed"),
+                },
+                _ = abort.cancelled() => break Outcome::Shutdown,
+            }
+        }
+    };
+    let elapsed = started.elapsed().as_secs_f64();
+    let label = match &outcome {
+        Outcome::Finished(Ok(())) => "succeeded",
+        Outcome::Finished(Err(TaskError::Input(_))) => "failed",
+        Outcome::Finished(Err(TaskError::Transient(_))) => "retried",
+        Outcome::Finished(Err(TaskError::LeaseLost)) | Outcome::LeaseLost => "lease_lost",
+        Outcome::Canceled => "canceled",
+        Outcome::Shutdown => "requeued",
+    };
+    metrics::histogram!("trestle_task_duration_seconds", "kind" => task.kind.clone(), "outcome" => label)
+        .record(elapsed);
+    let result = match outcome {
+        Outcome::Finished(Ok(())) => {
+            tracing::info!(parent: &span, seconds = elapsed, "task succeeded");
+            Ok(())
+        }
+        Outcome::Finished(Err(TaskError::Input(msg))) => {
+            record_failure(ctx, &task, &msg, None).await
+        }
+        Outcome::Finished(Err(TaskError::Transient(msg))) => {
+            let exp = (task.attempts - 1).clamp(0, 16) as u32;
+            let delay = (cfg.backoff_base_ms.saturating_mul(1 << exp)).min(600_000) as i64;
+            record_failure(ctx, &task, &msg, Some(delay)).await
+        }
+        Outcome::Finished(Err(TaskError::LeaseLost)) | Outcome::LeaseLost => {
+            tracing::warn!(parent: &span, "lease lost: result discarded");
+            Ok(())
+        }
+        Outcome::Canceled => tasks::finish_canceled(&ctx.queue.pool, task.id, &ctx.owner).await,
+        Outcome::Shutdown => tasks::requeue(&ctx.queue.pool, task.id, &ctx.owner).await,
+    };
+    if let Err(e) = result {
+        // The lease runs out and recovery requeues the task.
+        tracing::error!(parent: &span, error = %e, "recording the task's outcome failed");
+    }
+}
+
+async fn record_failure(
+    ctx: &TaskContext,
+    task: &Task,
+    error: &str,
+    retry_in_ms: Option<i64>,
+) -> Result<(), sqlx::Error> {
+    let mut tx = begin_write(&ctx.queue.pool).await?;
+    let status = tasks::fail_attempt(&mut tx, task, &ctx.owner, error, retry_in_ms).await?;
+    if status == Some(tasks::FAILED) {
+        if let Some(image_id) = task.image_id {
+            images::set_failed(&mut tx, image_id, &format!("{}: {error}", task.kind)).await?;
+        }
+        tracing::warn!(task_id = task.id, kind = %task.kind, error, "task failed");
+    } else {
+        tracing::info!(task_id = task.id, kind = %task.kind, error, "task will be retried");
+    }
+    tx.commit().await
+}
+
+/// Requeues tasks whose lease ran out and sweeps orphaned blobs, until shutdown.
+async fn maintenance_loop(queue: Queue, stop: CancellationToken) {
+    let cfg = &queue.config.queue;
+    let mut reap = tokio::time::interval(Duration::from_secs((cfg.lease_secs / 2).max(1)));
+    let mut sweep = tokio::time::interval(Duration::from_secs(cfg.orphan_grace_secs.clamp(1, 600)));
+    let grace = Duration::from_secs(cfg.orphan_grace_secs);
+    loop {
+        tokio::select! {
+            _ = stop.cancelled() => return,
+            _ = reap.tick() => match tasks::recover(&queue.pool, false).await {
+                Ok(0) => {}
+                Ok(n) => { tracing::warn!(tasks = n, "requeued tasks whose lease ran out"); queue.wake_workers(); }
+                Err(e) => tracing::warn!(error = %e, "lease recovery failed"),
+            },
+            _ = sweep.tick() => {
+                if let Err(e) = sweep_orphans(&queue, grace).await {
+                    tracing::warn!(error = %e, "orphan sweep failed");
+                }
+            }
+        }
+    }
+}
+
+pub async fn sweep_orphans(
+    queue: &Queue,
+    grace: Duration,
+) -> Result<crate::store::blobs::SweepReport, crate::store::StoreError> {
+    let _gc = queue.blobs.gc_guard().await;
+    let referenced = images::all_hashes(&queue.pool).await?;
+    let report = queue.blobs.sweep(&referenced, grace).await?;
+    if report.orphan_blobs + report.temp_files > 0 {
+        tracing::info!(
+            orphan_blobs = report.orphan_blobs,
+            temp_files = report.temp_files,
+            "swept orphaned files"
+        );
+    }
+    Ok(report)
+}

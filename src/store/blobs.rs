@@ -1,0 +1,277 @@
+//! Content-addressed blob store on the local disk: `blobs/sha256/ab/cd/<hash>`.
+//! Uploads are written to a temp file while hashing, fsynced, then renamed into place.
+
+use std::collections::HashSet;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, SystemTime};
+
+use sha2::{Digest, Sha256};
+use tokio::io::AsyncWriteExt;
+use tokio::sync::{OwnedRwLockReadGuard, OwnedRwLockWriteGuard, RwLock};
+
+#[derive(Clone)]
+pub struct BlobStore {
+    root: PathBuf,
+    tmp: PathBuf,
+    thumbnails: PathBuf,
+    /// Uploads hold it shared from rename to commit; the sweeper holds it alone, so it never
+    /// removes a blob whose row is about to be committed.
+    gc: Arc<RwLock<()>>,
+}
+
+/// An upload being written: a temp file and the running hash.
+pub struct TempBlob {
+    pub path: PathBuf,
+    file: tokio::fs::File,
+    hasher: Sha256,
+    pub size: u64,
+    head: Vec<u8>,
+}
+
+/// A fully written, fsynced upload, not yet in its content-addressed place.
+#[derive(Debug)]
+pub struct WrittenBlob {
+    pub path: PathBuf,
+    pub sha256: String,
+    pub size: u64,
+    /// The first bytes, for sniffing the type.
+    pub head: Vec<u8>,
+}
+
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub struct SweepReport {
+    pub orphan_blobs: usize,
+    pub temp_files: usize,
+}
+
+const HEAD_LEN: usize = 64;
+
+impl TempBlob {
+    pub async fn write(&mut self, chunk: &[u8]) -> std::io::Result<()> {
+        if self.head.len() < HEAD_LEN {
+            let take = (HEAD_LEN - self.head.len()).min(chunk.len());
+            self.head.extend_from_slice(&chunk[..take]);
+        }
+        self.hasher.update(chunk);
+        self.size += chunk.len() as u64;
+        self.file.write_all(chunk).await
+    }
+
+    pub async fn finish(mut self) -> std::io::Result<WrittenBlob> {
+        self.file.flush().await?;
+        self.file.sync_all().await?;
+        Ok(WrittenBlob {
+            path: self.path,
+            sha256: hex::encode(self.hasher.finalize()),
+            size: self.size,
+            head: self.head,
+        })
+    }
+}
+
+impl BlobStore {
+    pub async fn open(data_dir: &Path) -> std::io::Result<Self> {
+        let store = Self {
+            root: data_dir.join("blobs").join("sha256"),
+            tmp: data_dir.join("blobs").join("tmp"),
+            thumbnails: data_dir.join("thumbnails"),
+            gc: Arc::new(RwLock::new(())),
+        };
+        for dir in [&store.root, &store.tmp, &store.thumbnails] {
+            tokio::fs::create_dir_all(dir).await?;
+        }
+        Ok(store)
+    }
+
+    pub async fn begin(&self) -> std::io::Result<TempBlob> {
+        let path = self.tmp.join(format!("{}.part", uuid::Uuid::new_v4()));
+        let file = tokio::fs::File::create(&path).await?;
+        Ok(TempBlob {
+            path,
+            file,
+            hasher: Sha256::new(),
+            size: 0,
+            head: Vec::with_capacity(HEAD_LEN),
+        })
+    }
+
+    pub fn path(&self, sha256: &str) -> PathBuf {
+        self.root
+            .join(&sha256[..2])
+            .join(&sha256[2..4])
+            .join(sha256)
+    }
+
+    pub fn thumbnail_path(&self, sha256: &str) -> PathBuf {
+        self.thumbnails
+            .join(&sha256[..2])
+            .join(format!("{sha256}.jpg"))
+    }
+
+    pub async fn upload_guard(&self) -> OwnedRwLockReadGuard<()> {
+        self.gc.clone().read_owned().await
+    }
+
+    pub async fn gc_guard(&self) -> OwnedRwLockWriteGuard<()> {
+        self.gc.clone().write_owned().await
+    }
+
+    /// Moves a written upload into its content-addressed place (a no-op if the same bytes are there).
+    pub async fn persist(&self, blob: &WrittenBlob) -> std::io::Result<PathBuf> {
+        let dest = self.path(&blob.sha256);
+        let dir = dest.parent().expect("blob path has a parent");
+        tokio::fs::create_dir_all(dir).await?;
+        if tokio::fs::try_exists(&dest).await? {
+            tokio::fs::remove_file(&blob.path).await?;
+        } else {
+            tokio::fs::rename(&blob.path, &dest).await?;
+            sync_dir(dir).await?;
+        }
+        Ok(dest)
+    }
+
+    pub async fn discard(&self, path: &Path) {
+        let _ = tokio::fs::remove_file(path).await;
+    }
+
+    /// Removes a blob and its thumbnail. The caller holds the gc guard and has checked that no row refers to it.
+    pub async fn remove(&self, sha256: &str) -> std::io::Result<()> {
+        for path in [self.path(sha256), self.thumbnail_path(sha256)] {
+            match tokio::fs::remove_file(&path).await {
+                Ok(()) => {}
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                Err(e) => return Err(e),
+            }
+        }
+        Ok(())
+    }
+
+    pub async fn write_thumbnail(&self, sha256: &str, jpeg: &[u8]) -> std::io::Result<PathBuf> {
+        let dest = self.thumbnail_path(sha256);
+        let dir = dest.parent().expect("thumbnail path has a parent");
+        tokio::fs::create_dir_all(dir).await?;
+        let tmp = self.tmp.join(format!("{}.thumb", uuid::Uuid::new_v4()));
+        tokio::fs::write(&tmp, jpeg).await?;
+        tokio::fs::rename(&tmp, &dest).await?;
+        Ok(dest)
+    }
+
+    /// Removes blobs no row refers to and stale temp files, both older than `grace`.
+    /// The caller holds the gc guard.
+    pub async fn sweep(
+        &self,
+        referenced: &HashSet<String>,
+        grace: Duration,
+    ) -> std::io::Result<SweepReport> {
+        let root = self.root.clone();
+        let tmp = self.tmp.clone();
+        let thumbs = self.thumbnails.clone();
+        let referenced = referenced.clone();
+        tokio::task::spawn_blocking(move || {
+            let cutoff = SystemTime::now()
+                .checked_sub(grace)
+                .unwrap_or(SystemTime::UNIX_EPOCH);
+            let old = |path: &Path| {
+                std::fs::metadata(path)
+                    .and_then(|m| m.modified())
+                    .map(|t| t <= cutoff)
+                    .unwrap_or(false)
+            };
+            let mut report = SweepReport::default();
+            for path in walk_files(&root)? {
+                let name = path
+                    .file_name()
+                    .and_then(|n| n.to_str())
+                    .unwrap_or_default();
+                if !referenced.contains(name) && old(&path) {
+                    std::fs::remove_file(&path)?;
+                    report.orphan_blobs += 1;
+                }
+            }
+            for path in walk_files(&thumbs)? {
+                let stem = path
+                    .file_stem()
+                    .and_then(|n| n.to_str())
+                    .unwrap_or_default();
+                if !referenced.contains(stem) && old(&path) {
+                    std::fs::remove_file(&path)?;
+                }
+            }
+            for path in walk_files(&tmp)? {
+                if old(&path) {
+                    std::fs::remove_file(&path)?;
+                    report.temp_files += 1;
+                }
+            }
+            Ok(report)
+        })
+        .await
+        .map_err(std::io::Error::other)?
+    }
+}
+
+fn walk_files(dir: &Path) -> std::io::Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(dir) = stack.pop() {
+        let entries = match std::fs::read_dir(&dir) {
+            Ok(entries) => entries,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => continue,
+            Err(e) => return Err(e),
+        };
+        for entry in entries {
+            let entry = entry?;
+            if entry.file_type()?.is_dir() {
+                stack.push(entry.path());
+            } else {
+                out.push(entry.path());
+            }
+        }
+    }
+    Ok(out)
+}
+
+async fn sync_dir(dir: &Path) -> std::io::Result<()> {
+    let dir = dir.to_path_buf();
+    tokio::task::spawn_blocking(move || std::fs::File::open(dir)?.sync_all())
+        .await
+        .map_err(std::io::Error::other)?
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn write_persist_and_sweep() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = BlobStore::open(dir.path()).await.unwrap();
+        let mut tmp = store.begin().await.unwrap();
+        tmp.write(b"hello ").await.unwrap();
+        tmp.write(b"world").await.unwrap();
+        let written = tmp.finish().await.unwrap();
+        assert_eq!(
+            written.sha256,
+            "b94d27b9934d3e08a52e52d7da7dabfac484efe37a5380ee9088f7ace2efcde9"
+        );
+        assert_eq!(written.head, b"hello world");
+        let dest = store.persist(&written).await.unwrap();
+        assert_eq!(std::fs::read(&dest).unwrap(), b"hello world");
+
+        // A referenced blob survives; an unreferenced one goes, but only once past the grace.
+        let mut refs = HashSet::new();
+        refs.insert(written.sha256.clone());
+        let kept = store.sweep(&refs, Duration::ZERO).await.unwrap();
+        assert_eq!(kept.orphan_blobs, 0);
+        assert!(dest.exists());
+        let young = store
+            .sweep(&HashSet::new(), Duration::from_secs(3600))
+            .await
+            .unwrap();
+        assert_eq!(young.orphan_blobs, 0);
+        let swept = store.sweep(&HashSet::new(), Duration::ZERO).await.unwrap();
+        assert_eq!(swept.orphan_blobs, 1);
+        assert!(!dest.exists());
+    }
+}

@@ -1,0 +1,190 @@
+//! Images: one photo each, its metadata and its pipeline state.
+
+use std::collections::HashSet;
+
+use sqlx::{FromRow, SqliteExecutor, SqlitePool};
+
+use super::{now_ms, Page, Tx};
+use crate::vision::exif::Exif;
+
+#[derive(Debug, Clone, FromRow)]
+pub struct Image {
+    pub id: i64,
+    pub asset_id: i64,
+    pub survey_id: i64,
+    pub sha256: String,
+    pub file_name: String,
+    pub content_type: String,
+    pub byte_size: i64,
+    pub width: i64,
+    pub height: i64,
+    pub created_at: i64,
+    pub captured_at: Option<String>,
+    pub gps_lat: Option<f64>,
+    pub gps_lon: Option<f64>,
+    pub gps_alt: Option<f64>,
+    pub camera_make: Option<String>,
+    pub camera_model: Option<String>,
+    pub orientation: Option<i64>,
+    pub gimbal_yaw: Option<f64>,
+    pub gimbal_pitch: Option<f64>,
+    pub gimbal_roll: Option<f64>,
+    pub ingested_at: Option<i64>,
+    pub detected_at: Option<i64>,
+    pub indexed_at: Option<i64>,
+    pub matched_at: Option<i64>,
+    pub failed_at: Option<i64>,
+    pub last_error: Option<String>,
+}
+
+pub struct NewImage<'a> {
+    pub asset_id: i64,
+    pub survey_id: i64,
+    pub sha256: &'a str,
+    pub file_name: &'a str,
+    pub content_type: &'a str,
+    pub byte_size: i64,
+    pub width: i64,
+    pub height: i64,
+}
+
+pub async fn find_by_hash(
+    tx: &mut Tx,
+    asset_id: i64,
+    sha256: &str,
+) -> Result<Option<Image>, sqlx::Error> {
+    sqlx::query_as("SELECT * FROM images WHERE asset_id = ? AND sha256 = ?")
+        .bind(asset_id)
+        .bind(sha256)
+        .fetch_optional(&mut **tx)
+        .await
+}
+
+pub async fn insert(tx: &mut Tx, new: &NewImage<'_>) -> Result<Image, sqlx::Error> {
+    sqlx::query_as(
+        "INSERT INTO images (asset_id, survey_id, sha256, file_name, content_type, byte_size, width, height, created_at)
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING *",
+    )
+    .bind(new.asset_id)
+    .bind(new.survey_id)
+    .bind(new.sha256)
+    .bind(new.file_name)
+    .bind(new.content_type)
+    .bind(new.byte_size)
+    .bind(new.width)
+    .bind(new.height)
+    .bind(now_ms())
+    .fetch_one(&mut **tx)
+    .await
+}
+
+pub async fn get(db: impl SqliteExecutor<'_>, id: i64) -> Result<Option<Image>, sqlx::Error> {
+    sqlx::query_as("SELECT * FROM images WHERE id = ?")
+        .bind(id)
+        .fetch_optional(db)
+        .await
+}
+
+pub async fn list_by_survey(
+    pool: &SqlitePool,
+    survey_id: i64,
+    page: Page,
+) -> Result<(Vec<Image>, i64), sqlx::Error> {
+    let total = sqlx::query_scalar("SELECT COUNT(*) FROM images WHERE survey_id = ?")
+        .bind(survey_id)
+        .fetch_one(pool)
+        .await?;
+    let rows =
+        sqlx::query_as("SELECT * FROM images WHERE survey_id = ? ORDER BY id LIMIT ? OFFSET ?")
+            .bind(survey_id)
+            .bind(page.limit)
+            .bind(page.offset)
+            .fetch_all(pool)
+            .await?;
+    Ok((rows, total))
+}
+
+/// Records what the ingest task read from the file; clears an earlier failure.
+pub async fn set_ingested(tx: &mut Tx, id: i64, exif: &Exif) -> Result<bool, sqlx::Error> {
+    let done = sqlx::query(
+        "UPDATE images SET captured_at = ?, gps_lat = ?, gps_lon = ?, gps_alt = ?, camera_make = ?,
+                camera_model = ?, orientation = ?, gimbal_yaw = ?, gimbal_pitch = ?, gimbal_roll = ?,
+                ingested_at = ?, failed_at = NULL, last_error = NULL
+         WHERE id = ?",
+    )
+    .bind(&exif.captured_at)
+    .bind(exif.gps.map(|g| g.lat))
+    .bind(exif.gps.map(|g| g.lon))
+    .bind(exif.gps.and_then(|g| g.alt))
+    .bind(&exif.camera_make)
+    .bind(&exif.camera_model)
+    .bind(exif.orientation.map(i64::from))
+    .bind(exif.gimbal.map(|g| g.yaw))
+    .bind(exif.gimbal.map(|g| g.pitch))
+    .bind(exif.gimbal.map(|g| g.roll))
+    .bind(now_ms())
+    .bind(id)
+    .execute(&mut **tx)
+    .await?;
+    Ok(done.rows_affected() > 0)
+}
+
+pub async fn set_failed(tx: &mut Tx, id: i64, error: &str) -> Result<(), sqlx::Error> {
+    sqlx::query("UPDATE images SET failed_at = ?, last_error = ? WHERE id = ?")
+        .bind(now_ms())
+        .bind(error)
+        .bind(id)
+        .execute(&mut **tx)
+        .await?;
+    Ok(())
+}
+
+/// Deletes the image row; returns its content hash.
+pub async fn delete(tx: &mut Tx, id: i64) -> Result<Option<String>, sqlx::Error> {
+    sqlx::query_scalar("DELETE FROM images WHERE id = ? RETURNING sha256")
+        .bind(id)
+        .fetch_optional(&mut **tx)
+        .await
+}
+
+pub async fn hash_is_referenced(
+    db: impl SqliteExecutor<'_>,
+    sha256: &str,
+) -> Result<bool, sqlx::Error> {
+    sqlx::query_scalar("SELECT EXISTS (SELECT 1 FROM images WHERE sha256 = ?)")
+        .bind(sha256)
+        .fetch_one(db)
+        .await
+}
+
+pub async fn all_hashes(db: impl SqliteExecutor<'_>) -> Result<HashSet<String>, sqlx::Error> {
+    let rows: Vec<String> = sqlx::query_scalar("SELECT DISTINCT sha256 FROM images")
+        .fetch_all(db)
+        .await?;
+    Ok(rows.into_iter().collect())
+}
+
+#[derive(Debug, Clone, Default, FromRow)]
+pub struct Progress {
+    pub images_total: i64,
+    pub ingested: i64,
+    pub detected: i64,
+    pub indexed: i64,
+    pub matched: i64,
+    pub failed: i64,
+}
+
+pub async fn progress(pool: &SqlitePool, asset_id: i64) -> Result<Progress, sqlx::Error> {
+    sqlx::query_as(
+        "SELECT COUNT(*) AS images_total,
+                COUNT(ingested_at) AS ingested,
+                COUNT(detected_at) AS detected,
+                COUNT(indexed_at) AS indexed,
+                COUNT(matched_at) AS matched,
+                COUNT(failed_at) AS failed
+         FROM images WHERE asset_id = ?",
+    )
+    .bind(asset_id)
+    .fetch_one(pool)
+    .await
+}

@@ -1,0 +1,354 @@
+//! The durable task queue's rows: enqueue, claim with a lease, heartbeat, finish, recover.
+//! All task-claim logic lives here, so moving to another engine touches one file.
+
+use sqlx::{FromRow, SqliteExecutor, SqlitePool};
+
+use super::{now_ms, Page, Tx};
+
+pub const ENQUEUED: &str = "enqueued";
+pub const PROCESSING: &str = "processing";
+pub const SUCCEEDED: &str = "succeeded";
+pub const FAILED: &str = "failed";
+pub const CANCELED: &str = "canceled";
+pub const STATUSES: &[&str] = &[ENQUEUED, PROCESSING, SUCCEEDED, FAILED, CANCELED];
+
+#[derive(Debug, Clone, FromRow)]
+pub struct Task {
+    pub id: i64,
+    pub kind: String,
+    pub status: String,
+    pub priority: i64,
+    pub asset_id: Option<i64>,
+    pub survey_id: Option<i64>,
+    pub image_id: Option<i64>,
+    pub payload: String,
+    pub attempts: i64,
+    pub max_attempts: i64,
+    pub run_after: i64,
+    pub lease_owner: Option<String>,
+    pub lease_until: Option<i64>,
+    pub cancel_requested: bool,
+    pub error: Option<String>,
+    pub enqueued_at: i64,
+    pub started_at: Option<i64>,
+    pub finished_at: Option<i64>,
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct NewTask {
+    pub kind: &'static str,
+    pub priority: i64,
+    pub asset_id: Option<i64>,
+    pub survey_id: Option<i64>,
+    pub image_id: Option<i64>,
+    pub payload: serde_json::Value,
+    pub max_attempts: i64,
+}
+
+pub async fn enqueue(tx: &mut Tx, new: &NewTask) -> Result<Task, sqlx::Error> {
+    let now = now_ms();
+    let payload = if new.payload.is_null() {
+        "{}".to_string()
+    } else {
+        new.payload.to_string()
+    };
+    sqlx::query_as(
+        "INSERT INTO tasks (kind, status, priority, asset_id, survey_id, image_id, payload, max_attempts, run_after, enqueued_at)
+         VALUES (?, 'enqueued', ?, ?, ?, ?, ?, ?, ?, ?) RETURNING *",
+    )
+    .bind(new.kind)
+    .bind(new.priority)
+    .bind(new.asset_id)
+    .bind(new.survey_id)
+    .bind(new.image_id)
+    .bind(payload)
+    .bind(new.max_attempts.max(1))
+    .bind(now)
+    .bind(now)
+    .fetch_one(&mut **tx)
+    .await
+}
+
+/// Claims the most urgent due task of the given kinds, in one atomic statement.
+pub async fn claim(
+    pool: &SqlitePool,
+    owner: &str,
+    lease_ms: i64,
+    kinds: &[&str],
+) -> Result<Option<Task>, sqlx::Error> {
+    let now = now_ms();
+    let kinds = serde_json::to_string(kinds).unwrap_or_else(|_| "[]".into());
+    sqlx::query_as(
+        "UPDATE tasks SET status = 'processing', lease_owner = ?1, lease_until = ?2,
+                attempts = attempts + 1, started_at = ?3, error = NULL
+         WHERE id = (SELECT id FROM tasks
+                     WHERE status = 'enqueued' AND run_after <= ?3
+                       AND kind IN (SELECT value FROM json_each(?4))
+                     ORDER BY priority DESC, run_after, id LIMIT 1)
+           AND status = 'enqueued'
+         RETURNING *",
+    )
+    .bind(owner)
+    .bind(now + lease_ms)
+    .bind(now)
+    .bind(kinds)
+    .fetch_optional(pool)
+    .await
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Lease {
+    Held,
+    CancelRequested,
+    Lost,
+}
+
+/// Renews the lease; tells the worker whether it still holds the task and whether to stop.
+pub async fn heartbeat(
+    pool: &SqlitePool,
+    id: i64,
+    owner: &str,
+    lease_ms: i64,
+) -> Result<Lease, sqlx::Error> {
+    let row: Option<bool> = sqlx::query_scalar(
+        "UPDATE tasks SET lease_until = ? WHERE id = ? AND status = 'processing' AND lease_owner = ?
+         RETURNING cancel_requested",
+    )
+    .bind(now_ms() + lease_ms)
+    .bind(id)
+    .bind(owner)
+    .fetch_optional(pool)
+    .await?;
+    Ok(match row {
+        None => Lease::Lost,
+        Some(true) => Lease::CancelRequested,
+        Some(false) => Lease::Held,
+    })
+}
+
+/// Marks the task succeeded inside the handler's own result transaction.
+/// Returns false (and the caller must roll back) when the lease was lost or the task canceled.
+pub async fn succeed(tx: &mut Tx, id: i64, owner: &str) -> Result<bool, sqlx::Error> {
+    let done = sqlx::query(
+        "UPDATE tasks SET status = 'succeeded', finished_at = ?, lease_owner = NULL, lease_until = NULL
+         WHERE id = ? AND status = 'processing' AND lease_owner = ? AND cancel_requested = 0",
+    )
+    .bind(now_ms())
+    .bind(id)
+    .bind(owner)
+    .execute(&mut **tx)
+    .await?;
+    Ok(done.rows_affected() > 0)
+}
+
+/// Ends an attempt that failed: retried after `retry_in_ms`, or failed for good when
+/// `retry_in_ms` is None or the attempts are spent. Returns the new status, None if the lease was lost.
+pub async fn fail_attempt(
+    tx: &mut Tx,
+    task: &Task,
+    owner: &str,
+    error: &str,
+    retry_in_ms: Option<i64>,
+) -> Result<Option<&'static str>, sqlx::Error> {
+    let now = now_ms();
+    let retry = retry_in_ms.filter(|_| task.attempts < task.max_attempts);
+    let status = if retry.is_some() { ENQUEUED } else { FAILED };
+    let done = sqlx::query(
+        "UPDATE tasks SET status = ?, error = ?, run_after = ?, lease_owner = NULL, lease_until = NULL,
+                finished_at = CASE WHEN ? = 'failed' THEN ? ELSE NULL END
+         WHERE id = ? AND status = 'processing' AND lease_owner = ?",
+    )
+    .bind(status)
+    .bind(error)
+    .bind(now + retry.unwrap_or(0))
+    .bind(status)
+    .bind(now)
+    .bind(task.id)
+    .bind(owner)
+    .execute(&mut **tx)
+    .await?;
+    Ok((done.rows_affected() > 0).then_some(status))
+}
+
+/// Ends a task whose cancellation was requested while it ran.
+pub async fn finish_canceled(pool: &SqlitePool, id: i64, owner: &str) -> Result<(), sqlx::Error> {
+    sqlx::query(
+        "UPDATE tasks SET status = 'canceled', finished_at = ?, lease_owner = NULL, lease_until = NULL
+         WHERE id = ? AND status = 'processing' AND lease_owner = ?",
+    )
+    .bind(now_ms())
+    .bind(id)
+    .bind(owner)
+    .execute(pool)
+    .await?;
+    Ok(())
+}
+
+/// Gives a task back to the queue without counting the attempt (shutdown).
+pub async fn requeue(pool: &SqlitePool, id: i64, owner: &str) -> Result<(), sqlx::Error> {
+    sqlx::query(
+        "UPDATE tasks SET status = 'enqueued', attempts = MAX(attempts - 1, 0), lease_owner = NULL,
+                lease_until = NULL, started_at = NULL
+         WHERE id = ? AND status = 'processing' AND lease_owner = ?",
+    )
+    .bind(id)
+    .bind(owner)
+    .execute(pool)
+    .await?;
+    Ok(())
+}
+
+/// Returns to the queue every `processing` task whose lease ran out, or (at start-up of the
+/// embedded single-process service) every `processing` task: nobody else can be running it.
+pub async fn recover(pool: &SqlitePool, all: bool) -> Result<u64, sqlx::Error> {
+    let done = sqlx::query(
+        "UPDATE tasks SET status = CASE WHEN cancel_requested THEN 'canceled' ELSE 'enqueued' END,
+                finished_at = CASE WHEN cancel_requested THEN ?1 ELSE NULL END,
+                lease_owner = NULL, lease_until = NULL
+         WHERE status = 'processing' AND (?2 OR lease_until < ?1)",
+    )
+    .bind(now_ms())
+    .bind(all)
+    .execute(pool)
+    .await?;
+    Ok(done.rows_affected())
+}
+
+pub async fn get(db: impl SqliteExecutor<'_>, id: i64) -> Result<Option<Task>, sqlx::Error> {
+    sqlx::query_as("SELECT * FROM tasks WHERE id = ?")
+        .bind(id)
+        .fetch_optional(db)
+        .await
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct TaskFilter {
+    pub status: Option<String>,
+    pub kind: Option<String>,
+    pub asset_id: Option<i64>,
+    pub image_id: Option<i64>,
+}
+
+pub async fn list(
+    pool: &SqlitePool,
+    filter: &TaskFilter,
+    allowed_assets: Option<&[i64]>,
+    page: Page,
+) -> Result<(Vec<Task>, i64), sqlx::Error> {
+    let scope = super::assets::scope_json(allowed_assets);
+    const WHERE: &str = "WHERE (?1 IS NULL OR status = ?1) AND (?2 IS NULL OR kind = ?2)
+          AND (?3 IS NULL OR asset_id = ?3) AND (?4 IS NULL OR image_id = ?4)
+          AND (?5 IS NULL OR asset_id IN (SELECT value FROM json_each(?5)))";
+    let total = sqlx::query_scalar(&format!("SELECT COUNT(*) FROM tasks {WHERE}"))
+        .bind(&filter.status)
+        .bind(&filter.kind)
+        .bind(filter.asset_id)
+        .bind(filter.image_id)
+        .bind(&scope)
+        .fetch_one(pool)
+        .await?;
+    let rows = sqlx::query_as(&format!(
+        "SELECT * FROM tasks {WHERE} ORDER BY id DESC LIMIT ?6 OFFSET ?7"
+    ))
+    .bind(&filter.status)
+    .bind(&filter.kind)
+    .bind(filter.asset_id)
+    .bind(filter.image_id)
+    .bind(&scope)
+    .bind(page.limit)
+    .bind(page.offset)
+    .fetch_all(pool)
+    .await?;
+    Ok((rows, total))
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CancelOutcome {
+    /// It had not started: it is canceled now.
+    Canceled,
+    /// It is running: the worker stops it at its next heartbeat.
+    Requested,
+    /// It had already finished.
+    Finished,
+}
+
+pub async fn cancel(tx: &mut Tx, id: i64) -> Result<Option<CancelOutcome>, sqlx::Error> {
+    let Some(status): Option<String> = sqlx::query_scalar("SELECT status FROM tasks WHERE id = ?")
+        .bind(id)
+        .fetch_optional(&mut **tx)
+        .await?
+    else {
+        return Ok(None);
+    };
+    let outcome = match status.as_str() {
+        ENQUEUED => {
+            sqlx::query("UPDATE tasks SET status = 'canceled', finished_at = ? WHERE id = ?")
+                .bind(now_ms())
+                .bind(id)
+                .execute(&mut **tx)
+                .await?;
+            CancelOutcome::Canceled
+        }
+        PROCESSING => {
+            sqlx::query("UPDATE tasks SET cancel_requested = 1 WHERE id = ?")
+                .bind(id)
+                .execute(&mut **tx)
+                .await?;
+            CancelOutcome::Requested
+        }
+        _ => CancelOutcome::Finished,
+    };
+    Ok(Some(outcome))
+}
+
+/// Which unfinished tasks a deletion makes pointless.
+#[derive(Debug, Clone, Copy)]
+pub enum Owner {
+    Asset(i64),
+    Survey(i64),
+    Image(i64),
+}
+
+/// Cancels the unfinished tasks of a deleted asset, survey or image.
+pub async fn cancel_owned(tx: &mut Tx, owner: Owner) -> Result<(), sqlx::Error> {
+    let (column, id) = match owner {
+        Owner::Asset(id) => ("asset_id", id),
+        Owner::Survey(id) => ("survey_id", id),
+        Owner::Image(id) => ("image_id", id),
+    };
+    sqlx::query(&format!(
+        "UPDATE tasks SET status = 'canceled', finished_at = ? WHERE {column} = ? AND status = 'enqueued' AND kind != 'purge'"
+    ))
+    .bind(now_ms())
+    .bind(id)
+    .execute(&mut **tx)
+    .await?;
+    sqlx::query(&format!(
+        "UPDATE tasks SET cancel_requested = 1 WHERE {column} = ? AND status = 'processing' AND kind != 'purge'"
+    ))
+    .bind(id)
+    .execute(&mut **tx)
+    .await?;
+    Ok(())
+}
+
+pub async fn unfinished(
+    db: impl SqliteExecutor<'_>,
+    asset_id: Option<i64>,
+) -> Result<i64, sqlx::Error> {
+    sqlx::query_scalar(
+        "SELECT COUNT(*) FROM tasks WHERE status IN ('enqueued', 'processing') AND (?1 IS NULL OR asset_id = ?1)",
+    )
+    .bind(asset_id)
+    .fetch_one(db)
+    .await
+}
+
+/// Unfinished tasks by kind and status, for the queue-depth gauge.
+pub async fn depth(pool: &SqlitePool) -> Result<Vec<(String, String, i64)>, sqlx::Error> {
+    sqlx::query_as(
+        "SELECT kind, status, COUNT(*) FROM tasks WHERE status IN ('enqueued', 'processing') GROUP BY kind, status",
+    )
+    .fetch_all(pool)
+    .await
+}

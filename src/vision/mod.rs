@@ -1,0 +1,5 @@
+//! Pure computation on images: no database, no HTTP.
+
+pub mod decode;
+pub mod exif;
+pub mod runtime;

@@ -1,0 +1,156 @@
+//! The ONNX Runtime library and the model manifest (`models/models.toml`): loaded once at
+//! start-up, and reported by `/readyz`.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+/// One entry of `models.toml`. Task-specific keys (classes, thresholds, …) belong to the
+/// detection code that reads them; the loader needs only these.
+#[derive(Debug, Clone, Deserialize)]
+pub struct ModelEntry {
+    pub name: String,
+    pub file: PathBuf,
+    pub task: String,
+    pub sha256: String,
+}
+
+#[derive(Debug, Clone, Default, Deserialize)]
+pub struct Manifest {
+    #[serde(default, rename = "model")]
+    pub models: Vec<ModelEntry>,
+}
+
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct ModelStatus {
+    pub name: String,
+    pub task: String,
+    pub loaded: bool,
+    pub error: Option<String>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct RuntimeStatus {
+    /// The loaded ONNX Runtime's build string, or why it could not be loaded.
+    pub onnxruntime: Result<String, String>,
+    pub models: Vec<ModelStatus>,
+}
+
+impl RuntimeStatus {
+    pub fn ready(&self) -> bool {
+        self.onnxruntime.is_ok() && self.models.iter().all(|m| m.loaded)
+    }
+}
+
+static ORT: OnceLock<Result<(ort::environment::Environment, String), String>> = OnceLock::new();
+
+/// Loads the shared library once per process (ONNX Runtime allows one environment).
+pub fn environment(library: &Path) -> Result<&'static ort::environment::Environment, String> {
+    ORT.get_or_init(|| {
+        if !library.exists() {
+            return Err(format!(
+                "ONNX Runtime library {} not found (run scripts/bootstrap)",
+                library.display()
+            ));
+        }
+        let builder = ort::init_from(library).map_err(|e| e.to_string())?;
+        let env = builder
+            .with_name("trestle")
+            .with_telemetry(false)
+            .build()
+            .map_err(|e| e.to_string())?;
+        Ok((env, ort::info().to_string()))
+    })
+    .as_ref()
+    .map(|(env, _)| env)
+    .map_err(Clone::clone)
+}
+
+pub fn init_onnxruntime(library: &Path) -> Result<String, String> {
+    environment(library)?;
+    Ok(ORT
+        .get()
+        .and_then(|r| r.as_ref().ok())
+        .map(|(_, info)| info.clone())
+        .unwrap_or_default())
+}
+
+pub fn read_manifest(models_dir: &Path) -> Result<Manifest, String> {
+    let path = models_dir.join("models.toml");
+    let text = std::fs::read_to_string(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+    toml::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+fn sha256_file(path: &Path) -> std::io::Result<String> {
+    let mut file = std::fs::File::open(path)?;
+    let mut hasher = Sha256::new();
+    std::io::copy(&mut file, &mut hasher)?;
+    Ok(hex::encode(hasher.finalize()))
+}
+
+/// Checks each model's hash and that ONNX Runtime accepts it.
+fn load_model(
+    env: &ort::environment::Environment,
+    models_dir: &Path,
+    entry: &ModelEntry,
+) -> Result<(), String> {
+    let path = models_dir.join(&entry.file);
+    let digest = sha256_file(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+    if !digest.eq_ignore_ascii_case(&entry.sha256) {
+        return Err(format!(
+            "{}: sha256 {digest} does not match the manifest",
+            path.display()
+        ));
+    }
+    ort::session::Session::builder(env)
+        .map_err(|e| e.to_string())?
+        .with_intra_op_spinning(false)
+        .map_err(|e| e.to_string())?
+        .with_intra_threads(1)
+        .map_err(|e| e.to_string())?
+        .commit_from_file(&path)
+        .map_err(|e| e.to_string())?;
+    Ok(())
+}
+
+pub fn load(models_dir: &Path, library: &Path) -> RuntimeStatus {
+    let onnxruntime = init_onnxruntime(library);
+    let manifest = read_manifest(models_dir);
+    let models = match (&onnxruntime, manifest) {
+        (_, Err(error)) => vec![ModelStatus {
+            name: "models.toml".into(),
+            task: "manifest".into(),
+            loaded: false,
+            error: Some(error),
+        }],
+        (Ok(_), Ok(manifest)) => manifest
+            .models
+            .iter()
+            .map(|m| {
+                let result = environment(library).and_then(|env| load_model(env, models_dir, m));
+                ModelStatus {
+                    name: m.name.clone(),
+                    task: m.task.clone(),
+                    loaded: result.is_ok(),
+                    error: result.err(),
+                }
+            })
+            .collect(),
+        (Err(_), Ok(manifest)) => manifest
+            .models
+            .iter()
+            .map(|m| ModelStatus {
+                name: m.name.clone(),
+                task: m.task.clone(),
+                loaded: false,
+                error: Some("ONNX Runtime is not loaded".into()),
+            })
+            .collect(),
+    };
+    RuntimeStatus {
+        onnxruntime,
+        models,
+    }
+}
