@@ -54,7 +54,7 @@ pub struct Limits {
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct QueueConfig {
-    /// Concurrent task workers.
+    /// Concurrent task workers (0: this process serves the API and leaves the work to others).
     pub workers: usize,
     /// Threads of the bounded pool that runs CPU work (decoding, vision).
     pub cpu_threads: usize,

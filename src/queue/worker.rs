@@ -49,7 +49,7 @@ pub fn start_workers(queue: Queue, handlers: Vec<Arc<dyn TaskHandler>>) -> Worke
         Arc::new(handlers.into_iter().map(|h| (h.kind(), h)).collect());
     let mut set = JoinSet::new();
     let instance = uuid::Uuid::new_v4().simple().to_string();
-    for n in 0..queue.config.queue.workers.max(1) {
+    for n in 0..queue.config.queue.workers {
         let ctx = TaskContext {
             queue: queue.clone(),
             owner: format!("{}-{n}", &instance[..12]),
@@ -112,8 +112,6 @@ async fn run_one(
     let lease_ms = (cfg.lease_secs * 1000) as i64;
     let span =
         tracing::info_span!("task", task_id = task.id, kind = %task.kind, attempt = task.attempts);
-    let _enter = span.enter();
-    drop(_enter);
     let started = Instant::now();
     let outcome = {
         let work = handler.run(ctx, &task);

@@ -183,7 +183,11 @@ pub fn thumbnail(
     orientation: Option<u16>,
     max_side: u32,
 ) -> Result<Vec<u8>, DecodeError> {
-    let small = image.thumbnail(max_side, max_side);
+    let small = if image.width().max(image.height()) > max_side {
+        image.thumbnail(max_side, max_side)
+    } else {
+        image.clone()
+    };
     let small = orient(small, orientation).to_rgb8();
     let mut out = std::io::Cursor::new(Vec::new());
     image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 85)

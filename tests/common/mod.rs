@@ -1,0 +1,485 @@
+//! Shared test helpers: an in-process app driven with `oneshot`, a real server process, and
+//! image makers (clean, broken and hostile).
+#![allow(dead_code)]
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use axum::body::Body;
+use axum::http::{header, Method, Request, StatusCode};
+use axum::Router;
+use http_body_util::BodyExt;
+use serde_json::{json, Value};
+use tower::ServiceExt;
+
+use trestle::config::Config;
+use trestle::Service;
+
+pub struct TestApp {
+    pub dir: tempfile::TempDir,
+    pub router: Router,
+    pub admin: String,
+    pub service: Service,
+}
+
+pub struct Reply {
+    pub status: StatusCode,
+    pub headers: axum::http::HeaderMap,
+    pub body: Vec<u8>,
+}
+
+impl Reply {
+    pub fn json(&self) -> Value {
+        serde_json::from_slice(&self.body).unwrap_or(Value::Null)
+    }
+    /// The error code of an error body.
+    pub fn code(&self) -> String {
+        self.json()["error"]["code"]
+            .as_str()
+            .unwrap_or_default()
+            .to_string()
+    }
+}
+
+/// A config for tests: data in `dir`, the repository's models, no rate limit unless asked.
+pub fn test_config(dir: &Path) -> Config {
+    let mut config = Config::default();
+    config.data_dir = dir.to_path_buf();
+    config.models.dir = repo().join("models");
+    config.models.onnxruntime = repo().join(".deps/onnxruntime/libonnxruntime.so.1.31.1");
+    config.rate_limit.per_second = 0.0;
+    config.queue.poll_interval_ms = 50;
+    config.queue.backoff_base_ms = 50;
+    config
+}
+
+pub fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+impl TestApp {
+    pub async fn start() -> Self {
+        Self::start_with(|_| {}).await
+    }
+
+    pub async fn start_with(edit: impl FnOnce(&mut Config)) -> Self {
+        let dir = tempfile::tempdir().unwrap();
+        let mut config = test_config(dir.path());
+        edit(&mut config);
+        let service = Service::start(config).await.unwrap();
+        let admin = service
+            .new_admin_key
+            .clone()
+            .expect("first start makes an admin key");
+        let router = service.router();
+        Self {
+            dir,
+            router,
+            admin,
+            service,
+        }
+    }
+
+    pub async fn send(&self, request: Request<Body>) -> Reply {
+        let response = self.router.clone().oneshot(request).await.unwrap();
+        let status = response.status();
+        let headers = response.headers().clone();
+        let body = response
+            .into_body()
+            .collect()
+            .await
+            .unwrap()
+            .to_bytes()
+            .to_vec();
+        Reply {
+            status,
+            headers,
+            body,
+        }
+    }
+
+    pub async fn call(
+        &self,
+        method: Method,
+        uri: &str,
+        key: Option<&str>,
+        body: Option<Value>,
+    ) -> Reply {
+        let mut builder = Request::builder().method(method).uri(uri);
+        if let Some(key) = key {
+            builder = builder.header(header::AUTHORIZATION, format!("Bearer {key}"));
+        }
+        let request = match body {
+            Some(body) => builder
+                .header(header::CONTENT_TYPE, "application/json")
+                .body(Body::from(body.to_string()))
+                .unwrap(),
+            None => builder.body(Body::empty()).unwrap(),
+        };
+        self.send(request).await
+    }
+
+    pub async fn get(&self, uri: &str) -> Reply {
+        self.call(Method::GET, uri, Some(&self.admin.clone()), None)
+            .await
+    }
+
+    pub async fn post(&self, uri: &str, body: Value) -> Reply {
+        self.call(Method::POST, uri, Some(&self.admin.clone()), Some(body))
+            .await
+    }
+
+    pub async fn upload_as(&self, key: &str, survey_id: i64, files: &[(&str, &[u8])]) -> Reply {
+        let (boundary, body) = multipart(files);
+        let request = Request::builder()
+            .method(Method::POST)
+            .uri(format!("/v1/surveys/{survey_id}/images"))
+            .header(header::AUTHORIZATION, format!("Bearer {key}"))
+            .header(
+                header::CONTENT_TYPE,
+                format!("multipart/form-data; boundary={boundary}"),
+            )
+            .body(Body::from(body))
+            .unwrap();
+        self.send(request).await
+    }
+
+    pub async fn upload(&self, survey_id: i64, files: &[(&str, &[u8])]) -> Reply {
+        self.upload_as(&self.admin.clone(), survey_id, files).await
+    }
+
+    /// A new asset with one survey: (asset_id, survey_id).
+    pub async fn asset_with_survey(&self, name: &str) -> (i64, i64) {
+        let asset = self.post("/v1/assets", json!({"name": name})).await;
+        assert_eq!(asset.status, StatusCode::CREATED, "{:?}", asset.json());
+        let asset_id = asset.json()["id"].as_i64().unwrap();
+        let survey = self
+            .post(
+                &format!("/v1/assets/{asset_id}/surveys"),
+                json!({"name": "flight 1", "captured_on": "2026-05-01", "source": "uav"}),
+            )
+            .await;
+        assert_eq!(survey.status, StatusCode::CREATED, "{:?}", survey.json());
+        (asset_id, survey.json()["id"].as_i64().unwrap())
+    }
+
+    pub async fn key_with(&self, scopes: &[&str], assets: Option<Vec<i64>>) -> String {
+        let reply = self
+            .post(
+                "/v1/keys",
+                json!({"name": "test", "scopes": scopes, "asset_ids": assets}),
+            )
+            .await;
+        assert_eq!(reply.status, StatusCode::CREATED, "{:?}", reply.json());
+        reply.json()["key"].as_str().unwrap().to_string()
+    }
+
+    /// Waits until the asset has no unfinished task.
+    pub async fn wait_idle(&self, asset_id: i64) -> Value {
+        let deadline = Instant::now() + Duration::from_secs(60);
+        loop {
+            let progress = self
+                .get(&format!("/v1/assets/{asset_id}/progress"))
+                .await
+                .json();
+            if progress["tasks_pending"] == 0 {
+                return progress;
+            }
+            assert!(
+                Instant::now() < deadline,
+                "tasks did not finish: {progress}"
+            );
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+}
+
+pub fn multipart(files: &[(&str, &[u8])]) -> (String, Vec<u8>) {
+    let boundary = "trestle-test-boundary-7d1f".to_string();
+    let mut body = Vec::new();
+    for (name, bytes) in files {
+        body.extend_from_slice(
+            format!(
+                "--{boundary}\r\nContent-Disposition: form-data; name=\"file\"; filename=\"{name}\"\r\nContent-Type: application/octet-stream\r\n\r\n"
+            )
+            .as_bytes(),
+        );
+        body.extend_from_slice(bytes);
+        body.extend_from_slice(b"\r\n");
+    }
+    body.extend_from_slice(format!("--{boundary}--\r\n").as_bytes());
+    (boundary, body)
+}
+
+/// A textured RGB image, different for every seed (so uploads are not duplicates).
+pub fn picture(w: u32, h: u32, seed: u32) -> image::RgbImage {
+    image::RgbImage::from_fn(w, h, |x, y| {
+        let v = x
+            .wrapping_mul(31)
+            .wrapping_add(y.wrapping_mul(17))
+            .wrapping_add(seed.wrapping_mul(101));
+        image::Rgb([
+            (v % 251) as u8,
+            ((x ^ y ^ seed) % 256) as u8,
+            ((x + seed) % 256) as u8,
+        ])
+    })
+}
+
+pub fn jpeg(w: u32, h: u32, seed: u32) -> Vec<u8> {
+    let mut out = std::io::Cursor::new(Vec::new());
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 85)
+        .encode_image(&picture(w, h, seed))
+        .unwrap();
+    out.into_inner()
+}
+
+pub fn png(w: u32, h: u32, seed: u32) -> Vec<u8> {
+    let mut out = std::io::Cursor::new(Vec::new());
+    picture(w, h, seed)
+        .write_to(&mut out, image::ImageFormat::Png)
+        .unwrap();
+    out.into_inner()
+}
+
+pub fn tiff(w: u32, h: u32, seed: u32) -> Vec<u8> {
+    let mut out = std::io::Cursor::new(Vec::new());
+    picture(w, h, seed)
+        .write_to(&mut out, image::ImageFormat::Tiff)
+        .unwrap();
+    out.into_inner()
+}
+
+fn crc32(bytes: &[u8]) -> u32 {
+    let mut crc = 0xFFFF_FFFFu32;
+    for &b in bytes {
+        crc ^= u32::from(b);
+        for _ in 0..8 {
+            crc = if crc & 1 != 0 {
+                (crc >> 1) ^ 0xEDB8_8320
+            } else {
+                crc >> 1
+            };
+        }
+    }
+    !crc
+}
+
+fn png_chunk(out: &mut Vec<u8>, kind: &[u8; 4], data: &[u8]) {
+    out.extend_from_slice(&(data.len() as u32).to_be_bytes());
+    let mut tagged = kind.to_vec();
+    tagged.extend_from_slice(data);
+    out.extend_from_slice(&tagged);
+    out.extend_from_slice(&crc32(&tagged).to_be_bytes());
+}
+
+/// A tiny PNG whose header claims `w`×`h` pixels: a decompression bomb's calling card.
+pub fn png_bomb(w: u32, h: u32) -> Vec<u8> {
+    let mut out = b"\x89PNG\r\n\x1a\n".to_vec();
+    let mut ihdr = Vec::new();
+    ihdr.extend_from_slice(&w.to_be_bytes());
+    ihdr.extend_from_slice(&h.to_be_bytes());
+    ihdr.extend_from_slice(&[8, 2, 0, 0, 0]);
+    png_chunk(&mut out, b"IHDR", &ihdr);
+    png_chunk(
+        &mut out,
+        b"IDAT",
+        &[0x78, 0x9c, 0x03, 0x00, 0x00, 0x00, 0x00, 0x01],
+    );
+    png_chunk(&mut out, b"IEND", &[]);
+    out
+}
+
+/// A JPEG carrying EXIF (time, GPS, camera, orientation) and a DJI XMP packet.
+pub fn jpeg_with_metadata(w: u32, h: u32, seed: u32, orientation: u16) -> Vec<u8> {
+    use exif::{Field, In, Rational, Tag, Value as V};
+    let ascii = |s: &str| V::Ascii(vec![s.as_bytes().to_vec()]);
+    let dms = |d: u32, m: u32, s_milli: u32| {
+        V::Rational(vec![
+            Rational::from((d, 1)),
+            Rational::from((m, 1)),
+            Rational::from((s_milli, 1000)),
+        ])
+    };
+    let fields = vec![
+        Field {
+            tag: Tag::Make,
+            ifd_num: In::PRIMARY,
+            value: ascii("DJI"),
+        },
+        Field {
+            tag: Tag::Model,
+            ifd_num: In::PRIMARY,
+            value: ascii("FC6310"),
+        },
+        Field {
+            tag: Tag::Orientation,
+            ifd_num: In::PRIMARY,
+            value: V::Short(vec![orientation]),
+        },
+        Field {
+            tag: Tag::DateTimeOriginal,
+            ifd_num: In::PRIMARY,
+            value: ascii("2026:05:01 10:11:12"),
+        },
+        Field {
+            tag: Tag::GPSLatitudeRef,
+            ifd_num: In::PRIMARY,
+            value: ascii("N"),
+        },
+        Field {
+            tag: Tag::GPSLatitude,
+            ifd_num: In::PRIMARY,
+            value: dms(47, 30, 36_000),
+        },
+        Field {
+            tag: Tag::GPSLongitudeRef,
+            ifd_num: In::PRIMARY,
+            value: ascii("W"),
+        },
+        Field {
+            tag: Tag::GPSLongitude,
+            ifd_num: In::PRIMARY,
+            value: dms(8, 15, 0),
+        },
+        Field {
+            tag: Tag::GPSAltitudeRef,
+            ifd_num: In::PRIMARY,
+            value: V::Byte(vec![0]),
+        },
+        Field {
+            tag: Tag::GPSAltitude,
+            ifd_num: In::PRIMARY,
+            value: V::Rational(vec![Rational::from((4215, 10))]),
+        },
+    ];
+    let mut writer = exif::experimental::Writer::new();
+    for f in &fields {
+        writer.push_field(f);
+    }
+    let mut tiff = std::io::Cursor::new(Vec::new());
+    writer.write(&mut tiff, false).unwrap();
+    let tiff = tiff.into_inner();
+    let xmp = br#"http://ns.adobe.com/xap/1.0/ <x:xmpmeta><rdf:Description drone-dji:GimbalRollDegree="+0.00" drone-dji:GimbalYawDegree="-12.50" drone-dji:GimbalPitchDegree="-89.90"/></x:xmpmeta>"#;
+    let mut xmp = xmp.to_vec();
+    xmp[28] = 0; // the namespace ends with NUL
+    let plain = jpeg(w, h, seed);
+    let mut out = plain[..2].to_vec();
+    for (prefix, payload) in [(&b"Exif\0\0"[..], &tiff[..]), (&b""[..], &xmp[..])] {
+        let len = (2 + prefix.len() + payload.len()) as u16;
+        out.extend_from_slice(&[0xFF, 0xE1]);
+        out.extend_from_slice(&len.to_be_bytes());
+        out.extend_from_slice(prefix);
+        out.extend_from_slice(payload);
+    }
+    out.extend_from_slice(&plain[2..]);
+    out
+}
+
+/// The real `trestle` binary serving on a free port.
+pub struct Server {
+    pub child: Child,
+    pub base: String,
+    pub key: String,
+    pub data_dir: PathBuf,
+}
+
+impl Server {
+    pub fn start(data_dir: &Path, env: &[(&str, &str)]) -> Self {
+        let mut command = Command::new(env!("CARGO_BIN_EXE_trestle"));
+        command
+            .args(["serve", "--listen", "127.0.0.1:0", "--data-dir"])
+            .arg(data_dir)
+            .current_dir(repo())
+            .env("TRESTLE_RATE_LIMIT__PER_SECOND", "0")
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null());
+        for (k, v) in env {
+            command.env(k, v);
+        }
+        let mut child = command.spawn().expect("start trestle");
+        let stdout = child.stdout.take().unwrap();
+        let mut lines = BufReader::new(stdout).lines();
+        let base = loop {
+            let line = lines
+                .next()
+                .expect("trestle exited before listening")
+                .unwrap();
+            if let Some(addr) = line.strip_prefix("listening on ") {
+                break addr.trim().to_string();
+            }
+        };
+        std::thread::spawn(move || for _ in lines {});
+        let key = std::fs::read_to_string(data_dir.join("admin.key"))
+            .unwrap()
+            .trim()
+            .to_string();
+        Self {
+            child,
+            base,
+            key,
+            data_dir: data_dir.to_path_buf(),
+        }
+    }
+
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{path}", self.base)
+    }
+
+    pub fn kill9(&mut self) {
+        self.child.kill().unwrap();
+        self.child.wait().unwrap();
+    }
+
+    pub fn terminate(&mut self) -> std::process::ExitStatus {
+        unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
+        self.child.wait().unwrap()
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+pub fn client() -> reqwest::Client {
+    reqwest::Client::builder()
+        .timeout(Duration::from_secs(60))
+        .build()
+        .unwrap()
+}
+
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::Digest;
+    hex::encode(sha2::Sha256::digest(bytes))
+}
+
+/// Real inspection photos, when ../shared/data is there.
+pub fn shared_photos(sub: &str, n: usize) -> Option<Vec<(String, Vec<u8>)>> {
+    let dir = repo().join("../shared/data").join(sub);
+    let mut paths: Vec<_> = std::fs::read_dir(&dir)
+        .ok()?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .collect();
+    paths.sort();
+    let photos: Vec<_> = paths
+        .into_iter()
+        .filter(|p| {
+            p.extension()
+                .is_some_and(|e| e.eq_ignore_ascii_case("jpg") || e.eq_ignore_ascii_case("png"))
+        })
+        .take(n)
+        .map(|p| {
+            (
+                p.file_name().unwrap().to_string_lossy().into_owned(),
+                std::fs::read(&p).unwrap(),
+            )
+        })
+        .collect();
+    (!photos.is_empty()).then_some(photos)
+}
