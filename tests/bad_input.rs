@@ -1,0 +1,294 @@
+//! Bad uploads each get their documented 4xx, store nothing, and the server keeps serving.
+
+mod common;
+
+use std::io::{Read, Write};
+use std::net::TcpStream;
+use std::time::Duration;
+
+use axum::http::StatusCode;
+use common::*;
+
+struct Case {
+    name: &'static str,
+    file_name: &'static str,
+    bytes: Vec<u8>,
+    status: StatusCode,
+    code: &'static str,
+}
+
+fn cases() -> Vec<Case> {
+    let good = jpeg(200, 150, 9);
+    let mut corrupt_png = png(64, 64, 1);
+    let mid = corrupt_png.len() / 2;
+    corrupt_png[mid..mid + 16].copy_from_slice(&[0xAB; 16]);
+    vec![
+        Case {
+            name: "truncated JPEG",
+            file_name: "cut.jpg",
+            bytes: good[..good.len() / 2].to_vec(),
+            status: StatusCode::UNPROCESSABLE_ENTITY,
+            code: "undecodable_image",
+        },
+        Case {
+            name: "JPEG header only",
+            file_name: "head.jpg",
+            bytes: good[..20].to_vec(),
+            status: StatusCode::UNPROCESSABLE_ENTITY,
+            code: "undecodable_image",
+        },
+        Case {
+            name: "zero bytes",
+            file_name: "empty.jpg",
+            bytes: vec![],
+            status: StatusCode::BAD_REQUEST,
+            code: "empty_file",
+        },
+        Case {
+            name: "PNG named .jpg",
+            file_name: "photo.jpg",
+            bytes: png(32, 32, 2),
+            status: StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            code: "media_type_mismatch",
+        },
+        Case {
+            name: "text file",
+            file_name: "notes.txt",
+            bytes: b"crack at pier 3, 2 mm wide\n".to_vec(),
+            status: StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            code: "unsupported_media_type",
+        },
+        Case {
+            name: "60000x60000 header",
+            file_name: "bomb.png",
+            bytes: png_bomb(60_000, 60_000),
+            status: StatusCode::UNPROCESSABLE_ENTITY,
+            code: "image_too_large",
+        },
+        Case {
+            name: "corrupt PNG data",
+            file_name: "bad.png",
+            bytes: corrupt_png,
+            status: StatusCode::UNPROCESSABLE_ENTITY,
+            code: "undecodable_image",
+        },
+        Case {
+            name: "truncated TIFF",
+            file_name: "cut.tif",
+            bytes: tiff(64, 64, 3)[..100].to_vec(),
+            status: StatusCode::UNPROCESSABLE_ENTITY,
+            code: "undecodable_image",
+        },
+    ]
+}
+
+#[tokio::test]
+async fn each_bad_file_gets_its_4xx_and_nothing_is_stored() {
+    let app = TestApp::start().await;
+    let (asset, survey) = app.asset_with_survey("Bridge").await;
+    for case in cases() {
+        let r = app.upload(survey, &[(case.file_name, &case.bytes)]).await;
+        assert_eq!(
+            (r.status, r.code().as_str()),
+            (case.status, case.code),
+            "{}: {:?}",
+            case.name,
+            r.json()
+        );
+        // A bad file refuses the whole request, good files beside it included.
+        let good = jpeg(40, 30, 77);
+        let mixed = app
+            .upload(
+                survey,
+                &[("good.jpg", &good), (case.file_name, &case.bytes)],
+            )
+            .await;
+        assert_eq!(
+            mixed.status, case.status,
+            "{} beside a good file",
+            case.name
+        );
+        assert!(mixed.json()["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("file 2"));
+    }
+    let progress = app.wait_idle(asset).await;
+    assert_eq!(
+        progress["images_total"], 0,
+        "no bad request stored an image"
+    );
+    let temp_left = std::fs::read_dir(app.dir.path().join("blobs/tmp"))
+        .unwrap()
+        .count();
+    assert_eq!(temp_left, 0, "temp files are removed");
+    let blobs = std::fs::read_dir(app.dir.path().join("blobs/sha256"))
+        .unwrap()
+        .count();
+    assert_eq!(blobs, 0, "no blob was persisted");
+}
+
+#[tokio::test]
+async fn form_limits() {
+    let app = TestApp::start_with(|c| {
+        c.limits.max_files_per_request = 3;
+        c.limits.max_file_bytes = 10_000;
+    })
+    .await;
+    let (_, survey) = app.asset_with_survey("Bridge").await;
+    let small: Vec<Vec<u8>> = (0..4).map(|i| jpeg(16, 16, i)).collect();
+    let refs: Vec<(&str, &[u8])> = small.iter().map(|b| ("x.jpg", b.as_slice())).collect();
+    let r = app.upload(survey, &refs).await;
+    assert_eq!(
+        (r.status, r.code().as_str()),
+        (StatusCode::PAYLOAD_TOO_LARGE, "too_many_files")
+    );
+    let big = jpeg(400, 400, 5);
+    assert!(big.len() > 10_000);
+    let r = app.upload(survey, &[("big.jpg", &big)]).await;
+    assert_eq!(
+        (r.status, r.code().as_str()),
+        (StatusCode::PAYLOAD_TOO_LARGE, "payload_too_large")
+    );
+    let r = app.upload(survey, &[]).await;
+    assert_eq!(
+        (r.status, r.code().as_str()),
+        (StatusCode::BAD_REQUEST, "missing_file")
+    );
+    // Not multipart at all.
+    let r = app
+        .post(
+            &format!("/v1/surveys/{survey}/images"),
+            serde_json::json!({"file": "x"}),
+        )
+        .await;
+    assert_eq!(r.status, StatusCode::UNSUPPORTED_MEDIA_TYPE);
+    // Directories are stripped from file names; very long names are cut to 255 bytes.
+    let r = app
+        .upload(survey, &[("../../etc/passwd.jpg", &small[0])])
+        .await;
+    assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.json());
+    assert_eq!(r.json()["files"][0]["file_name"], "passwd.jpg");
+    let long = format!("{}.jpg", "é".repeat(300));
+    let r = app.upload(survey, &[(long.as_str(), &small[1])]).await;
+    assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.json());
+    assert!(r.json()["files"][0]["file_name"].as_str().unwrap().len() <= 255);
+}
+
+/// Sends raw HTTP and returns the status line and the rest.
+fn raw_http(addr: &str, request: &[u8]) -> (String, String) {
+    let mut stream = TcpStream::connect(addr).unwrap();
+    stream
+        .set_read_timeout(Some(Duration::from_secs(10)))
+        .unwrap();
+    stream.write_all(request).unwrap();
+    let mut out = Vec::new();
+    let mut buf = [0u8; 4096];
+    loop {
+        match stream.read(&mut buf) {
+            Ok(0) => break,
+            Ok(n) => {
+                out.extend_from_slice(&buf[..n]);
+                if String::from_utf8_lossy(&out).contains("}}") {
+                    break;
+                }
+            }
+            Err(_) => break,
+        }
+    }
+    let text = String::from_utf8_lossy(&out).into_owned();
+    let status = text.lines().next().unwrap_or_default().to_string();
+    (status, text)
+}
+
+#[test]
+fn a_real_server_refuses_hostile_requests_and_keeps_serving() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path(), &[]);
+    let addr = server.base.trim_start_matches("http://").to_string();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let http = client();
+    let key = server.key.clone();
+    let survey: i64 = rt.block_on(async {
+        let a: serde_json::Value = http
+            .post(server.url("/v1/assets"))
+            .bearer_auth(&key)
+            .json(&serde_json::json!({"name": "b"}))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        let s: serde_json::Value = http
+            .post(server.url(&format!("/v1/assets/{}/surveys", a["id"])))
+            .bearer_auth(&key)
+            .json(
+                &serde_json::json!({"name": "s", "captured_on": "2026-01-01", "source": "manual"}),
+            )
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        s["id"].as_i64().unwrap()
+    });
+
+    // A 5 GB Content-Length is refused before a byte of the body is sent.
+    let (status, text) = raw_http(
+        &addr,
+        format!(
+            "POST /v1/surveys/{survey}/images HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {key}\r\nContent-Type: multipart/form-data; boundary=b\r\nContent-Length: 5000000000\r\n\r\n"
+        )
+        .as_bytes(),
+    );
+    assert!(status.contains("413"), "{text}");
+    assert!(text.contains("payload_too_large"), "{text}");
+
+    // Each bad file over real HTTP.
+    for case in cases() {
+        let (boundary, body) = multipart(&[(case.file_name, &case.bytes)]);
+        let status = rt.block_on(async {
+            http.post(server.url(&format!("/v1/surveys/{survey}/images")))
+                .bearer_auth(&key)
+                .header(
+                    "content-type",
+                    format!("multipart/form-data; boundary={boundary}"),
+                )
+                .body(body)
+                .send()
+                .await
+                .unwrap()
+                .status()
+        });
+        assert_eq!(status.as_u16(), case.status.as_u16(), "{}", case.name);
+    }
+    // A body cut off mid-part.
+    let (boundary, body) = multipart(&[("a.jpg", &jpeg(100, 100, 1))]);
+    let cut = &body[..body.len() / 2];
+    let mut request = format!(
+        "POST /v1/surveys/{survey}/images HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {key}\r\nContent-Type: multipart/form-data; boundary={boundary}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
+        cut.len()
+    )
+    .into_bytes();
+    request.extend_from_slice(cut);
+    let (status, text) = raw_http(&addr, &request);
+    assert!(status.contains("400"), "{text}");
+
+    // Still serving, and nothing was stored.
+    rt.block_on(async {
+        let health = http.get(server.url("/healthz")).send().await.unwrap();
+        assert_eq!(health.status().as_u16(), 200);
+        let list: serde_json::Value = http
+            .get(server.url(&format!("/v1/surveys/{survey}/images")))
+            .bearer_auth(&key)
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        assert_eq!(list["total"], 0);
+    });
+}
