@@ -150,14 +150,17 @@ impl Default for RateLimit {
 
 impl Config {
     /// Merges the layers; `overrides` holds only the flags given on the command line.
-    pub fn load(file: Option<&Path>, overrides: serde_json::Value) -> Result<Self, figment::Error> {
+    pub fn load(
+        file: Option<&Path>,
+        overrides: serde_json::Value,
+    ) -> Result<Self, Box<figment::Error>> {
         let mut figment = Figment::from(Serialized::defaults(Config::default()));
         if let Some(file) = file {
             if !file.exists() {
-                return Err(figment::Error::from(format!(
+                return Err(Box::new(figment::Error::from(format!(
                     "config file {} does not exist",
                     file.display()
-                )));
+                ))));
             }
             figment = figment.merge(Toml::file(file));
         }
@@ -165,6 +168,7 @@ impl Config {
             .merge(Env::prefixed("TRESTLE_").split("__").ignore(&["config"]))
             .merge(Serialized::defaults(overrides))
             .extract()
+            .map_err(Box::new)
     }
 
     pub fn db_path(&self) -> PathBuf {
@@ -173,6 +177,7 @@ impl Config {
 }
 
 #[cfg(test)]
+#[allow(clippy::result_large_err)] // figment::Jail's closures return its own error type
 mod tests {
     use super::*;
 
@@ -188,7 +193,8 @@ mod tests {
             let cfg = Config::load(
                 Some(Path::new("t.toml")),
                 serde_json::json!({"listen": "127.0.0.1:9"}),
-            )?;
+            )
+            .map_err(|e| *e)?;
             assert_eq!(cfg.listen, "127.0.0.1:9");
             assert_eq!(cfg.data_dir, PathBuf::from("/from/env"));
             assert_eq!(cfg.limits.max_pixels, 10);

@@ -45,8 +45,10 @@ impl Reply {
 
 /// A config for tests: data in `dir`, the repository's models, no rate limit unless asked.
 pub fn test_config(dir: &Path) -> Config {
-    let mut config = Config::default();
-    config.data_dir = dir.to_path_buf();
+    let mut config = Config {
+        data_dir: dir.to_path_buf(),
+        ..Config::default()
+    };
     config.models.dir = repo().join("models");
     config.models.onnxruntime = repo().join(".deps/onnxruntime/libonnxruntime.so.1.31.1");
     config.rate_limit.per_second = 0.0;
