@@ -207,33 +207,8 @@ fn a_real_server_refuses_hostile_requests_and_keeps_serving() {
     let server = Server::start(dir.path(), &[]);
     let addr = server.base.trim_start_matches("http://").to_string();
     let rt = tokio::runtime::Runtime::new().unwrap();
-    let http = client();
     let key = server.key.clone();
-    let survey: i64 = rt.block_on(async {
-        let a: serde_json::Value = http
-            .post(server.url("/v1/assets"))
-            .bearer_auth(&key)
-            .json(&serde_json::json!({"name": "b"}))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        let s: serde_json::Value = http
-            .post(server.url(&format!("/v1/assets/{}/surveys", a["id"])))
-            .bearer_auth(&key)
-            .json(
-                &serde_json::json!({"name": "s", "captured_on": "2026-01-01", "source": "manual"}),
-            )
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        s["id"].as_i64().unwrap()
-    });
+    let survey = rt.block_on(server.new_survey());
 
     // A 5 GB Content-Length is refused before a byte of the body is sent.
     let (status, text) = raw_http(
@@ -248,21 +223,15 @@ fn a_real_server_refuses_hostile_requests_and_keeps_serving() {
 
     // Each bad file over real HTTP.
     for case in cases() {
-        let (boundary, body) = multipart(&[(case.file_name, &case.bytes)]);
-        let status = rt.block_on(async {
-            http.post(server.url(&format!("/v1/surveys/{survey}/images")))
-                .bearer_auth(&key)
-                .header(
-                    "content-type",
-                    format!("multipart/form-data; boundary={boundary}"),
-                )
-                .body(body)
-                .send()
-                .await
-                .unwrap()
-                .status()
-        });
-        assert_eq!(status.as_u16(), case.status.as_u16(), "{}", case.name);
+        let response = rt
+            .block_on(server.upload(survey, &[(case.file_name, &case.bytes)]))
+            .unwrap();
+        assert_eq!(
+            response.status().as_u16(),
+            case.status.as_u16(),
+            "{}",
+            case.name
+        );
     }
     // A body cut off mid-part.
     let (boundary, body) = multipart(&[("a.jpg", &jpeg(100, 100, 1))]);
@@ -278,17 +247,11 @@ fn a_real_server_refuses_hostile_requests_and_keeps_serving() {
 
     // Still serving, and nothing was stored.
     rt.block_on(async {
-        let health = http.get(server.url("/healthz")).send().await.unwrap();
+        let health = client().get(server.url("/healthz")).send().await.unwrap();
         assert_eq!(health.status().as_u16(), 200);
-        let list: serde_json::Value = http
-            .get(server.url(&format!("/v1/surveys/{survey}/images")))
-            .bearer_auth(&key)
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
+        let list = server
+            .get_json(&format!("/v1/surveys/{survey}/images"))
+            .await;
         assert_eq!(list["total"], 0);
     });
 }

@@ -11,69 +11,24 @@ use std::time::{Duration, Instant};
 
 use common::*;
 use rand::Rng;
-use serde_json::{json, Value};
+use serde_json::Value;
 
 const ENV: &[(&str, &str)] = &[
     ("TRESTLE_QUEUE__LEASE_SECS", "2"),
     ("TRESTLE_QUEUE__POLL_INTERVAL_MS", "50"),
 ];
 
-async fn setup(server: &Server) -> i64 {
-    let http = client();
-    let asset: Value = http
-        .post(server.url("/v1/assets"))
-        .bearer_auth(&server.key)
-        .json(&json!({"name": "crash bridge"}))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
-    let survey: Value = http
-        .post(server.url(&format!("/v1/assets/{}/surveys", asset["id"])))
-        .bearer_auth(&server.key)
-        .json(&json!({"name": "s", "captured_on": "2026-01-01", "source": "uav"}))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
-    survey["id"].as_i64().unwrap()
-}
-
 /// Keeps uploading batches until the server dies; returns what was acknowledged: image id -> sha256.
-async fn upload_until_killed(
-    base: String,
-    key: String,
-    survey: i64,
-    seed: u32,
-) -> HashMap<i64, String> {
-    let http = client();
+async fn upload_until_killed(remote: Remote, survey: i64, seed: u32) -> HashMap<i64, String> {
     let mut acked = HashMap::new();
     for batch in 0u32.. {
         let photos: Vec<Vec<u8>> = (0..3)
             .map(|i| jpeg(800, 600, seed * 10_000 + batch * 10 + i))
             .collect();
-        let names: Vec<String> = (0..3).map(|i| format!("p{seed}_{batch}_{i}.jpg")).collect();
-        let files: Vec<(&str, &[u8])> = names
-            .iter()
-            .zip(&photos)
-            .map(|(n, p)| (n.as_str(), p.as_slice()))
-            .collect();
-        let (boundary, body) = multipart(&files);
-        let sent = http
-            .post(format!("{base}/v1/surveys/{survey}/images"))
-            .bearer_auth(&key)
-            .header(
-                "content-type",
-                format!("multipart/form-data; boundary={boundary}"),
-            )
-            .body(body)
-            .send()
-            .await;
-        let Ok(response) = sent else { break };
+        let files: Vec<(&str, &[u8])> = photos.iter().map(|p| ("p.jpg", p.as_slice())).collect();
+        let Ok(response) = remote.upload(survey, &files).await else {
+            break;
+        };
         if !response.status().is_success() {
             break;
         }
@@ -90,33 +45,19 @@ async fn upload_until_killed(
     acked
 }
 
-async fn wait_all_finished(server: &Server) -> Value {
-    let http = client();
+async fn wait_all_finished(remote: &Remote) -> Value {
     let deadline = Instant::now() + Duration::from_secs(120);
     loop {
         let mut pending = 0;
         for status in ["enqueued", "processing"] {
-            let r: Value = http
-                .get(server.url(&format!("/v1/tasks?status={status}&limit=1")))
-                .bearer_auth(&server.key)
-                .send()
-                .await
-                .unwrap()
-                .json()
-                .await
+            pending += remote
+                .get_json(&format!("/v1/tasks?status={status}&limit=1"))
+                .await["total"]
+                .as_i64()
                 .unwrap();
-            pending += r["total"].as_i64().unwrap();
         }
         if pending == 0 {
-            return http
-                .get(server.url("/v1/tasks?limit=1000"))
-                .bearer_auth(&server.key)
-                .send()
-                .await
-                .unwrap()
-                .json()
-                .await
-                .unwrap();
+            return remote.get_json("/v1/tasks?limit=1000").await;
         }
         assert!(Instant::now() < deadline, "tasks never finished");
         tokio::time::sleep(Duration::from_millis(100)).await;
@@ -138,9 +79,20 @@ fn files_under(dir: &Path) -> Vec<std::path::PathBuf> {
     out
 }
 
+async fn count_processing(db: &Path) -> i64 {
+    let pool = trestle::store::open(db).await.unwrap();
+    let n = sqlx::query_scalar("SELECT COUNT(*) FROM tasks WHERE status = 'processing'")
+        .fetch_one(&pool)
+        .await
+        .unwrap();
+    pool.close().await;
+    n
+}
+
 #[test]
 fn kill_nine_while_uploading_loses_nothing_acknowledged() {
     let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("trestle.db");
     let rt = tokio::runtime::Runtime::new().unwrap();
     let mut rng = rand::thread_rng();
     let mut acked: HashMap<i64, String> = HashMap::new();
@@ -152,17 +104,7 @@ fn kill_nine_while_uploading_loses_nothing_acknowledged() {
             // Started without workers, so what it shows is what start-up recovery left:
             // no task stays `processing` after the crash.
             let mut probe = Server::start(dir.path(), &[("TRESTLE_QUEUE__WORKERS", "0")]);
-            let processing: Value = rt.block_on(async {
-                client()
-                    .get(probe.url("/v1/tasks?status=processing"))
-                    .bearer_auth(&probe.key)
-                    .send()
-                    .await
-                    .unwrap()
-                    .json()
-                    .await
-                    .unwrap()
-            });
+            let processing = rt.block_on(probe.get_json("/v1/tasks?status=processing"));
             assert_eq!(
                 processing["total"], 0,
                 "cycle {cycle}: a task was left processing after restart"
@@ -170,12 +112,11 @@ fn kill_nine_while_uploading_loses_nothing_acknowledged() {
             probe.kill9();
         }
         let mut server = Server::start(dir.path(), ENV);
-        let s = *survey.get_or_insert_with(|| rt.block_on(setup(&server)));
+        let s = *survey.get_or_insert_with(|| rt.block_on(server.new_survey()));
         let uploaders: Vec<_> = (0..4)
             .map(|u| {
                 rt.spawn(upload_until_killed(
-                    server.base.clone(),
-                    server.key.clone(),
+                    server.remote.clone(),
                     s,
                     cycle * 10 + u,
                 ))
@@ -186,39 +127,27 @@ fn kill_nine_while_uploading_loses_nothing_acknowledged() {
         for u in uploaders {
             acked.extend(rt.block_on(u).unwrap());
         }
-        interrupted += rt.block_on(async {
-            let pool = trestle::store::open(&dir.path().join("trestle.db"))
-                .await
-                .unwrap();
-            let n: i64 =
-                sqlx::query_scalar("SELECT COUNT(*) FROM tasks WHERE status = 'processing'")
-                    .fetch_one(&pool)
-                    .await
-                    .unwrap();
-            pool.close().await;
-            n
-        });
+        interrupted += rt.block_on(count_processing(&db));
     }
     eprintln!(
         "{} uploads acknowledged, {interrupted} tasks killed mid-run over {cycles} crashes",
         acked.len()
     );
     assert!(
-        interrupted > 0,
-        "no crash hit a running task: the test proved nothing about recovery"
-    );
-    assert!(
         acked.len() >= 10,
         "the test acknowledged too few uploads ({}) to mean anything",
         acked.len()
     );
+    assert!(
+        interrupted > 0,
+        "no crash hit a running task: the test proved nothing about recovery"
+    );
 
     let server = Server::start(dir.path(), ENV);
     let tasks = rt.block_on(wait_all_finished(&server));
-    let http = client();
     rt.block_on(async {
         for (id, sha) in &acked {
-            let r = http
+            let r = client()
                 .get(server.url(&format!("/v1/images/{id}/file")))
                 .bearer_auth(&server.key)
                 .send()
@@ -235,15 +164,7 @@ fn kill_nine_while_uploading_loses_nothing_acknowledged() {
                 "image {id} has the wrong bytes"
             );
         }
-        let progress: Value = http
-            .get(server.url("/v1/assets/1/progress"))
-            .bearer_auth(&server.key)
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
+        let progress = server.get_json("/v1/assets/1/progress").await;
         assert_eq!(progress["ingested"], progress["images_total"], "{progress}");
         assert_eq!(progress["failed"], 0);
     });
@@ -254,9 +175,7 @@ fn kill_nine_while_uploading_loses_nothing_acknowledged() {
 
     // The database is sound, and every file on disk belongs to a row.
     let (integrity, hashes) = rt.block_on(async {
-        let pool = trestle::store::open(&dir.path().join("trestle.db"))
-            .await
-            .unwrap();
+        let pool = trestle::store::open(&db).await.unwrap();
         let integrity = trestle::store::integrity_check(&pool).await.unwrap();
         let hashes = trestle::store::images::all_hashes(&pool).await.unwrap();
         (integrity, hashes)
@@ -285,24 +204,10 @@ fn sigterm_drains_then_restart_finishes_the_work() {
             ("TRESTLE_QUEUE__WORKERS", "1"),
         ],
     );
-    let survey = rt.block_on(setup(&server));
+    let survey = rt.block_on(server.new_survey());
     let photos: Vec<Vec<u8>> = (0..12).map(|i| jpeg(1600, 1200, 500 + i)).collect();
     let files: Vec<(&str, &[u8])> = photos.iter().map(|p| ("p.jpg", p.as_slice())).collect();
-    let (boundary, body) = multipart(&files);
-    let status = rt.block_on(async {
-        client()
-            .post(server.url(&format!("/v1/surveys/{survey}/images")))
-            .bearer_auth(&server.key)
-            .header(
-                "content-type",
-                format!("multipart/form-data; boundary={boundary}"),
-            )
-            .body(body)
-            .send()
-            .await
-            .unwrap()
-            .status()
-    });
+    let status = rt.block_on(server.upload(survey, &files)).unwrap().status();
     assert_eq!(status.as_u16(), 201);
     let started = Instant::now();
     let exit = server.terminate();

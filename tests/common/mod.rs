@@ -383,9 +383,22 @@ pub fn jpeg_with_metadata(w: u32, h: u32, seed: u32, orientation: u16) -> Vec<u8
 /// The real `trestle` binary serving on a free port.
 pub struct Server {
     pub child: Child,
+    pub remote: Remote,
+    pub data_dir: PathBuf,
+}
+
+/// Where a server answers, and the admin key: what a client needs.
+#[derive(Clone)]
+pub struct Remote {
     pub base: String,
     pub key: String,
-    pub data_dir: PathBuf,
+}
+
+impl std::ops::Deref for Server {
+    type Target = Remote;
+    fn deref(&self) -> &Remote {
+        &self.remote
+    }
 }
 
 impl Server {
@@ -421,14 +434,9 @@ impl Server {
             .to_string();
         Self {
             child,
-            base,
-            key,
+            remote: Remote { base, key },
             data_dir: data_dir.to_path_buf(),
         }
-    }
-
-    pub fn url(&self, path: &str) -> String {
-        format!("{}{path}", self.base)
     }
 
     pub fn kill9(&mut self) {
@@ -439,6 +447,66 @@ impl Server {
     pub fn terminate(&mut self) -> std::process::ExitStatus {
         unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
         self.child.wait().unwrap()
+    }
+}
+
+impl Remote {
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{path}", self.base)
+    }
+
+    pub async fn get_json(&self, path: &str) -> Value {
+        let r = client()
+            .get(self.url(path))
+            .bearer_auth(&self.key)
+            .send()
+            .await
+            .unwrap();
+        r.json().await.unwrap()
+    }
+
+    pub async fn post_json(&self, path: &str, body: Value) -> Value {
+        let r = client()
+            .post(self.url(path))
+            .bearer_auth(&self.key)
+            .json(&body)
+            .send()
+            .await
+            .unwrap();
+        r.json().await.unwrap()
+    }
+
+    /// Posts photos to a survey; Err when the server is gone.
+    pub async fn upload(
+        &self,
+        survey: i64,
+        files: &[(&str, &[u8])],
+    ) -> reqwest::Result<reqwest::Response> {
+        let (boundary, body) = multipart(files);
+        client()
+            .post(self.url(&format!("/v1/surveys/{survey}/images")))
+            .bearer_auth(&self.key)
+            .header(
+                "content-type",
+                format!("multipart/form-data; boundary={boundary}"),
+            )
+            .body(body)
+            .send()
+            .await
+    }
+
+    /// A new asset with one survey; returns the survey id.
+    pub async fn new_survey(&self) -> i64 {
+        let asset = self
+            .post_json("/v1/assets", json!({"name": "bridge"}))
+            .await;
+        let survey = self
+            .post_json(
+                &format!("/v1/assets/{}/surveys", asset["id"]),
+                json!({"name": "s", "captured_on": "2026-01-01", "source": "uav"}),
+            )
+            .await;
+        survey["id"].as_i64().unwrap()
     }
 }
 
