@@ -1,8 +1,10 @@
 //! Trestle: bridge and structure inspection as a long-running HTTP service.
 
 pub mod api;
+pub mod coco;
 pub mod config;
 pub mod error;
+pub mod eval;
 pub mod queue;
 pub mod store;
 pub mod vision;

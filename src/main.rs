@@ -36,6 +36,28 @@ enum Command {
     },
     /// Print the OpenAPI document.
     Openapi,
+    /// Compare a prediction (an asset export) with the truth: pairwise, chain, detection and
+    /// retrieval scores, as defined in ARCHITECTURE.md.
+    Eval {
+        /// Truth: COCO with defect ids (and optionally defect_pairs).
+        #[arg(long)]
+        truth: PathBuf,
+        /// Prediction: the same shape (an asset export).
+        #[arg(long)]
+        predicted: PathBuf,
+        /// True overlapping image pairs (`overlaps.json` from `trestle simulate`).
+        #[arg(long)]
+        overlaps: Option<PathBuf>,
+        /// Where to write the scores as JSON.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(path: &std::path::Path) -> anyhow::Result<T> {
+    let text =
+        std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
 }
 
 fn main() -> anyhow::Result<()> {
@@ -46,6 +68,23 @@ fn main() -> anyhow::Result<()> {
                 "{}",
                 serde_json::to_string_pretty(&trestle::api::openapi())?
             );
+            Ok(())
+        }
+        Command::Eval {
+            truth,
+            predicted,
+            overlaps,
+            out,
+        } => {
+            let truth: trestle::coco::CocoFile = read_json(&truth)?;
+            let predicted: trestle::coco::CocoFile = read_json(&predicted)?;
+            let overlaps: Option<trestle::eval::OverlapTruth> =
+                overlaps.as_deref().map(read_json).transpose()?;
+            let report = trestle::eval::evaluate(&truth, &predicted, overlaps.as_ref())?;
+            print!("{}", report.table());
+            if let Some(out) = out {
+                std::fs::write(&out, serde_json::to_string_pretty(&report)?)?;
+            }
             Ok(())
         }
         Command::Serve {

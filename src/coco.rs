@@ -1,0 +1,400 @@
+//! The truth/export contract: COCO with defect ids (see ARCHITECTURE.md), and binary masks
+//! with COCO compressed RLE and polygons, bit-compatible with pycocotools.
+
+use std::collections::HashMap;
+
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+pub struct CocoFile {
+    pub images: Vec<CocoImage>,
+    #[serde(default)]
+    pub categories: Vec<CocoCategory>,
+    #[serde(default)]
+    pub annotations: Vec<CocoAnnotation>,
+    /// Export only: the direct matches, `[annotation_id, annotation_id, votes]`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub defect_matches: Option<Vec<(i64, i64, f64)>>,
+    /// Truth only (optional): occurrence pairs that share a visible part of their defect.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub defect_pairs: Option<Vec<(i64, i64)>>,
+    /// Export only (optional): verified overlapping image pairs, by image id.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub overlaps: Option<Vec<(i64, i64)>>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct CocoImage {
+    pub id: i64,
+    pub file_name: String,
+    pub width: u32,
+    pub height: u32,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct CocoCategory {
+    pub id: i64,
+    pub name: String,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct CocoAnnotation {
+    pub id: i64,
+    pub image_id: i64,
+    pub category_id: i64,
+    #[serde(default)]
+    pub bbox: Option<[f64; 4]>,
+    pub segmentation: Segmentation,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub defect_id: Option<i64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub score: Option<f64>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(untagged)]
+pub enum Segmentation {
+    Rle { size: [u32; 2], counts: String },
+    Polygons(Vec<Vec<f64>>),
+}
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum MaskError {
+    #[error("RLE size {rle:?} does not match the image size {image:?}")]
+    SizeMismatch { rle: [u32; 2], image: [u32; 2] },
+    #[error("RLE counts are malformed: {0}")]
+    BadCounts(String),
+    #[error("a polygon needs at least 3 points with finite coordinates")]
+    BadPolygon,
+    #[error("the image is too large for a mask ({0} pixels)")]
+    TooLarge(u64),
+}
+
+/// A binary mask, row-major, one byte per pixel (0 or 1).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Mask {
+    pub width: u32,
+    pub height: u32,
+    pub data: Vec<u8>,
+}
+
+/// Masks larger than this are refused rather than allocated (a hostile size field).
+pub const MAX_MASK_PIXELS: u64 = 200_000_000;
+
+impl Mask {
+    pub fn new(width: u32, height: u32) -> Result<Self, MaskError> {
+        let pixels = u64::from(width) * u64::from(height);
+        if pixels > MAX_MASK_PIXELS {
+            return Err(MaskError::TooLarge(pixels));
+        }
+        Ok(Self {
+            width,
+            height,
+            data: vec![0; pixels as usize],
+        })
+    }
+
+    pub fn get(&self, x: u32, y: u32) -> bool {
+        self.data[(y * self.width + x) as usize] != 0
+    }
+
+    pub fn set(&mut self, x: u32, y: u32) {
+        self.data[(y * self.width + x) as usize] = 1;
+    }
+
+    pub fn area(&self) -> u64 {
+        self.data.iter().map(|&v| u64::from(v)).sum()
+    }
+
+    /// `[x, y, w, h]` of the set pixels, None when empty.
+    pub fn bbox(&self) -> Option<[u32; 4]> {
+        let (mut x0, mut y0, mut x1, mut y1) = (u32::MAX, u32::MAX, 0, 0);
+        for y in 0..self.height {
+            let row = &self.data[(y * self.width) as usize..((y + 1) * self.width) as usize];
+            if let Some(first) = row.iter().position(|&v| v != 0) {
+                let last = row.iter().rposition(|&v| v != 0).unwrap_or(first);
+                x0 = x0.min(first as u32);
+                x1 = x1.max(last as u32);
+                y0 = y0.min(y);
+                y1 = y;
+            }
+        }
+        (x0 != u32::MAX).then(|| [x0, y0, x1 - x0 + 1, y1 - y0 + 1])
+    }
+
+    /// COCO compressed RLE: column-major runs, starting with a run of zeros.
+    pub fn to_rle(&self) -> String {
+        let mut counts = Vec::new();
+        let mut current = 0u8;
+        let mut run = 0u32;
+        for x in 0..self.width {
+            for y in 0..self.height {
+                let v = self.data[(y * self.width + x) as usize];
+                if v != current {
+                    counts.push(run);
+                    run = 0;
+                    current = v;
+                }
+                run += 1;
+            }
+        }
+        counts.push(run);
+        encode_counts(&counts)
+    }
+
+    pub fn from_rle(size: [u32; 2], counts: &str) -> Result<Self, MaskError> {
+        let [h, w] = size;
+        let mut mask = Mask::new(w, h)?;
+        let counts = decode_counts(counts)?;
+        let total = u64::from(w) * u64::from(h);
+        let sum: u64 = counts.iter().map(|&c| u64::from(c)).sum();
+        if sum != total {
+            return Err(MaskError::BadCounts(format!(
+                "runs cover {sum} pixels, the mask has {total}"
+            )));
+        }
+        let mut i = 0u64;
+        for (n, &c) in counts.iter().enumerate() {
+            if n % 2 == 1 {
+                for k in i..i + u64::from(c) {
+                    let (x, y) = ((k / u64::from(h)) as u32, (k % u64::from(h)) as u32);
+                    mask.set(x, y);
+                }
+            }
+            i += u64::from(c);
+        }
+        Ok(mask)
+    }
+
+    /// Fills polygons (even-odd rule, pixel centres), as COCO polygon segmentations.
+    pub fn from_polygons(
+        width: u32,
+        height: u32,
+        polygons: &[Vec<f64>],
+    ) -> Result<Self, MaskError> {
+        let mut mask = Mask::new(width, height)?;
+        for poly in polygons {
+            if poly.len() < 6 || poly.len() % 2 != 0 || poly.iter().any(|v| !v.is_finite()) {
+                return Err(MaskError::BadPolygon);
+            }
+            let points: Vec<(f64, f64)> = poly.chunks(2).map(|p| (p[0], p[1])).collect();
+            for y in 0..height {
+                let cy = f64::from(y) + 0.5;
+                let mut xs = Vec::new();
+                for i in 0..points.len() {
+                    let (a, b) = (points[i], points[(i + 1) % points.len()]);
+                    if (a.1 <= cy) != (b.1 <= cy) {
+                        xs.push(a.0 + (cy - a.1) / (b.1 - a.1) * (b.0 - a.0));
+                    }
+                }
+                xs.sort_by(f64::total_cmp);
+                for pair in xs.chunks(2) {
+                    if let [x0, x1] = pair {
+                        let start = (x0 - 0.5).ceil().max(0.0) as u32;
+                        let end = ((x1 - 0.5).floor()).min(f64::from(width) - 1.0);
+                        if end < 0.0 {
+                            continue;
+                        }
+                        for x in start..=(end as u32) {
+                            mask.set(x, y);
+                        }
+                    }
+                }
+            }
+        }
+        Ok(mask)
+    }
+
+    /// The mask of a segmentation on an image of `width`×`height`.
+    pub fn from_segmentation(
+        seg: &Segmentation,
+        width: u32,
+        height: u32,
+    ) -> Result<Self, MaskError> {
+        match seg {
+            Segmentation::Rle { size, counts } => {
+                if *size != [height, width] {
+                    return Err(MaskError::SizeMismatch {
+                        rle: *size,
+                        image: [height, width],
+                    });
+                }
+                Mask::from_rle(*size, counts)
+            }
+            Segmentation::Polygons(polys) => Mask::from_polygons(width, height, polys),
+        }
+    }
+}
+
+fn encode_counts(counts: &[u32]) -> String {
+    let mut out = String::new();
+    for (i, &c) in counts.iter().enumerate() {
+        let mut x = i64::from(c);
+        if i > 2 {
+            x -= i64::from(counts[i - 2]);
+        }
+        loop {
+            let mut c = (x & 0x1f) as u8;
+            x >>= 5;
+            let more = if c & 0x10 != 0 { x != -1 } else { x != 0 };
+            if more {
+                c |= 0x20;
+            }
+            out.push((c + 48) as char);
+            if !more {
+                break;
+            }
+        }
+    }
+    out
+}
+
+fn decode_counts(s: &str) -> Result<Vec<u32>, MaskError> {
+    let bytes = s.as_bytes();
+    let mut counts: Vec<u32> = Vec::new();
+    let mut p = 0;
+    while p < bytes.len() {
+        let mut x: i64 = 0;
+        let mut k = 0;
+        loop {
+            let Some(&byte) = bytes.get(p) else {
+                return Err(MaskError::BadCounts(
+                    "the string ends inside a number".into(),
+                ));
+            };
+            if !(48..48 + 64).contains(&byte) || k > 12 {
+                return Err(MaskError::BadCounts(format!(
+                    "unexpected character {:?}",
+                    byte as char
+                )));
+            }
+            let c = i64::from(byte - 48);
+            x |= (c & 0x1f) << (5 * k);
+            p += 1;
+            k += 1;
+            if c & 0x20 == 0 {
+                if c & 0x10 != 0 {
+                    x |= -1i64 << (5 * k);
+                }
+                break;
+            }
+        }
+        if counts.len() > 2 {
+            x += i64::from(counts[counts.len() - 2]);
+        }
+        let c = u32::try_from(x)
+            .map_err(|_| MaskError::BadCounts(format!("run length {x} is out of range")))?;
+        counts.push(c);
+    }
+    Ok(counts)
+}
+
+impl CocoFile {
+    pub fn image_by_id(&self) -> HashMap<i64, &CocoImage> {
+        self.images.iter().map(|i| (i.id, i)).collect()
+    }
+
+    pub fn category_names(&self) -> HashMap<i64, &str> {
+        self.categories
+            .iter()
+            .map(|c| (c.id, c.name.as_str()))
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample() -> Mask {
+        let mut m = Mask::new(7, 5).unwrap();
+        for (x, y) in [(1, 1), (2, 1), (2, 2), (3, 2), (6, 4), (0, 0)] {
+            m.set(x, y);
+        }
+        m
+    }
+
+    #[test]
+    fn rle_round_trips() {
+        let m = sample();
+        let rle = m.to_rle();
+        assert_eq!(rle, "0150O10O<0", "as pycocotools.mask.encode writes it");
+        assert_eq!(Mask::from_rle([5, 7], &rle).unwrap(), m);
+        let empty = Mask::new(4, 3).unwrap();
+        assert_eq!(Mask::from_rle([3, 4], &empty.to_rle()).unwrap(), empty);
+    }
+
+    #[test]
+    fn rle_matches_pycocotools() {
+        // pycocotools.mask.encode of an h=3, w=4 Fortran array with ones at (row 1, col 1),
+        // (row 1, col 2), (row 2, col 2): runs [4, 1, 2, 2, 3] -> b"41211" (deltas apply
+        // from the fourth run on: 2-1 and 3-2 are both written as '1').
+        let mut m = Mask::new(4, 3).unwrap();
+        m.set(1, 1);
+        m.set(2, 1);
+        m.set(2, 2);
+        assert_eq!(decode_counts(&m.to_rle()).unwrap(), vec![4, 1, 2, 2, 3]);
+        assert_eq!(m.to_rle(), "41211");
+        // A large first run needs several characters: 1000 zeros then 5 ones.
+        assert_eq!(
+            decode_counts(&encode_counts(&[1000, 5])).unwrap(),
+            vec![1000, 5]
+        );
+        // A negative delta (a short run after a long one) round-trips.
+        assert_eq!(
+            decode_counts(&encode_counts(&[3, 50, 40, 2, 1])).unwrap(),
+            vec![3, 50, 40, 2, 1]
+        );
+    }
+
+    #[test]
+    fn bad_rle_is_an_error_not_a_panic() {
+        assert!(
+            Mask::from_rle([3, 4], "41").is_err(),
+            "runs short of the mask"
+        );
+        assert!(Mask::from_rle([3, 4], "4\u{7f}").is_err());
+        assert!(Mask::from_rle([3, 4], "99999999999999999").is_err());
+        assert!(matches!(
+            Mask::new(100_000, 100_000),
+            Err(MaskError::TooLarge(_))
+        ));
+        let seg = Segmentation::Rle {
+            size: [3, 5],
+            counts: "F".into(),
+        };
+        assert!(matches!(
+            Mask::from_segmentation(&seg, 4, 3),
+            Err(MaskError::SizeMismatch { .. })
+        ));
+    }
+
+    #[test]
+    fn polygons_fill_pixel_centres() {
+        let m =
+            Mask::from_polygons(10, 10, &[vec![2.0, 2.0, 6.0, 2.0, 6.0, 5.0, 2.0, 5.0]]).unwrap();
+        assert_eq!(m.area(), 12);
+        assert_eq!(m.bbox(), Some([2, 2, 4, 3]));
+        // Off the image: clipped, not a panic.
+        let m = Mask::from_polygons(4, 4, &[vec![-5.0, -5.0, 50.0, -5.0, 50.0, 50.0]]).unwrap();
+        assert!(m.area() > 0);
+        assert!(Mask::from_polygons(4, 4, &[vec![1.0, 1.0]]).is_err());
+    }
+
+    #[test]
+    fn coco_file_parses_both_segmentations() {
+        let text = r#"{"images": [{"id": 1, "file_name": "a.jpg", "width": 4, "height": 3}],
+            "categories": [{"id": 1, "name": "crack"}],
+            "annotations": [
+              {"id": 10, "image_id": 1, "category_id": 1, "bbox": [1, 1, 2, 2], "segmentation": {"size": [3, 4], "counts": "41211"}, "defect_id": 7},
+              {"id": 11, "image_id": 1, "category_id": 1, "segmentation": [[0, 0, 2, 0, 2, 2]]}],
+            "defect_pairs": [[10, 11]]}"#;
+        let f: CocoFile = serde_json::from_str(text).unwrap();
+        assert_eq!(f.annotations[0].defect_id, Some(7));
+        assert!(matches!(
+            f.annotations[1].segmentation,
+            Segmentation::Polygons(_)
+        ));
+        assert_eq!(f.defect_pairs, Some(vec![(10, 11)]));
+    }
+}
