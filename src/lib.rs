@@ -6,6 +6,7 @@ pub mod config;
 pub mod error;
 pub mod eval;
 pub mod queue;
+pub mod simulate;
 pub mod store;
 pub mod vision;
 

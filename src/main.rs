@@ -36,6 +36,34 @@ enum Command {
     },
     /// Print the OpenAPI document.
     Openapi,
+    /// Generate an inspection survey with exact truth (photos, truth.json, overlaps.json, surveys.json).
+    Simulate {
+        #[arg(long, value_enum, default_value = "uav")]
+        mode: trestle::simulate::Mode,
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 150)]
+        photos: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long, default_value_t = 2000)]
+        width: u32,
+        #[arg(long, default_value_t = 1500)]
+        height: u32,
+        /// UAV: overlap along a flight line.
+        #[arg(long, default_value_t = 0.7)]
+        forward_overlap: f64,
+        /// UAV: overlap between flight lines.
+        #[arg(long, default_value_t = 0.6)]
+        side_overlap: f64,
+        /// Manual: how many yearly surveys.
+        #[arg(long, default_value_t = 3)]
+        years: usize,
+        /// Pairs sharing less of the smaller footprint are not true overlaps.
+        #[arg(long, default_value_t = 0.15)]
+        min_overlap: f64,
+    },
     /// Compare a prediction (an asset export) with the truth: pairwise, chain, detection and
     /// retrieval scores, as defined in ARCHITECTURE.md.
     Eval {
@@ -67,6 +95,41 @@ fn main() -> anyhow::Result<()> {
             println!(
                 "{}",
                 serde_json::to_string_pretty(&trestle::api::openapi())?
+            );
+            Ok(())
+        }
+        Command::Simulate {
+            mode,
+            out,
+            photos,
+            seed,
+            width,
+            height,
+            forward_overlap,
+            side_overlap,
+            years,
+            min_overlap,
+        } => {
+            let started = std::time::Instant::now();
+            let options = trestle::simulate::Options {
+                mode,
+                out,
+                photos,
+                seed,
+                width,
+                height,
+                forward_overlap,
+                side_overlap,
+                years,
+                min_overlap,
+            };
+            let summary = trestle::simulate::run(&options)?;
+            println!("{}", serde_json::to_string(&summary)?);
+            eprintln!(
+                "simulated {} photos in {:.1} s into {}",
+                summary.photos,
+                started.elapsed().as_secs_f64(),
+                options.out.display()
             );
             Ok(())
         }

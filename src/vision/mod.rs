@@ -2,4 +2,5 @@
 
 pub mod decode;
 pub mod exif;
+pub mod geometry;
 pub mod runtime;
