@@ -226,6 +226,86 @@ impl Mask {
     }
 }
 
+/// A dilated mask, cropped to its bounding box.
+pub struct MaskCrop {
+    pub x0: i64,
+    pub y0: i64,
+    pub w: i64,
+    pub h: i64,
+    pub data: Vec<u8>,
+    pub area: u64,
+}
+
+impl MaskCrop {
+    pub fn dilated(mask: &Mask, r: i64) -> Option<Self> {
+        let [bx, by, bw, bh] = mask.bbox()?;
+        let (mw, mh) = (i64::from(mask.width), i64::from(mask.height));
+        let x0 = (i64::from(bx) - r).max(0);
+        let y0 = (i64::from(by) - r).max(0);
+        let x1 = (i64::from(bx + bw) + r).min(mw);
+        let y1 = (i64::from(by + bh) + r).min(mh);
+        let (w, h) = (x1 - x0, y1 - y0);
+        let mut data = vec![0u8; (w * h) as usize];
+        let disk: Vec<(i64, i64)> = (-r..=r)
+            .flat_map(|dy| (-r..=r).map(move |dx| (dx, dy)))
+            .filter(|(dx, dy)| dx * dx + dy * dy <= r * r)
+            .collect();
+        let on =
+            |x: i64, y: i64| x >= 0 && y >= 0 && x < mw && y < mh && mask.get(x as u32, y as u32);
+        for y in i64::from(by)..i64::from(by + bh) {
+            for x in i64::from(bx)..i64::from(bx + bw) {
+                if !on(x, y) {
+                    continue;
+                }
+                // Interior pixels add nothing beyond themselves: stamp the disk on edges only.
+                let edge = !(on(x - 1, y) && on(x + 1, y) && on(x, y - 1) && on(x, y + 1));
+                let stamp: &[(i64, i64)] = if edge { &disk } else { &[(0, 0)] };
+                for (dx, dy) in stamp {
+                    let (px, py) = (x + dx - x0, y + dy - y0);
+                    if px >= 0 && py >= 0 && px < w && py < h {
+                        data[(py * w + px) as usize] = 1;
+                    }
+                }
+            }
+        }
+        let area = data.iter().map(|&v| u64::from(v)).sum();
+        Some(Self {
+            x0,
+            y0,
+            w,
+            h,
+            data,
+            area,
+        })
+    }
+
+    /// Whether the point (full-image pixels) falls on the dilated mask.
+    pub fn contains(&self, x: f64, y: f64) -> bool {
+        let (px, py) = (x.floor() as i64 - self.x0, y.floor() as i64 - self.y0);
+        px >= 0
+            && py >= 0
+            && px < self.w
+            && py < self.h
+            && self.data[(py * self.w + px) as usize] != 0
+    }
+
+    pub fn intersection(&self, other: &MaskCrop) -> u64 {
+        let x0 = self.x0.max(other.x0);
+        let y0 = self.y0.max(other.y0);
+        let x1 = (self.x0 + self.w).min(other.x0 + other.w);
+        let y1 = (self.y0 + self.h).min(other.y0 + other.h);
+        let mut n = 0;
+        for y in y0..y1 {
+            for x in x0..x1 {
+                let a = self.data[((y - self.y0) * self.w + (x - self.x0)) as usize];
+                let b = other.data[((y - other.y0) * other.w + (x - other.x0)) as usize];
+                n += u64::from(a & b);
+            }
+        }
+        n
+    }
+}
+
 fn encode_counts(counts: &[u32]) -> String {
     let mut out = String::new();
     for (i, &c) in counts.iter().enumerate() {

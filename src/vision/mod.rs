@@ -2,5 +2,8 @@
 
 pub mod decode;
 pub mod exif;
+pub mod features;
 pub mod geometry;
+pub mod matching;
 pub mod runtime;
+pub mod votes;
