@@ -4,8 +4,10 @@
 use std::collections::HashMap;
 
 use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
 
-#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+/// COCO with defect ids: the truth format and the asset export (ARCHITECTURE.md).
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq, ToSchema)]
 pub struct CocoFile {
     pub images: Vec<CocoImage>,
     #[serde(default)]
@@ -23,7 +25,7 @@ pub struct CocoFile {
     pub overlaps: Option<Vec<(i64, i64)>>,
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, ToSchema)]
 pub struct CocoImage {
     pub id: i64,
     pub file_name: String,
@@ -31,13 +33,13 @@ pub struct CocoImage {
     pub height: u32,
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, ToSchema)]
 pub struct CocoCategory {
     pub id: i64,
     pub name: String,
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, ToSchema)]
 pub struct CocoAnnotation {
     pub id: i64,
     pub image_id: i64,
@@ -51,7 +53,8 @@ pub struct CocoAnnotation {
     pub score: Option<f64>,
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+/// COCO compressed RLE (`size` is `[height, width]`) or polygons (`[[x1, y1, x2, y2, …], …]`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, ToSchema)]
 #[serde(untagged)]
 pub enum Segmentation {
     Rle { size: [u32; 2], counts: String },
@@ -104,6 +107,23 @@ impl Mask {
 
     pub fn area(&self) -> u64 {
         self.data.iter().map(|&v| u64::from(v)).sum()
+    }
+
+    /// Length of a thin region, estimated as half its boundary (exact for a 1-px line).
+    pub fn approx_length(&self) -> f64 {
+        let (w, h) = (self.width as i64, self.height as i64);
+        let on = |x: i64, y: i64| {
+            x >= 0 && y >= 0 && x < w && y < h && self.data[(y * w + x) as usize] != 0
+        };
+        let mut boundary = 0u64;
+        for y in 0..h {
+            for x in 0..w {
+                if on(x, y) && !(on(x - 1, y) && on(x + 1, y) && on(x, y - 1) && on(x, y + 1)) {
+                    boundary += 1;
+                }
+            }
+        }
+        boundary as f64 / 2.0
     }
 
     /// `[x, y, w, h]` of the set pixels, None when empty.

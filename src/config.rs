@@ -21,6 +21,43 @@ pub struct Config {
     pub limits: Limits,
     pub queue: QueueConfig,
     pub rate_limit: RateLimit,
+    pub matching: MatchingConfig,
+}
+
+/// Features, retrieval and defect matching.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct MatchingConfig {
+    /// Photos are shrunk to this long side before SIFT.
+    pub max_side: u32,
+    pub max_features: i32,
+    /// Lowe's ratio test.
+    pub ratio: f32,
+    /// A photo pair needs this many geometric inliers to count as overlapping.
+    pub min_inliers: usize,
+    /// Keypoints within this many pixels of a ruler are dropped.
+    pub utility_dilate_px: i64,
+    /// Keypoint matches within this many pixels of a detection vote for it (thin cracks).
+    pub vote_dilate_px: i64,
+    /// A detection pair needs this many votes to be a defect match.
+    pub min_votes: usize,
+    /// Under a homography, this fraction of one mask must land on the other.
+    pub min_agreement: f64,
+}
+
+impl Default for MatchingConfig {
+    fn default() -> Self {
+        Self {
+            max_side: 2000,
+            max_features: 6000,
+            ratio: 0.8,
+            min_inliers: 15,
+            utility_dilate_px: 8,
+            vote_dilate_px: 10,
+            min_votes: 3,
+            min_agreement: 0.5,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -39,6 +76,8 @@ pub struct Limits {
     pub max_request_bytes: u64,
     /// Largest single uploaded file, in bytes.
     pub max_file_bytes: u64,
+    /// Largest detection import (COCO JSON), in bytes.
+    pub max_import_bytes: u64,
     /// Largest image accepted, in pixels (width × height from the header, before decoding).
     pub max_pixels: u64,
     /// Most files in one upload request.
@@ -97,6 +136,7 @@ impl Default for Config {
             limits: Limits::default(),
             queue: QueueConfig::default(),
             rate_limit: RateLimit::default(),
+            matching: MatchingConfig::default(),
         }
     }
 }
@@ -115,6 +155,7 @@ impl Default for Limits {
         Self {
             max_request_bytes: 4 << 30,
             max_file_bytes: 256 << 20,
+            max_import_bytes: 256 << 20,
             max_pixels: 120_000_000,
             max_files_per_request: 200,
             request_timeout_secs: 30,

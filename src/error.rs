@@ -58,6 +58,9 @@ error_table! {
     MethodNotAllowed    => METHOD_NOT_ALLOWED,     InvalidRequest, "method_not_allowed";
     RequestTimeout      => REQUEST_TIMEOUT,        Limit,          "request_timeout";
     TaskNotCancelable   => CONFLICT,               InvalidRequest, "task_not_cancelable";
+    SurveyNotExternal   => CONFLICT,               InvalidRequest, "survey_not_external";
+    ChainNotFound       => NOT_FOUND,              NotFound,       "chain_not_found";
+    InvalidMask         => UNPROCESSABLE_ENTITY,   InvalidRequest, "invalid_mask";
     PayloadTooLarge     => PAYLOAD_TOO_LARGE,      Limit,          "payload_too_large";
     TooManyFiles        => PAYLOAD_TOO_LARGE,      Limit,          "too_many_files";
     UnsupportedMediaType=> UNSUPPORTED_MEDIA_TYPE, InvalidRequest, "unsupported_media_type";

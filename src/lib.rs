@@ -1,6 +1,7 @@
 //! Trestle: bridge and structure inspection as a long-running HTTP service.
 
 pub mod api;
+pub mod chains;
 pub mod coco;
 pub mod config;
 pub mod error;

@@ -11,6 +11,7 @@ use common::*;
 use serde_json::{json, Value};
 
 struct Fixture {
+    chain: i64,
     asset: i64,
     survey: i64,
     image: i64,
@@ -24,6 +25,7 @@ fn concrete(path: &str, f: &Fixture) -> String {
         .replace("{image_id}", &f.image.to_string())
         .replace("{task_id}", &f.task.to_string())
         .replace("{key_id}", &f.key.to_string())
+        .replace("{chain_id}", &f.chain.to_string())
 }
 
 fn request(method: &Method, template: &str, path: &str, key: Option<&str>) -> Request<Body> {
@@ -38,6 +40,8 @@ fn request(method: &Method, template: &str, path: &str, key: Option<&str>) -> Re
             Some(json!({"name": "s", "captured_on": "2026-01-01", "source": "uav"}))
         }
         ("POST", "/v1/keys") => Some(json!({"name": "k", "scopes": ["assets.read"]})),
+        ("POST", "/v1/surveys/{survey_id}/detections") => Some(json!({"images": []})),
+        ("PUT", "/v1/images/{image_id}/detections") => Some(json!({"annotations": []})),
         _ => None,
     };
     if let Some(body) = json_body {
@@ -80,11 +84,18 @@ fn operations(spec: &Value) -> Vec<(Method, String, Option<String>)> {
 #[tokio::test]
 async fn every_route_enforces_its_key_scope_and_asset() {
     let app = TestApp::start().await;
-    let (asset, survey) = app.asset_with_survey("A").await;
+    let (asset, survey, _sim) = simulated_asset(&app, 4, 5).await;
     let (other_asset, _) = app.asset_with_survey("B").await;
-    let up = app.upload(survey, &[("a.jpg", &jpeg(32, 32, 1))]).await;
-    let image = up.json()["files"][0]["image_id"].as_i64().unwrap();
-    app.wait_idle(asset).await;
+    let image = app
+        .get(&format!("/v1/surveys/{survey}/images"))
+        .await
+        .json()["items"][0]["id"]
+        .as_i64()
+        .unwrap();
+    let chains = app.get(&format!("/v1/assets/{asset}/chains")).await.json();
+    let chain = chains["items"][0]["id"]
+        .as_i64()
+        .expect("the simulated survey has a chain");
     let task = app.get(&format!("/v1/tasks?asset={asset}")).await.json()["items"][0]["task_id"]
         .as_i64()
         .unwrap();
@@ -96,6 +107,7 @@ async fn every_route_enforces_its_key_scope_and_asset() {
         .await
         .json();
     let f = Fixture {
+        chain,
         asset,
         survey,
         image,
@@ -196,6 +208,7 @@ async fn every_route_enforces_its_key_scope_and_asset() {
             "{image_id}",
             "{task_id}",
             "{key_id}",
+            "{chain_id}",
         ]
         .iter()
         .any(|p| template.contains(p));
@@ -250,7 +263,7 @@ async fn every_route_enforces_its_key_scope_and_asset() {
         app.get(&format!("/v1/surveys/{survey}/images"))
             .await
             .json()["total"],
-        1
+        4
     );
 }
 

@@ -221,7 +221,7 @@ fn sigterm_drains_then_restart_finishes_the_work() {
     let server = Server::start(dir.path(), &[]);
     let tasks = rt.block_on(wait_all_finished(&server));
     let items = tasks["items"].as_array().unwrap();
-    assert_eq!(items.len(), 12);
+    assert_eq!(items.iter().filter(|t| t["kind"] == "ingest").count(), 12);
     assert!(
         items
             .iter()

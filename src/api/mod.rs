@@ -2,6 +2,8 @@
 
 pub mod assets;
 pub mod auth;
+pub mod chains;
+pub mod detections;
 pub mod dto;
 pub mod extract;
 pub mod images;
@@ -80,6 +82,8 @@ pub fn metrics_handle() -> PrometheusHandle {
         (name = "assets", description = "Structures under inspection"),
         (name = "surveys", description = "Inspections of an asset"),
         (name = "images", description = "Photos"),
+        (name = "detections", description = "Defects and utilities found in photos"),
+        (name = "chains", description = "One physical defect each, with every photo it appears in; matched pairs; the COCO export"),
         (name = "tasks", description = "Queued work"),
         (name = "keys", description = "API keys"),
         (name = "ops", description = "Health, readiness and metrics"),
@@ -174,6 +178,16 @@ pub fn api_router() -> (Router<AppState>, OpenApiDoc) {
         .routes(routes!(images::get_image, images::delete_image))
         .routes(routes!(images::get_image_file))
         .routes(routes!(images::get_image_thumbnail))
+        .routes(routes!(detections::import_survey_detections))
+        .routes(routes!(
+            detections::put_image_detections,
+            detections::list_image_detections
+        ))
+        .routes(routes!(chains::list_chains))
+        .routes(routes!(chains::get_chain))
+        .routes(routes!(chains::list_overlaps))
+        .routes(routes!(chains::list_matches))
+        .routes(routes!(chains::export_asset))
         .routes(routes!(tasks::list_tasks))
         .routes(routes!(tasks::get_task))
         .routes(routes!(tasks::cancel_task))
@@ -191,12 +205,9 @@ pub fn openapi() -> OpenApiDoc {
 
 pub fn router(state: AppState) -> Router {
     let (api, doc) = api_router();
-    let limits = state.queue.config.limits.clone();
     api.merge(SwaggerUi::new("/docs").url("/openapi.json", doc))
         .fallback(|| async { ApiError::new(ErrorCode::RouteNotFound, "no such route") })
-        .layer(DefaultBodyLimit::max(
-            usize::try_from(limits.max_request_bytes).unwrap_or(usize::MAX),
-        ))
+        .layer(DefaultBodyLimit::disable())
         .layer(from_fn_with_state(state.clone(), deadline))
         .layer(from_fn_with_state(state.clone(), refuse_oversized))
         .layer(tower_http::catch_panic::CatchPanicLayer::new())

@@ -47,6 +47,12 @@ impl TaskHandler for Ingest {
             .map_err(|e| TaskError::Transient(format!("writing thumbnail: {e}")))?;
         let mut tx = ctx.begin().await?;
         images::set_ingested(&mut tx, image.id, &meta).await?;
+        let mut next = queue.new_task(super::INDEX);
+        next.priority = 8;
+        next.asset_id = Some(image.asset_id);
+        next.survey_id = Some(image.survey_id);
+        next.image_id = Some(image.id);
+        crate::store::tasks::enqueue(&mut tx, &next).await?;
         ctx.succeed(tx, task).await
     }
 }

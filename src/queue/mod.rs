@@ -2,8 +2,11 @@
 //! handler runs, retries with backoff, and gives work back on shutdown. Task handlers here are
 //! the only glue between stored rows and computation.
 
+pub mod chaining;
+pub mod index;
 pub mod ingest;
 pub mod intake;
+pub mod pairing;
 pub mod purge;
 mod worker;
 
@@ -22,7 +25,30 @@ pub use worker::{start_workers, sweep_orphans, Workers};
 
 /// Task kinds of this service. Each has exactly one handler.
 pub const INGEST: &str = "ingest";
+pub const INDEX: &str = "index";
+pub const MATCH: &str = "match";
+pub const CHAINS: &str = "chains";
 pub const PURGE: &str = "purge";
+
+/// Detection classes whose keypoints are dropped before retrieval and matching.
+pub const MASKED_OUT: &[&str] = &["ruler", "gauge"];
+/// Detection classes that are not defects: they never join chains.
+pub const NOT_DEFECTS: &[&str] = &["ruler", "gauge", "column"];
+
+/// Detection rows as masks for voting, dilated by `dilate_px`; undecodable ones are skipped.
+pub fn regions(
+    dets: &[crate::store::detections::Detection],
+    dilate_px: i64,
+) -> Vec<crate::vision::votes::Region> {
+    dets.iter()
+        .filter_map(|d| {
+            let mask =
+                crate::coco::Mask::from_rle([d.mask_height as u32, d.mask_width as u32], &d.rle)
+                    .ok()?;
+            crate::vision::votes::Region::new(d.id, d.class.clone(), mask, dilate_px)
+        })
+        .collect()
+}
 
 /// Why an attempt failed, which decides what happens next.
 #[derive(Debug, thiserror::Error)]
@@ -137,5 +163,11 @@ pub trait TaskHandler: Send + Sync + 'static {
 
 /// The handlers this build registers.
 pub fn handlers() -> Vec<Arc<dyn TaskHandler>> {
-    vec![Arc::new(ingest::Ingest), Arc::new(purge::Purge)]
+    vec![
+        Arc::new(ingest::Ingest),
+        Arc::new(index::Index),
+        Arc::new(pairing::Match),
+        Arc::new(chaining::Chains),
+        Arc::new(purge::Purge),
+    ]
 }

@@ -5,8 +5,8 @@ use async_trait::async_trait;
 use serde::{Deserialize, Serialize};
 
 use super::{TaskContext, TaskError, TaskHandler, PURGE};
-use crate::store::images;
 use crate::store::tasks::Task;
+use crate::store::{images, tasks};
 
 #[derive(Debug, Serialize, Deserialize)]
 pub struct PurgePayload {
@@ -37,7 +37,23 @@ impl TaskHandler for Purge {
                     .map_err(|e| TaskError::Transient(format!("removing blob {sha}: {e}")))?;
             }
         }
-        let tx = ctx.begin().await?;
+        let existing = images::all_ids(&ctx.queue.pool).await?;
+        blobs
+            .sweep_features(&existing)
+            .await
+            .map_err(|e| TaskError::Transient(format!("removing features: {e}")))?;
+        let mut tx = ctx.begin().await?;
+        // The asset's chains lose the deleted photos' detections.
+        if let Some(asset_id) = task.asset_id {
+            if crate::store::assets::get(&mut *tx, asset_id)
+                .await?
+                .is_some()
+            {
+                let mut chains = ctx.queue.new_task(super::CHAINS);
+                chains.asset_id = Some(asset_id);
+                tasks::enqueue_once(&mut tx, &chains).await?;
+            }
+        }
         ctx.succeed(tx, task).await
     }
 }

@@ -217,6 +217,10 @@ pub async fn sweep_orphans(
     let _gc = queue.blobs.gc_guard().await;
     let referenced = images::all_hashes(&queue.pool).await?;
     let report = queue.blobs.sweep(&referenced, grace).await?;
+    queue
+        .blobs
+        .sweep_features(&images::all_ids(&queue.pool).await?)
+        .await?;
     if report.orphan_blobs + report.temp_files > 0 {
         tracing::info!(
             orphan_blobs = report.orphan_blobs,

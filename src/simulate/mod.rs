@@ -128,7 +128,8 @@ fn effects(rng: &mut StdRng, mode: Mode, year: usize) -> Effects {
 fn plan_uav(opts: &Options, rng: &mut StdRng) -> (Scene, Vec<Shot>, Vec<SurveyPlan>) {
     let (w, h) = (opts.width, opts.height);
     let focal = 1.25 * f64::from(w);
-    let distance = 3000.0;
+    // 1.2 surface pixels (1.2 mm) per photo pixel, whatever the photo size.
+    let distance = 1.2 * focal;
     let (fw, fh) = (
         f64::from(w) * distance / focal,
         f64::from(h) * distance / focal,
@@ -213,7 +214,8 @@ fn plan_manual(opts: &Options, rng: &mut StdRng) -> (Scene, Vec<Shot>, Vec<Surve
         } else {
             (rng.gen_range(800.0..6400.0), rng.gen_range(800.0..4000.0))
         };
-        let footprint = rng.gen_range(800.0..2400.0);
+        // Zoom up to 3x: 0.4 to 1.2 surface pixels per photo pixel.
+        let footprint = rng.gen_range(0.4..1.2) * f64::from(w);
         let view = View {
             target,
             distance: footprint * focal / f64::from(w),

@@ -15,6 +15,7 @@ pub struct BlobStore {
     root: PathBuf,
     tmp: PathBuf,
     thumbnails: PathBuf,
+    features: PathBuf,
     /// Uploads hold it shared from rename to commit; the sweeper holds it alone, so it never
     /// removes a blob whose row is about to be committed.
     gc: Arc<RwLock<()>>,
@@ -76,9 +77,10 @@ impl BlobStore {
             root: data_dir.join("blobs").join("sha256"),
             tmp: data_dir.join("blobs").join("tmp"),
             thumbnails: data_dir.join("thumbnails"),
+            features: data_dir.join("features"),
             gc: Arc::new(RwLock::new(())),
         };
-        for dir in [&store.root, &store.tmp, &store.thumbnails] {
+        for dir in [&store.root, &store.tmp, &store.thumbnails, &store.features] {
             tokio::fs::create_dir_all(dir).await?;
         }
         Ok(store)
@@ -155,6 +157,36 @@ impl BlobStore {
         tokio::fs::write(&tmp, jpeg).await?;
         tokio::fs::rename(&tmp, &dest).await?;
         Ok(dest)
+    }
+
+    /// A photo's features file (keypoints and descriptors), written once by the index task.
+    pub fn features_path(&self, image_id: i64) -> PathBuf {
+        self.features.join(format!("{image_id}.feat"))
+    }
+
+    /// Writes atomically: a reader sees the old file or the new one, never half of one.
+    pub async fn write_features(&self, image_id: i64, bytes: Vec<u8>) -> std::io::Result<()> {
+        let tmp = self.tmp.join(format!("{}.feat", uuid::Uuid::new_v4()));
+        let mut file = tokio::fs::File::create(&tmp).await?;
+        file.write_all(&bytes).await?;
+        file.sync_all().await?;
+        tokio::fs::rename(&tmp, self.features_path(image_id)).await
+    }
+
+    /// Removes the features of photos that no longer exist.
+    pub async fn sweep_features(&self, existing: &HashSet<i64>) -> std::io::Result<usize> {
+        let mut removed = 0;
+        for path in walk_files(&self.features)? {
+            let id = path
+                .file_stem()
+                .and_then(|s| s.to_str())
+                .and_then(|s| s.parse::<i64>().ok());
+            if id.is_none_or(|id| !existing.contains(&id)) {
+                tokio::fs::remove_file(&path).await?;
+                removed += 1;
+            }
+        }
+        Ok(removed)
     }
 
     /// Removes blobs no row refers to and stale temp files, both older than `grace`.

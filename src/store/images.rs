@@ -129,6 +129,73 @@ pub async fn set_ingested(tx: &mut Tx, id: i64, exif: &Exif) -> Result<bool, sql
     Ok(done.rows_affected() > 0)
 }
 
+/// The pipeline steps a photo goes through after ingest.
+#[derive(Debug, Clone, Copy)]
+pub enum Stage {
+    Detected,
+    Indexed,
+    Matched,
+}
+
+pub async fn set_stage(tx: &mut Tx, id: i64, stage: Stage) -> Result<bool, sqlx::Error> {
+    let column = match stage {
+        Stage::Detected => "detected_at",
+        Stage::Indexed => "indexed_at",
+        Stage::Matched => "matched_at",
+    };
+    let done = sqlx::query(&format!("UPDATE images SET {column} = ? WHERE id = ?"))
+        .bind(now_ms())
+        .bind(id)
+        .execute(&mut **tx)
+        .await?;
+    Ok(done.rows_affected() > 0)
+}
+
+/// Indexed photos of the asset indexed no later than `indexed_at`, but `image` itself.
+pub async fn indexed_before(
+    db: impl SqliteExecutor<'_>,
+    asset_id: i64,
+    image: i64,
+    indexed_at: i64,
+) -> Result<Vec<Image>, sqlx::Error> {
+    sqlx::query_as("SELECT * FROM images WHERE asset_id = ? AND id != ? AND indexed_at IS NOT NULL AND indexed_at <= ? ORDER BY id")
+        .bind(asset_id)
+        .bind(image)
+        .bind(indexed_at)
+        .fetch_all(db)
+        .await
+}
+
+pub async fn for_survey(
+    db: impl SqliteExecutor<'_>,
+    survey_id: i64,
+) -> Result<Vec<Image>, sqlx::Error> {
+    sqlx::query_as("SELECT * FROM images WHERE survey_id = ? ORDER BY id")
+        .bind(survey_id)
+        .fetch_all(db)
+        .await
+}
+
+pub async fn for_asset(
+    db: impl SqliteExecutor<'_>,
+    asset_id: i64,
+) -> Result<Vec<Image>, sqlx::Error> {
+    sqlx::query_as("SELECT * FROM images WHERE asset_id = ? ORDER BY id")
+        .bind(asset_id)
+        .fetch_all(db)
+        .await
+}
+
+/// Width and height as the photo is displayed (EXIF orientations 5-8 swap them).
+pub fn oriented_size(image: &Image) -> (u32, u32) {
+    let (w, h) = (image.width as u32, image.height as u32);
+    if matches!(image.orientation, Some(5..=8)) {
+        (h, w)
+    } else {
+        (w, h)
+    }
+}
+
 pub async fn set_failed(tx: &mut Tx, id: i64, error: &str) -> Result<(), sqlx::Error> {
     sqlx::query("UPDATE images SET failed_at = ?, last_error = ? WHERE id = ?")
         .bind(now_ms())
@@ -159,6 +226,13 @@ pub async fn hash_is_referenced(
 
 pub async fn all_hashes(db: impl SqliteExecutor<'_>) -> Result<HashSet<String>, sqlx::Error> {
     let rows: Vec<String> = sqlx::query_scalar("SELECT DISTINCT sha256 FROM images")
+        .fetch_all(db)
+        .await?;
+    Ok(rows.into_iter().collect())
+}
+
+pub async fn all_ids(db: impl SqliteExecutor<'_>) -> Result<HashSet<i64>, sqlx::Error> {
+    let rows: Vec<i64> = sqlx::query_scalar("SELECT id FROM images")
         .fetch_all(db)
         .await?;
     Ok(rows.into_iter().collect())

@@ -2,8 +2,11 @@
 
 pub mod assets;
 pub mod blobs;
+pub mod chains;
+pub mod detections;
 pub mod images;
 pub mod keys;
+pub mod matches;
 pub mod surveys;
 pub mod tasks;
 

@@ -69,7 +69,24 @@ pub async fn enqueue(tx: &mut Tx, new: &NewTask) -> Result<Task, sqlx::Error> {
     .await
 }
 
-/// Claims the most urgent due task of the given kinds, in one atomic statement.
+/// Enqueues unless the same kind is already waiting for the same asset (e.g. `chains`).
+pub async fn enqueue_once(tx: &mut Tx, new: &NewTask) -> Result<Option<Task>, sqlx::Error> {
+    let waiting: bool = sqlx::query_scalar("SELECT EXISTS (SELECT 1 FROM tasks WHERE kind = ? AND asset_id IS ? AND status = 'enqueued')")
+        .bind(new.kind)
+        .bind(new.asset_id)
+        .fetch_one(&mut **tx)
+        .await?;
+    if waiting {
+        return Ok(None);
+    }
+    enqueue(tx, new).await.map(Some)
+}
+
+/// Kinds that run one at a time per asset.
+pub const SERIAL_PER_ASSET: &[&str] = &["chains"];
+
+/// Claims the most urgent due task of the given kinds, in one atomic statement. A kind in
+/// [`SERIAL_PER_ASSET`] is not claimed while another of its kind runs for the same asset.
 pub async fn claim(
     pool: &SqlitePool,
     owner: &str,
@@ -84,6 +101,8 @@ pub async fn claim(
          WHERE id = (SELECT id FROM tasks
                      WHERE status = 'enqueued' AND run_after <= ?3
                        AND kind IN (SELECT value FROM json_each(?4))
+                       AND NOT (kind IN (SELECT value FROM json_each(?5)) AND EXISTS (
+                           SELECT 1 FROM tasks p WHERE p.status = 'processing' AND p.kind = tasks.kind AND p.asset_id = tasks.asset_id))
                      ORDER BY priority DESC, run_after, id LIMIT 1)
            AND status = 'enqueued'
          RETURNING *",
@@ -92,6 +111,7 @@ pub async fn claim(
     .bind(now + lease_ms)
     .bind(now)
     .bind(kinds)
+    .bind(serde_json::to_string(SERIAL_PER_ASSET).unwrap_or_else(|_| "[]".into()))
     .fetch_optional(pool)
     .await
 }

@@ -123,6 +123,9 @@ fn root_sift(row: &[f32]) -> [u8; 128] {
 impl Features {
     /// Descriptors as a float matrix (rows), for FLANN.
     pub fn descriptor_mat(&self) -> Result<Mat, FeatureError> {
+        if self.descriptors.is_empty() {
+            return Ok(Mat::default());
+        }
         let flat: Vec<f32> = self
             .descriptors
             .iter()

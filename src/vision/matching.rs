@@ -55,10 +55,12 @@ pub struct Index {
 impl Index {
     pub fn new(features: &Features) -> Result<Self, FeatureError> {
         let mut matcher = features2d::FlannBasedMatcher::new_def()?;
-        let mut train = Vector::<Mat>::new();
-        train.push(features.descriptor_mat()?);
-        features2d::FlannBasedMatcherTrait::add(&mut matcher, &train)?;
-        features2d::FlannBasedMatcherTrait::train(&mut matcher)?;
+        if features.descriptors.len() >= 2 {
+            let mut train = Vector::<Mat>::new();
+            train.push(features.descriptor_mat()?);
+            features2d::FlannBasedMatcherTrait::add(&mut matcher, &train)?;
+            features2d::FlannBasedMatcherTrait::train(&mut matcher)?;
+        }
         Ok(Self {
             matcher,
             len: features.descriptors.len(),

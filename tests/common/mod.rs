@@ -553,3 +553,70 @@ pub fn shared_photos(sub: &str, n: usize) -> Option<Vec<(String, Vec<u8>)>> {
         .collect();
     (!photos.is_empty()).then_some(photos)
 }
+
+/// A simulated UAV survey uploaded to a new asset with its truth detections imported, all
+/// tasks finished: (asset id, survey id, the simulation's folder).
+pub async fn simulated_asset(
+    app: &TestApp,
+    photos: usize,
+    seed: u64,
+) -> (i64, i64, tempfile::TempDir) {
+    let sim = tempfile::tempdir().unwrap();
+    let options = trestle::simulate::Options {
+        mode: trestle::simulate::Mode::Uav,
+        out: sim.path().to_path_buf(),
+        photos,
+        seed,
+        width: 800,
+        height: 600,
+        forward_overlap: 0.7,
+        side_overlap: 0.6,
+        years: 1,
+        min_overlap: 0.15,
+    };
+    tokio::task::spawn_blocking(move || trestle::simulate::run(&options).unwrap())
+        .await
+        .unwrap();
+    let asset = app
+        .post("/v1/assets", json!({"name": "simulated"}))
+        .await
+        .json()["id"]
+        .as_i64()
+        .unwrap();
+    let survey = app
+        .post(
+            &format!("/v1/assets/{asset}/surveys"),
+            json!({"name": "flight", "captured_on": "2024-05-01", "source": "uav", "detection": "external"}),
+        )
+        .await
+        .json()["id"]
+        .as_i64()
+        .unwrap();
+    let truth: trestle::coco::CocoFile =
+        serde_json::from_slice(&std::fs::read(sim.path().join("truth.json")).unwrap()).unwrap();
+    let bytes: Vec<(String, Vec<u8>)> = truth
+        .images
+        .iter()
+        .map(|i| {
+            (
+                i.file_name.clone(),
+                std::fs::read(sim.path().join("photos").join(&i.file_name)).unwrap(),
+            )
+        })
+        .collect();
+    let files: Vec<(&str, &[u8])> = bytes
+        .iter()
+        .map(|(n, b)| (n.as_str(), b.as_slice()))
+        .collect();
+    let up = app.upload(survey, &files).await;
+    assert_eq!(up.status, StatusCode::CREATED, "{:?}", up.json());
+    let import = app
+        .post(
+            &format!("/v1/surveys/{survey}/detections"),
+            serde_json::to_value(&truth).unwrap(),
+        )
+        .await;
+    assert_eq!(import.status, StatusCode::ACCEPTED, "{:?}", import.json());
+    app.wait_idle(asset).await;
+    (asset, survey, sim)
+}

@@ -1,0 +1,473 @@
+//! Results of an asset: chains (one physical defect each), matched photo pairs, defect
+//! matches, and the COCO export with defect ids.
+
+use std::collections::{BTreeMap, HashMap};
+
+use axum::extract::State;
+use axum::Json;
+use chrono::{DateTime, Utc};
+use serde::{Deserialize, Serialize};
+use utoipa::{IntoParams, ToSchema};
+
+use super::assets::visible;
+use super::auth::{scope, Authorized};
+use super::detections::{to_dto, Detection};
+use super::dto::{list_type, ts, PageQuery};
+use super::extract::{ApiPath, ApiQuery};
+use super::AppState;
+use crate::coco::{CocoAnnotation, CocoCategory, CocoFile, CocoImage};
+use crate::error::{ApiError, ApiResult, ErrorCode};
+use crate::store::{chains, detections, images, matches, surveys};
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Occurrence {
+    pub image_id: i64,
+    pub file_name: String,
+    pub survey_id: i64,
+    pub captured_on: String,
+    pub detection: Detection,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct SurveySize {
+    pub survey_id: i64,
+    pub captured_on: String,
+    /// Largest occurrence in that survey, photo pixels.
+    pub area_px: i64,
+    pub length_px: f64,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Chain {
+    pub id: i64,
+    pub asset_id: i64,
+    pub class: String,
+    /// Occurrences: detections of this one defect, in as many photos.
+    pub size: usize,
+    pub images: usize,
+    pub survey_ids: Vec<i64>,
+    pub first_seen: String,
+    pub last_seen: String,
+    /// The largest occurrence.
+    pub representative: Option<Occurrence>,
+    /// How the defect's size changed from survey to survey.
+    pub growth: Vec<SurveySize>,
+    pub created_at: DateTime<Utc>,
+    pub updated_at: DateTime<Utc>,
+    /// Only in `GET /v1/chains/{id}`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub occurrences: Option<Vec<Occurrence>>,
+}
+
+list_type!(ChainList, Chain);
+
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct ChainQuery {
+    pub class: Option<String>,
+    /// Only chains with an occurrence in this survey.
+    pub survey: Option<i64>,
+    /// Only chains with at least this many occurrences.
+    pub min_size: Option<usize>,
+    pub limit: Option<i64>,
+    pub offset: Option<i64>,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Overlap {
+    pub image_a: i64,
+    pub image_b: i64,
+    pub s_sift: Option<f64>,
+    pub s_cnn: Option<f64>,
+    pub s: Option<f64>,
+    pub tentative: i64,
+    pub inliers: i64,
+    /// `homography` or `fundamental`.
+    pub model: Option<String>,
+    pub verified: bool,
+}
+
+list_type!(OverlapList, Overlap);
+
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct OverlapQuery {
+    /// Only verified pairs (default false: every pair that was matched).
+    pub verified: Option<bool>,
+    pub limit: Option<i64>,
+    pub offset: Option<i64>,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct DefectMatch {
+    pub detection_a: i64,
+    pub detection_b: i64,
+    pub image_a: i64,
+    pub image_b: i64,
+    pub votes: i64,
+    /// Under a homography: the share of one mask that lands on the other.
+    pub agreement: Option<f64>,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct DefectMatchList {
+    pub items: Vec<DefectMatch>,
+    pub total: i64,
+}
+
+/// Everything needed to describe an asset's chains, loaded once.
+struct AssetResults {
+    chains: Vec<chains::Chain>,
+    members: HashMap<i64, Vec<i64>>,
+    detections: HashMap<i64, detections::Detection>,
+    images: HashMap<i64, images::Image>,
+    surveys: HashMap<i64, surveys::Survey>,
+}
+
+impl AssetResults {
+    async fn load(state: &AppState, asset_id: i64) -> ApiResult<Self> {
+        let pool = &state.queue.pool;
+        let (survey_rows, _) = surveys::list(
+            pool,
+            asset_id,
+            crate::store::Page {
+                limit: i64::MAX,
+                offset: 0,
+            },
+        )
+        .await?;
+        Ok(Self {
+            chains: chains::list(pool, asset_id).await?,
+            members: chains::members(pool, asset_id).await?,
+            detections: detections::for_asset(pool, asset_id)
+                .await?
+                .into_iter()
+                .map(|d| (d.id, d))
+                .collect(),
+            images: images::for_asset(pool, asset_id)
+                .await?
+                .into_iter()
+                .map(|i| (i.id, i))
+                .collect(),
+            surveys: survey_rows.into_iter().map(|s| (s.id, s)).collect(),
+        })
+    }
+
+    fn occurrences(&self, chain_id: i64) -> Vec<Occurrence> {
+        let mut out: Vec<Occurrence> = self
+            .members
+            .get(&chain_id)
+            .into_iter()
+            .flatten()
+            .filter_map(|d| {
+                let det = self.detections.get(d)?.clone();
+                let image = self.images.get(&det.image_id)?;
+                let survey = self.surveys.get(&image.survey_id)?;
+                Some(Occurrence {
+                    image_id: image.id,
+                    file_name: image.file_name.clone(),
+                    survey_id: survey.id,
+                    captured_on: survey.captured_on.clone(),
+                    detection: to_dto(det, Some(chain_id)),
+                })
+            })
+            .collect();
+        out.sort_by(|a, b| {
+            a.captured_on
+                .cmp(&b.captured_on)
+                .then(a.image_id.cmp(&b.image_id))
+        });
+        out
+    }
+
+    fn describe(&self, chain: &chains::Chain, with_occurrences: bool) -> Chain {
+        let occ = self.occurrences(chain.id);
+        let mut growth: BTreeMap<(String, i64), SurveySize> = BTreeMap::new();
+        for o in &occ {
+            let g = growth
+                .entry((o.captured_on.clone(), o.survey_id))
+                .or_insert(SurveySize {
+                    survey_id: o.survey_id,
+                    captured_on: o.captured_on.clone(),
+                    area_px: 0,
+                    length_px: 0.0,
+                });
+            g.area_px = g.area_px.max(o.detection.area);
+            g.length_px = g.length_px.max(o.detection.length_px);
+        }
+        let mut images: Vec<i64> = occ.iter().map(|o| o.image_id).collect();
+        images.dedup();
+        let representative = occ
+            .iter()
+            .max_by_key(|o| o.detection.area)
+            .map(|o| Occurrence {
+                image_id: o.image_id,
+                file_name: o.file_name.clone(),
+                survey_id: o.survey_id,
+                captured_on: o.captured_on.clone(),
+                detection: clone_detection(&o.detection),
+            });
+        Chain {
+            id: chain.id,
+            asset_id: chain.asset_id,
+            class: chain.class.clone(),
+            size: occ.len(),
+            images: images.len(),
+            survey_ids: growth.values().map(|g| g.survey_id).collect(),
+            first_seen: occ
+                .first()
+                .map(|o| o.captured_on.clone())
+                .unwrap_or_default(),
+            last_seen: occ
+                .last()
+                .map(|o| o.captured_on.clone())
+                .unwrap_or_default(),
+            representative,
+            growth: growth.into_values().collect(),
+            created_at: ts(chain.created_at),
+            updated_at: ts(chain.updated_at),
+            occurrences: with_occurrences.then_some(occ),
+        }
+    }
+}
+
+fn clone_detection(d: &Detection) -> Detection {
+    Detection {
+        id: d.id,
+        image_id: d.image_id,
+        class: d.class.clone(),
+        score: d.score,
+        bbox: d.bbox,
+        area: d.area,
+        length_px: d.length_px,
+        segmentation: d.segmentation.clone(),
+        source: d.source.clone(),
+        external_id: d.external_id,
+        chain_id: d.chain_id,
+    }
+}
+
+#[utoipa::path(get, path = "/v1/assets/{asset_id}/chains", tag = "chains",
+    params(("asset_id" = i64, Path, description = "Asset id"), ChainQuery),
+    responses((status = 200, description = "The asset's defects, each once, largest first", body = ChainList)),
+    security(("api_key" = ["assets.read"])))]
+pub async fn list_chains(
+    State(state): State<AppState>,
+    Authorized(caller, _): Authorized<scope::AssetsRead>,
+    ApiPath(asset_id): ApiPath<i64>,
+    ApiQuery(q): ApiQuery<ChainQuery>,
+) -> ApiResult<Json<ChainList>> {
+    let page = PageQuery {
+        limit: q.limit,
+        offset: q.offset,
+    }
+    .page()?;
+    visible(&state, &caller, asset_id).await?;
+    let results = AssetResults::load(&state, asset_id).await?;
+    let mut all: Vec<Chain> = results
+        .chains
+        .iter()
+        .map(|c| results.describe(c, false))
+        .filter(|c| q.class.as_deref().is_none_or(|k| c.class == k))
+        .filter(|c| q.survey.is_none_or(|s| c.survey_ids.contains(&s)))
+        .filter(|c| q.min_size.is_none_or(|m| c.size >= m))
+        .collect();
+    all.sort_by(|a, b| b.size.cmp(&a.size).then(a.id.cmp(&b.id)));
+    let total = all.len() as i64;
+    let items = all
+        .into_iter()
+        .skip(page.offset as usize)
+        .take(page.limit as usize)
+        .collect();
+    Ok(Json(ChainList::new(items, total, page)))
+}
+
+#[utoipa::path(get, path = "/v1/chains/{chain_id}", tag = "chains",
+    params(("chain_id" = i64, Path, description = "Chain id")),
+    responses((status = 200, description = "One defect with every photo it appears in", body = Chain)),
+    security(("api_key" = ["assets.read"])))]
+pub async fn get_chain(
+    State(state): State<AppState>,
+    Authorized(caller, _): Authorized<scope::AssetsRead>,
+    ApiPath(id): ApiPath<i64>,
+) -> ApiResult<Json<Chain>> {
+    let not_found = || {
+        ApiError::new(
+            ErrorCode::ChainNotFound,
+            format!("chain {id} does not exist"),
+        )
+    };
+    let chain = chains::get(&state.queue.pool, id)
+        .await?
+        .ok_or_else(not_found)?;
+    caller.check_asset(chain.asset_id, not_found())?;
+    let results = AssetResults::load(&state, chain.asset_id).await?;
+    Ok(Json(results.describe(&chain, true)))
+}
+
+#[utoipa::path(get, path = "/v1/assets/{asset_id}/overlaps", tag = "chains",
+    params(("asset_id" = i64, Path, description = "Asset id"), OverlapQuery),
+    responses((status = 200, description = "Photo pairs that were matched, with their scores", body = OverlapList)),
+    security(("api_key" = ["assets.read"])))]
+pub async fn list_overlaps(
+    State(state): State<AppState>,
+    Authorized(caller, _): Authorized<scope::AssetsRead>,
+    ApiPath(asset_id): ApiPath<i64>,
+    ApiQuery(q): ApiQuery<OverlapQuery>,
+) -> ApiResult<Json<OverlapList>> {
+    let page = PageQuery {
+        limit: q.limit,
+        offset: q.offset,
+    }
+    .page()?;
+    visible(&state, &caller, asset_id).await?;
+    let verified = q.verified.unwrap_or(false);
+    let rows = matches::overlaps(&state.queue.pool, asset_id, verified, page).await?;
+    let total = matches::count_overlaps(&state.queue.pool, asset_id, verified).await?;
+    let items = rows
+        .into_iter()
+        .map(|o| Overlap {
+            image_a: o.image_a,
+            image_b: o.image_b,
+            s_sift: o.s_sift,
+            s_cnn: o.s_cnn,
+            s: o.s,
+            tentative: o.tentative,
+            inliers: o.inliers,
+            model: o.model,
+            verified: o.verified,
+        })
+        .collect();
+    Ok(Json(OverlapList::new(items, total, page)))
+}
+
+#[utoipa::path(get, path = "/v1/assets/{asset_id}/matches", tag = "chains",
+    params(("asset_id" = i64, Path, description = "Asset id")),
+    responses((status = 200, description = "Defect matches: detection pairs judged the same defect", body = DefectMatchList)),
+    security(("api_key" = ["assets.read"])))]
+pub async fn list_matches(
+    State(state): State<AppState>,
+    Authorized(caller, _): Authorized<scope::AssetsRead>,
+    ApiPath(asset_id): ApiPath<i64>,
+) -> ApiResult<Json<DefectMatchList>> {
+    visible(&state, &caller, asset_id).await?;
+    let items: Vec<DefectMatch> = matches::defect_matches(&state.queue.pool, asset_id)
+        .await?
+        .into_iter()
+        .map(|m| DefectMatch {
+            detection_a: m.detection_a,
+            detection_b: m.detection_b,
+            image_a: m.image_a,
+            image_b: m.image_b,
+            votes: m.votes,
+            agreement: m.agreement,
+        })
+        .collect();
+    Ok(Json(DefectMatchList {
+        total: items.len() as i64,
+        items,
+    }))
+}
+
+#[utoipa::path(get, path = "/v1/assets/{asset_id}/export", tag = "chains",
+    params(("asset_id" = i64, Path, description = "Asset id")),
+    responses((status = 200, description = "COCO with defect_id = chain, defect_matches and verified overlaps: the truth format", body = CocoFile)),
+    security(("api_key" = ["assets.read"])))]
+pub async fn export_asset(
+    State(state): State<AppState>,
+    Authorized(caller, _): Authorized<scope::AssetsRead>,
+    ApiPath(asset_id): ApiPath<i64>,
+) -> ApiResult<Json<CocoFile>> {
+    visible(&state, &caller, asset_id).await?;
+    let pool = &state.queue.pool;
+    let results = AssetResults::load(&state, asset_id).await?;
+    let chain_of: HashMap<i64, i64> = results
+        .members
+        .iter()
+        .flat_map(|(c, ds)| ds.iter().map(move |d| (*d, *c)))
+        .collect();
+    let mut categories: Vec<CocoCategory> = ["crack", "corrosion", "ruler"]
+        .iter()
+        .enumerate()
+        .map(|(i, n)| CocoCategory {
+            id: i as i64 + 1,
+            name: n.to_string(),
+        })
+        .collect();
+    let mut dets: Vec<&detections::Detection> = results.detections.values().collect();
+    dets.sort_by_key(|d| d.id);
+    for d in &dets {
+        if !categories.iter().any(|c| c.name == d.class) {
+            categories.push(CocoCategory {
+                id: categories.len() as i64 + 1,
+                name: d.class.clone(),
+            });
+        }
+    }
+    let category_id = |class: &str| {
+        categories
+            .iter()
+            .find(|c| c.name == class)
+            .map_or(0, |c| c.id)
+    };
+    let mut imgs: Vec<&images::Image> = results.images.values().collect();
+    imgs.sort_by_key(|i| i.id);
+    let coco_images = imgs
+        .iter()
+        .map(|i| {
+            let (width, height) = images::oriented_size(i);
+            CocoImage {
+                id: i.id,
+                file_name: i.file_name.clone(),
+                width,
+                height,
+            }
+        })
+        .collect();
+    let annotations = dets
+        .iter()
+        .map(|d| CocoAnnotation {
+            id: d.id,
+            image_id: d.image_id,
+            category_id: category_id(&d.class),
+            bbox: Some([
+                d.bbox_x as f64,
+                d.bbox_y as f64,
+                d.bbox_w as f64,
+                d.bbox_h as f64,
+            ]),
+            segmentation: crate::coco::Segmentation::Rle {
+                size: [d.mask_height as u32, d.mask_width as u32],
+                counts: d.rle.clone(),
+            },
+            defect_id: chain_of.get(&d.id).copied(),
+            score: d.score,
+        })
+        .collect();
+    let defect_matches = matches::defect_matches(pool, asset_id)
+        .await?
+        .into_iter()
+        .map(|m| (m.detection_a, m.detection_b, m.votes as f64))
+        .collect();
+    let overlaps = matches::overlaps(
+        pool,
+        asset_id,
+        true,
+        crate::store::Page {
+            limit: i64::MAX,
+            offset: 0,
+        },
+    )
+    .await?
+    .into_iter()
+    .map(|o| (o.image_a, o.image_b))
+    .collect();
+    Ok(Json(CocoFile {
+        images: coco_images,
+        categories,
+        annotations,
+        defect_matches: Some(defect_matches),
+        defect_pairs: None,
+        overlaps: Some(overlaps),
+    }))
+}

@@ -1,0 +1,100 @@
+//! Detections: regions of one photo with a class, a mask (COCO RLE) and measurements.
+
+use sqlx::{FromRow, SqliteExecutor};
+
+use super::{now_ms, Tx};
+
+#[derive(Debug, Clone, FromRow)]
+pub struct Detection {
+    pub id: i64,
+    pub image_id: i64,
+    pub asset_id: i64,
+    pub class: String,
+    pub score: Option<f64>,
+    pub bbox_x: i64,
+    pub bbox_y: i64,
+    pub bbox_w: i64,
+    pub bbox_h: i64,
+    pub area: i64,
+    pub rle: String,
+    pub mask_width: i64,
+    pub mask_height: i64,
+    pub source: String,
+    pub external_id: Option<i64>,
+    pub created_at: i64,
+}
+
+pub struct NewDetection {
+    pub class: String,
+    pub score: Option<f64>,
+    pub bbox: [u32; 4],
+    pub area: u64,
+    pub rle: String,
+    pub mask_width: u32,
+    pub mask_height: u32,
+    pub external_id: Option<i64>,
+}
+
+/// Replaces the photo's detections from `source`; matches and chain memberships of the old
+/// ones go with them (foreign keys).
+pub async fn replace(
+    tx: &mut Tx,
+    image_id: i64,
+    asset_id: i64,
+    source: &str,
+    new: &[NewDetection],
+) -> Result<Vec<i64>, sqlx::Error> {
+    sqlx::query("DELETE FROM detections WHERE image_id = ? AND source = ?")
+        .bind(image_id)
+        .bind(source)
+        .execute(&mut **tx)
+        .await?;
+    let now = now_ms();
+    let mut ids = Vec::with_capacity(new.len());
+    for d in new {
+        let id: i64 = sqlx::query_scalar(
+            "INSERT INTO detections (image_id, asset_id, class, score, bbox_x, bbox_y, bbox_w, bbox_h, area, rle,
+                                     mask_width, mask_height, source, external_id, created_at)
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+        )
+        .bind(image_id)
+        .bind(asset_id)
+        .bind(&d.class)
+        .bind(d.score)
+        .bind(i64::from(d.bbox[0]))
+        .bind(i64::from(d.bbox[1]))
+        .bind(i64::from(d.bbox[2]))
+        .bind(i64::from(d.bbox[3]))
+        .bind(d.area as i64)
+        .bind(&d.rle)
+        .bind(i64::from(d.mask_width))
+        .bind(i64::from(d.mask_height))
+        .bind(source)
+        .bind(d.external_id)
+        .bind(now)
+        .fetch_one(&mut **tx)
+        .await?;
+        ids.push(id);
+    }
+    Ok(ids)
+}
+
+pub async fn for_image(
+    db: impl SqliteExecutor<'_>,
+    image_id: i64,
+) -> Result<Vec<Detection>, sqlx::Error> {
+    sqlx::query_as("SELECT * FROM detections WHERE image_id = ? ORDER BY id")
+        .bind(image_id)
+        .fetch_all(db)
+        .await
+}
+
+pub async fn for_asset(
+    db: impl SqliteExecutor<'_>,
+    asset_id: i64,
+) -> Result<Vec<Detection>, sqlx::Error> {
+    sqlx::query_as("SELECT * FROM detections WHERE asset_id = ? ORDER BY id")
+        .bind(asset_id)
+        .fetch_all(db)
+        .await
+}

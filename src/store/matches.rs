@@ -1,0 +1,161 @@
+//! Matched photo pairs (overlaps) and the defect matches found in them.
+
+use sqlx::{FromRow, SqliteExecutor};
+
+use super::{now_ms, Page, Tx};
+
+#[derive(Debug, Clone, FromRow)]
+pub struct Overlap {
+    pub image_a: i64,
+    pub image_b: i64,
+    pub asset_id: i64,
+    pub s_sift: Option<f64>,
+    pub s_cnn: Option<f64>,
+    pub s: Option<f64>,
+    pub tentative: i64,
+    pub inliers: i64,
+    pub model: Option<String>,
+    pub verified: bool,
+    pub homography: Option<String>,
+    pub created_at: i64,
+}
+
+#[derive(Debug, Clone, FromRow)]
+pub struct DefectMatch {
+    pub detection_a: i64,
+    pub detection_b: i64,
+    pub image_a: i64,
+    pub image_b: i64,
+    pub asset_id: i64,
+    pub votes: i64,
+    pub agreement: Option<f64>,
+    pub created_at: i64,
+}
+
+/// Forgets everything matched between `image` and `others` (before matching them again).
+pub async fn clear_pairs(tx: &mut Tx, image: i64, others: &[i64]) -> Result<(), sqlx::Error> {
+    let others = serde_json::to_string(others).unwrap_or_else(|_| "[]".into());
+    sqlx::query(
+        "DELETE FROM overlaps WHERE (image_a = ?1 AND image_b IN (SELECT value FROM json_each(?2)))
+                                 OR (image_b = ?1 AND image_a IN (SELECT value FROM json_each(?2)))",
+    )
+    .bind(image)
+    .bind(&others)
+    .execute(&mut **tx)
+    .await?;
+    sqlx::query(
+        "DELETE FROM defect_matches WHERE (image_a = ?1 AND image_b IN (SELECT value FROM json_each(?2)))
+                                       OR (image_b = ?1 AND image_a IN (SELECT value FROM json_each(?2)))",
+    )
+    .bind(image)
+    .bind(&others)
+    .execute(&mut **tx)
+    .await?;
+    Ok(())
+}
+
+pub struct NewOverlap {
+    pub image_a: i64,
+    pub image_b: i64,
+    pub s_sift: Option<f64>,
+    pub s_cnn: Option<f64>,
+    pub s: Option<f64>,
+    pub tentative: i64,
+    pub inliers: i64,
+    pub model: Option<&'static str>,
+    pub verified: bool,
+    pub homography: Option<String>,
+}
+
+pub async fn insert_overlap(tx: &mut Tx, asset_id: i64, o: &NewOverlap) -> Result<(), sqlx::Error> {
+    sqlx::query(
+        "INSERT OR REPLACE INTO overlaps (image_a, image_b, asset_id, s_sift, s_cnn, s, tentative, inliers, model, verified, homography, created_at)
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+    )
+    .bind(o.image_a.min(o.image_b))
+    .bind(o.image_a.max(o.image_b))
+    .bind(asset_id)
+    .bind(o.s_sift)
+    .bind(o.s_cnn)
+    .bind(o.s)
+    .bind(o.tentative)
+    .bind(o.inliers)
+    .bind(o.model)
+    .bind(o.verified)
+    .bind(&o.homography)
+    .bind(now_ms())
+    .execute(&mut **tx)
+    .await?;
+    Ok(())
+}
+
+pub async fn insert_defect_match(
+    tx: &mut Tx,
+    asset_id: i64,
+    (detection_a, image_a): (i64, i64),
+    (detection_b, image_b): (i64, i64),
+    votes: i64,
+    agreement: Option<f64>,
+) -> Result<(), sqlx::Error> {
+    let ((da, ia), (db, ib)) = if detection_a < detection_b {
+        ((detection_a, image_a), (detection_b, image_b))
+    } else {
+        ((detection_b, image_b), (detection_a, image_a))
+    };
+    sqlx::query(
+        "INSERT OR REPLACE INTO defect_matches (detection_a, detection_b, image_a, image_b, asset_id, votes, agreement, created_at)
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+    )
+    .bind(da)
+    .bind(db)
+    .bind(ia)
+    .bind(ib)
+    .bind(asset_id)
+    .bind(votes)
+    .bind(agreement)
+    .bind(now_ms())
+    .execute(&mut **tx)
+    .await?;
+    Ok(())
+}
+
+pub async fn overlaps(
+    db: impl SqliteExecutor<'_>,
+    asset_id: i64,
+    verified_only: bool,
+    page: Page,
+) -> Result<Vec<Overlap>, sqlx::Error> {
+    sqlx::query_as("SELECT * FROM overlaps WHERE asset_id = ? AND (? = 0 OR verified = 1) ORDER BY image_a, image_b LIMIT ? OFFSET ?")
+        .bind(asset_id)
+        .bind(verified_only)
+        .bind(page.limit)
+        .bind(page.offset)
+        .fetch_all(db)
+        .await
+}
+
+pub async fn count_overlaps(
+    db: impl SqliteExecutor<'_>,
+    asset_id: i64,
+    verified_only: bool,
+) -> Result<i64, sqlx::Error> {
+    sqlx::query_scalar(
+        "SELECT COUNT(*) FROM overlaps WHERE asset_id = ? AND (? = 0 OR verified = 1)",
+    )
+    .bind(asset_id)
+    .bind(verified_only)
+    .fetch_one(db)
+    .await
+}
+
+pub async fn defect_matches(
+    db: impl SqliteExecutor<'_>,
+    asset_id: i64,
+) -> Result<Vec<DefectMatch>, sqlx::Error> {
+    sqlx::query_as(
+        "SELECT * FROM defect_matches WHERE asset_id = ? ORDER BY detection_a, detection_b",
+    )
+    .bind(asset_id)
+    .fetch_all(db)
+    .await
+}
