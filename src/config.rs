@@ -43,6 +43,17 @@ pub struct MatchingConfig {
     pub min_votes: usize,
     /// Under a homography, this fraction of one mask must land on the other.
     pub min_agreement: f64,
+    /// The visual vocabulary (see models/VOCABULARY.md); without it every pair is matched.
+    pub vocabulary: PathBuf,
+    /// Candidates per photo: the `top_k` best by S = alpha·S_SIFT + (1 - alpha)·S_CNN …
+    pub top_k: usize,
+    pub alpha: f64,
+    /// … with at least this S …
+    pub min_score: f64,
+    /// … plus this many capture-sequence neighbours on each side …
+    pub sequence_neighbours: usize,
+    /// … plus photos taken within this many metres (EXIF GPS).
+    pub gps_radius_m: f64,
 }
 
 impl Default for MatchingConfig {
@@ -56,6 +67,12 @@ impl Default for MatchingConfig {
             vote_dilate_px: 10,
             min_votes: 3,
             min_agreement: 0.5,
+            vocabulary: PathBuf::from("models/vocabulary.bin"),
+            top_k: 10,
+            alpha: 1.0,
+            min_score: 0.0,
+            sequence_neighbours: 2,
+            gps_radius_m: 0.0,
         }
     }
 }

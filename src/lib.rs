@@ -1,11 +1,13 @@
 //! Trestle: bridge and structure inspection as a long-running HTTP service.
 
 pub mod api;
+pub mod bench;
 pub mod chains;
 pub mod coco;
 pub mod config;
 pub mod error;
 pub mod eval;
+pub mod index;
 pub mod queue;
 pub mod simulate;
 pub mod store;

@@ -64,6 +64,43 @@ enum Command {
         #[arg(long, default_value_t = 0.15)]
         min_overlap: f64,
     },
+    /// Run the service end to end on a simulated survey and report timings and scores.
+    Bench {
+        /// A folder written by `trestle simulate`; without it one is simulated into --work.
+        #[arg(long)]
+        input: Option<PathBuf>,
+        #[arg(long, value_enum, default_value = "uav")]
+        mode: trestle::simulate::Mode,
+        #[arg(long, default_value_t = 150)]
+        photos: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Scratch folder (service data dirs are wiped and rebuilt here).
+        #[arg(long, default_value = "target/bench")]
+        work: PathBuf,
+        /// Comma-separated: retrieval (the defaults), exhaustive (every pair).
+        #[arg(long, default_value = "retrieval,exhaustive")]
+        variants: String,
+        /// Markdown report; a .json beside it holds the figures.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Train the visual vocabulary (k-means on RootSIFT) from folders of photos.
+    Vocab {
+        /// Folders searched (recursively) for .jpg/.png photos.
+        #[arg(long, required = true)]
+        input: Vec<PathBuf>,
+        #[arg(long, default_value_t = 1024)]
+        words: usize,
+        /// Descriptors taken from each photo.
+        #[arg(long, default_value_t = 400)]
+        per_image: usize,
+        /// Photos used at most (chosen evenly).
+        #[arg(long, default_value_t = 400)]
+        max_images: usize,
+        #[arg(long, default_value = "models/vocabulary.bin")]
+        out: PathBuf,
+    },
     /// Compare a prediction (an asset export) with the truth: pairwise, chain, detection and
     /// retrieval scores, as defined in ARCHITECTURE.md.
     Eval {
@@ -80,6 +117,22 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+}
+
+fn collect_photos(dir: &std::path::Path, out: &mut Vec<PathBuf>) -> anyhow::Result<()> {
+    for entry in std::fs::read_dir(dir).map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))? {
+        let path = entry?.path();
+        if path.is_dir() {
+            collect_photos(&path, out)?;
+        } else if path
+            .extension()
+            .and_then(|e| e.to_str())
+            .is_some_and(|e| matches!(e.to_ascii_lowercase().as_str(), "jpg" | "jpeg" | "png"))
+        {
+            out.push(path);
+        }
+    }
+    Ok(())
 }
 
 fn read_json<T: serde::de::DeserializeOwned>(path: &std::path::Path) -> anyhow::Result<T> {
@@ -130,6 +183,102 @@ fn main() -> anyhow::Result<()> {
                 summary.photos,
                 started.elapsed().as_secs_f64(),
                 options.out.display()
+            );
+            Ok(())
+        }
+        Command::Bench {
+            input,
+            mode,
+            photos,
+            seed,
+            work,
+            variants,
+            out,
+        } => {
+            init_logging(&Config {
+                log_level: "warn".into(),
+                ..Config::default()
+            });
+            let input = match input {
+                Some(dir) => dir,
+                None => {
+                    let dir = work.join(format!(
+                        "sim-{}-{photos}-{seed}",
+                        serde_json::to_value(mode)?.as_str().unwrap_or("uav")
+                    ));
+                    if !dir.join("truth.json").exists() {
+                        let options = trestle::simulate::Options {
+                            mode,
+                            out: dir.clone(),
+                            photos,
+                            seed,
+                            width: 2000,
+                            height: 1500,
+                            forward_overlap: 0.7,
+                            side_overlap: 0.6,
+                            years: 3,
+                            min_overlap: 0.15,
+                        };
+                        trestle::simulate::run(&options)?;
+                    }
+                    dir
+                }
+            };
+            let base = Config::load(cli.config.as_deref(), serde_json::json!({}))?;
+            let mut list = Vec::new();
+            for name in variants.split(',').map(str::trim).filter(|v| !v.is_empty()) {
+                let mut config = base.clone();
+                match name {
+                    "retrieval" => {}
+                    "exhaustive" => config.matching.top_k = usize::MAX,
+                    other => anyhow::bail!("unknown variant {other:?} (retrieval, exhaustive)"),
+                }
+                list.push((name.to_string(), config));
+            }
+            let options = trestle::bench::BenchOptions {
+                input,
+                work,
+                variants: list,
+            };
+            let result = tokio::runtime::Builder::new_multi_thread()
+                .enable_all()
+                .build()?
+                .block_on(trestle::bench::run(&options))?;
+            let report = result.markdown();
+            print!("{report}");
+            if let Some(out) = out {
+                std::fs::write(&out, &report)?;
+                std::fs::write(
+                    out.with_extension("json"),
+                    serde_json::to_string_pretty(&result)?,
+                )?;
+            }
+            Ok(())
+        }
+        Command::Vocab {
+            input,
+            words,
+            per_image,
+            max_images,
+            out,
+        } => {
+            let started = std::time::Instant::now();
+            let mut photos = Vec::new();
+            for dir in &input {
+                collect_photos(dir, &mut photos)?;
+            }
+            photos.sort();
+            let step = (photos.len() / max_images.max(1)).max(1);
+            let chosen: Vec<PathBuf> = photos.into_iter().step_by(step).take(max_images).collect();
+            let vocabulary =
+                trestle::index::vocabulary::Vocabulary::train(&chosen, words, per_image)?;
+            vocabulary.save(&out)?;
+            println!(
+                "{} words from {} photos in {:.0} s -> {}",
+                vocabulary.len(),
+                chosen.len(),
+                started.elapsed().as_secs_f64(),
+                out.display()
             );
             Ok(())
         }

@@ -16,6 +16,10 @@ use serde_json::Value;
 const ENV: &[(&str, &str)] = &[
     ("TRESTLE_QUEUE__LEASE_SECS", "2"),
     ("TRESTLE_QUEUE__POLL_INTERVAL_MS", "50"),
+    // Keep the index and match work that follows each upload small.
+    ("TRESTLE_MATCHING__MAX_FEATURES", "400"),
+    ("TRESTLE_MATCHING__TOP_K", "3"),
+    ("TRESTLE_MATCHING__SEQUENCE_NEIGHBOURS", "1"),
 ];
 
 /// Keeps uploading batches until the server dies; returns what was acknowledged: image id -> sha256.

@@ -1,12 +1,15 @@
-//! `index`: RootSIFT features of a photo, rulers masked out, stored once; then its matching.
+//! `index`: RootSIFT features of a photo, rulers masked out, and its bag of visual words,
+//! stored once; then its matching.
 
 use async_trait::async_trait;
 
 use super::{regions, TaskContext, TaskError, TaskHandler, INDEX, MASKED_OUT, MATCH};
-use crate::store::detections;
+use crate::index::bow::Bag;
+use crate::index::vocabulary::Vocabulary;
 use crate::store::images::{self, Stage};
 use crate::store::tasks::{self, Task};
-use crate::vision::features::{extract, Settings};
+use crate::store::{detections, matches};
+use crate::vision::features::{extract, FeatureError, Settings};
 
 pub struct Index;
 
@@ -31,20 +34,44 @@ impl TaskHandler for Index {
             .into_iter()
             .filter(|d| MASKED_OUT.contains(&d.class.as_str()))
             .collect();
+        let key = utility_key(&utilities);
+        let payload: MatchPayload = serde_json::from_str(&task.payload).unwrap_or_default();
+        let fresh = matches::utility_key(&queue.pool, image_id)
+            .await?
+            .as_deref()
+            == Some(key.as_str())
+            && tokio::fs::try_exists(queue.blobs.features_path(image_id))
+                .await
+                .unwrap_or(false);
+        if fresh {
+            // Same rulers as last time: the features stand; only the matching is redone.
+            let mut tx = ctx.begin().await?;
+            enqueue_match(ctx, &mut tx, &image, payload).await?;
+            return ctx.succeed(tx, task).await;
+        }
         let path = queue.blobs.path(&image.sha256);
-        let features = queue
+        let (features, bag) = queue
             .cpu
-            .run(move || {
+            .run(move || -> Result<_, FeatureError> {
                 let masked = regions(&utilities, cfg.utility_dilate_px);
                 let settings = Settings {
                     max_side: cfg.max_side,
                     max_features: cfg.max_features,
                 };
-                extract(&path, settings, |x, y| {
-                    !masked
+                let on_ruler = |x: f32, y: f32| {
+                    masked
                         .iter()
                         .any(|r| r.dilated.contains(f64::from(x), f64::from(y)))
-                })
+                };
+                let features = extract(&path, settings, |x, y| !on_ruler(x, y))?;
+                let bag = if cfg.vocabulary.exists() {
+                    Some(Bag::from_words(
+                        &Vocabulary::load(&cfg.vocabulary)?.assign(&features)?,
+                    ))
+                } else {
+                    None
+                };
+                Ok((features, bag))
             })
             .await
             .map_err(|e| TaskError::Transient(format!("index worker: {e}")))?
@@ -55,13 +82,45 @@ impl TaskHandler for Index {
             .await
             .map_err(|e| TaskError::Transient(format!("writing features: {e}")))?;
         let mut tx = ctx.begin().await?;
+        let words = bag.map(|b| b.encode());
+        matches::set_index(&mut tx, image_id, image.asset_id, words.as_deref(), &key).await?;
         images::set_stage(&mut tx, image_id, Stage::Indexed).await?;
-        let mut next = queue.new_task(MATCH);
-        next.priority = 5;
-        next.asset_id = Some(image.asset_id);
-        next.survey_id = Some(image.survey_id);
-        next.image_id = Some(image_id);
-        tasks::enqueue(&mut tx, &next).await?;
+        enqueue_match(ctx, &mut tx, &image, payload).await?;
         ctx.succeed(tx, task).await
     }
+}
+
+/// Index and match tasks carry whether the photo must be re-paired with every other photo
+/// (its detections changed) or only with those indexed before it (it is new).
+#[derive(Debug, Default, Clone, Copy, serde::Serialize, serde::Deserialize)]
+pub struct MatchPayload {
+    #[serde(default)]
+    pub all_pairs: bool,
+}
+
+async fn enqueue_match(
+    ctx: &TaskContext,
+    tx: &mut crate::store::Tx,
+    image: &images::Image,
+    payload: MatchPayload,
+) -> Result<(), TaskError> {
+    let mut next = ctx.queue.new_task(MATCH);
+    next.priority = 5;
+    next.asset_id = Some(image.asset_id);
+    next.survey_id = Some(image.survey_id);
+    next.image_id = Some(image.id);
+    next.payload = serde_json::to_value(payload).unwrap_or_default();
+    tasks::enqueue(tx, &next).await?;
+    Ok(())
+}
+
+/// Identifies the set of ruler masks (ids and masks), so a re-index can tell if they changed.
+fn utility_key(utilities: &[crate::store::detections::Detection]) -> String {
+    use sha2::{Digest, Sha256};
+    let mut h = Sha256::new();
+    for d in utilities {
+        h.update(d.rle.as_bytes());
+        h.update(b"|");
+    }
+    format!("{}:{}", utilities.len(), hex::encode(&h.finalize()[..8]))
 }

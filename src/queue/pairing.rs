@@ -1,10 +1,14 @@
 //! `match`: pairs a photo with the asset's other photos, verifies each pair geometrically and
 //! turns verified keypoint matches inside same-class detections into defect matches.
 
+use std::collections::HashMap;
+
 use async_trait::async_trait;
 
 use super::{regions, TaskContext, TaskError, TaskHandler, CHAINS, MATCH, NOT_DEFECTS};
 use crate::config::MatchingConfig;
+use crate::index::bow::{cosine, Bag, Weights};
+use crate::index::{candidates, fused, Photo, Ranking};
 use crate::store::detections::{self, Detection};
 use crate::store::images::{self, Stage};
 use crate::store::matches::{self, NewOverlap};
@@ -20,6 +24,57 @@ struct Candidate {
     image_id: i64,
     features: Vec<u8>,
     defects: Vec<Detection>,
+    s_sift: Option<f64>,
+    s: Option<f64>,
+}
+
+/// Retrieval: the earlier-indexed photos worth matching with `image`, with their scores.
+async fn choose(
+    queue: &crate::queue::Queue,
+    image: &images::Image,
+    earlier: &[images::Image],
+) -> Result<Vec<(i64, Option<f64>, Option<f64>)>, TaskError> {
+    let cfg = &queue.config.matching;
+    let bags: HashMap<i64, Bag> = matches::words(&queue.pool, image.asset_id)
+        .await?
+        .into_iter()
+        .filter_map(|(id, bytes)| Bag::decode(&bytes).map(|b| (id, b)))
+        .collect();
+    let weights = Weights::new(bags.values());
+    let mine = bags.get(&image.id).map(|b| weights.vector(b));
+    let photo = |i: &images::Image| {
+        let s_sift = match (&mine, bags.get(&i.id)) {
+            (Some(m), Some(b)) => Some(cosine(m, &weights.vector(b))),
+            _ => None,
+        };
+        Photo {
+            id: i.id,
+            survey_id: i.survey_id,
+            order: (i.captured_at.clone(), i.id),
+            gps: i.gps_lat.zip(i.gps_lon),
+            s_sift,
+            s_cnn: None,
+        }
+    };
+    let others: Vec<Photo> = earlier.iter().map(photo).collect();
+    let survey: Vec<Photo> = images::for_survey(&queue.pool, image.survey_id)
+        .await?
+        .iter()
+        .map(photo)
+        .collect();
+    let ranking = Ranking {
+        top_k: cfg.top_k,
+        alpha: cfg.alpha,
+        min_score: cfg.min_score,
+        sequence_neighbours: cfg.sequence_neighbours,
+        gps_radius_m: cfg.gps_radius_m,
+    };
+    let keep = candidates(&photo(image), &others, &survey, &ranking);
+    Ok(others
+        .into_iter()
+        .filter(|o| keep.contains(&o.id))
+        .map(|o| (o.id, o.s_sift, fused(o.s_sift, o.s_cnn, cfg.alpha)))
+        .collect())
 }
 
 /// A defect match found in a pair: (detection, image) at each end, votes, mask agreement.
@@ -63,9 +118,9 @@ fn pair_all(
             overlap: NewOverlap {
                 image_a: image_id,
                 image_b: c.image_id,
-                s_sift: None,
+                s_sift: c.s_sift,
                 s_cnn: None,
-                s: None,
+                s: c.s,
                 tentative: tentative.len() as i64,
                 inliers: verified.as_ref().map_or(0, |v| v.inliers.len() as i64),
                 model: verified.as_ref().map(|v| match v.model {
@@ -150,19 +205,38 @@ impl TaskHandler for Match {
             .await
             .map_err(|e| TaskError::Transient(format!("reading features: {e}")))?;
         let own_defects = defects_of(detections::for_image(&queue.pool, image_id).await?);
-        // Each pair is matched once: by whichever of its two photos was indexed last.
+        // A new photo is paired with those indexed before it (each pair once, by whichever of
+        // its two photos came last); a photo whose detections changed, with all. Only pairs
+        // that retrieval ranks among the photo's candidates are matched.
+        let payload: super::index::MatchPayload =
+            serde_json::from_str(&task.payload).unwrap_or_default();
+        let until = if payload.all_pairs {
+            i64::MAX
+        } else {
+            indexed_at
+        };
+        let earlier = images::indexed_before(&queue.pool, image.asset_id, image_id, until).await?;
+        let mut chosen = choose(queue, &image, &earlier).await?;
+        if payload.all_pairs {
+            // Pairs matched before with the old detections are matched again whatever retrieval says now.
+            for other in matches::paired_with(&queue.pool, image_id).await? {
+                if !chosen.iter().any(|c| c.0 == other) {
+                    chosen.push((other, None, None));
+                }
+            }
+        }
         let mut candidates = Vec::new();
-        for other in
-            images::indexed_before(&queue.pool, image.asset_id, image_id, indexed_at).await?
-        {
-            let Ok(features) = read(other.id).await else {
+        for (other, s_sift, s) in chosen {
+            let Ok(features) = read(other).await else {
                 continue;
             };
-            let defects = defects_of(detections::for_image(&queue.pool, other.id).await?);
+            let defects = defects_of(detections::for_image(&queue.pool, other).await?);
             candidates.push(Candidate {
-                image_id: other.id,
+                image_id: other,
                 features,
                 defects,
+                s_sift,
+                s,
             });
         }
         let others: Vec<i64> = candidates.iter().map(|c| c.image_id).collect();

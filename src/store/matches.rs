@@ -32,6 +32,55 @@ pub struct DefectMatch {
     pub created_at: i64,
 }
 
+pub async fn set_index(
+    tx: &mut Tx,
+    image_id: i64,
+    asset_id: i64,
+    words: Option<&[u8]>,
+    utility_key: &str,
+) -> Result<(), sqlx::Error> {
+    sqlx::query("INSERT OR REPLACE INTO image_index (image_id, asset_id, words, utility_key) VALUES (?, ?, ?, ?)")
+        .bind(image_id)
+        .bind(asset_id)
+        .bind(words)
+        .bind(utility_key)
+        .execute(&mut **tx)
+        .await?;
+    Ok(())
+}
+
+/// The ruler-mask key the photo's features were computed with, if it is indexed.
+pub async fn utility_key(
+    db: impl SqliteExecutor<'_>,
+    image_id: i64,
+) -> Result<Option<String>, sqlx::Error> {
+    sqlx::query_scalar("SELECT utility_key FROM image_index WHERE image_id = ?")
+        .bind(image_id)
+        .fetch_optional(db)
+        .await
+}
+
+/// image id -> encoded bag of words, for the asset.
+pub async fn words(
+    db: impl SqliteExecutor<'_>,
+    asset_id: i64,
+) -> Result<Vec<(i64, Vec<u8>)>, sqlx::Error> {
+    sqlx::query_as(
+        "SELECT image_id, words FROM image_index WHERE asset_id = ? AND words IS NOT NULL",
+    )
+    .bind(asset_id)
+    .fetch_all(db)
+    .await
+}
+
+/// The photos `image` was matched with before.
+pub async fn paired_with(db: impl SqliteExecutor<'_>, image: i64) -> Result<Vec<i64>, sqlx::Error> {
+    sqlx::query_scalar("SELECT CASE WHEN image_a = ?1 THEN image_b ELSE image_a END FROM overlaps WHERE image_a = ?1 OR image_b = ?1")
+        .bind(image)
+        .fetch_all(db)
+        .await
+}
+
 /// Forgets everything matched between `image` and `others` (before matching them again).
 pub async fn clear_pairs(tx: &mut Tx, image: i64, others: &[i64]) -> Result<(), sqlx::Error> {
     let others = serde_json::to_string(others).unwrap_or_else(|_| "[]".into());

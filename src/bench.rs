@@ -1,0 +1,353 @@
+//! `trestle bench`: the real service end to end on a simulated survey. It uploads the photos,
+//! imports the truth detections (so matching is measured alone), waits for every task,
+//! exports and evaluates; it reports per-stage task timings, throughput, pairs matched, peak
+//! memory and the scores, as markdown and JSON.
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+use serde_json::{json, Value};
+
+use crate::coco::CocoFile;
+use crate::config::Config;
+use crate::eval::{evaluate, OverlapTruth, Report};
+use crate::Service;
+
+#[derive(Debug, Clone)]
+pub struct BenchOptions {
+    /// A folder written by `trestle simulate`.
+    pub input: PathBuf,
+    /// Scratch space for the service's data (wiped first).
+    pub work: PathBuf,
+    /// Variants to run, each on a fresh service: (label, config edit).
+    pub variants: Vec<(String, Config)>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct StageTiming {
+    pub kind: String,
+    pub tasks: usize,
+    pub median_ms: f64,
+    pub p95_ms: f64,
+    pub total_s: f64,
+}
+
+#[derive(Debug, Serialize)]
+pub struct VariantResult {
+    pub label: String,
+    pub photos: usize,
+    pub wall_s: f64,
+    pub photos_per_minute: f64,
+    pub pairs_matched: i64,
+    pub pairs_verified: i64,
+    pub exhaustive_pairs: i64,
+    pub stages: Vec<StageTiming>,
+    pub report: Report,
+}
+
+#[derive(Debug, Serialize)]
+pub struct BenchResult {
+    pub input: String,
+    pub machine: String,
+    pub peak_rss_mib: f64,
+    pub variants: Vec<VariantResult>,
+}
+
+fn multipart(files: &[(String, Vec<u8>)]) -> (String, Vec<u8>) {
+    let boundary = format!("trestle-bench-{}", uuid::Uuid::new_v4().simple());
+    let mut body = Vec::new();
+    for (name, bytes) in files {
+        body.extend_from_slice(format!("--{boundary}\r\nContent-Disposition: form-data; name=\"file\"; filename=\"{name}\"\r\nContent-Type: application/octet-stream\r\n\r\n").as_bytes());
+        body.extend_from_slice(bytes);
+        body.extend_from_slice(b"\r\n");
+    }
+    body.extend_from_slice(format!("--{boundary}--\r\n").as_bytes());
+    (boundary, body)
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted[i]
+}
+
+fn peak_rss_mib() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+        })
+        .map_or(0.0, |kb| kb / 1024.0)
+}
+
+struct Client {
+    http: reqwest::Client,
+    base: String,
+    key: String,
+}
+
+impl Client {
+    async fn send(
+        &self,
+        method: reqwest::Method,
+        path: &str,
+        body: Option<Value>,
+    ) -> anyhow::Result<Value> {
+        let mut req = self
+            .http
+            .request(method, format!("{}{path}", self.base))
+            .bearer_auth(&self.key);
+        if let Some(b) = body {
+            req = req.json(&b);
+        }
+        let r = req.send().await?;
+        let status = r.status();
+        let v: Value = r.json().await?;
+        anyhow::ensure!(status.is_success(), "{path}: {status} {v}");
+        Ok(v)
+    }
+}
+
+async fn run_variant(
+    input: &Path,
+    work: &Path,
+    label: &str,
+    mut config: Config,
+) -> anyhow::Result<VariantResult> {
+    let data = work.join(label);
+    if data.exists() {
+        std::fs::remove_dir_all(&data)?;
+    }
+    config.data_dir = data;
+    config.rate_limit.per_second = 0.0;
+    let service = Service::start(config).await?;
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+    let base = format!("http://{}", listener.local_addr()?);
+    let app = service.router();
+    let server = tokio::spawn(async move { axum::serve(listener, app).await });
+    let client = Client {
+        http: reqwest::Client::builder()
+            .timeout(Duration::from_secs(600))
+            .build()?,
+        base,
+        key: service
+            .new_admin_key
+            .clone()
+            .ok_or_else(|| anyhow::anyhow!("a fresh data dir has an admin key"))?,
+    };
+
+    let truth: CocoFile = serde_json::from_slice(&std::fs::read(input.join("truth.json"))?)?;
+    let plan: Value = serde_json::from_slice(&std::fs::read(input.join("surveys.json"))?)?;
+    let started = Instant::now();
+    let asset = client
+        .send(
+            reqwest::Method::POST,
+            "/v1/assets",
+            Some(json!({"name": format!("bench {label}")})),
+        )
+        .await?["id"]
+        .as_i64()
+        .unwrap_or(0);
+    let mut photos = 0;
+    for survey in plan["surveys"].as_array().into_iter().flatten() {
+        let body = json!({"name": survey["name"], "captured_on": survey["captured_on"], "source": survey["source"], "detection": "external"});
+        let id = client
+            .send(
+                reqwest::Method::POST,
+                &format!("/v1/assets/{asset}/surveys"),
+                Some(body),
+            )
+            .await?["id"]
+            .as_i64()
+            .unwrap_or(0);
+        let names: Vec<String> = survey["photos"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .filter_map(|n| n.as_str().map(str::to_string))
+            .collect();
+        for batch in names.chunks(10) {
+            let files: Vec<(String, Vec<u8>)> = batch
+                .iter()
+                .map(|n| Ok((n.clone(), std::fs::read(input.join("photos").join(n))?)))
+                .collect::<std::io::Result<_>>()?;
+            let (boundary, body) = multipart(&files);
+            let r = client
+                .http
+                .post(format!("{}/v1/surveys/{id}/images", client.base))
+                .bearer_auth(&client.key)
+                .header(
+                    "content-type",
+                    format!("multipart/form-data; boundary={boundary}"),
+                )
+                .body(body)
+                .send()
+                .await?;
+            anyhow::ensure!(r.status().is_success(), "upload: {}", r.status());
+            photos += files.len();
+        }
+        // This survey's share of the truth, as an import.
+        let mine: std::collections::HashSet<&str> = names.iter().map(String::as_str).collect();
+        let images: Vec<_> = truth
+            .images
+            .iter()
+            .filter(|i| mine.contains(i.file_name.as_str()))
+            .cloned()
+            .collect();
+        let ids: std::collections::HashSet<i64> = images.iter().map(|i| i.id).collect();
+        let import = CocoFile {
+            images,
+            categories: truth.categories.clone(),
+            annotations: truth
+                .annotations
+                .iter()
+                .filter(|a| ids.contains(&a.image_id))
+                .cloned()
+                .collect(),
+            ..CocoFile::default()
+        };
+        client
+            .send(
+                reqwest::Method::POST,
+                &format!("/v1/surveys/{id}/detections"),
+                Some(serde_json::to_value(&import)?),
+            )
+            .await?;
+    }
+    loop {
+        let p = client
+            .send(
+                reqwest::Method::GET,
+                &format!("/v1/assets/{asset}/progress"),
+                None,
+            )
+            .await?;
+        if p["tasks_pending"] == 0 {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(250)).await;
+    }
+    let wall = started.elapsed().as_secs_f64();
+    let export: CocoFile = serde_json::from_value(
+        client
+            .send(
+                reqwest::Method::GET,
+                &format!("/v1/assets/{asset}/export"),
+                None,
+            )
+            .await?,
+    )?;
+    let overlaps: Option<OverlapTruth> = std::fs::read(input.join("overlaps.json"))
+        .ok()
+        .and_then(|b| serde_json::from_slice(&b).ok());
+    let report = evaluate(&truth, &export, overlaps.as_ref())?;
+
+    let pool = &service.state.queue.pool;
+    let rows: Vec<(String, i64)> = sqlx::query_as("SELECT kind, finished_at - started_at FROM tasks WHERE asset_id = ? AND status = 'succeeded' AND started_at IS NOT NULL")
+        .bind(asset)
+        .fetch_all(pool)
+        .await?;
+    let mut stages = Vec::new();
+    for kind in ["ingest", "index", "match", "chains"] {
+        let mut ms: Vec<f64> = rows
+            .iter()
+            .filter(|(k, _)| k == kind)
+            .map(|(_, d)| *d as f64)
+            .collect();
+        ms.sort_by(f64::total_cmp);
+        stages.push(StageTiming {
+            kind: kind.into(),
+            tasks: ms.len(),
+            median_ms: percentile(&ms, 0.5),
+            p95_ms: percentile(&ms, 0.95),
+            total_s: ms.iter().sum::<f64>() / 1000.0,
+        });
+    }
+    let pairs_matched: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM overlaps WHERE asset_id = ?")
+        .bind(asset)
+        .fetch_one(pool)
+        .await?;
+    let pairs_verified: i64 =
+        sqlx::query_scalar("SELECT COUNT(*) FROM overlaps WHERE asset_id = ? AND verified = 1")
+            .bind(asset)
+            .fetch_one(pool)
+            .await?;
+    server.abort();
+    service.workers.shutdown().await;
+    let n = photos as i64;
+    Ok(VariantResult {
+        label: label.to_string(),
+        photos,
+        wall_s: wall,
+        photos_per_minute: photos as f64 / wall * 60.0,
+        pairs_matched,
+        pairs_verified,
+        exhaustive_pairs: n * (n - 1) / 2,
+        stages,
+        report,
+    })
+}
+
+pub async fn run(opts: &BenchOptions) -> anyhow::Result<BenchResult> {
+    std::fs::create_dir_all(&opts.work)?;
+    let mut variants = Vec::new();
+    for (label, config) in &opts.variants {
+        eprintln!("bench: running {label}");
+        variants.push(run_variant(&opts.input, &opts.work, label, config.clone()).await?);
+    }
+    Ok(BenchResult {
+        input: opts.input.display().to_string(),
+        machine: format!("{} cores", crate::config::cores()),
+        peak_rss_mib: peak_rss_mib(),
+        variants,
+    })
+}
+
+impl BenchResult {
+    pub fn markdown(&self) -> String {
+        let mut out = format!(
+            "# Bench: {}\n\nMachine: {}; peak RSS of the bench process {:.0} MiB.\n\n",
+            self.input, self.machine, self.peak_rss_mib
+        );
+        out.push_str("| variant | photos | wall s | photos/min | pairs matched (of exhaustive) | verified | pairwise P/R | chain P/R | retrieval P/R |\n|---|---|---|---|---|---|---|---|---|\n");
+        for v in &self.variants {
+            let pw = v.report.pairwise.map_or("–".to_string(), |s| {
+                format!("{:.3} / {:.3}", s.precision, s.recall)
+            });
+            let rt = v.report.retrieval.map_or("–".to_string(), |s| {
+                format!("{:.3} / {:.3}", s.precision, s.recall)
+            });
+            out.push_str(&format!(
+                "| {} | {} | {:.1} | {:.1} | {} ({}) | {} | {} | {:.3} / {:.3} | {} |\n",
+                v.label,
+                v.photos,
+                v.wall_s,
+                v.photos_per_minute,
+                v.pairs_matched,
+                v.exhaustive_pairs,
+                v.pairs_verified,
+                pw,
+                v.report.chains.precision,
+                v.report.chains.recall,
+                rt
+            ));
+        }
+        for v in &self.variants {
+            out.push_str(&format!("\n## {}\n\n| stage | tasks | median ms | p95 ms | total s |\n|---|---|---|---|---|\n", v.label));
+            for s in &v.stages {
+                out.push_str(&format!(
+                    "| {} | {} | {:.0} | {:.0} | {:.1} |\n",
+                    s.kind, s.tasks, s.median_ms, s.p95_ms, s.total_s
+                ));
+            }
+            out.push('\n');
+            out.push_str(&v.report.table());
+        }
+        out
+    }
+}

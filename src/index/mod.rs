@@ -1,0 +1,166 @@
+//! The persistent retrieval index: a visual vocabulary, bags of words with TF-IDF weights,
+//! and the fusion that ranks candidate photo pairs. SQLite rows hold the truth; everything
+//! here is rebuilt from them.
+
+pub mod bow;
+pub mod vocabulary;
+
+use std::collections::HashSet;
+
+/// What the ranking knows of a photo.
+#[derive(Debug, Clone)]
+pub struct Photo {
+    pub id: i64,
+    pub survey_id: i64,
+    /// Capture time (EXIF) or upload order: sorts a survey into its sequence.
+    pub order: (Option<String>, i64),
+    pub gps: Option<(f64, f64)>,
+    pub s_sift: Option<f64>,
+    pub s_cnn: Option<f64>,
+}
+
+#[derive(Debug, Clone, Copy)]
+pub struct Ranking {
+    pub top_k: usize,
+    pub alpha: f64,
+    pub min_score: f64,
+    pub sequence_neighbours: usize,
+    pub gps_radius_m: f64,
+}
+
+/// Fused score S = a·S_SIFT + (1 - a)·S_CNN, using whichever exists when one is missing.
+pub fn fused(s_sift: Option<f64>, s_cnn: Option<f64>, alpha: f64) -> Option<f64> {
+    match (s_sift, s_cnn) {
+        (Some(a), Some(b)) => Some(alpha * a + (1.0 - alpha) * b),
+        (a, b) => a.or(b),
+    }
+}
+
+fn metres((lat1, lon1): (f64, f64), (lat2, lon2): (f64, f64)) -> f64 {
+    let (p1, p2) = (lat1.to_radians(), lat2.to_radians());
+    let (dp, dl) = ((lat2 - lat1).to_radians(), (lon2 - lon1).to_radians());
+    let a = (dp / 2.0).sin().powi(2) + p1.cos() * p2.cos() * (dl / 2.0).sin().powi(2);
+    6_371_000.0 * 2.0 * a.sqrt().asin()
+}
+
+/// The candidates of `me` among `others`: the top-k by fused score (at least `min_score`),
+/// its capture-sequence neighbours in the same survey, and photos taken nearby. Without any
+/// score (no vocabulary, no CNN) every photo is a candidate.
+pub fn candidates(me: &Photo, others: &[Photo], survey: &[Photo], r: &Ranking) -> Vec<i64> {
+    if others
+        .iter()
+        .all(|o| fused(o.s_sift, o.s_cnn, r.alpha).is_none())
+    {
+        return others.iter().map(|o| o.id).collect();
+    }
+    let mut scored: Vec<(f64, i64)> = others
+        .iter()
+        .filter_map(|o| fused(o.s_sift, o.s_cnn, r.alpha).map(|s| (s, o.id)))
+        .collect();
+    scored.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+    let mut chosen: HashSet<i64> = scored
+        .iter()
+        .filter(|(s, _)| *s >= r.min_score)
+        .take(r.top_k)
+        .map(|(_, id)| *id)
+        .collect();
+    let mut sequence: Vec<&Photo> = survey
+        .iter()
+        .filter(|p| p.survey_id == me.survey_id)
+        .collect();
+    sequence.sort_by(|a, b| a.order.cmp(&b.order));
+    if let Some(pos) = sequence.iter().position(|p| p.id == me.id) {
+        let lo = pos.saturating_sub(r.sequence_neighbours);
+        let hi = (pos + r.sequence_neighbours).min(sequence.len() - 1);
+        chosen.extend(sequence[lo..=hi].iter().map(|p| p.id));
+    }
+    if let (Some(here), true) = (me.gps, r.gps_radius_m > 0.0) {
+        chosen.extend(
+            others
+                .iter()
+                .filter(|o| o.gps.is_some_and(|g| metres(here, g) <= r.gps_radius_m))
+                .map(|o| o.id),
+        );
+    }
+    let allowed: HashSet<i64> = others.iter().map(|o| o.id).collect();
+    let mut out: Vec<i64> = chosen
+        .into_iter()
+        .filter(|id| allowed.contains(id))
+        .collect();
+    out.sort_unstable();
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn photo(id: i64, s: Option<f64>) -> Photo {
+        Photo {
+            id,
+            survey_id: 1,
+            order: (None, id),
+            gps: None,
+            s_sift: s,
+            s_cnn: None,
+        }
+    }
+
+    #[test]
+    fn top_k_plus_sequence_neighbours() {
+        let r = Ranking {
+            top_k: 2,
+            alpha: 1.0,
+            min_score: 0.1,
+            sequence_neighbours: 1,
+            gps_radius_m: 0.0,
+        };
+        let me = photo(5, None);
+        let others = vec![
+            photo(1, Some(0.9)),
+            photo(2, Some(0.05)),
+            photo(3, Some(0.5)),
+            photo(4, Some(0.2)),
+            photo(6, Some(0.0)),
+        ];
+        let mut survey = others.clone();
+        survey.push(me.clone());
+        // 1 and 3 by score; 4 and 6 as neighbours of 5 in the sequence; 2 is under the minimum.
+        assert_eq!(candidates(&me, &others, &survey, &r), vec![1, 3, 4, 6]);
+    }
+
+    #[test]
+    fn without_scores_everything_is_a_candidate() {
+        let r = Ranking {
+            top_k: 1,
+            alpha: 0.5,
+            min_score: 0.0,
+            sequence_neighbours: 0,
+            gps_radius_m: 0.0,
+        };
+        let others = vec![photo(1, None), photo(2, None)];
+        assert_eq!(
+            candidates(&photo(3, None), &others, &others, &r),
+            vec![1, 2]
+        );
+        assert_eq!(fused(Some(0.4), Some(0.8), 0.5), Some(0.6000000000000001));
+    }
+
+    #[test]
+    fn gps_neighbours() {
+        let r = Ranking {
+            top_k: 0,
+            alpha: 1.0,
+            min_score: 0.0,
+            sequence_neighbours: 0,
+            gps_radius_m: 20.0,
+        };
+        let mut me = photo(9, Some(0.0));
+        me.gps = Some((47.0, 8.0));
+        let mut near = photo(1, Some(0.0));
+        near.gps = Some((47.0001, 8.0));
+        let mut far = photo(2, Some(0.0));
+        far.gps = Some((47.01, 8.0));
+        assert_eq!(candidates(&me, &[near, far], &[], &r), vec![1]);
+    }
+}
