@@ -162,8 +162,6 @@ async fn store(
     task.asset_id = Some(image.asset_id);
     task.survey_id = Some(image.survey_id);
     task.image_id = Some(image.id);
-    // Its detections changed: every pair it is part of is matched again.
-    task.payload = serde_json::json!({"all_pairs": true});
     Ok(tasks::enqueue(tx, &task).await?)
 }
 

@@ -35,7 +35,6 @@ impl TaskHandler for Index {
             .filter(|d| MASKED_OUT.contains(&d.class.as_str()))
             .collect();
         let key = utility_key(&utilities);
-        let payload: MatchPayload = serde_json::from_str(&task.payload).unwrap_or_default();
         let fresh = matches::utility_key(&queue.pool, image_id)
             .await?
             .as_deref()
@@ -46,7 +45,7 @@ impl TaskHandler for Index {
         if fresh {
             // Same rulers as last time: the features stand; only the matching is redone.
             let mut tx = ctx.begin().await?;
-            enqueue_match(ctx, &mut tx, &image, payload).await?;
+            enqueue_match(ctx, &mut tx, &image).await?;
             return ctx.succeed(tx, task).await;
         }
         let path = queue.blobs.path(&image.sha256);
@@ -85,31 +84,27 @@ impl TaskHandler for Index {
         let words = bag.map(|b| b.encode());
         matches::set_index(&mut tx, image_id, image.asset_id, words.as_deref(), &key).await?;
         images::set_stage(&mut tx, image_id, Stage::Indexed).await?;
-        enqueue_match(ctx, &mut tx, &image, payload).await?;
+        enqueue_match(ctx, &mut tx, &image).await?;
         ctx.succeed(tx, task).await
     }
 }
 
-/// Index and match tasks carry whether the photo must be re-paired with every other photo
-/// (its detections changed) or only with those indexed before it (it is new).
-#[derive(Debug, Default, Clone, Copy, serde::Serialize, serde::Deserialize)]
-pub struct MatchPayload {
-    #[serde(default)]
-    pub all_pairs: bool,
-}
-
+/// Queues the photo's matching, except in a survey whose detections are imported while its
+/// photo has none yet: its matching comes with the import, so it is not done twice.
 async fn enqueue_match(
     ctx: &TaskContext,
     tx: &mut crate::store::Tx,
     image: &images::Image,
-    payload: MatchPayload,
 ) -> Result<(), TaskError> {
+    let survey = crate::store::surveys::get(&mut **tx, image.survey_id).await?;
+    if survey.is_some_and(|s| s.detection == "external") && image.detected_at.is_none() {
+        return Ok(());
+    }
     let mut next = ctx.queue.new_task(MATCH);
     next.priority = 5;
     next.asset_id = Some(image.asset_id);
     next.survey_id = Some(image.survey_id);
     next.image_id = Some(image.id);
-    next.payload = serde_json::to_value(payload).unwrap_or_default();
     tasks::enqueue(tx, &next).await?;
     Ok(())
 }

@@ -194,9 +194,9 @@ impl TaskHandler for Match {
             let tx = ctx.begin().await?;
             return ctx.succeed(tx, task).await;
         };
-        let Some(indexed_at) = image.indexed_at else {
+        if image.indexed_at.is_none() {
             return Err(TaskError::Transient("the photo is not indexed yet".into()));
-        };
+        }
         let read = |id: i64| {
             let path = queue.blobs.features_path(id);
             async move { tokio::fs::read(&path).await }
@@ -205,24 +205,13 @@ impl TaskHandler for Match {
             .await
             .map_err(|e| TaskError::Transient(format!("reading features: {e}")))?;
         let own_defects = defects_of(detections::for_image(&queue.pool, image_id).await?);
-        // A new photo is paired with those indexed before it (each pair once, by whichever of
-        // its two photos came last); a photo whose detections changed, with all. Only pairs
-        // that retrieval ranks among the photo's candidates are matched.
-        let payload: super::index::MatchPayload =
-            serde_json::from_str(&task.payload).unwrap_or_default();
-        let until = if payload.all_pairs {
-            i64::MAX
-        } else {
-            indexed_at
-        };
-        let earlier = images::indexed_before(&queue.pool, image.asset_id, image_id, until).await?;
-        let mut chosen = choose(queue, &image, &earlier).await?;
-        if payload.all_pairs {
-            // Pairs matched before with the old detections are matched again whatever retrieval says now.
-            for other in matches::paired_with(&queue.pool, image_id).await? {
-                if !chosen.iter().any(|c| c.0 == other) {
-                    chosen.push((other, None, None));
-                }
+        // Pairs with the photos whose inputs changed before this one's; among those, the ones
+        // retrieval ranks as candidates, and any matched before (their old result is stale now).
+        let older = images::changed_before(&queue.pool, &image).await?;
+        let mut chosen = choose(queue, &image, &older).await?;
+        for other in matches::paired_with(&queue.pool, image_id).await? {
+            if older.iter().any(|o| o.id == other) && !chosen.iter().any(|c| c.0 == other) {
+                chosen.push((other, None, None));
             }
         }
         let mut candidates = Vec::new();

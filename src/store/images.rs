@@ -151,19 +151,32 @@ pub async fn set_stage(tx: &mut Tx, id: i64, stage: Stage) -> Result<bool, sqlx:
     Ok(done.rows_affected() > 0)
 }
 
-/// Indexed photos of the asset indexed no later than `indexed_at`, but `image` itself.
-pub async fn indexed_before(
+/// When a photo's matching inputs last changed: its features (indexed_at) or its detections (detected_at).
+pub fn match_version(image: &Image) -> i64 {
+    image
+        .indexed_at
+        .unwrap_or(0)
+        .max(image.detected_at.unwrap_or(0))
+}
+
+/// The indexed photos of the asset whose matching inputs changed before this photo's did
+/// (ties broken by id). Each pair is matched by whichever of its two photos changed last, so
+/// every pair is matched once after each change.
+pub async fn changed_before(
     db: impl SqliteExecutor<'_>,
-    asset_id: i64,
-    image: i64,
-    indexed_at: i64,
+    image: &Image,
 ) -> Result<Vec<Image>, sqlx::Error> {
-    sqlx::query_as("SELECT * FROM images WHERE asset_id = ? AND id != ? AND indexed_at IS NOT NULL AND indexed_at <= ? ORDER BY id")
-        .bind(asset_id)
-        .bind(image)
-        .bind(indexed_at)
-        .fetch_all(db)
-        .await
+    sqlx::query_as(
+        "SELECT * FROM images WHERE asset_id = ?1 AND id != ?2 AND indexed_at IS NOT NULL
+           AND (MAX(indexed_at, COALESCE(detected_at, 0)) < ?3
+                OR (MAX(indexed_at, COALESCE(detected_at, 0)) = ?3 AND id < ?2))
+         ORDER BY id",
+    )
+    .bind(image.asset_id)
+    .bind(image.id)
+    .bind(match_version(image))
+    .fetch_all(db)
+    .await
 }
 
 pub async fn for_survey(

@@ -97,12 +97,30 @@ pub fn mutual_matches(
     index_b: &mut Index,
     ratio: f32,
 ) -> Result<Vec<(usize, usize)>, FeatureError> {
-    let b_to_a = index_a.nearest(&b.descriptor_mat()?, ratio)?;
     let a_to_b = index_b.nearest(&a.descriptor_mat()?, ratio)?;
+    // The check back from b needs only the descriptors of b that some descriptor of a chose.
+    let mut chosen: Vec<usize> = a_to_b.iter().flatten().copied().collect();
+    chosen.sort_unstable();
+    chosen.dedup();
+    if chosen.is_empty() {
+        return Ok(vec![]);
+    }
+    let subset = Features {
+        width: b.width,
+        height: b.height,
+        keypoints: vec![],
+        descriptors: chosen.iter().map(|&j| b.descriptors[j]).collect(),
+    };
+    let back = index_a.nearest(&subset.descriptor_mat()?, ratio)?;
+    let b_to_a: std::collections::HashMap<usize, usize> = chosen
+        .iter()
+        .zip(back)
+        .filter_map(|(&j, i)| i.map(|i| (j, i)))
+        .collect();
     Ok(a_to_b
         .iter()
         .enumerate()
-        .filter_map(|(i, j)| j.filter(|&j| b_to_a[j] == Some(i)).map(|j| (i, j)))
+        .filter_map(|(i, j)| j.filter(|j| b_to_a.get(j) == Some(&i)).map(|j| (i, j)))
         .collect())
 }
 
