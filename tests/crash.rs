@@ -233,3 +233,125 @@ fn sigterm_drains_then_restart_finishes_the_work() {
         "a drained task is not counted as a failed attempt: {tasks}"
     );
 }
+
+/// Each chain as the set of (file name, bbox) of its members: comparable across runs.
+fn chain_partition(export: &trestle::coco::CocoFile) -> std::collections::BTreeSet<Vec<String>> {
+    let names: HashMap<i64, &str> = export
+        .images
+        .iter()
+        .map(|i| (i.id, i.file_name.as_str()))
+        .collect();
+    let mut chains: HashMap<i64, Vec<String>> = HashMap::new();
+    for a in &export.annotations {
+        if let Some(d) = a.defect_id {
+            chains
+                .entry(d)
+                .or_default()
+                .push(format!("{}:{:?}", names[&a.image_id], a.bbox));
+        }
+    }
+    chains
+        .into_values()
+        .map(|mut m| {
+            m.sort();
+            m
+        })
+        .collect()
+}
+
+async fn import_survey(remote: &Remote, sim: &Path) -> i64 {
+    let asset = remote
+        .post_json("/v1/assets", serde_json::json!({"name": "bridge"}))
+        .await["id"]
+        .as_i64()
+        .unwrap();
+    let survey = remote
+        .post_json(
+            &format!("/v1/assets/{asset}/surveys"),
+            serde_json::json!({"name": "s", "captured_on": "2024-05-01", "source": "uav", "detection": "external"}),
+        )
+        .await["id"]
+        .as_i64()
+        .unwrap();
+    let truth: trestle::coco::CocoFile =
+        serde_json::from_slice(&std::fs::read(sim.join("truth.json")).unwrap()).unwrap();
+    let photos: Vec<(String, Vec<u8>)> = truth
+        .images
+        .iter()
+        .map(|i| {
+            (
+                i.file_name.clone(),
+                std::fs::read(sim.join("photos").join(&i.file_name)).unwrap(),
+            )
+        })
+        .collect();
+    let files: Vec<(&str, &[u8])> = photos
+        .iter()
+        .map(|(n, b)| (n.as_str(), b.as_slice()))
+        .collect();
+    assert!(remote
+        .upload(survey, &files)
+        .await
+        .unwrap()
+        .status()
+        .is_success());
+    let r = client()
+        .post(remote.url(&format!("/v1/surveys/{survey}/detections")))
+        .bearer_auth(&remote.key)
+        .json(&truth)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 202);
+    asset
+}
+
+#[test]
+fn a_restart_in_the_middle_changes_no_result() {
+    let sim = tempfile::tempdir().unwrap();
+    let options = trestle::simulate::Options {
+        mode: trestle::simulate::Mode::Uav,
+        out: sim.path().to_path_buf(),
+        photos: 8,
+        seed: 9,
+        width: 800,
+        height: 600,
+        forward_overlap: 0.7,
+        side_overlap: 0.6,
+        years: 1,
+        min_overlap: 0.15,
+    };
+    trestle::simulate::run(&options).unwrap();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let export_of = |server: &Server, asset: i64| -> trestle::coco::CocoFile {
+        rt.block_on(async {
+            wait_all_finished(server).await;
+            serde_json::from_value(server.get_json(&format!("/v1/assets/{asset}/export")).await)
+                .unwrap()
+        })
+    };
+
+    let clean_dir = tempfile::tempdir().unwrap();
+    let clean = Server::start(clean_dir.path(), &[]);
+    let asset = rt.block_on(import_survey(&clean, sim.path()));
+    let expected = chain_partition(&export_of(&clean, asset));
+    drop(clean);
+    assert!(!expected.is_empty(), "the survey has chains");
+
+    let dir = tempfile::tempdir().unwrap();
+    let mut server = Server::start(dir.path(), &[]);
+    let asset = rt.block_on(import_survey(&server, sim.path()));
+    // Mid-way through indexing and matching.
+    std::thread::sleep(Duration::from_millis(1500));
+    let pending = rt.block_on(server.get_json("/v1/tasks?status=enqueued"))["total"]
+        .as_i64()
+        .unwrap();
+    server.kill9();
+    let server = Server::start(dir.path(), &[]);
+    let got = chain_partition(&export_of(&server, asset));
+    eprintln!("killed with {pending} tasks enqueued");
+    assert_eq!(
+        got, expected,
+        "the chains after a crash and restart equal those of a clean run"
+    );
+}
