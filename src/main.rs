@@ -78,7 +78,8 @@ enum Command {
         /// Scratch folder (service data dirs are wiped and rebuilt here).
         #[arg(long, default_value = "target/bench")]
         work: PathBuf,
-        /// Comma-separated: retrieval (the defaults), exhaustive (every pair).
+        /// Comma-separated: retrieval (the defaults), exhaustive (every pair), k20 (top_k 20),
+        /// gps (plus photos taken within 2.5 m).
         #[arg(long, default_value = "retrieval,exhaustive")]
         variants: String,
         /// Markdown report; a .json beside it holds the figures.
@@ -231,7 +232,11 @@ fn main() -> anyhow::Result<()> {
                 match name {
                     "retrieval" => {}
                     "exhaustive" => config.matching.top_k = usize::MAX,
-                    other => anyhow::bail!("unknown variant {other:?} (retrieval, exhaustive)"),
+                    "k20" => config.matching.top_k = 20,
+                    "gps" => config.matching.gps_radius_m = 2.5,
+                    other => {
+                        anyhow::bail!("unknown variant {other:?} (retrieval, exhaustive, k20, gps)")
+                    }
                 }
                 list.push((name.to_string(), config));
             }

@@ -82,19 +82,8 @@ async fn survey_of(
 #[tokio::test]
 async fn a_later_survey_extends_existing_chains() {
     let sim = tempfile::tempdir().unwrap();
-    let options = trestle::simulate::Options {
-        mode: trestle::simulate::Mode::Uav,
-        out: sim.path().to_path_buf(),
-        photos: 8,
-        seed: 5,
-        width: 800,
-        height: 600,
-        forward_overlap: 0.7,
-        side_overlap: 0.6,
-        years: 1,
-        min_overlap: 0.15,
-    };
-    tokio::task::spawn_blocking(move || trestle::simulate::run(&options).unwrap())
+    let dir = sim.path().to_path_buf();
+    tokio::task::spawn_blocking(move || simulate_uav(&dir, 8, 5))
         .await
         .unwrap();
     let names: Vec<String> = (1..=8).map(|i| format!("uav_{i:04}.jpg")).collect();

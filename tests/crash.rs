@@ -309,19 +309,7 @@ async fn import_survey(remote: &Remote, sim: &Path) -> i64 {
 #[test]
 fn a_restart_in_the_middle_changes_no_result() {
     let sim = tempfile::tempdir().unwrap();
-    let options = trestle::simulate::Options {
-        mode: trestle::simulate::Mode::Uav,
-        out: sim.path().to_path_buf(),
-        photos: 8,
-        seed: 9,
-        width: 800,
-        height: 600,
-        forward_overlap: 0.7,
-        side_overlap: 0.6,
-        years: 1,
-        min_overlap: 0.15,
-    };
-    trestle::simulate::run(&options).unwrap();
+    simulate_uav(sim.path(), 8, 9);
     let rt = tokio::runtime::Runtime::new().unwrap();
     let export_of = |server: &Server, asset: i64| -> trestle::coco::CocoFile {
         rt.block_on(async {

@@ -105,7 +105,7 @@ async fn enqueue_match(
     next.asset_id = Some(image.asset_id);
     next.survey_id = Some(image.survey_id);
     next.image_id = Some(image.id);
-    tasks::enqueue(tx, &next).await?;
+    tasks::enqueue_once(tx, &next).await?;
     Ok(())
 }
 

@@ -69,13 +69,17 @@ pub async fn enqueue(tx: &mut Tx, new: &NewTask) -> Result<Task, sqlx::Error> {
     .await
 }
 
-/// Enqueues unless the same kind is already waiting for the same asset (e.g. `chains`).
+/// Enqueues unless the same kind is already waiting for the same asset and image: a second
+/// `chains` of an asset, or a second `match` of a photo, would only repeat the first.
 pub async fn enqueue_once(tx: &mut Tx, new: &NewTask) -> Result<Option<Task>, sqlx::Error> {
-    let waiting: bool = sqlx::query_scalar("SELECT EXISTS (SELECT 1 FROM tasks WHERE kind = ? AND asset_id IS ? AND status = 'enqueued')")
-        .bind(new.kind)
-        .bind(new.asset_id)
-        .fetch_one(&mut **tx)
-        .await?;
+    let waiting: bool = sqlx::query_scalar(
+        "SELECT EXISTS (SELECT 1 FROM tasks WHERE kind = ? AND asset_id IS ? AND image_id IS ? AND status = 'enqueued')",
+    )
+    .bind(new.kind)
+    .bind(new.asset_id)
+    .bind(new.image_id)
+    .fetch_one(&mut **tx)
+    .await?;
     if waiting {
         return Ok(None);
     }

@@ -562,19 +562,8 @@ pub async fn simulated_asset(
     seed: u64,
 ) -> (i64, i64, tempfile::TempDir) {
     let sim = tempfile::tempdir().unwrap();
-    let options = trestle::simulate::Options {
-        mode: trestle::simulate::Mode::Uav,
-        out: sim.path().to_path_buf(),
-        photos,
-        seed,
-        width: 800,
-        height: 600,
-        forward_overlap: 0.7,
-        side_overlap: 0.6,
-        years: 1,
-        min_overlap: 0.15,
-    };
-    tokio::task::spawn_blocking(move || trestle::simulate::run(&options).unwrap())
+    let dir = sim.path().to_path_buf();
+    tokio::task::spawn_blocking(move || simulate_uav(&dir, photos, seed))
         .await
         .unwrap();
     let asset = app
@@ -619,4 +608,21 @@ pub async fn simulated_asset(
     assert_eq!(import.status, StatusCode::ACCEPTED, "{:?}", import.json());
     app.wait_idle(asset).await;
     (asset, survey, sim)
+}
+
+/// Simulates a small UAV survey (800×600 photos) into `dir`.
+pub fn simulate_uav(dir: &Path, photos: usize, seed: u64) {
+    let options = trestle::simulate::Options {
+        mode: trestle::simulate::Mode::Uav,
+        out: dir.to_path_buf(),
+        photos,
+        seed,
+        width: 800,
+        height: 600,
+        forward_overlap: 0.7,
+        side_overlap: 0.6,
+        years: 1,
+        min_overlap: 0.15,
+    };
+    trestle::simulate::run(&options).unwrap();
 }
