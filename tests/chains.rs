@@ -1,4 +1,5 @@
-//! End to end: a simulated survey with its truth imported yields the truth's chains.
+//! End to end: a simulated survey with its truth imported yields the truth's chains, and a
+//! later survey extends them.
 
 mod common;
 
@@ -12,16 +13,11 @@ async fn simulated_survey_chains_match_the_truth() {
         .get(&format!("/v1/assets/{asset}/progress"))
         .await
         .json();
-    let overlaps = app
-        .get(&format!("/v1/assets/{asset}/overlaps"))
-        .await
-        .json();
-    let matches = app.get(&format!("/v1/assets/{asset}/matches")).await.json();
-    let tasks = app
-        .get(&format!("/v1/tasks?asset={asset}&status=failed"))
-        .await
-        .json();
-    eprintln!("{progress}\n{overlaps}\n{matches}\n{tasks}");
+    assert_eq!(
+        (progress["matched"].as_i64(), progress["failed"].as_i64()),
+        (Some(6), Some(0)),
+        "{progress}"
+    );
     let export: trestle::coco::CocoFile =
         serde_json::from_slice(&app.get(&format!("/v1/assets/{asset}/export")).await.body).unwrap();
     let truth: trestle::coco::CocoFile =
@@ -29,54 +25,16 @@ async fn simulated_survey_chains_match_the_truth() {
     let overlap_truth: trestle::eval::OverlapTruth =
         serde_json::from_slice(&std::fs::read(sim.path().join("overlaps.json")).unwrap()).unwrap();
     let report = trestle::eval::evaluate(&truth, &export, Some(&overlap_truth)).unwrap();
-    eprintln!("{}", report.table());
-    assert!(report.chains.recall >= 0.8, "{}", report.table());
-    assert!(report.chains.precision >= 0.8, "{}", report.table());
-}
-
-/// Uploads the named photos of a simulation into a new external survey and imports their truth.
-async fn survey_of(
-    app: &TestApp,
-    asset: i64,
-    sim: &std::path::Path,
-    names: &[String],
-    captured_on: &str,
-) -> i64 {
-    use axum::http::StatusCode;
-    let survey = app
-        .post(
-            &format!("/v1/assets/{asset}/surveys"),
-            serde_json::json!({"name": captured_on, "captured_on": captured_on, "source": "uav", "detection": "external"}),
-        )
-        .await
-        .json()["id"]
-        .as_i64()
-        .unwrap();
-    let bytes: Vec<(String, Vec<u8>)> = names
-        .iter()
-        .map(|n| {
-            (
-                n.clone(),
-                std::fs::read(sim.join("photos").join(n)).unwrap(),
-            )
-        })
-        .collect();
-    let files: Vec<(&str, &[u8])> = bytes
-        .iter()
-        .map(|(n, b)| (n.as_str(), b.as_slice()))
-        .collect();
-    assert_eq!(app.upload(survey, &files).await.status, StatusCode::CREATED);
-    let truth: trestle::coco::CocoFile =
-        serde_json::from_slice(&std::fs::read(sim.join("truth.json")).unwrap()).unwrap();
-    let import = app
-        .post(
-            &format!("/v1/surveys/{survey}/detections"),
-            serde_json::to_value(&truth).unwrap(),
-        )
-        .await;
-    assert_eq!(import.status, StatusCode::ACCEPTED, "{:?}", import.json());
-    app.wait_idle(asset).await;
-    survey
+    assert!(
+        report.chains.recall >= 0.8 && report.chains.precision >= 0.8,
+        "{}",
+        report.table()
+    );
+    assert!(
+        report.pairwise.unwrap().precision >= 0.95,
+        "{}",
+        report.table()
+    );
 }
 
 #[tokio::test]
@@ -94,7 +52,7 @@ async fn a_later_survey_extends_existing_chains() {
         .json()["id"]
         .as_i64()
         .unwrap();
-    let first = survey_of(&app, asset, sim.path(), &names[..5], "2024-05-01").await;
+    let first = external_survey(&app, asset, sim.path(), &names[..5], "2024-05-01").await;
     let before = app.get(&format!("/v1/assets/{asset}/chains")).await.json();
     let before: Vec<(i64, i64)> = before["items"]
         .as_array()
@@ -104,7 +62,7 @@ async fn a_later_survey_extends_existing_chains() {
         .collect();
     assert!(!before.is_empty(), "the first survey has chains");
 
-    let second = survey_of(&app, asset, sim.path(), &names[5..], "2025-05-01").await;
+    let second = external_survey(&app, asset, sim.path(), &names[5..], "2025-05-01").await;
     let after = app.get(&format!("/v1/assets/{asset}/chains")).await.json();
     let after: Vec<&serde_json::Value> = after["items"].as_array().unwrap().iter().collect();
     let mut grew = 0;

@@ -572,24 +572,35 @@ pub async fn simulated_asset(
         .json()["id"]
         .as_i64()
         .unwrap();
+    let names: Vec<String> = (1..=photos).map(|i| format!("uav_{i:04}.jpg")).collect();
+    let survey = external_survey(app, asset, sim.path(), &names, "2024-05-01").await;
+    (asset, survey, sim)
+}
+
+/// Uploads the named photos of a simulation into a new `detection: external` survey, imports
+/// the truth for them and waits for every task: the survey id.
+pub async fn external_survey(
+    app: &TestApp,
+    asset: i64,
+    sim: &Path,
+    names: &[String],
+    captured_on: &str,
+) -> i64 {
     let survey = app
         .post(
             &format!("/v1/assets/{asset}/surveys"),
-            json!({"name": "flight", "captured_on": "2024-05-01", "source": "uav", "detection": "external"}),
+            json!({"name": captured_on, "captured_on": captured_on, "source": "uav", "detection": "external"}),
         )
         .await
         .json()["id"]
         .as_i64()
         .unwrap();
-    let truth: trestle::coco::CocoFile =
-        serde_json::from_slice(&std::fs::read(sim.path().join("truth.json")).unwrap()).unwrap();
-    let bytes: Vec<(String, Vec<u8>)> = truth
-        .images
+    let bytes: Vec<(String, Vec<u8>)> = names
         .iter()
-        .map(|i| {
+        .map(|n| {
             (
-                i.file_name.clone(),
-                std::fs::read(sim.path().join("photos").join(&i.file_name)).unwrap(),
+                n.clone(),
+                std::fs::read(sim.join("photos").join(n)).unwrap(),
             )
         })
         .collect();
@@ -599,6 +610,8 @@ pub async fn simulated_asset(
         .collect();
     let up = app.upload(survey, &files).await;
     assert_eq!(up.status, StatusCode::CREATED, "{:?}", up.json());
+    let truth: trestle::coco::CocoFile =
+        serde_json::from_slice(&std::fs::read(sim.join("truth.json")).unwrap()).unwrap();
     let import = app
         .post(
             &format!("/v1/surveys/{survey}/detections"),
@@ -607,7 +620,7 @@ pub async fn simulated_asset(
         .await;
     assert_eq!(import.status, StatusCode::ACCEPTED, "{:?}", import.json());
     app.wait_idle(asset).await;
-    (asset, survey, sim)
+    survey
 }
 
 /// Simulates a small UAV survey (800×600 photos) into `dir`.
