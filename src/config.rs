@@ -52,8 +52,10 @@ pub struct MatchingConfig {
     pub min_score: f64,
     /// … plus this many capture-sequence neighbours on each side …
     pub sequence_neighbours: usize,
-    /// … plus photos taken within this many metres (EXIF GPS).
+    /// … plus photos taken within this many metres (EXIF GPS) …
     pub gps_radius_m: f64,
+    /// … plus this many photos taken nearest (EXIF GPS).
+    pub gps_nearest: usize,
 }
 
 impl Default for MatchingConfig {
@@ -73,6 +75,7 @@ impl Default for MatchingConfig {
             min_score: 0.0,
             sequence_neighbours: 2,
             gps_radius_m: 0.0,
+            gps_nearest: 0,
         }
     }
 }

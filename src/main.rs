@@ -79,7 +79,7 @@ enum Command {
         #[arg(long, default_value = "target/bench")]
         work: PathBuf,
         /// Comma-separated: retrieval (the defaults), exhaustive (every pair), k20 (top_k 20),
-        /// gps (plus photos taken within 2.5 m).
+        /// gps (plus photos taken within 2.5 m), gps-nearest (plus the 8 nearest by GPS).
         #[arg(long, default_value = "retrieval,exhaustive")]
         variants: String,
         /// Markdown report; a .json beside it holds the figures.
@@ -234,8 +234,9 @@ fn main() -> anyhow::Result<()> {
                     "exhaustive" => config.matching.top_k = usize::MAX,
                     "k20" => config.matching.top_k = 20,
                     "gps" => config.matching.gps_radius_m = 2.5,
+                    "gps-nearest" => config.matching.gps_nearest = 8,
                     other => {
-                        anyhow::bail!("unknown variant {other:?} (retrieval, exhaustive, k20, gps)")
+                        anyhow::bail!("unknown variant {other:?} (retrieval, exhaustive, k20, gps, gps-nearest)")
                     }
                 }
                 list.push((name.to_string(), config));

@@ -26,6 +26,8 @@ pub struct Ranking {
     pub min_score: f64,
     pub sequence_neighbours: usize,
     pub gps_radius_m: f64,
+    /// The nearest photos by GPS, whatever their distance.
+    pub gps_nearest: usize,
 }
 
 /// Fused score S = a·S_SIFT + (1 - a)·S_CNN, using whichever exists when one is missing.
@@ -74,13 +76,21 @@ pub fn candidates(me: &Photo, others: &[Photo], survey: &[Photo], r: &Ranking) -
         let hi = (pos + r.sequence_neighbours).min(sequence.len() - 1);
         chosen.extend(sequence[lo..=hi].iter().map(|p| p.id));
     }
-    if let (Some(here), true) = (me.gps, r.gps_radius_m > 0.0) {
-        chosen.extend(
-            others
-                .iter()
-                .filter(|o| o.gps.is_some_and(|g| metres(here, g) <= r.gps_radius_m))
-                .map(|o| o.id),
-        );
+    if let Some(here) = me.gps {
+        let mut by_distance: Vec<(f64, i64)> = others
+            .iter()
+            .filter_map(|o| o.gps.map(|g| (metres(here, g), o.id)))
+            .collect();
+        by_distance.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        chosen.extend(by_distance.iter().take(r.gps_nearest).map(|(_, id)| *id));
+        if r.gps_radius_m > 0.0 {
+            chosen.extend(
+                by_distance
+                    .iter()
+                    .take_while(|(d, _)| *d <= r.gps_radius_m)
+                    .map(|(_, id)| *id),
+            );
+        }
     }
     let allowed: HashSet<i64> = others.iter().map(|o| o.id).collect();
     let mut out: Vec<i64> = chosen
@@ -114,6 +124,7 @@ mod tests {
             min_score: 0.1,
             sequence_neighbours: 1,
             gps_radius_m: 0.0,
+            gps_nearest: 0,
         };
         let me = photo(5, None);
         let others = vec![
@@ -137,6 +148,7 @@ mod tests {
             min_score: 0.0,
             sequence_neighbours: 0,
             gps_radius_m: 0.0,
+            gps_nearest: 0,
         };
         let others = vec![photo(1, None), photo(2, None)];
         assert_eq!(
@@ -154,6 +166,7 @@ mod tests {
             min_score: 0.0,
             sequence_neighbours: 0,
             gps_radius_m: 20.0,
+            gps_nearest: 0,
         };
         let mut me = photo(9, Some(0.0));
         me.gps = Some((47.0, 8.0));
@@ -161,6 +174,15 @@ mod tests {
         near.gps = Some((47.0001, 8.0));
         let mut far = photo(2, Some(0.0));
         far.gps = Some((47.01, 8.0));
-        assert_eq!(candidates(&me, &[near, far], &[], &r), vec![1]);
+        assert_eq!(
+            candidates(&me, &[near.clone(), far.clone()], &[], &r),
+            vec![1]
+        );
+        let nearest = Ranking {
+            gps_radius_m: 0.0,
+            gps_nearest: 1,
+            ..r
+        };
+        assert_eq!(candidates(&me, &[far, near], &[], &nearest), vec![1]);
     }
 }

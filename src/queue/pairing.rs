@@ -68,6 +68,7 @@ async fn choose(
         min_score: cfg.min_score,
         sequence_neighbours: cfg.sequence_neighbours,
         gps_radius_m: cfg.gps_radius_m,
+        gps_nearest: cfg.gps_nearest,
     };
     let keep = candidates(&photo(image), &others, &survey, &ranking);
     Ok(others
