@@ -205,7 +205,7 @@ impl AssetResults {
                 file_name: o.file_name.clone(),
                 survey_id: o.survey_id,
                 captured_on: o.captured_on.clone(),
-                detection: clone_detection(&o.detection),
+                detection: o.detection.clone(),
             });
         Chain {
             id: chain.id,
@@ -228,22 +228,6 @@ impl AssetResults {
             updated_at: ts(chain.updated_at),
             occurrences: with_occurrences.then_some(occ),
         }
-    }
-}
-
-fn clone_detection(d: &Detection) -> Detection {
-    Detection {
-        id: d.id,
-        image_id: d.image_id,
-        class: d.class.clone(),
-        score: d.score,
-        bbox: d.bbox,
-        area: d.area,
-        length_px: d.length_px,
-        segmentation: d.segmentation.clone(),
-        source: d.source.clone(),
-        external_id: d.external_id,
-        chain_id: d.chain_id,
     }
 }
 

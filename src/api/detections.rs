@@ -8,9 +8,10 @@ use axum::Json;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use super::auth::{scope, Authorized, Caller};
+use super::auth::{scope, Authorized};
 use super::dto::TaskSummary;
 use super::extract::{ApiJson, ApiPath};
+use super::images::visible_image;
 use super::surveys::visible_survey;
 use super::AppState;
 use crate::coco::{CocoFile, Mask, Segmentation};
@@ -21,7 +22,7 @@ use crate::store::images::{self, Image};
 use crate::store::{begin_write, chains, tasks, Tx};
 
 /// One detection with its COCO RLE mask.
-#[derive(Debug, Serialize, ToSchema)]
+#[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct Detection {
     pub id: i64,
     pub image_id: i64,
@@ -264,20 +265,6 @@ pub async fn import_survey_detections(
             tasks: summaries,
         }),
     ))
-}
-
-async fn visible_image(state: &AppState, caller: &Caller, id: i64) -> ApiResult<Image> {
-    let not_found = || {
-        ApiError::new(
-            ErrorCode::ImageNotFound,
-            format!("image {id} does not exist"),
-        )
-    };
-    let image = images::get(&state.queue.pool, id)
-        .await?
-        .ok_or_else(not_found)?;
-    caller.check_asset(image.asset_id, not_found())?;
-    Ok(image)
 }
 
 #[utoipa::path(put, path = "/v1/images/{image_id}/detections", tag = "detections", request_body = ImageDetections,

@@ -162,7 +162,8 @@ fn not_found(id: i64) -> ApiError {
     )
 }
 
-async fn visible_image(state: &AppState, caller: &Caller, id: i64) -> ApiResult<images::Image> {
+/// The image, if it exists and the caller may see its asset.
+pub async fn visible_image(state: &AppState, caller: &Caller, id: i64) -> ApiResult<images::Image> {
     let image = images::get(&state.queue.pool, id)
         .await?
         .ok_or_else(|| not_found(id))?;

@@ -110,23 +110,17 @@ pub async fn accept(
     let mut checked = Vec::with_capacity(files.len());
     for (index, file) in files.into_iter().enumerate() {
         let (name, blob) = (file.file_name, file.blob);
-        let (verdict, blob) = queue
+        let (verdict, name, blob) = queue
             .cpu
-            .run(move || {
-                let verdict = check(&name, &blob, max_pixels);
-                (
-                    verdict.map(|v| (v, name.clone())).map_err(|r| (r, name)),
-                    blob,
-                )
-            })
+            .run(move || (check(&name, &blob, max_pixels), name, blob))
             .await
             .map_err(|e| StoreError::Io(std::io::Error::other(e)))?;
         match verdict {
-            Ok(((format, w, h), name)) => checked.push((name, blob, format, w, h)),
-            Err((reason, file_name)) => {
+            Ok((format, w, h)) => checked.push((name, blob, format, w, h)),
+            Err(reason) => {
                 return Err(IntakeError::Rejected {
                     index,
-                    file_name,
+                    file_name: name,
                     reason,
                 })
             }
