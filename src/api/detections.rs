@@ -77,8 +77,6 @@ pub struct ImportResult {
 }
 
 pub fn to_dto(d: detections::Detection, chain_id: Option<i64>) -> Detection {
-    let length_px = Mask::from_rle([d.mask_height as u32, d.mask_width as u32], &d.rle)
-        .map_or(0.0, |m| m.approx_length());
     Detection {
         id: d.id,
         image_id: d.image_id,
@@ -86,7 +84,7 @@ pub fn to_dto(d: detections::Detection, chain_id: Option<i64>) -> Detection {
         score: d.score,
         bbox: [d.bbox_x, d.bbox_y, d.bbox_w, d.bbox_h],
         area: d.area,
-        length_px,
+        length_px: d.length_px,
         segmentation: Segmentation::Rle {
             size: [d.mask_height as u32, d.mask_width as u32],
             counts: d.rle,
@@ -142,6 +140,7 @@ fn detection(
         score,
         bbox,
         area: mask.area(),
+        length_px: mask.approx_length(),
         rle: mask.to_rle(),
         mask_width: w,
         mask_height: h,

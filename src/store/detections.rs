@@ -22,6 +22,7 @@ pub struct Detection {
     pub source: String,
     pub external_id: Option<i64>,
     pub created_at: i64,
+    pub length_px: f64,
 }
 
 pub struct NewDetection {
@@ -29,6 +30,8 @@ pub struct NewDetection {
     pub score: Option<f64>,
     pub bbox: [u32; 4],
     pub area: u64,
+    /// Estimated length of a thin region, pixels.
+    pub length_px: f64,
     pub rle: String,
     pub mask_width: u32,
     pub mask_height: u32,
@@ -54,8 +57,8 @@ pub async fn replace(
     for d in new {
         let id: i64 = sqlx::query_scalar(
             "INSERT INTO detections (image_id, asset_id, class, score, bbox_x, bbox_y, bbox_w, bbox_h, area, rle,
-                                     mask_width, mask_height, source, external_id, created_at)
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+                                     mask_width, mask_height, source, external_id, created_at, length_px)
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
         )
         .bind(image_id)
         .bind(asset_id)
@@ -72,6 +75,7 @@ pub async fn replace(
         .bind(source)
         .bind(d.external_id)
         .bind(now)
+        .bind(d.length_px)
         .fetch_one(&mut **tx)
         .await?;
         ids.push(id);
