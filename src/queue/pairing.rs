@@ -42,25 +42,29 @@ async fn choose(
         .collect();
     let weights = Weights::new(bags.values());
     let mine = bags.get(&image.id).map(|b| weights.vector(b));
-    let photo = |i: &images::Image| {
-        let s_sift = match (&mine, bags.get(&i.id)) {
-            (Some(m), Some(b)) => Some(cosine(m, &weights.vector(b))),
-            _ => None,
-        };
-        Photo {
-            id: i.id,
-            survey_id: i.survey_id,
-            order: (i.captured_at.clone(), i.id),
-            gps: i.gps_lat.zip(i.gps_lon),
-            s_sift,
-            s_cnn: None,
-        }
+    let place = |i: &images::Image| Photo {
+        id: i.id,
+        survey_id: i.survey_id,
+        order: (i.captured_at.clone(), i.id),
+        gps: i.gps_lat.zip(i.gps_lon),
+        s_sift: None,
+        s_cnn: None,
     };
-    let others: Vec<Photo> = earlier.iter().map(photo).collect();
+    // Scores only for the photos that can be chosen; the survey gives the capture sequence.
+    let others: Vec<Photo> = earlier
+        .iter()
+        .map(|i| Photo {
+            s_sift: mine
+                .as_ref()
+                .zip(bags.get(&i.id))
+                .map(|(m, b)| cosine(m, &weights.vector(b))),
+            ..place(i)
+        })
+        .collect();
     let survey: Vec<Photo> = images::for_survey(&queue.pool, image.survey_id)
         .await?
         .iter()
-        .map(photo)
+        .map(place)
         .collect();
     let ranking = Ranking {
         top_k: cfg.top_k,
@@ -70,7 +74,7 @@ async fn choose(
         gps_radius_m: cfg.gps_radius_m,
         gps_nearest: cfg.gps_nearest,
     };
-    let keep = candidates(&photo(image), &others, &survey, &ranking);
+    let keep = candidates(&place(image), &others, &survey, &ranking);
     Ok(others
         .into_iter()
         .filter(|o| keep.contains(&o.id))
