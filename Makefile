@@ -2,7 +2,7 @@
 LISTEN ?= 127.0.0.1:8080
 DATA_DIR ?= ./data
 
-.PHONY: run test bootstrap build lint openapi
+.PHONY: run test bootstrap build lint openapi demo
 
 bootstrap:
 	./scripts/bootstrap
@@ -13,11 +13,16 @@ build: bootstrap
 run: build
 	./target/release/trestle serve --listen $(LISTEN) --data-dir $(DATA_DIR)
 
-lint: bootstrap
+lint:
+	./scripts/bootstrap --test
 	cargo clippy --locked --all-targets -- -D warnings
 
 test: lint
 	cargo test --locked
+
+# A small simulated survey through the service on ./data; then `make run` and open /ui/.
+demo: build
+	./target/release/trestle demo --data-dir $(DATA_DIR)
 
 # Rewrites the committed spec after an API change (the drift test compares against it).
 openapi:

@@ -113,19 +113,28 @@ impl Client {
     }
 }
 
-async fn run_variant(
-    input: &Path,
-    work: &Path,
-    label: &str,
-    mut config: Config,
-) -> anyhow::Result<VariantResult> {
-    let data = work.join(label);
-    if data.exists() {
-        std::fs::remove_dir_all(&data)?;
-    }
-    config.data_dir = data;
-    config.rate_limit.per_second = 0.0;
+/// The service running in process on 127.0.0.1, with a client holding its admin key.
+struct Running {
+    service: Service,
+    server: tokio::task::JoinHandle<std::io::Result<()>>,
+    client: Client,
+}
+
+async fn serve(config: Config) -> anyhow::Result<Running> {
+    let key_file = config.data_dir.join("admin.key");
     let service = Service::start(config).await?;
+    let key = match service.new_admin_key.clone() {
+        Some(k) => k,
+        None => std::fs::read_to_string(&key_file)
+            .map_err(|e| {
+                anyhow::anyhow!(
+                    "{}: {e} (the admin key of this data dir)",
+                    key_file.display()
+                )
+            })?
+            .trim()
+            .to_string(),
+    };
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
     let base = format!("http://{}", listener.local_addr()?);
     let app = service.router();
@@ -135,20 +144,36 @@ async fn run_variant(
             .timeout(Duration::from_secs(600))
             .build()?,
         base,
-        key: service
-            .new_admin_key
-            .clone()
-            .ok_or_else(|| anyhow::anyhow!("a fresh data dir has an admin key"))?,
+        key,
     };
+    Ok(Running {
+        service,
+        server,
+        client,
+    })
+}
 
-    let truth: CocoFile = serde_json::from_slice(&std::fs::read(input.join("truth.json"))?)?;
+impl Running {
+    async fn stop(self) {
+        self.server.abort();
+        self.service.workers.shutdown().await;
+    }
+}
+
+/// Uploads a simulated survey (each of its surveys) into a new asset named `name`, imports the
+/// truth detections and waits for every task: the asset id and the photos uploaded.
+async fn process(
+    client: &Client,
+    input: &Path,
+    name: &str,
+    truth: &CocoFile,
+) -> anyhow::Result<(i64, usize)> {
     let plan: Value = serde_json::from_slice(&std::fs::read(input.join("surveys.json"))?)?;
-    let started = Instant::now();
     let asset = client
         .send(
             reqwest::Method::POST,
             "/v1/assets",
-            Some(json!({"name": format!("bench {label}")})),
+            Some(json!({"name": name})),
         )
         .await?["id"]
         .as_i64()
@@ -232,7 +257,16 @@ async fn run_variant(
         }
         tokio::time::sleep(Duration::from_millis(250)).await;
     }
-    let wall = started.elapsed().as_secs_f64();
+    Ok((asset, photos))
+}
+
+/// The asset's export scored against the truth.
+async fn score(
+    client: &Client,
+    asset: i64,
+    input: &Path,
+    truth: &CocoFile,
+) -> anyhow::Result<Report> {
     let export: CocoFile = serde_json::from_value(
         client
             .send(
@@ -245,8 +279,29 @@ async fn run_variant(
     let overlaps: Option<OverlapTruth> = std::fs::read(input.join("overlaps.json"))
         .ok()
         .and_then(|b| serde_json::from_slice(&b).ok());
-    let report = evaluate(&truth, &export, overlaps.as_ref())?;
+    Ok(evaluate(truth, &export, overlaps.as_ref())?)
+}
 
+async fn run_variant(
+    input: &Path,
+    work: &Path,
+    label: &str,
+    mut config: Config,
+) -> anyhow::Result<VariantResult> {
+    let data = work.join(label);
+    if data.exists() {
+        std::fs::remove_dir_all(&data)?;
+    }
+    config.data_dir = data;
+    config.rate_limit.per_second = 0.0;
+    let running = serve(config).await?;
+    let truth: CocoFile = serde_json::from_slice(&std::fs::read(input.join("truth.json"))?)?;
+    let started = Instant::now();
+    let (asset, photos) =
+        process(&running.client, input, &format!("bench {label}"), &truth).await?;
+    let wall = started.elapsed().as_secs_f64();
+    let report = score(&running.client, asset, input, &truth).await?;
+    let service = &running.service;
     let pool = &service.state.queue.pool;
     let rows: Vec<(String, i64)> = sqlx::query_as("SELECT kind, finished_at - started_at FROM tasks WHERE asset_id = ? AND status = 'succeeded' AND started_at IS NOT NULL")
         .bind(asset)
@@ -277,8 +332,7 @@ async fn run_variant(
             .bind(asset)
             .fetch_one(pool)
             .await?;
-    server.abort();
-    service.workers.shutdown().await;
+    running.stop().await;
     let n = photos as i64;
     Ok(VariantResult {
         label: label.to_string(),
@@ -291,6 +345,18 @@ async fn run_variant(
         stages,
         report,
     })
+}
+
+/// `trestle demo`: one simulated survey through the service on `config.data_dir` (kept, so the
+/// viewer shows it afterwards): the asset id and its scores.
+pub async fn demo(input: &Path, config: Config) -> anyhow::Result<(i64, Report)> {
+    let running = serve(config).await?;
+    let truth: CocoFile = serde_json::from_slice(&std::fs::read(input.join("truth.json"))?)?;
+    let name = format!("demo {}", chrono::Utc::now().format("%Y-%m-%d %H:%M"));
+    let (asset, _) = process(&running.client, input, &name, &truth).await?;
+    let report = score(&running.client, asset, input, &truth).await?;
+    running.stop().await;
+    Ok((asset, report))
 }
 
 pub async fn run(opts: &BenchOptions) -> anyhow::Result<BenchResult> {

@@ -35,6 +35,9 @@ pub struct MatchingConfig {
     pub ratio: f32,
     /// A photo pair needs this many geometric inliers to count as overlapping.
     pub min_inliers: usize,
+    /// Geometric verification (MAGSAC homography / fundamental matrix) and mask agreement.
+    /// Off is the paper's rule, kept for comparison: every ratio-test match votes.
+    pub verify: bool,
     /// Keypoints within this many pixels of a ruler are dropped.
     pub utility_dilate_px: i64,
     /// Keypoint matches within this many pixels of a detection vote for it (thin cracks).
@@ -65,6 +68,7 @@ impl Default for MatchingConfig {
             max_features: 6000,
             ratio: 0.8,
             min_inliers: 15,
+            verify: true,
             utility_dilate_px: 8,
             vote_dilate_px: 10,
             min_votes: 3,
@@ -108,6 +112,12 @@ pub struct Limits {
     pub upload_timeout_secs: u64,
     /// Most unfinished tasks before new work is refused with 503.
     pub max_pending_tasks: i64,
+    /// Widest picture (overlay, chain or pair view) that may be asked for, pixels.
+    pub max_render_width: u32,
+    /// A picture not drawn within this is refused with 503 (ask again later).
+    pub render_timeout_secs: u64,
+    /// The cache of drawn pictures is kept under this size, bytes.
+    pub render_cache_bytes: u64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -181,6 +191,9 @@ impl Default for Limits {
             request_timeout_secs: 30,
             upload_timeout_secs: 900,
             max_pending_tasks: 200_000,
+            max_render_width: 4096,
+            render_timeout_secs: 20,
+            render_cache_bytes: 512 << 20,
         }
     }
 }

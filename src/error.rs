@@ -60,6 +60,7 @@ error_table! {
     TaskNotCancelable   => CONFLICT,               InvalidRequest, "task_not_cancelable";
     SurveyNotExternal   => CONFLICT,               InvalidRequest, "survey_not_external";
     ChainNotFound       => NOT_FOUND,              NotFound,       "chain_not_found";
+    OverlapNotFound     => NOT_FOUND,              NotFound,       "overlap_not_found";
     InvalidMask         => UNPROCESSABLE_ENTITY,   InvalidRequest, "invalid_mask";
     PayloadTooLarge     => PAYLOAD_TOO_LARGE,      Limit,          "payload_too_large";
     TooManyFiles        => PAYLOAD_TOO_LARGE,      Limit,          "too_many_files";
@@ -71,6 +72,7 @@ error_table! {
     Internal            => INTERNAL_SERVER_ERROR,  Internal,       "internal";
     QueueFull           => SERVICE_UNAVAILABLE,    Unavailable,    "queue_full";
     ShuttingDown        => SERVICE_UNAVAILABLE,    Unavailable,    "shutting_down";
+    RenderTimeout       => SERVICE_UNAVAILABLE,    Unavailable,    "render_timeout";
     InsufficientStorage => INSUFFICIENT_STORAGE,   Unavailable,    "insufficient_storage";
 }
 

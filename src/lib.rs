@@ -9,6 +9,7 @@ pub mod error;
 pub mod eval;
 pub mod index;
 pub mod queue;
+pub mod render;
 pub mod simulate;
 pub mod store;
 pub mod vision;
@@ -43,12 +44,20 @@ impl Service {
         std::fs::create_dir_all(&config.data_dir)?;
         let pool = store::open(&config.db_path()).await?;
         let blobs = BlobStore::open(&config.data_dir).await?;
+        let runtime_dir = config.models.dir.clone();
+        let library = config.models.onnxruntime.clone();
+        let sessions = config.queue.cpu_threads;
+        let runtime = tokio::task::spawn_blocking(move || {
+            vision::runtime::load(&runtime_dir, &library, sessions)
+        })
+        .await?;
         let queue = Queue {
             pool: pool.clone(),
             blobs,
             cpu: CpuPool::new(config.queue.cpu_threads),
             config: config.clone(),
             wake: Arc::new(Notify::new()),
+            descriptor: runtime.descriptor.clone(),
         };
 
         // Nothing else runs yet: every `processing` task was orphaned by the last exit, and
@@ -63,11 +72,6 @@ impl Service {
         queue::sweep_orphans(&queue, Duration::ZERO).await?;
 
         let new_admin_key = ensure_admin_key(&queue).await?;
-        let runtime_dir = config.models.dir.clone();
-        let library = config.models.onnxruntime.clone();
-        let runtime =
-            tokio::task::spawn_blocking(move || vision::runtime::load(&runtime_dir, &library))
-                .await?;
         match &runtime.onnxruntime {
             Ok(info) => {
                 tracing::info!(onnxruntime = %info, models = runtime.models.len(), "models loaded")
@@ -93,6 +97,7 @@ impl Service {
             metrics: api::metrics_handle(),
             task_kinds,
             shutting_down: Arc::new(AtomicBool::new(false)),
+            pictures: CpuPool::new(crate::config::cores().div_ceil(2)),
         };
         Ok(Self {
             state,

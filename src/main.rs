@@ -79,12 +79,27 @@ enum Command {
         #[arg(long, default_value = "target/bench")]
         work: PathBuf,
         /// Comma-separated: retrieval (the defaults), exhaustive (every pair), k20 (top_k 20),
-        /// gps (plus photos taken within 2.5 m), gps-nearest (plus the 8 nearest by GPS).
+        /// gps (plus photos taken within 2.5 m), gps-nearest (plus the 8 nearest by GPS),
+        /// sift (S = S_SIFT), cnn (S = S_CNN), alpha=A (S = A·S_SIFT + (1-A)·S_CNN),
+        /// votes-only (the paper's rule: votes from ratio-test matches, no geometric check).
         #[arg(long, default_value = "retrieval,exhaustive")]
         variants: String,
         /// Markdown report; a .json beside it holds the figures.
         #[arg(long)]
         out: Option<PathBuf>,
+    },
+    /// Simulate a small survey procedurally, run it through the service on --data-dir (kept, for
+    /// the viewer) and print its chain metrics. Do not run it while a server uses the same data dir.
+    Demo {
+        #[arg(long, default_value = "data")]
+        data_dir: PathBuf,
+        #[arg(long, default_value_t = 24)]
+        photos: usize,
+        #[arg(long, default_value_t = 7)]
+        seed: u64,
+        /// Where the simulated photos are written.
+        #[arg(long, default_value = "target/demo")]
+        work: PathBuf,
     },
     /// Train the visual vocabulary (k-means on RootSIFT) from folders of photos.
     Vocab {
@@ -235,9 +250,15 @@ fn main() -> anyhow::Result<()> {
                     "k20" => config.matching.top_k = 20,
                     "gps" => config.matching.gps_radius_m = 2.5,
                     "gps-nearest" => config.matching.gps_nearest = 8,
-                    other => {
-                        anyhow::bail!("unknown variant {other:?} (retrieval, exhaustive, k20, gps, gps-nearest)")
-                    }
+                    "sift" => config.matching.alpha = 1.0,
+                    "cnn" => config.matching.alpha = 0.0,
+                    "votes-only" => config.matching.verify = false,
+                    other => match other.strip_prefix("alpha=").map(str::parse::<f64>) {
+                        Some(Ok(a)) if (0.0..=1.0).contains(&a) => config.matching.alpha = a,
+                        _ => anyhow::bail!(
+                            "unknown variant {other:?} (retrieval, exhaustive, k20, gps, gps-nearest, sift, cnn, alpha=A, votes-only)"
+                        ),
+                    },
                 }
                 list.push((name.to_string(), config));
             }
@@ -259,6 +280,50 @@ fn main() -> anyhow::Result<()> {
                     serde_json::to_string_pretty(&result)?,
                 )?;
             }
+            Ok(())
+        }
+        Command::Demo {
+            data_dir,
+            photos,
+            seed,
+            work,
+        } => {
+            init_logging(&Config {
+                log_level: "warn".into(),
+                ..Config::default()
+            });
+            let input = work.join(format!("uav-{photos}-{seed}"));
+            if !input.join("truth.json").exists() {
+                eprintln!(
+                    "demo: simulating {photos} drone photos of a cracked wall into {}",
+                    input.display()
+                );
+                trestle::simulate::run(&trestle::simulate::Options {
+                    mode: trestle::simulate::Mode::Uav,
+                    out: input.clone(),
+                    photos,
+                    seed,
+                    width: 1600,
+                    height: 1200,
+                    forward_overlap: 0.7,
+                    side_overlap: 0.6,
+                    years: 1,
+                    min_overlap: 0.15,
+                })?;
+            }
+            let mut config = Config::load(cli.config.as_deref(), serde_json::json!({}))?;
+            config.data_dir = data_dir.clone();
+            eprintln!("demo: uploading, importing the truth detections, matching (about a minute)");
+            let (asset, report) = tokio::runtime::Builder::new_multi_thread()
+                .enable_all()
+                .build()?
+                .block_on(trestle::bench::demo(&input, config))?;
+            print!("{}", report.table());
+            println!(
+                "\nAsset {asset} is in {}. Serve it (`make run`), open http://127.0.0.1:8080/ui/#/assets/{asset} and paste the key in {}.",
+                data_dir.display(),
+                data_dir.join("admin.key").display()
+            );
             Ok(())
         }
         Command::Vocab {

@@ -17,6 +17,8 @@ struct Fixture {
     image: i64,
     task: i64,
     key: i64,
+    /// A matched photo pair of the asset.
+    pair: (i64, i64),
 }
 
 fn concrete(path: &str, f: &Fixture) -> String {
@@ -26,6 +28,8 @@ fn concrete(path: &str, f: &Fixture) -> String {
         .replace("{task_id}", &f.task.to_string())
         .replace("{key_id}", &f.key.to_string())
         .replace("{chain_id}", &f.chain.to_string())
+        .replace("{image_a}", &f.pair.0.to_string())
+        .replace("{image_b}", &f.pair.1.to_string())
 }
 
 fn request(method: &Method, template: &str, path: &str, key: Option<&str>) -> Request<Body> {
@@ -106,6 +110,16 @@ async fn every_route_enforces_its_key_scope_and_asset() {
         )
         .await
         .json();
+    let overlaps = app
+        .get(&format!("/v1/assets/{asset}/overlaps"))
+        .await
+        .json();
+    let pair = (
+        overlaps["items"][0]["image_a"]
+            .as_i64()
+            .expect("a matched pair"),
+        overlaps["items"][0]["image_b"].as_i64().unwrap(),
+    );
     let f = Fixture {
         chain,
         asset,
@@ -113,6 +127,7 @@ async fn every_route_enforces_its_key_scope_and_asset() {
         image,
         task,
         key: victim["id"].as_i64().unwrap(),
+        pair,
     };
 
     let revoked = app

@@ -35,6 +35,18 @@ async fn simulated_survey_chains_match_the_truth() {
         "{}",
         report.table()
     );
+    // Retrieval scored the pairs with both the bag of words and the CNN descriptor.
+    let overlaps = app
+        .get(&format!("/v1/assets/{asset}/overlaps"))
+        .await
+        .json();
+    let items = overlaps["items"].as_array().unwrap();
+    assert!(!items.is_empty());
+    for o in items {
+        let (sift, cnn) = (o["s_sift"].as_f64(), o["s_cnn"].as_f64());
+        assert!(sift.is_some_and(|s| (0.0..=1.0001).contains(&s)), "{o}");
+        assert!(cnn.is_some_and(|s| (-1.0..=1.0001).contains(&s)), "{o}");
+    }
 }
 
 #[tokio::test]

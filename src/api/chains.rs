@@ -116,16 +116,16 @@ pub struct DefectMatchList {
 }
 
 /// Everything needed to describe an asset's chains, loaded once.
-struct AssetResults {
+pub(super) struct AssetResults {
     chains: Vec<chains::Chain>,
     members: HashMap<i64, Vec<i64>>,
-    detections: HashMap<i64, detections::Detection>,
-    images: HashMap<i64, images::Image>,
+    pub(super) detections: HashMap<i64, detections::Detection>,
+    pub(super) images: HashMap<i64, images::Image>,
     surveys: HashMap<i64, surveys::Survey>,
 }
 
 impl AssetResults {
-    async fn load(state: &AppState, asset_id: i64) -> ApiResult<Self> {
+    pub(super) async fn load(state: &AppState, asset_id: i64) -> ApiResult<Self> {
         let pool = &state.queue.pool;
         let (survey_rows, _) = surveys::list(
             pool,
@@ -153,7 +153,8 @@ impl AssetResults {
         })
     }
 
-    fn occurrences(&self, chain_id: i64) -> Vec<Occurrence> {
+    /// The chain's occurrences, oldest survey first.
+    pub(super) fn occurrences(&self, chain_id: i64) -> Vec<Occurrence> {
         let mut out: Vec<Occurrence> = self
             .members
             .get(&chain_id)

@@ -437,7 +437,7 @@ mod tests {
     }
 }
 
-async fn send_file(
+pub(super) async fn send_file(
     path: &std::path::Path,
     content_type: &str,
     etag: &str,

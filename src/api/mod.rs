@@ -9,9 +9,11 @@ pub mod extract;
 pub mod images;
 pub mod keys;
 pub mod ops;
+pub mod pictures;
 pub mod request_id;
 pub mod surveys;
 pub mod tasks;
+pub mod ui;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};
@@ -42,6 +44,8 @@ pub struct AppState {
     pub limiter: Arc<auth::RateLimiter>,
     pub task_kinds: Arc<Vec<&'static str>>,
     pub shutting_down: Arc<AtomicBool>,
+    /// Drawing pictures has its own small pool, so viewers are not queued behind matching.
+    pub pictures: crate::queue::CpuPool,
 }
 
 impl AppState {
@@ -84,6 +88,7 @@ pub fn metrics_handle() -> PrometheusHandle {
         (name = "images", description = "Photos"),
         (name = "detections", description = "Defects and utilities found in photos"),
         (name = "chains", description = "One physical defect each, with every photo it appears in; matched pairs; the COCO export"),
+        (name = "pictures", description = "Overlays and views to look at: detections drawn on a photo, a chain across its photos, a matched pair"),
         (name = "tasks", description = "Queued work"),
         (name = "keys", description = "API keys"),
         (name = "ops", description = "Health, readiness and metrics"),
@@ -188,6 +193,10 @@ pub fn api_router() -> (Router<AppState>, OpenApiDoc) {
         .routes(routes!(chains::list_overlaps))
         .routes(routes!(chains::list_matches))
         .routes(routes!(chains::export_asset))
+        .routes(routes!(pictures::image_overlay_png))
+        .routes(routes!(pictures::image_overlay_jpg))
+        .routes(routes!(pictures::chain_view))
+        .routes(routes!(pictures::overlap_view))
         .routes(routes!(tasks::list_tasks))
         .routes(routes!(tasks::get_task))
         .routes(routes!(tasks::cancel_task))
@@ -206,6 +215,7 @@ pub fn openapi() -> OpenApiDoc {
 pub fn router(state: AppState) -> Router {
     let (api, doc) = api_router();
     api.merge(SwaggerUi::new("/docs").url("/openapi.json", doc))
+        .merge(ui::router())
         .fallback(|| async { ApiError::new(ErrorCode::RouteNotFound, "no such route") })
         .layer(DefaultBodyLimit::disable())
         .layer(from_fn_with_state(state.clone(), deadline))

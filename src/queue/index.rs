@@ -1,5 +1,5 @@
-//! `index`: RootSIFT features of a photo, rulers masked out, and its bag of visual words,
-//! stored once; then its matching.
+//! `index`: RootSIFT features of a photo, rulers masked out, its bag of visual words and its
+//! CNN descriptor (rulers painted out), stored once; then its matching.
 
 use async_trait::async_trait;
 
@@ -35,10 +35,12 @@ impl TaskHandler for Index {
             .filter(|d| MASKED_OUT.contains(&d.class.as_str()))
             .collect();
         let key = utility_key(&utilities);
+        let descriptor = queue.descriptor.clone();
         let fresh = matches::utility_key(&queue.pool, image_id)
             .await?
             .as_deref()
             == Some(key.as_str())
+            && (descriptor.is_none() || matches::has_descriptor(&queue.pool, image_id).await?)
             && tokio::fs::try_exists(queue.blobs.features_path(image_id))
                 .await
                 .unwrap_or(false);
@@ -49,9 +51,9 @@ impl TaskHandler for Index {
             return ctx.succeed(tx, task).await;
         }
         let path = queue.blobs.path(&image.sha256);
-        let (features, bag) = queue
+        let (features, bag, cnn) = queue
             .cpu
-            .run(move || -> Result<_, FeatureError> {
+            .run(move || -> Result<_, String> {
                 let masked = regions(&utilities, cfg.utility_dilate_px);
                 let settings = Settings {
                     max_side: cfg.max_side,
@@ -62,19 +64,25 @@ impl TaskHandler for Index {
                         .iter()
                         .any(|r| r.dilated.contains(f64::from(x), f64::from(y)))
                 };
-                let features = extract(&path, settings, |x, y| !on_ruler(x, y))?;
+                let failed = |e: FeatureError| format!("features: {e}");
+                let features = extract(&path, settings, |x, y| !on_ruler(x, y)).map_err(failed)?;
                 let bag = if cfg.vocabulary.exists() {
+                    let mut vocabulary = Vocabulary::load(&cfg.vocabulary).map_err(failed)?;
                     Some(Bag::from_words(
-                        &Vocabulary::load(&cfg.vocabulary)?.assign(&features)?,
+                        &vocabulary.assign(&features).map_err(failed)?,
                     ))
                 } else {
                     None
                 };
-                Ok((features, bag))
+                let cnn = descriptor
+                    .map(|d| d.describe(&path, on_ruler))
+                    .transpose()
+                    .map_err(|e| format!("descriptor: {e}"))?;
+                Ok((features, bag, cnn))
             })
             .await
             .map_err(|e| TaskError::Transient(format!("index worker: {e}")))?
-            .map_err(|e| TaskError::Input(format!("features: {e}")))?;
+            .map_err(TaskError::Input)?;
         queue
             .blobs
             .write_features(image_id, features.encode())
@@ -82,7 +90,16 @@ impl TaskHandler for Index {
             .map_err(|e| TaskError::Transient(format!("writing features: {e}")))?;
         let mut tx = ctx.begin().await?;
         let words = bag.map(|b| b.encode());
-        matches::set_index(&mut tx, image_id, image.asset_id, words.as_deref(), &key).await?;
+        let cnn = cnn.map(|v| crate::vision::descriptor::encode(&v));
+        matches::set_index(
+            &mut tx,
+            image_id,
+            image.asset_id,
+            words.as_deref(),
+            cnn.as_deref(),
+            &key,
+        )
+        .await?;
         images::set_stage(&mut tx, image_id, Stage::Indexed).await?;
         enqueue_match(ctx, &mut tx, &image).await?;
         ctx.succeed(tx, task).await

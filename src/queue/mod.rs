@@ -111,6 +111,8 @@ pub struct Queue {
     pub config: Arc<Config>,
     pub cpu: CpuPool,
     pub wake: Arc<Notify>,
+    /// The CNN descriptor of retrieval, if models.toml lists one.
+    pub descriptor: Option<Arc<crate::vision::descriptor::Descriptor>>,
 }
 
 impl Queue {

@@ -11,20 +11,27 @@ use crate::index::bow::{cosine, Bag, Weights};
 use crate::index::{candidates, fused, Photo, Ranking};
 use crate::store::detections::{self, Detection};
 use crate::store::images::{self, Stage};
-use crate::store::matches::{self, NewOverlap};
+use crate::store::matches::{self, NewOverlap, PointPair};
 use crate::store::tasks::{self, Task};
+use crate::vision::descriptor;
 use crate::vision::features::Features;
 use crate::vision::geometry::inverse;
-use crate::vision::matching::{mutual_matches, verify, Index, MatchSettings, Model};
+use crate::vision::matching::{mutual_matches, verify, Index, MatchSettings, Model, Verified};
 use crate::vision::votes::{agreement, votes};
 
 pub struct Match;
 
 struct Candidate {
-    image_id: i64,
+    scores: Scores,
     features: Vec<u8>,
     defects: Vec<Detection>,
+}
+
+/// A chosen photo and its retrieval scores.
+struct Scores {
+    image_id: i64,
     s_sift: Option<f64>,
+    s_cnn: Option<f64>,
     s: Option<f64>,
 }
 
@@ -33,7 +40,7 @@ async fn choose(
     queue: &crate::queue::Queue,
     image: &images::Image,
     earlier: &[images::Image],
-) -> Result<Vec<(i64, Option<f64>, Option<f64>)>, TaskError> {
+) -> Result<Vec<Scores>, TaskError> {
     let cfg = &queue.config.matching;
     let bags: HashMap<i64, Bag> = matches::words(&queue.pool, image.asset_id)
         .await?
@@ -42,6 +49,12 @@ async fn choose(
         .collect();
     let weights = Weights::new(bags.values());
     let mine = bags.get(&image.id).map(|b| weights.vector(b));
+    let cnn: HashMap<i64, Vec<f32>> = matches::descriptors(&queue.pool, image.asset_id)
+        .await?
+        .into_iter()
+        .map(|(id, bytes)| (id, descriptor::decode(&bytes)))
+        .collect();
+    let my_cnn = cnn.get(&image.id);
     let place = |i: &images::Image| Photo {
         id: i.id,
         survey_id: i.survey_id,
@@ -58,6 +71,9 @@ async fn choose(
                 .as_ref()
                 .zip(bags.get(&i.id))
                 .map(|(m, b)| cosine(m, &weights.vector(b))),
+            s_cnn: my_cnn
+                .zip(cnn.get(&i.id))
+                .and_then(|(m, o)| descriptor::similarity(m, o)),
             ..place(i)
         })
         .collect();
@@ -78,12 +94,38 @@ async fn choose(
     Ok(others
         .into_iter()
         .filter(|o| keep.contains(&o.id))
-        .map(|o| (o.id, o.s_sift, fused(o.s_sift, o.s_cnn, cfg.alpha)))
+        .map(|o| Scores {
+            image_id: o.id,
+            s_sift: o.s_sift,
+            s_cnn: o.s_cnn,
+            s: fused(o.s_sift, o.s_cnn, cfg.alpha),
+        })
         .collect())
 }
 
-/// A defect match found in a pair: (detection, image) at each end, votes, mask agreement.
-type Found = ((i64, i64), (i64, i64), i64, Option<f64>);
+/// A defect match found in a pair: (detection, image) at each end, votes, mask agreement and
+/// the keypoint matches that voted.
+type Found = ((i64, i64), (i64, i64), i64, Option<f64>, Vec<PointPair>);
+
+/// At most this many inliers of a pair are kept for drawing, evenly spread over all of them.
+const DRAWN_INLIERS: usize = 300;
+
+fn point_pairs(
+    a: &Features,
+    b: &Features,
+    matches: &[(usize, usize)],
+    cap: usize,
+) -> Vec<PointPair> {
+    let step = matches.len().div_ceil(cap.max(1)).max(1);
+    matches
+        .iter()
+        .step_by(step)
+        .map(|&(i, j)| {
+            let (ka, kb) = (a.keypoints[i], b.keypoints[j]);
+            [ka.x, ka.y, kb.x, kb.y]
+        })
+        .collect()
+}
 
 struct PairResult {
     overlap: NewOverlap,
@@ -94,6 +136,16 @@ fn defects_of(dets: Vec<Detection>) -> Vec<Detection> {
     dets.into_iter()
         .filter(|d| !NOT_DEFECTS.contains(&d.class.as_str()))
         .collect()
+}
+
+/// The paper's rule, for comparison: the ratio-test matches themselves, no model.
+fn unverified(tentative: &[(usize, usize)], min_matches: usize) -> Option<Verified> {
+    (tentative.len() >= min_matches).then(|| Verified {
+        model: Model::Fundamental,
+        homography: None,
+        inliers: tentative.to_vec(),
+        tentative: tentative.len(),
+    })
 }
 
 /// The whole pairing of one photo, on the CPU pool.
@@ -118,29 +170,40 @@ fn pair_all(
         let mut ib = Index::new(&fb).map_err(|e| e.to_string())?;
         let tentative = mutual_matches(&fa, &mut ia, &fb, &mut ib, settings.ratio)
             .map_err(|e| e.to_string())?;
-        let verified = verify(&fa, &fb, &tentative, &settings).map_err(|e| e.to_string())?;
+        let verified = if cfg.verify {
+            verify(&fa, &fb, &tentative, &settings).map_err(|e| e.to_string())?
+        } else {
+            unverified(&tentative, settings.min_inliers)
+        };
         let mut result = PairResult {
             overlap: NewOverlap {
                 image_a: image_id,
-                image_b: c.image_id,
-                s_sift: c.s_sift,
-                s_cnn: None,
-                s: c.s,
+                image_b: c.scores.image_id,
+                s_sift: c.scores.s_sift,
+                s_cnn: c.scores.s_cnn,
+                s: c.scores.s,
                 tentative: tentative.len() as i64,
                 inliers: verified.as_ref().map_or(0, |v| v.inliers.len() as i64),
-                model: verified.as_ref().map(|v| match v.model {
-                    Model::Homography => "homography",
-                    Model::Fundamental => "fundamental",
-                }),
+                model: verified
+                    .as_ref()
+                    .filter(|_| cfg.verify)
+                    .map(|v| match v.model {
+                        Model::Homography => "homography",
+                        Model::Fundamental => "fundamental",
+                    }),
                 verified: verified.is_some(),
                 homography: None,
+                points: verified
+                    .as_ref()
+                    .map(|v| point_pairs(&fa, &fb, &v.inliers, DRAWN_INLIERS))
+                    .unwrap_or_default(),
             },
             defects: vec![],
         };
         if let Some(v) = verified {
             // Stored with the pair oriented image_a < image_b.
             let h_ab = v.homography;
-            let stored = if image_id < c.image_id {
+            let stored = if image_id < c.scores.image_id {
                 h_ab
             } else {
                 h_ab.as_ref().and_then(inverse)
@@ -148,7 +211,8 @@ fn pair_all(
             result.overlap.homography =
                 stored.map(|h| serde_json::to_string(&h).unwrap_or_default());
             let rb = regions(&c.defects, cfg.vote_dilate_px);
-            for ((da, db), n) in votes(&fa, &fb, &v.inliers, &ra, &rb) {
+            for ((da, db), voters) in votes(&fa, &fb, &v.inliers, &ra, &rb) {
+                let n = voters.len();
                 if n < cfg.min_votes {
                     continue;
                 }
@@ -174,9 +238,13 @@ fn pair_all(
                 if agree.is_some_and(|g| g < cfg.min_agreement) {
                     continue;
                 }
-                result
-                    .defects
-                    .push(((da, image_id), (db, c.image_id), n as i64, agree));
+                result.defects.push((
+                    (da, image_id),
+                    (db, c.scores.image_id),
+                    n as i64,
+                    agree,
+                    point_pairs(&fa, &fb, &voters, usize::MAX),
+                ));
             }
         }
         out.push(result);
@@ -215,25 +283,28 @@ impl TaskHandler for Match {
         let older = images::changed_before(&queue.pool, &image).await?;
         let mut chosen = choose(queue, &image, &older).await?;
         for other in matches::paired_with(&queue.pool, image_id).await? {
-            if older.iter().any(|o| o.id == other) && !chosen.iter().any(|c| c.0 == other) {
-                chosen.push((other, None, None));
+            if older.iter().any(|o| o.id == other) && !chosen.iter().any(|c| c.image_id == other) {
+                chosen.push(Scores {
+                    image_id: other,
+                    s_sift: None,
+                    s_cnn: None,
+                    s: None,
+                });
             }
         }
         let mut candidates = Vec::new();
-        for (other, s_sift, s) in chosen {
-            let Ok(features) = read(other).await else {
+        for scores in chosen {
+            let Ok(features) = read(scores.image_id).await else {
                 continue;
             };
-            let defects = defects_of(detections::for_image(&queue.pool, other).await?);
+            let defects = defects_of(detections::for_image(&queue.pool, scores.image_id).await?);
             candidates.push(Candidate {
-                image_id: other,
+                scores,
                 features,
                 defects,
-                s_sift,
-                s,
             });
         }
-        let others: Vec<i64> = candidates.iter().map(|c| c.image_id).collect();
+        let others: Vec<i64> = candidates.iter().map(|c| c.scores.image_id).collect();
         let cfg = queue.config.matching.clone();
         let results = queue
             .cpu
@@ -246,8 +317,9 @@ impl TaskHandler for Match {
         matches::clear_pairs(&mut tx, image_id, &others).await?;
         for r in &results {
             matches::insert_overlap(&mut tx, image.asset_id, &r.overlap).await?;
-            for &(a, b, n, agree) in &r.defects {
-                matches::insert_defect_match(&mut tx, image.asset_id, a, b, n, agree).await?;
+            for (a, b, n, agree, points) in &r.defects {
+                matches::insert_defect_match(&mut tx, image.asset_id, *a, *b, *n, *agree, points)
+                    .await?;
             }
         }
         images::set_stage(&mut tx, image_id, Stage::Matched).await?;

@@ -16,6 +16,7 @@ pub struct BlobStore {
     tmp: PathBuf,
     thumbnails: PathBuf,
     features: PathBuf,
+    renders: PathBuf,
     /// Uploads hold it shared from rename to commit; the sweeper holds it alone, so it never
     /// removes a blob whose row is about to be committed.
     gc: Arc<RwLock<()>>,
@@ -78,9 +79,16 @@ impl BlobStore {
             tmp: data_dir.join("blobs").join("tmp"),
             thumbnails: data_dir.join("thumbnails"),
             features: data_dir.join("features"),
+            renders: data_dir.join("renders"),
             gc: Arc::new(RwLock::new(())),
         };
-        for dir in [&store.root, &store.tmp, &store.thumbnails, &store.features] {
+        for dir in [
+            &store.root,
+            &store.tmp,
+            &store.thumbnails,
+            &store.features,
+            &store.renders,
+        ] {
             tokio::fs::create_dir_all(dir).await?;
         }
         Ok(store)
@@ -157,6 +165,58 @@ impl BlobStore {
         tokio::fs::write(&tmp, jpeg).await?;
         tokio::fs::rename(&tmp, &dest).await?;
         Ok(dest)
+    }
+
+    /// A cached picture, named by the hash of everything drawn in it.
+    pub fn render_path(&self, key: &str, extension: &str) -> PathBuf {
+        self.renders
+            .join(&key[..2])
+            .join(format!("{key}.{extension}"))
+    }
+
+    /// Writes a picture into the cache atomically.
+    pub async fn write_render(
+        &self,
+        key: &str,
+        extension: &str,
+        bytes: &[u8],
+    ) -> std::io::Result<PathBuf> {
+        let dest = self.render_path(key, extension);
+        let dir = dest.parent().expect("render path has a parent");
+        tokio::fs::create_dir_all(dir).await?;
+        let tmp = self.tmp.join(format!("{}.render", uuid::Uuid::new_v4()));
+        tokio::fs::write(&tmp, bytes).await?;
+        tokio::fs::rename(&tmp, &dest).await?;
+        Ok(dest)
+    }
+
+    /// Keeps the picture cache under `max_bytes`, dropping the least recently written first.
+    pub async fn trim_renders(&self, max_bytes: u64) -> std::io::Result<usize> {
+        let dir = self.renders.clone();
+        tokio::task::spawn_blocking(move || {
+            let mut files: Vec<(std::time::SystemTime, u64, PathBuf)> = walk_files(&dir)?
+                .into_iter()
+                .filter_map(|p| {
+                    let m = std::fs::metadata(&p).ok()?;
+                    Some((m.modified().ok()?, m.len(), p))
+                })
+                .collect();
+            let mut total: u64 = files.iter().map(|f| f.1).sum();
+            files.sort();
+            let mut removed = 0;
+            for (_, len, path) in files {
+                if total <= max_bytes {
+                    break;
+                }
+                if std::fs::remove_file(&path).is_ok() {
+                    total -= len;
+                    removed += 1;
+                }
+            }
+            Ok(removed)
+        })
+        .await
+        .map_err(std::io::Error::other)?
     }
 
     /// A photo's features file (keypoints and descriptors), written once by the index task.

@@ -18,6 +18,8 @@ pub struct Overlap {
     pub verified: bool,
     pub homography: Option<String>,
     pub created_at: i64,
+    /// Inlier keypoints, see [`encode_points`].
+    pub points: Option<Vec<u8>>,
 }
 
 #[derive(Debug, Clone, FromRow)]
@@ -30,6 +32,35 @@ pub struct DefectMatch {
     pub votes: i64,
     pub agreement: Option<f64>,
     pub created_at: i64,
+    /// The keypoint matches that voted, see [`encode_points`].
+    pub points: Option<Vec<u8>>,
+}
+
+/// A keypoint match between two photos: `[xa, ya, xb, yb]`, pixels of the oriented photos.
+pub type PointPair = [f32; 4];
+
+/// Packs point pairs as little-endian f32 quadruples.
+pub fn encode_points(points: &[PointPair]) -> Vec<u8> {
+    points
+        .iter()
+        .flat_map(|p| p.iter().flat_map(|v| v.to_le_bytes()))
+        .collect()
+}
+
+/// The inverse of [`encode_points`]; a trailing partial quadruple is ignored.
+pub fn decode_points(bytes: &[u8]) -> Vec<PointPair> {
+    bytes
+        .chunks_exact(16)
+        .map(|c| {
+            let f = |i: usize| f32::from_le_bytes([c[i], c[i + 1], c[i + 2], c[i + 3]]);
+            [f(0), f(4), f(8), f(12)]
+        })
+        .collect()
+}
+
+/// The same matches seen from the other photo.
+pub fn swap_points(points: &[PointPair]) -> Vec<PointPair> {
+    points.iter().map(|p| [p[2], p[3], p[0], p[1]]).collect()
 }
 
 pub async fn set_index(
@@ -37,12 +68,14 @@ pub async fn set_index(
     image_id: i64,
     asset_id: i64,
     words: Option<&[u8]>,
+    cnn: Option<&[u8]>,
     utility_key: &str,
 ) -> Result<(), sqlx::Error> {
-    sqlx::query("INSERT OR REPLACE INTO image_index (image_id, asset_id, words, utility_key) VALUES (?, ?, ?, ?)")
+    sqlx::query("INSERT OR REPLACE INTO image_index (image_id, asset_id, words, cnn, utility_key) VALUES (?, ?, ?, ?, ?)")
         .bind(image_id)
         .bind(asset_id)
         .bind(words)
+        .bind(cnn)
         .bind(utility_key)
         .execute(&mut **tx)
         .await?;
@@ -71,6 +104,29 @@ pub async fn words(
     .bind(asset_id)
     .fetch_all(db)
     .await
+}
+
+/// Whether the photo's CNN descriptor is in the index.
+pub async fn has_descriptor(
+    db: impl SqliteExecutor<'_>,
+    image_id: i64,
+) -> Result<bool, sqlx::Error> {
+    sqlx::query_scalar("SELECT cnn IS NOT NULL FROM image_index WHERE image_id = ?")
+        .bind(image_id)
+        .fetch_optional(db)
+        .await
+        .map(|v: Option<bool>| v.unwrap_or(false))
+}
+
+/// image id -> encoded CNN descriptor, for the asset.
+pub async fn descriptors(
+    db: impl SqliteExecutor<'_>,
+    asset_id: i64,
+) -> Result<Vec<(i64, Vec<u8>)>, sqlx::Error> {
+    sqlx::query_as("SELECT image_id, cnn FROM image_index WHERE asset_id = ? AND cnn IS NOT NULL")
+        .bind(asset_id)
+        .fetch_all(db)
+        .await
 }
 
 /// The photos `image` was matched with before.
@@ -114,12 +170,14 @@ pub struct NewOverlap {
     pub model: Option<&'static str>,
     pub verified: bool,
     pub homography: Option<String>,
+    /// Inlier keypoints, image_a -> image_b as given here (at most a few hundred).
+    pub points: Vec<PointPair>,
 }
 
 pub async fn insert_overlap(tx: &mut Tx, asset_id: i64, o: &NewOverlap) -> Result<(), sqlx::Error> {
     sqlx::query(
-        "INSERT OR REPLACE INTO overlaps (image_a, image_b, asset_id, s_sift, s_cnn, s, tentative, inliers, model, verified, homography, created_at)
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+        "INSERT OR REPLACE INTO overlaps (image_a, image_b, asset_id, s_sift, s_cnn, s, tentative, inliers, model, verified, homography, created_at, points)
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
     )
     .bind(o.image_a.min(o.image_b))
     .bind(o.image_a.max(o.image_b))
@@ -133,6 +191,11 @@ pub async fn insert_overlap(tx: &mut Tx, asset_id: i64, o: &NewOverlap) -> Resul
     .bind(o.verified)
     .bind(&o.homography)
     .bind(now_ms())
+    .bind(encode_points(&if o.image_a < o.image_b {
+        o.points.clone()
+    } else {
+        swap_points(&o.points)
+    }))
     .execute(&mut **tx)
     .await?;
     Ok(())
@@ -145,15 +208,24 @@ pub async fn insert_defect_match(
     (detection_b, image_b): (i64, i64),
     votes: i64,
     agreement: Option<f64>,
+    points: &[PointPair],
 ) -> Result<(), sqlx::Error> {
-    let ((da, ia), (db, ib)) = if detection_a < detection_b {
-        ((detection_a, image_a), (detection_b, image_b))
+    let ((da, ia), (db, ib), points) = if detection_a < detection_b {
+        (
+            (detection_a, image_a),
+            (detection_b, image_b),
+            points.to_vec(),
+        )
     } else {
-        ((detection_b, image_b), (detection_a, image_a))
+        (
+            (detection_b, image_b),
+            (detection_a, image_a),
+            swap_points(points),
+        )
     };
     sqlx::query(
-        "INSERT OR REPLACE INTO defect_matches (detection_a, detection_b, image_a, image_b, asset_id, votes, agreement, created_at)
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+        "INSERT OR REPLACE INTO defect_matches (detection_a, detection_b, image_a, image_b, asset_id, votes, agreement, created_at, points)
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
     )
     .bind(da)
     .bind(db)
@@ -163,6 +235,7 @@ pub async fn insert_defect_match(
     .bind(votes)
     .bind(agreement)
     .bind(now_ms())
+    .bind(encode_points(&points))
     .execute(&mut **tx)
     .await?;
     Ok(())
@@ -207,4 +280,46 @@ pub async fn defect_matches(
     .bind(asset_id)
     .fetch_all(db)
     .await
+}
+
+/// One matched pair, as stored (image_a < image_b).
+pub async fn overlap(
+    db: impl SqliteExecutor<'_>,
+    image_a: i64,
+    image_b: i64,
+) -> Result<Option<Overlap>, sqlx::Error> {
+    sqlx::query_as("SELECT * FROM overlaps WHERE image_a = ? AND image_b = ?")
+        .bind(image_a.min(image_b))
+        .bind(image_a.max(image_b))
+        .fetch_optional(db)
+        .await
+}
+
+/// The defect matches between members of one chain.
+pub async fn within_chain(
+    db: impl SqliteExecutor<'_>,
+    chain_id: i64,
+) -> Result<Vec<DefectMatch>, sqlx::Error> {
+    sqlx::query_as(
+        "SELECT m.* FROM defect_matches m
+           JOIN chain_members a ON a.detection_id = m.detection_a AND a.chain_id = ?1
+           JOIN chain_members b ON b.detection_id = m.detection_b AND b.chain_id = ?1
+          ORDER BY m.detection_a, m.detection_b",
+    )
+    .bind(chain_id)
+    .fetch_all(db)
+    .await
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn points_round_trip_and_swap() {
+        let p = vec![[1.5, 2.0, 300.25, -4.0], [0.0, 0.0, 1.0, 1.0]];
+        assert_eq!(decode_points(&encode_points(&p)), p);
+        assert_eq!(swap_points(&p)[0], [300.25, -4.0, 1.5, 2.0]);
+        assert!(decode_points(&[1, 2, 3]).is_empty());
+    }
 }

@@ -1,6 +1,7 @@
 //! Pure computation on images: no database, no HTTP.
 
 pub mod decode;
+pub mod descriptor;
 pub mod exif;
 pub mod features;
 pub mod geometry;

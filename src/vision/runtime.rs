@@ -15,6 +15,9 @@ pub struct ModelEntry {
     pub file: PathBuf,
     pub task: String,
     pub sha256: String,
+    /// The model's fixed input, `[width, height]` (descriptor models need it).
+    #[serde(default)]
+    pub input_size: Option<[u32; 2]>,
 }
 
 #[derive(Debug, Clone, Default, Deserialize)]
@@ -36,6 +39,9 @@ pub struct RuntimeStatus {
     /// The loaded ONNX Runtime's build string, or why it could not be loaded.
     pub onnxruntime: Result<String, String>,
     pub models: Vec<ModelStatus>,
+    /// The retrieval descriptor (a `descriptor` model), ready to run.
+    #[serde(skip)]
+    pub descriptor: Option<std::sync::Arc<super::descriptor::Descriptor>>,
 }
 
 impl RuntimeStatus {
@@ -115,9 +121,12 @@ fn load_model(
     Ok(())
 }
 
-pub fn load(models_dir: &Path, library: &Path) -> RuntimeStatus {
+/// Loads ONNX Runtime and every model of the manifest; `sessions` is how many of each model may
+/// run at once (one per CPU worker).
+pub fn load(models_dir: &Path, library: &Path, sessions: usize) -> RuntimeStatus {
     let onnxruntime = init_onnxruntime(library);
     let manifest = read_manifest(models_dir);
+    let mut descriptor = None;
     let models = match (&onnxruntime, manifest) {
         (_, Err(error)) => vec![ModelStatus {
             name: "models.toml".into(),
@@ -129,7 +138,12 @@ pub fn load(models_dir: &Path, library: &Path) -> RuntimeStatus {
             .models
             .iter()
             .map(|m| {
-                let result = environment(library).and_then(|env| load_model(env, models_dir, m));
+                let mut result =
+                    environment(library).and_then(|env| load_model(env, models_dir, m));
+                if result.is_ok() && m.task == "descriptor" {
+                    result = load_descriptor(library, models_dir, m, sessions)
+                        .map(|d| descriptor = Some(std::sync::Arc::new(d)));
+                }
                 ModelStatus {
                     name: m.name.clone(),
                     task: m.task.clone(),
@@ -152,5 +166,20 @@ pub fn load(models_dir: &Path, library: &Path) -> RuntimeStatus {
     RuntimeStatus {
         onnxruntime,
         models,
+        descriptor,
     }
+}
+
+fn load_descriptor(
+    library: &Path,
+    models_dir: &Path,
+    m: &ModelEntry,
+    sessions: usize,
+) -> Result<super::descriptor::Descriptor, String> {
+    let [w, h] = m
+        .input_size
+        .ok_or_else(|| format!("{}: a descriptor model needs input_size = [w, h]", m.name))?;
+    let env = environment(library)?;
+    super::descriptor::Descriptor::load(env, &models_dir.join(&m.file), &m.name, (w, h), sessions)
+        .map_err(|e| e.to_string())
 }

@@ -27,14 +27,15 @@ impl Region {
     }
 }
 
-/// Votes per (detection in a, detection in b).
+/// The inlier matches (index in a, index in b) that vote for each (detection in a, detection
+/// in b); the number of votes is their count.
 pub fn votes(
     a: &Features,
     b: &Features,
     inliers: &[(usize, usize)],
     regions_a: &[Region],
     regions_b: &[Region],
-) -> HashMap<(i64, i64), usize> {
+) -> HashMap<(i64, i64), Vec<(usize, usize)>> {
     let mut out = HashMap::new();
     for &(i, j) in inliers {
         let (ka, kb) = (a.keypoints[i], b.keypoints[j]);
@@ -45,7 +46,9 @@ pub fn votes(
             for rb in regions_b.iter().filter(|r| {
                 r.class == ra.class && r.dilated.contains(f64::from(kb.x), f64::from(kb.y))
             }) {
-                *out.entry((ra.id, rb.id)).or_insert(0) += 1;
+                out.entry((ra.id, rb.id))
+                    .or_insert_with(Vec::new)
+                    .push((i, j));
             }
         }
     }

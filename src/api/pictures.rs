@@ -1,0 +1,386 @@
+//! Pictures for people: a photo with its detections drawn, a chain's occurrences side by side
+//! with their match lines, a verified photo pair with its inliers. Each is drawn once for a
+//! given content (the cache key hashes everything drawn), on its own bounded CPU pool, within
+//! a deadline.
+
+use std::time::Duration;
+
+use axum::extract::State;
+use axum::http::HeaderMap;
+use axum::response::Response;
+use opencv::prelude::*;
+use serde::Deserialize;
+use sha2::{Digest, Sha256};
+use utoipa::IntoParams;
+
+use super::assets::visible;
+use super::auth::{scope, Authorized};
+use super::chains::AssetResults;
+use super::extract::{ApiPath, ApiQuery};
+use super::images::{send_file, visible_image};
+use super::AppState;
+use crate::coco::Mask;
+use crate::error::{ApiError, ApiResult, ErrorCode};
+use crate::render::{self, Cell, Drawn, Encoding, Link};
+use crate::store::{chains, detections, images, matches};
+
+/// Occurrences drawn in one chain view at most; the heading counts the rest.
+const MAX_CELLS: usize = 12;
+/// Height of each photo in a pair view before `width` applies.
+const PAIR_HEIGHT: i32 = 720;
+/// Bumped whenever the drawing changes, so cached pictures are redrawn.
+const STYLE: &str = "v1";
+
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct PictureQuery {
+    /// Width of the picture in pixels (default: the photo's own width for overlays, the natural
+    /// layout width for views, which are only ever shrunk).
+    pub width: Option<u32>,
+}
+
+fn width(state: &AppState, q: &PictureQuery) -> ApiResult<Option<u32>> {
+    let max = state.queue.config.limits.max_render_width;
+    match q.width {
+        Some(w) if !(16..=max).contains(&w) => Err(ApiError::new(
+            ErrorCode::InvalidParameter,
+            format!("`width` must be between 16 and {max}"),
+        )),
+        w => Ok(w),
+    }
+}
+
+fn key(parts: &[String]) -> String {
+    let mut h = Sha256::new();
+    for p in parts {
+        h.update(p.as_bytes());
+        h.update([0]);
+    }
+    hex::encode(h.finalize())
+}
+
+/// Serves the cached picture for `key`, drawing it first if needed.
+async fn picture(
+    state: &AppState,
+    headers: &HeaderMap,
+    key: String,
+    encoding: Encoding,
+    draw: impl FnOnce() -> Result<opencv::core::Mat, render::RenderError> + Send + 'static,
+) -> ApiResult<Response> {
+    let blobs = &state.queue.blobs;
+    let ext = encoding.extension();
+    let path = blobs.render_path(&key, ext);
+    let etag = format!("render-{key}");
+    if tokio::fs::try_exists(&path).await.unwrap_or(false) {
+        return send_file(&path, encoding.mime(), &etag, headers, &[]).await;
+    }
+    let limits = &state.queue.config.limits;
+    let deadline = Duration::from_secs(limits.render_timeout_secs);
+    let job = state.pictures.run(move || {
+        let picture = draw()?;
+        render::encode(&picture, encoding)
+    });
+    let bytes = match tokio::time::timeout(deadline, job).await {
+        Err(_) => {
+            return Err(ApiError::new(
+                ErrorCode::RenderTimeout,
+                format!(
+                    "the picture was not drawn within {} s; ask again later",
+                    limits.render_timeout_secs
+                ),
+            )
+            .retry_after(5))
+        }
+        Ok(joined) => joined.map_err(ApiError::internal)?.map_err(|e| match e {
+            render::RenderError::Photo(m) => ApiError::new(ErrorCode::UndecodableImage, m),
+            other => ApiError::internal(other),
+        })?,
+    };
+    let path = blobs
+        .write_render(&key, ext, &bytes)
+        .await
+        .map_err(ApiError::internal)?;
+    let budget = limits.render_cache_bytes;
+    let cache = blobs.clone();
+    tokio::spawn(async move {
+        if let Err(e) = cache.trim_renders(budget).await {
+            tracing::warn!(error = %e, "trimming the picture cache");
+        }
+    });
+    send_file(&path, encoding.mime(), &etag, headers, &[]).await
+}
+
+fn mask_of(d: &detections::Detection) -> ApiResult<Mask> {
+    Mask::from_rle([d.mask_height as u32, d.mask_width as u32], &d.rle).map_err(ApiError::internal)
+}
+
+fn detection_label(d: &detections::Detection) -> String {
+    let mut label = d.class.clone();
+    if let Some(s) = d.score {
+        label.push_str(&format!(" {s:.2}"));
+    }
+    if d.length_px > 0.0 && !crate::queue::NOT_DEFECTS.contains(&d.class.as_str()) {
+        label.push_str(&format!(" L {:.0} px", d.length_px));
+    }
+    label
+}
+
+async fn overlay(
+    state: AppState,
+    caller: super::auth::Caller,
+    id: i64,
+    q: PictureQuery,
+    headers: HeaderMap,
+    encoding: Encoding,
+) -> ApiResult<Response> {
+    let w = width(&state, &q)?;
+    let image = visible_image(&state, &caller, id).await?;
+    let dets = detections::for_image(&state.queue.pool, id).await?;
+    let mut parts = vec![
+        STYLE.into(),
+        "overlay".into(),
+        image.sha256.clone(),
+        format!("{:?}", image.orientation),
+        format!("{w:?}"),
+    ];
+    parts.extend(dets.iter().map(|d| format!("{}:{}", d.id, d.created_at)));
+    let drawn = dets
+        .iter()
+        .map(|d| {
+            Ok(Drawn {
+                class: d.class.clone(),
+                mask: mask_of(d)?,
+                label: detection_label(d),
+            })
+        })
+        .collect::<ApiResult<Vec<_>>>()?;
+    let source = state.queue.blobs.path(&image.sha256);
+    let orientation = image.orientation.map(|o| o as u16);
+    let max_pixels = state.queue.config.limits.max_pixels;
+    picture(&state, &headers, key(&parts), encoding, move || {
+        let photo = render::photo(&source, orientation, max_pixels)?;
+        let width = w.map(|w| w.min(photo.cols() as u32 * 4));
+        render::overlay(&photo, &drawn, width)
+    })
+    .await
+}
+
+#[utoipa::path(get, path = "/v1/images/{image_id}/overlay.png", tag = "pictures",
+    params(("image_id" = i64, Path, description = "Image id"), PictureQuery),
+    responses((status = 200, description = "The photo with its detections drawn: per-class colours, outlines, translucent fills and labels (class, score, crack length)", content_type = "image/png", body = Vec<u8>)),
+    security(("api_key" = ["assets.read"])))]
+pub async fn image_overlay_png(
+    State(state): State<AppState>,
+    Authorized(caller, _): Authorized<scope::AssetsRead>,
+    ApiPath(id): ApiPath<i64>,
+    ApiQuery(q): ApiQuery<PictureQuery>,
+    headers: HeaderMap,
+) -> ApiResult<Response> {
+    overlay(state, caller, id, q, headers, Encoding::Png).await
+}
+
+#[utoipa::path(get, path = "/v1/images/{image_id}/overlay.jpg", tag = "pictures",
+    params(("image_id" = i64, Path, description = "Image id"), PictureQuery),
+    responses((status = 200, description = "The same overlay as a JPEG", content_type = "image/jpeg", body = Vec<u8>)),
+    security(("api_key" = ["assets.read"])))]
+pub async fn image_overlay_jpg(
+    State(state): State<AppState>,
+    Authorized(caller, _): Authorized<scope::AssetsRead>,
+    ApiPath(id): ApiPath<i64>,
+    ApiQuery(q): ApiQuery<PictureQuery>,
+    headers: HeaderMap,
+) -> ApiResult<Response> {
+    overlay(state, caller, id, q, headers, Encoding::Jpeg).await
+}
+
+#[utoipa::path(get, path = "/v1/chains/{chain_id}/view.png", tag = "pictures",
+    params(("chain_id" = i64, Path, description = "Chain id"), PictureQuery),
+    responses((status = 200, description = "The defect in every photo it appears in: crops side by side (oldest survey first), the defect outlined, lines joining the keypoint matches that voted, captions with survey date and file name", content_type = "image/png", body = Vec<u8>)),
+    security(("api_key" = ["assets.read"])))]
+pub async fn chain_view(
+    State(state): State<AppState>,
+    Authorized(caller, _): Authorized<scope::AssetsRead>,
+    ApiPath(id): ApiPath<i64>,
+    ApiQuery(q): ApiQuery<PictureQuery>,
+    headers: HeaderMap,
+) -> ApiResult<Response> {
+    let w = width(&state, &q)?;
+    let not_found = || {
+        ApiError::new(
+            ErrorCode::ChainNotFound,
+            format!("chain {id} does not exist"),
+        )
+    };
+    let pool = &state.queue.pool;
+    let chain = chains::get(pool, id).await?.ok_or_else(not_found)?;
+    caller.check_asset(chain.asset_id, not_found())?;
+    let results = AssetResults::load(&state, chain.asset_id).await?;
+    let occurrences = results.occurrences(id);
+    let shown: Vec<_> = occurrences.iter().take(MAX_CELLS).collect();
+    let more = occurrences.len() - shown.len();
+    let links_rows = matches::within_chain(pool, id).await?;
+
+    let mut parts = vec![
+        STYLE.into(),
+        "chain".into(),
+        id.to_string(),
+        format!("{w:?}"),
+        occurrences.len().to_string(),
+    ];
+    let mut inputs = Vec::new();
+    for o in &shown {
+        let d = results
+            .detections
+            .get(&o.detection.id)
+            .ok_or_else(not_found)?;
+        let image = results.images.get(&o.image_id).ok_or_else(not_found)?;
+        parts.push(format!(
+            "{}:{}:{}:{}",
+            d.id, d.created_at, image.sha256, o.captured_on
+        ));
+        inputs.push((
+            state.queue.blobs.path(&image.sha256),
+            image.orientation.map(|v| v as u16),
+            mask_of(d)?,
+            d.class.clone(),
+            vec![
+                format!("{}  image {}", o.captured_on, image.id),
+                image.file_name.chars().take(44).collect::<String>(),
+            ],
+        ));
+    }
+    let position = |det: i64| shown.iter().position(|o| o.detection.id == det);
+    let mut links = Vec::new();
+    for m in &links_rows {
+        parts.push(format!(
+            "{}-{}:{}",
+            m.detection_a, m.detection_b, m.created_at
+        ));
+        if let (Some(a), Some(b)) = (position(m.detection_a), position(m.detection_b)) {
+            links.push(Link {
+                a,
+                b,
+                points: m
+                    .points
+                    .as_deref()
+                    .map(matches::decode_points)
+                    .unwrap_or_default(),
+            });
+        }
+    }
+    let surveys = {
+        let mut s: Vec<i64> = occurrences.iter().map(|o| o.survey_id).collect();
+        s.sort_unstable();
+        s.dedup();
+        s.len()
+    };
+    let title = format!(
+        "chain {id}: {}, {} occurrence{} in {} survey{}",
+        chain.class,
+        occurrences.len(),
+        if occurrences.len() == 1 { "" } else { "s" },
+        surveys,
+        if surveys == 1 { "" } else { "s" }
+    );
+    let max_pixels = state.queue.config.limits.max_pixels;
+    picture(&state, &headers, key(&parts), Encoding::Png, move || {
+        let mut cells = Vec::with_capacity(inputs.len());
+        for (path, orientation, mask, class, caption) in inputs {
+            // Only the crop is kept: a dozen full drone photos would not fit in memory.
+            let photo = render::photo(&path, orientation, max_pixels)?;
+            let window = render::crop_window(&mask, photo.cols(), photo.rows());
+            let crop = opencv::core::Mat::roi(&photo, window)?.try_clone()?;
+            cells.push(Cell {
+                crop,
+                window,
+                mask,
+                class,
+                caption,
+            });
+        }
+        render::fit_width(render::chain_view(&title, &cells, &links, more)?, w)
+    })
+    .await
+}
+
+#[utoipa::path(get, path = "/v1/assets/{asset_id}/overlaps/{image_a}/{image_b}/view.png", tag = "pictures",
+    params(("asset_id" = i64, Path, description = "Asset id"),
+           ("image_a" = i64, Path, description = "Image drawn on the left"),
+           ("image_b" = i64, Path, description = "Image drawn on the right"), PictureQuery),
+    responses((status = 200, description = "The matched photo pair side by side with its inlier matches", content_type = "image/png", body = Vec<u8>)),
+    security(("api_key" = ["assets.read"])))]
+pub async fn overlap_view(
+    State(state): State<AppState>,
+    Authorized(caller, _): Authorized<scope::AssetsRead>,
+    ApiPath((asset_id, a, b)): ApiPath<(i64, i64, i64)>,
+    ApiQuery(q): ApiQuery<PictureQuery>,
+    headers: HeaderMap,
+) -> ApiResult<Response> {
+    let w = width(&state, &q)?;
+    visible(&state, &caller, asset_id).await?;
+    let pool = &state.queue.pool;
+    let not_found = || {
+        ApiError::new(
+            ErrorCode::OverlapNotFound,
+            format!("images {a} and {b} of asset {asset_id} were not matched"),
+        )
+    };
+    let (Some(ia), Some(ib)) = (images::get(pool, a).await?, images::get(pool, b).await?) else {
+        return Err(not_found());
+    };
+    if ia.asset_id != asset_id || ib.asset_id != asset_id {
+        return Err(not_found());
+    }
+    let o = matches::overlap(pool, a, b).await?.ok_or_else(not_found)?;
+    let stored = o
+        .points
+        .as_deref()
+        .map(matches::decode_points)
+        .unwrap_or_default();
+    // Stored with image_a < image_b; drawn in the order asked for.
+    let points = if a < b {
+        stored
+    } else {
+        matches::swap_points(&stored)
+    };
+    let caption = if o.verified {
+        format!(
+            "images {a} | {b}: verified, {} inliers ({}), S {}",
+            o.inliers,
+            o.model.as_deref().unwrap_or("-"),
+            o.s.map_or("-".into(), |s| format!("{s:.3}"))
+        )
+    } else {
+        format!(
+            "images {a} | {b}: not verified ({} tentative matches)",
+            o.tentative
+        )
+    };
+    let parts = vec![
+        STYLE.into(),
+        "pair".into(),
+        ia.sha256.clone(),
+        ib.sha256.clone(),
+        format!("{a}:{b}:{}", o.created_at),
+        format!("{w:?}"),
+    ];
+    let (pa, pb) = (
+        state.queue.blobs.path(&ia.sha256),
+        state.queue.blobs.path(&ib.sha256),
+    );
+    let (oa, ob) = (
+        ia.orientation.map(|v| v as u16),
+        ib.orientation.map(|v| v as u16),
+    );
+    let max_pixels = state.queue.config.limits.max_pixels;
+    picture(&state, &headers, key(&parts), Encoding::Png, move || {
+        let photo_a = render::photo(&pa, oa, max_pixels)?;
+        let photo_b = render::photo(&pb, ob, max_pixels)?;
+        let height = PAIR_HEIGHT.min(photo_a.rows().max(photo_b.rows()));
+        render::fit_width(
+            render::pair_view(&photo_a, &photo_b, &points, &caption, height)?,
+            w,
+        )
+    })
+    .await
+}

@@ -1,0 +1,611 @@
+//! Pictures for inspectors: a photo with its detections drawn, a chain's occurrences side by
+//! side with the keypoint matches that joined them (the paper's Fig. 1), and a verified photo
+//! pair with its inliers. Drawn with OpenCV on the CPU pool; callers bound size and time.
+
+use std::path::Path;
+
+use opencv::core::{Mat, Point, Rect, Scalar, Size, Vector, CV_8UC1, CV_8UC3};
+use opencv::prelude::*;
+use opencv::{core, imgcodecs, imgproc};
+
+use crate::coco::Mask;
+use crate::store::matches::PointPair;
+use crate::vision::decode;
+
+#[derive(Debug, thiserror::Error)]
+pub enum RenderError {
+    #[error("opencv: {0}")]
+    OpenCv(#[from] opencv::Error),
+    #[error("the photo could not be read: {0}")]
+    Photo(String),
+}
+
+type Result<T> = std::result::Result<T, RenderError>;
+
+/// Output encodings.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Encoding {
+    Png,
+    Jpeg,
+}
+
+impl Encoding {
+    pub fn extension(self) -> &'static str {
+        match self {
+            Encoding::Png => "png",
+            Encoding::Jpeg => "jpg",
+        }
+    }
+    pub fn mime(self) -> &'static str {
+        match self {
+            Encoding::Png => "image/png",
+            Encoding::Jpeg => "image/jpeg",
+        }
+    }
+}
+
+/// One detection to draw: its full-photo mask and label.
+pub struct Drawn {
+    pub class: String,
+    pub mask: Mask,
+    pub label: String,
+}
+
+/// BGR colour of a class: fixed for the known classes, a stable pick from a palette otherwise.
+pub fn class_colour(class: &str) -> Scalar {
+    match class {
+        "crack" => Scalar::new(40.0, 40.0, 235.0, 0.0),
+        "corrosion" => Scalar::new(0.0, 140.0, 255.0, 0.0),
+        "ruler" | "gauge" => Scalar::new(255.0, 220.0, 0.0, 0.0),
+        "planking" => Scalar::new(180.0, 120.0, 200.0, 0.0),
+        other => palette(other.bytes().fold(7usize, |h, b| h * 31 + b as usize)),
+    }
+}
+
+fn palette(i: usize) -> Scalar {
+    const P: [(f64, f64, f64); 8] = [
+        (75.0, 180.0, 60.0),
+        (48.0, 130.0, 245.0),
+        (180.0, 30.0, 145.0),
+        (240.0, 240.0, 70.0),
+        (230.0, 50.0, 240.0),
+        (60.0, 245.0, 210.0),
+        (0.0, 128.0, 128.0),
+        (255.0, 190.0, 220.0),
+    ];
+    let (b, g, r) = P[i % P.len()];
+    Scalar::new(b, g, r, 0.0)
+}
+
+/// The upright photo as a BGR matrix, decoded within the pixel cap.
+pub fn photo(path: &Path, orientation: Option<u16>, max_pixels: u64) -> Result<Mat> {
+    let format = decode::sniff_file(path)
+        .map_err(|e| RenderError::Photo(e.to_string()))?
+        .ok_or_else(|| RenderError::Photo("unknown format".into()))?;
+    let image =
+        decode::decode(path, format, max_pixels).map_err(|e| RenderError::Photo(e.to_string()))?;
+    let rgb = decode::orient(image, orientation).to_rgb8();
+    let (w, h) = (rgb.width() as i32, rgb.height() as i32);
+    let mut mat = Mat::new_rows_cols_with_default(h, w, CV_8UC3, Scalar::all(0.0))?;
+    mat.data_bytes_mut()?.copy_from_slice(rgb.as_raw());
+    let mut bgr = Mat::default();
+    imgproc::cvt_color_def(&mat, &mut bgr, imgproc::COLOR_RGB2BGR)?;
+    Ok(bgr)
+}
+
+/// A uniform scale to `width` (never above the original size).
+fn resized(src: &Mat, scale: f64) -> Result<Mat> {
+    if (scale - 1.0).abs() < 1e-9 {
+        return Ok(src.clone());
+    }
+    let size = Size::new(
+        ((src.cols() as f64 * scale).round() as i32).max(1),
+        ((src.rows() as f64 * scale).round() as i32).max(1),
+    );
+    let mut out = Mat::default();
+    let interp = if scale < 1.0 {
+        imgproc::INTER_AREA
+    } else {
+        imgproc::INTER_LINEAR
+    };
+    imgproc::resize(src, &mut out, size, 0.0, 0.0, interp)?;
+    Ok(out)
+}
+
+/// The outlines of a mask, in photo pixels, limited to `window` (a photo-pixel rectangle).
+fn outlines(mask: &Mask, window: Rect) -> Result<Vector<Vector<Point>>> {
+    let mut contours = Vector::<Vector<Point>>::new();
+    let Some([bx, by, bw, bh]) = mask.bbox() else {
+        return Ok(contours);
+    };
+    let x0 = (bx as i32).max(window.x);
+    let y0 = (by as i32).max(window.y);
+    let x1 = ((bx + bw) as i32).min(window.x + window.width);
+    let y1 = ((by + bh) as i32).min(window.y + window.height);
+    if x1 <= x0 || y1 <= y0 {
+        return Ok(contours);
+    }
+    // One pixel of border so shapes touching the crop edge still close.
+    let (w, h) = (x1 - x0 + 2, y1 - y0 + 2);
+    let mut m = Mat::new_rows_cols_with_default(h, w, CV_8UC1, Scalar::all(0.0))?;
+    {
+        let data = m.data_bytes_mut()?;
+        for y in y0..y1 {
+            for x in x0..x1 {
+                if mask.get(x as u32, y as u32) {
+                    data[((y - y0 + 1) * w + (x - x0 + 1)) as usize] = 255;
+                }
+            }
+        }
+    }
+    imgproc::find_contours(
+        &m,
+        &mut contours,
+        imgproc::RETR_EXTERNAL,
+        imgproc::CHAIN_APPROX_SIMPLE,
+        Point::new(x0 - 1, y0 - 1),
+    )?;
+    Ok(contours)
+}
+
+/// Maps photo-pixel contours onto a canvas: `(p - origin) * scale + at`.
+fn placed(
+    contours: &Vector<Vector<Point>>,
+    origin: (f64, f64),
+    scale: f64,
+    at: (i32, i32),
+) -> Vector<Vector<Point>> {
+    contours
+        .iter()
+        .map(|c| {
+            c.iter()
+                .map(|p| {
+                    Point::new(
+                        ((p.x as f64 - origin.0) * scale).round() as i32 + at.0,
+                        ((p.y as f64 - origin.1) * scale).round() as i32 + at.1,
+                    )
+                })
+                .collect()
+        })
+        .collect()
+}
+
+/// Fills translucently and outlines, in the class colour.
+fn draw_shapes(canvas: &mut Mat, shapes: &[(Vector<Vector<Point>>, Scalar)]) -> Result<()> {
+    let mut layer = canvas.clone();
+    for (contours, colour) in shapes {
+        imgproc::fill_poly(
+            &mut layer,
+            contours,
+            *colour,
+            imgproc::LINE_8,
+            0,
+            Point::new(0, 0),
+        )?;
+    }
+    let mut blended = Mat::default();
+    core::add_weighted(&layer, 0.35, &*canvas, 0.65, 0.0, &mut blended, -1)?;
+    *canvas = blended;
+    for (contours, colour) in shapes {
+        imgproc::draw_contours(
+            canvas,
+            contours,
+            -1,
+            *colour,
+            2,
+            imgproc::LINE_AA,
+            &core::no_array(),
+            i32::MAX,
+            Point::new(0, 0),
+        )?;
+    }
+    Ok(())
+}
+
+const FONT: i32 = imgproc::FONT_HERSHEY_SIMPLEX;
+
+/// A text label on a filled box; `at` is the top-left corner. Returns the box height.
+fn label(canvas: &mut Mat, text: &str, at: (i32, i32), colour: Scalar, size: f64) -> Result<i32> {
+    let mut baseline = 0;
+    let t = imgproc::get_text_size(text, FONT, size, 1, &mut baseline)?;
+    let pad = 3;
+    let x = at.0.clamp(0, (canvas.cols() - t.width - 2 * pad).max(0));
+    let y =
+        at.1.clamp(0, (canvas.rows() - t.height - baseline - 2 * pad).max(0));
+    let rect = Rect::new(x, y, t.width + 2 * pad, t.height + baseline + 2 * pad);
+    imgproc::rectangle(canvas, rect, colour, imgproc::FILLED, imgproc::LINE_8, 0)?;
+    let luma = 0.114 * colour[0] + 0.587 * colour[1] + 0.299 * colour[2];
+    let ink = if luma > 140.0 {
+        Scalar::all(0.0)
+    } else {
+        Scalar::all(255.0)
+    };
+    imgproc::put_text(
+        canvas,
+        text,
+        Point::new(x + pad, y + pad + t.height),
+        FONT,
+        size,
+        ink,
+        1,
+        imgproc::LINE_AA,
+        false,
+    )?;
+    Ok(rect.height)
+}
+
+/// The photo with its detections drawn, `width` pixels wide (the photo's own width if None).
+pub fn overlay(photo: &Mat, detections: &[Drawn], width: Option<u32>) -> Result<Mat> {
+    let scale = width.map_or(1.0, |w| f64::from(w) / photo.cols() as f64);
+    let mut canvas = resized(photo, scale)?;
+    let whole = Rect::new(0, 0, photo.cols(), photo.rows());
+    let mut shapes = Vec::new();
+    for d in detections {
+        let c = outlines(&d.mask, whole)?;
+        shapes.push((
+            placed(&c, (0.0, 0.0), scale, (0, 0)),
+            class_colour(&d.class),
+        ));
+    }
+    draw_shapes(&mut canvas, &shapes)?;
+    let text = (canvas.cols() as f64 / 1600.0).clamp(0.4, 1.2);
+    for d in detections {
+        if let Some([x, y, _, _]) = d.mask.bbox() {
+            let at = (
+                (x as f64 * scale) as i32,
+                (y as f64 * scale) as i32 - (24.0 * text) as i32,
+            );
+            label(&mut canvas, &d.label, at, class_colour(&d.class), text)?;
+        }
+    }
+    Ok(canvas)
+}
+
+/// One occurrence of a chain, for the chain view.
+pub struct Cell {
+    /// The part of the photo shown, see [`crop_window`].
+    pub crop: Mat,
+    /// Where `crop` lies in the photo.
+    pub window: Rect,
+    /// The detection's mask over the whole photo.
+    pub mask: Mask,
+    pub class: String,
+    pub caption: Vec<String>,
+}
+
+/// A defect match between two cells, with the keypoint matches that voted.
+pub struct Link {
+    pub a: usize,
+    pub b: usize,
+    pub points: Vec<PointPair>,
+}
+
+const CELL: i32 = 360;
+const CAPTION: i32 = 46;
+const GAP: i32 = 8;
+const HEADER: i32 = 34;
+const COLUMNS: usize = 4;
+/// Lines drawn per defect match at most.
+const LINES_PER_LINK: usize = 15;
+
+/// The photo-pixel window shown for an occurrence: its box with a margin, kept in the photo.
+pub fn crop_window(mask: &Mask, photo_width: i32, photo_height: i32) -> Rect {
+    let [x, y, w, h] = mask.bbox().unwrap_or([0, 0, mask.width, mask.height]);
+    let side = f64::from(w.max(h));
+    let margin = (side * 0.25).max(48.0);
+    let side = (side + 2.0 * margin).min(f64::from(photo_width.max(photo_height)));
+    let (cx, cy) = (
+        f64::from(x) + f64::from(w) / 2.0,
+        f64::from(y) + f64::from(h) / 2.0,
+    );
+    let half = side / 2.0;
+    let x0 = (cx - half).max(0.0);
+    let y0 = (cy - half).max(0.0);
+    let x1 = (cx + half).min(f64::from(photo_width));
+    let y1 = (cy + half).min(f64::from(photo_height));
+    Rect::new(
+        x0 as i32,
+        y0 as i32,
+        ((x1 - x0) as i32).max(1),
+        ((y1 - y0) as i32).max(1),
+    )
+}
+
+/// The chain's occurrences side by side, cropped around the defect (at one scale where that
+/// leaves every crop readable), outlined, joined by the keypoint matches that voted.
+pub fn chain_view(title: &str, cells: &[Cell], links: &[Link], more: usize) -> Result<Mat> {
+    let n = cells.len().max(1);
+    let cols = n.min(COLUMNS) as i32;
+    let rows = n.div_ceil(COLUMNS) as i32;
+    let width = cols * CELL + (cols + 1) * GAP;
+    let height = HEADER + rows * (CELL + CAPTION + GAP) + GAP;
+    let mut canvas = Mat::new_rows_cols_with_default(
+        height,
+        width,
+        CV_8UC3,
+        Scalar::new(40.0, 36.0, 32.0, 0.0),
+    )?;
+    let windows: Vec<Rect> = cells.iter().map(|c| c.window).collect();
+    let largest = windows
+        .iter()
+        .map(|w| w.width.max(w.height))
+        .max()
+        .unwrap_or(1) as f64;
+    let common = f64::from(CELL) / largest;
+    // One scale for all unless it would shrink some crop below a third of its cell.
+    let same = windows
+        .iter()
+        .all(|w| f64::from(w.width.max(w.height)) * common >= f64::from(CELL) / 3.0);
+    let mut placement = Vec::with_capacity(cells.len());
+    for (i, (cell, win)) in cells.iter().zip(&windows).enumerate() {
+        let scale = if same {
+            common
+        } else {
+            f64::from(CELL) / f64::from(win.width.max(win.height))
+        };
+        let small = resized(&cell.crop, scale)?;
+        let (col, row) = ((i % COLUMNS) as i32, (i / COLUMNS) as i32);
+        let cx = GAP + col * (CELL + GAP) + (CELL - small.cols()) / 2;
+        let cy = HEADER + row * (CELL + CAPTION + GAP) + (CELL - small.rows()) / 2;
+        let mut target = Mat::roi_mut(&mut canvas, Rect::new(cx, cy, small.cols(), small.rows()))?;
+        small.copy_to(&mut target)?;
+        let origin = (f64::from(win.x), f64::from(win.y));
+        let contours = outlines(&cell.mask, *win)?;
+        let mut cellview =
+            Mat::roi_mut(&mut canvas, Rect::new(cx, cy, small.cols(), small.rows()))?
+                .try_clone()?;
+        draw_shapes(
+            &mut cellview,
+            &[(
+                placed(&contours, origin, scale, (0, 0)),
+                class_colour(&cell.class),
+            )],
+        )?;
+        cellview.copy_to(&mut Mat::roi_mut(
+            &mut canvas,
+            Rect::new(cx, cy, small.cols(), small.rows()),
+        )?)?;
+        let text_y = HEADER + row * (CELL + CAPTION + GAP) + CELL + 4;
+        for (k, line) in cell.caption.iter().take(2).enumerate() {
+            imgproc::put_text(
+                &mut canvas,
+                line,
+                Point::new(GAP + col * (CELL + GAP) + 2, text_y + 16 + 20 * k as i32),
+                FONT,
+                0.48,
+                Scalar::all(235.0),
+                1,
+                imgproc::LINE_AA,
+                false,
+            )?;
+        }
+        placement.push((*win, scale, (cx, cy), (small.cols(), small.rows())));
+    }
+    // Match lines last, over every cell.
+    for (k, link) in links.iter().enumerate() {
+        let (Some(pa), Some(pb)) = (placement.get(link.a), placement.get(link.b)) else {
+            continue;
+        };
+        let colour = palette(k + 3);
+        let step = link.points.len().div_ceil(LINES_PER_LINK).max(1);
+        for p in link.points.iter().step_by(step) {
+            let to_canvas =
+                |(win, scale, at, size): &(Rect, f64, (i32, i32), (i32, i32)), x: f32, y: f32| {
+                    let u = ((f64::from(x) - f64::from(win.x)) * scale).round() as i32;
+                    let v = ((f64::from(y) - f64::from(win.y)) * scale).round() as i32;
+                    (u >= 0 && v >= 0 && u < size.0 && v < size.1)
+                        .then(|| Point::new(u + at.0, v + at.1))
+                };
+            let (Some(a), Some(b)) = (to_canvas(pa, p[0], p[1]), to_canvas(pb, p[2], p[3])) else {
+                continue;
+            };
+            imgproc::line(&mut canvas, a, b, colour, 1, imgproc::LINE_AA, 0)?;
+            for q in [a, b] {
+                imgproc::circle(
+                    &mut canvas,
+                    q,
+                    3,
+                    colour,
+                    imgproc::FILLED,
+                    imgproc::LINE_AA,
+                    0,
+                )?;
+            }
+        }
+    }
+    let heading = if more > 0 {
+        format!("{title}  (+{more} more not shown)")
+    } else {
+        title.to_string()
+    };
+    imgproc::put_text(
+        &mut canvas,
+        &heading,
+        Point::new(GAP, 23),
+        FONT,
+        0.6,
+        Scalar::all(255.0),
+        1,
+        imgproc::LINE_AA,
+        false,
+    )?;
+    Ok(canvas)
+}
+
+/// Two photos side by side at one height, joined by their inlier matches.
+pub fn pair_view(
+    a: &Mat,
+    b: &Mat,
+    points: &[PointPair],
+    caption: &str,
+    height: i32,
+) -> Result<Mat> {
+    let (sa, sb) = (
+        f64::from(height) / a.rows() as f64,
+        f64::from(height) / b.rows() as f64,
+    );
+    let (ra, rb) = (resized(a, sa)?, resized(b, sb)?);
+    let width = ra.cols() + GAP + rb.cols();
+    let mut canvas = Mat::new_rows_cols_with_default(
+        height + HEADER,
+        width,
+        CV_8UC3,
+        Scalar::new(40.0, 36.0, 32.0, 0.0),
+    )?;
+    ra.copy_to(&mut Mat::roi_mut(
+        &mut canvas,
+        Rect::new(0, HEADER, ra.cols(), ra.rows()),
+    )?)?;
+    let bx = ra.cols() + GAP;
+    rb.copy_to(&mut Mat::roi_mut(
+        &mut canvas,
+        Rect::new(bx, HEADER, rb.cols(), rb.rows()),
+    )?)?;
+    for (k, p) in points.iter().enumerate() {
+        let colour = palette(k);
+        let pa = Point::new(
+            (f64::from(p[0]) * sa).round() as i32,
+            (f64::from(p[1]) * sa).round() as i32 + HEADER,
+        );
+        let pb = Point::new(
+            (f64::from(p[2]) * sb).round() as i32 + bx,
+            (f64::from(p[3]) * sb).round() as i32 + HEADER,
+        );
+        imgproc::line(&mut canvas, pa, pb, colour, 1, imgproc::LINE_AA, 0)?;
+        for q in [pa, pb] {
+            imgproc::circle(
+                &mut canvas,
+                q,
+                3,
+                colour,
+                imgproc::FILLED,
+                imgproc::LINE_AA,
+                0,
+            )?;
+        }
+    }
+    imgproc::put_text(
+        &mut canvas,
+        caption,
+        Point::new(GAP, 23),
+        FONT,
+        0.6,
+        Scalar::all(255.0),
+        1,
+        imgproc::LINE_AA,
+        false,
+    )?;
+    Ok(canvas)
+}
+
+/// Shrinks a finished picture to `width` if it is wider (chain and pair views).
+pub fn fit_width(picture: Mat, width: Option<u32>) -> Result<Mat> {
+    match width {
+        Some(w) if (w as i32) < picture.cols() => {
+            resized(&picture, f64::from(w) / picture.cols() as f64)
+        }
+        _ => Ok(picture),
+    }
+}
+
+pub fn encode(picture: &Mat, encoding: Encoding) -> Result<Vec<u8>> {
+    let mut out = Vector::<u8>::new();
+    let params: Vector<i32> = match encoding {
+        Encoding::Png => Vector::from_slice(&[imgcodecs::IMWRITE_PNG_COMPRESSION, 3]),
+        Encoding::Jpeg => Vector::from_slice(&[imgcodecs::IMWRITE_JPEG_QUALITY, 88]),
+    };
+    imgcodecs::imencode(
+        &format!(".{}", encoding.extension()),
+        picture,
+        &mut out,
+        &params,
+    )?;
+    Ok(out.to_vec())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn grey(w: i32, h: i32) -> Mat {
+        Mat::new_rows_cols_with_default(h, w, CV_8UC3, Scalar::all(128.0)).unwrap()
+    }
+
+    fn square(w: u32, h: u32, x0: u32, y0: u32, side: u32) -> Mask {
+        let mut m = Mask::new(w, h).unwrap();
+        for y in y0..y0 + side {
+            for x in x0..x0 + side {
+                m.set(x, y);
+            }
+        }
+        m
+    }
+
+    fn pixel(m: &Mat, x: i32, y: i32) -> [u8; 3] {
+        let v = m.at_2d::<core::Vec3b>(y, x).unwrap();
+        [v[0], v[1], v[2]]
+    }
+
+    #[test]
+    fn overlay_draws_the_detection_where_it_is_and_nowhere_else() {
+        let photo = grey(400, 300);
+        let d = Drawn {
+            class: "crack".into(),
+            mask: square(400, 300, 100, 100, 80),
+            label: "crack".into(),
+        };
+        let out = overlay(&photo, &[d], Some(200)).unwrap();
+        assert_eq!((out.cols(), out.rows()), (200, 150));
+        // Inside the (halved) square: tinted red. Far away: the photo's grey.
+        let inside = pixel(&out, 70, 70);
+        assert!(inside[2] > inside[0] + 40, "{inside:?}");
+        assert_eq!(pixel(&out, 190, 140), [128, 128, 128]);
+        // The outline, at the square's left edge.
+        let edge = pixel(&out, 50, 75);
+        assert!(edge[2] > 200 && edge[0] < 100, "{edge:?}");
+    }
+
+    #[test]
+    fn chain_view_lays_out_cells_and_draws_the_match_lines() {
+        let cells: Vec<Cell> = (0..2)
+            .map(|_| {
+                let photo = grey(600, 400);
+                let mask = square(600, 400, 250, 150, 100);
+                let window = crop_window(&mask, 600, 400);
+                Cell {
+                    crop: Mat::roi(&photo, window).unwrap().try_clone().unwrap(),
+                    window,
+                    mask,
+                    class: "crack".into(),
+                    caption: vec!["2024-05-01".into(), "a.jpg".into()],
+                }
+            })
+            .collect();
+        let link = Link {
+            a: 0,
+            b: 1,
+            points: vec![[300.0, 200.0, 300.0, 200.0]],
+        };
+        let out = chain_view("chain 1", &cells, &[link], 0).unwrap();
+        assert_eq!(out.cols(), 2 * CELL + 3 * GAP);
+        assert_eq!(out.rows(), HEADER + CELL + CAPTION + 2 * GAP);
+        // The line between the two crops' centres crosses the gap between the cells.
+        let gap_x = GAP + CELL + GAP / 2;
+        let y = HEADER + CELL / 2;
+        let px = pixel(&out, gap_x, y);
+        assert_ne!(px, [32, 36, 40], "no match line across the gap");
+        let png = encode(&out, Encoding::Png).unwrap();
+        assert_eq!(&png[..4], b"\x89PNG");
+    }
+
+    #[test]
+    fn pair_view_is_the_requested_height_with_both_photos() {
+        let (a, b) = (grey(400, 300), grey(300, 300));
+        let out = pair_view(&a, &b, &[[10.0, 10.0, 20.0, 20.0]], "pair", 150).unwrap();
+        assert_eq!(out.rows(), 150 + HEADER);
+        assert_eq!(out.cols(), 200 + GAP + 150);
+        let jpg = encode(&fit_width(out, Some(100)).unwrap(), Encoding::Jpeg).unwrap();
+        let back = image::load_from_memory(&jpg).unwrap();
+        assert_eq!(back.width(), 100);
+    }
+}
