@@ -308,7 +308,7 @@ async fn run_variant(
         .fetch_all(pool)
         .await?;
     let mut stages = Vec::new();
-    for kind in ["ingest", "index", "match", "chains"] {
+    for kind in ["ingest", "index", "match", "match_pairs", "chains"] {
         let mut ms: Vec<f64> = rows
             .iter()
             .filter(|(k, _)| k == kind)

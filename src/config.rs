@@ -35,6 +35,14 @@ pub struct MatchingConfig {
     pub ratio: f32,
     /// A photo pair needs this many geometric inliers to count as overlapping.
     pub min_inliers: usize,
+    /// Also match the pairs that share a verified partner (A~B and B~C: try A~C), until no such
+    /// pair is left: the overlap graph is closed, whatever the retrieval missed …
+    pub transitive: bool,
+    /// … where the homographies through the partner predict at least this overlap (of the
+    /// smaller footprint) …
+    pub transitive_min_overlap: f64,
+    /// … or, with no homography to predict from, with this many verified partners in common.
+    pub transitive_common: usize,
     /// Geometric verification (MAGSAC homography / fundamental matrix) and mask agreement.
     /// Off is the paper's rule, kept for comparison: every ratio-test match votes.
     pub verify: bool,
@@ -69,13 +77,16 @@ impl Default for MatchingConfig {
             ratio: 0.8,
             min_inliers: 15,
             verify: true,
+            transitive: true,
+            transitive_min_overlap: 0.05,
+            transitive_common: 3,
             utility_dilate_px: 8,
             vote_dilate_px: 10,
             min_votes: 3,
             min_agreement: 0.5,
             vocabulary: PathBuf::from("models/vocabulary.bin"),
             top_k: 10,
-            alpha: 1.0,
+            alpha: 0.5,
             min_score: 0.0,
             sequence_neighbours: 2,
             gps_radius_m: 0.0,

@@ -80,8 +80,11 @@ enum Command {
         work: PathBuf,
         /// Comma-separated: retrieval (the defaults), exhaustive (every pair), k20 (top_k 20),
         /// gps (plus photos taken within 2.5 m), gps-nearest (plus the 8 nearest by GPS),
-        /// sift (S = S_SIFT), cnn (S = S_CNN), alpha=A (S = A·S_SIFT + (1-A)·S_CNN),
-        /// votes-only (the paper's rule: votes from ratio-test matches, no geometric check).
+        /// sift (S = S_SIFT), cnn (S = S_CNN), alpha=A (S = A·S_SIFT + (1-A)·S_CNN), k=K (top_k),
+        /// closure=O (the overlap the closure needs predicted),
+        /// votes-only (the paper's rule: votes from ratio-test matches, no geometric check),
+        /// no-transitive (without closing the overlap graph), closure-any (closing it through
+        /// every shared partner, predicted overlap or not).
         #[arg(long, default_value = "retrieval,exhaustive")]
         variants: String,
         /// Markdown report; a .json beside it holds the figures.
@@ -253,12 +256,25 @@ fn main() -> anyhow::Result<()> {
                     "sift" => config.matching.alpha = 1.0,
                     "cnn" => config.matching.alpha = 0.0,
                     "votes-only" => config.matching.verify = false,
-                    other => match other.strip_prefix("alpha=").map(str::parse::<f64>) {
-                        Some(Ok(a)) if (0.0..=1.0).contains(&a) => config.matching.alpha = a,
-                        _ => anyhow::bail!(
-                            "unknown variant {other:?} (retrieval, exhaustive, k20, gps, gps-nearest, sift, cnn, alpha=A, votes-only)"
-                        ),
-                    },
+                    "no-transitive" => config.matching.transitive = false,
+                    "closure-any" => {
+                        config.matching.transitive_min_overlap = 0.0;
+                        config.matching.transitive_common = 1;
+                    }
+                    other => {
+                        let (key, value) = other.split_once('=').unwrap_or((other, ""));
+                        let number = value.parse::<f64>().ok().filter(|v| *v >= 0.0);
+                        match (key, number) {
+                            ("alpha", Some(a)) if a <= 1.0 => config.matching.alpha = a,
+                            ("k", Some(k)) => config.matching.top_k = k as usize,
+                            ("closure", Some(o)) if o <= 1.0 => {
+                                config.matching.transitive_min_overlap = o
+                            }
+                            _ => anyhow::bail!(
+                                "unknown variant {other:?} (retrieval, exhaustive, k20, gps, gps-nearest, sift, cnn, alpha=A, k=K, closure=O, votes-only, no-transitive, closure-any)"
+                            ),
+                        }
+                    }
                 }
                 list.push((name.to_string(), config));
             }

@@ -107,3 +107,66 @@ async fn a_later_survey_extends_existing_chains() {
         "a defect seen again a year later joins its existing chain"
     );
 }
+
+/// Matched pairs (a, b) of the asset and which were verified.
+async fn pairs(app: &TestApp, asset: i64) -> Vec<(i64, i64, bool)> {
+    let o = app
+        .get(&format!("/v1/assets/{asset}/overlaps?limit=1000"))
+        .await
+        .json();
+    o["items"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| {
+            (
+                p["image_a"].as_i64().unwrap(),
+                p["image_b"].as_i64().unwrap(),
+                p["verified"].as_bool().unwrap(),
+            )
+        })
+        .collect()
+}
+
+#[tokio::test]
+async fn closing_the_overlap_graph_finds_the_pairs_retrieval_skipped() {
+    // Retrieval limited to the two previous photos in the flight.
+    let narrow = |c: &mut trestle::config::Config| {
+        c.matching.top_k = 0;
+        c.matching.sequence_neighbours = 2;
+    };
+    let open = TestApp::start_with(|c| {
+        narrow(c);
+        c.matching.transitive = false;
+    })
+    .await;
+    let (asset, _, _sim) = simulated_asset(&open, 6, 5).await;
+    let without = pairs(&open, asset).await;
+    assert!(without.iter().all(|(a, b, _)| b - a <= 2), "{without:?}");
+
+    let closed = TestApp::start_with(narrow).await;
+    let (asset, _, _sim) = simulated_asset(&closed, 6, 5).await;
+    let with = pairs(&closed, asset).await;
+    let skipped: Vec<_> = with.iter().filter(|(a, b, _)| b - a > 2).collect();
+    assert!(
+        skipped.iter().any(|p| p.2),
+        "no verified pair beyond the sequence neighbours: {with:?}"
+    );
+    // The closure is complete: no two photos with a verified partner in common are unmatched.
+    let mut tx = trestle::store::begin_write(&closed.service.state.queue.pool)
+        .await
+        .unwrap();
+    let left = trestle::queue::chaining::pending_pairs(
+        &mut tx,
+        asset,
+        &closed.service.state.queue.config.matching,
+    )
+    .await
+    .unwrap();
+    drop(tx);
+    assert!(left.is_empty(), "{left:?}");
+    // Every consecutive pair is still there, with the same verdict.
+    for p in &without {
+        assert!(with.contains(p), "{p:?} lost");
+    }
+}

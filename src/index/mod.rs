@@ -3,6 +3,7 @@
 //! here is rebuilt from them.
 
 pub mod bow;
+pub mod closure;
 pub mod vocabulary;
 
 use std::collections::HashSet;
@@ -38,6 +39,33 @@ pub fn fused(s_sift: Option<f64>, s_cnn: Option<f64>, alpha: f64) -> Option<f64>
     }
 }
 
+/// Mean and standard deviation of one score over the photos ranked.
+struct Spread {
+    mean: f64,
+    sd: f64,
+}
+
+impl Spread {
+    fn of(values: impl Iterator<Item = f64>) -> Self {
+        let v: Vec<f64> = values.collect();
+        let n = v.len().max(1) as f64;
+        let mean = v.iter().sum::<f64>() / n;
+        let var = v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n;
+        Self {
+            mean,
+            sd: var.sqrt(),
+        }
+    }
+
+    fn standard(&self, v: f64) -> f64 {
+        if self.sd > 1e-12 {
+            (v - self.mean) / self.sd
+        } else {
+            0.0
+        }
+    }
+}
+
 fn metres((lat1, lon1): (f64, f64), (lat2, lon2): (f64, f64)) -> f64 {
     let (p1, p2) = (lat1.to_radians(), lat2.to_radians());
     let (dp, dl) = ((lat2 - lat1).to_radians(), (lon2 - lon1).to_radians());
@@ -45,7 +73,8 @@ fn metres((lat1, lon1): (f64, f64), (lat2, lon2): (f64, f64)) -> f64 {
     6_371_000.0 * 2.0 * a.sqrt().asin()
 }
 
-/// The candidates of `me` among `others`: the top-k by fused score (at least `min_score`),
+/// The candidates of `me` among `others`: the top-k by fused score (each score standardised
+/// over `others` first; the raw fused score must reach `min_score`),
 /// its capture-sequence neighbours in the same survey, and photos taken nearby. Without any
 /// score (no vocabulary, no CNN) every photo is a candidate.
 pub fn candidates(me: &Photo, others: &[Photo], survey: &[Photo], r: &Ranking) -> Vec<i64> {
@@ -55,17 +84,26 @@ pub fn candidates(me: &Photo, others: &[Photo], survey: &[Photo], r: &Ranking) -
     {
         return others.iter().map(|o| o.id).collect();
     }
+    // Ranked by the fusion of standardised scores: S_SIFT and S_CNN spread very differently
+    // (here about 0.3 against 0.05), so raw weights would not mean what `alpha` says.
+    let (sift, cnn) = (
+        Spread::of(others.iter().filter_map(|o| o.s_sift)),
+        Spread::of(others.iter().filter_map(|o| o.s_cnn)),
+    );
     let mut scored: Vec<(f64, i64)> = others
         .iter()
-        .filter_map(|o| fused(o.s_sift, o.s_cnn, r.alpha).map(|s| (s, o.id)))
+        .filter(|o| fused(o.s_sift, o.s_cnn, r.alpha).is_some_and(|s| s >= r.min_score))
+        .filter_map(|o| {
+            fused(
+                o.s_sift.map(|v| sift.standard(v)),
+                o.s_cnn.map(|v| cnn.standard(v)),
+                r.alpha,
+            )
+            .map(|s| (s, o.id))
+        })
         .collect();
     scored.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
-    let mut chosen: HashSet<i64> = scored
-        .iter()
-        .filter(|(s, _)| *s >= r.min_score)
-        .take(r.top_k)
-        .map(|(_, id)| *id)
-        .collect();
+    let mut chosen: HashSet<i64> = scored.iter().take(r.top_k).map(|(_, id)| *id).collect();
     let mut sequence: Vec<&Photo> = survey
         .iter()
         .filter(|p| p.survey_id == me.survey_id)
@@ -138,6 +176,37 @@ mod tests {
         survey.push(me.clone());
         // 1 and 3 by score; 4 and 6 as neighbours of 5 in the sequence; 2 is under the minimum.
         assert_eq!(candidates(&me, &others, &survey, &r), vec![1, 3, 4, 6]);
+    }
+
+    #[test]
+    fn fusion_weighs_standardised_scores() {
+        let r = Ranking {
+            top_k: 1,
+            alpha: 0.5,
+            min_score: 0.0,
+            sequence_neighbours: 0,
+            gps_radius_m: 0.0,
+            gps_nearest: 0,
+        };
+        let with = |id, sift, cnn| Photo {
+            s_sift: Some(sift),
+            s_cnn: Some(cnn),
+            ..photo(id, None)
+        };
+        // SIFT spreads widely and CNN narrowly. Photo 1 is a little ahead by SIFT, photo 2 far
+        // ahead by CNN relative to its spread: with equal weights, 2 wins. Raw scores would pick 1.
+        let others = vec![
+            with(1, 0.60, 0.80),
+            with(2, 0.55, 0.90),
+            with(3, 0.10, 0.80),
+            with(4, 0.05, 0.81),
+        ];
+        assert_eq!(candidates(&photo(9, None), &others, &[], &r), vec![2]);
+        let sift_only = Ranking { alpha: 1.0, ..r };
+        assert_eq!(
+            candidates(&photo(9, None), &others, &[], &sift_only),
+            vec![1]
+        );
     }
 
     #[test]

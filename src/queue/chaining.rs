@@ -1,14 +1,18 @@
 //! `chains`: joins an asset's defect matches into chains (one physical defect each), keeping
-//! chain ids stable. Runs one at a time per asset.
+//! chain ids stable. Runs one at a time per asset. It also closes the overlap graph: pairs whose
+//! photos share a verified partner, were never matched, and are predicted to overlap are queued
+//! for matching (`match_pairs`), whose results bring the asset back here, until none is left.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap, HashSet};
 
 use async_trait::async_trait;
 
-use super::{TaskContext, TaskError, TaskHandler, CHAINS};
+use super::{TaskContext, TaskError, TaskHandler, CHAINS, MATCH_PAIRS};
 use crate::chains::{components, keep_ids};
-use crate::store::tasks::Task;
-use crate::store::{chains, detections, matches};
+use crate::config::MatchingConfig;
+use crate::index::closure::{self, Closure, Edge};
+use crate::store::tasks::{self, Task};
+use crate::store::{chains, detections, images, matches, Tx};
 
 pub struct Chains;
 
@@ -49,6 +53,56 @@ impl TaskHandler for Chains {
             })
             .collect();
         chains::replace_all(&mut tx, asset_id, &rows).await?;
+        let cfg = &ctx.queue.config.matching;
+        if cfg.transitive {
+            let mut by_photo: BTreeMap<i64, Vec<i64>> = BTreeMap::new();
+            for (a, c) in pending_pairs(&mut tx, asset_id, cfg).await? {
+                by_photo.entry(c).or_default().push(a);
+            }
+            for (image, others) in by_photo {
+                let mut next = ctx.queue.new_task(MATCH_PAIRS);
+                next.priority = 4;
+                next.asset_id = Some(asset_id);
+                next.image_id = Some(image);
+                next.payload = serde_json::json!({ "pairs": others });
+                tasks::enqueue_once(&mut tx, &next).await?;
+            }
+        }
         ctx.succeed(tx, task).await
     }
+}
+
+/// The pairs the closure of the overlap graph still asks to match (see `index::closure`).
+pub async fn pending_pairs(
+    tx: &mut Tx,
+    asset_id: i64,
+    cfg: &MatchingConfig,
+) -> Result<Vec<(i64, i64)>, sqlx::Error> {
+    let edges: Vec<Edge> = matches::verified_pairs(&mut **tx, asset_id)
+        .await?
+        .into_iter()
+        .map(|(a, b, h)| Edge {
+            a,
+            b,
+            h: h.and_then(|h| serde_json::from_str(&h).ok()),
+        })
+        .collect();
+    let matched: HashSet<(i64, i64)> = matches::matched_pairs(&mut **tx, asset_id)
+        .await?
+        .into_iter()
+        .collect();
+    let sizes: HashMap<i64, (u32, u32)> = images::for_asset(&mut **tx, asset_id)
+        .await?
+        .iter()
+        .map(|i| (i.id, images::oriented_size(i)))
+        .collect();
+    Ok(closure::candidates(
+        &edges,
+        &matched,
+        &sizes,
+        Closure {
+            min_overlap: cfg.transitive_min_overlap,
+            common: cfg.transitive_common,
+        },
+    ))
 }

@@ -27,6 +27,8 @@ pub use worker::{start_workers, sweep_orphans, Workers};
 pub const INGEST: &str = "ingest";
 pub const INDEX: &str = "index";
 pub const MATCH: &str = "match";
+/// Matching of given pairs: the photos that overlap a photo's verified partners (see `chains`).
+pub const MATCH_PAIRS: &str = "match_pairs";
 pub const CHAINS: &str = "chains";
 pub const PURGE: &str = "purge";
 
@@ -169,6 +171,7 @@ pub fn handlers() -> Vec<Arc<dyn TaskHandler>> {
         Arc::new(ingest::Ingest),
         Arc::new(index::Index),
         Arc::new(pairing::Match),
+        Arc::new(pairing::MatchPairs),
         Arc::new(chaining::Chains),
         Arc::new(purge::Purge),
     ]

@@ -5,7 +5,9 @@ use std::collections::HashMap;
 
 use async_trait::async_trait;
 
-use super::{regions, TaskContext, TaskError, TaskHandler, CHAINS, MATCH, NOT_DEFECTS};
+use super::{
+    regions, TaskContext, TaskError, TaskHandler, CHAINS, MATCH, MATCH_PAIRS, NOT_DEFECTS,
+};
 use crate::config::MatchingConfig;
 use crate::index::bow::{cosine, Bag, Weights};
 use crate::index::{candidates, fused, Photo, Ranking};
@@ -35,13 +37,23 @@ struct Scores {
     s: Option<f64>,
 }
 
-/// Retrieval: the earlier-indexed photos worth matching with `image`, with their scores.
-async fn choose(
+fn place(i: &images::Image) -> Photo {
+    Photo {
+        id: i.id,
+        survey_id: i.survey_id,
+        order: (i.captured_at.clone(), i.id),
+        gps: i.gps_lat.zip(i.gps_lon),
+        s_sift: None,
+        s_cnn: None,
+    }
+}
+
+/// `others` as retrieval sees them from `image`: S_SIFT (bags of words) and S_CNN.
+async fn scored(
     queue: &crate::queue::Queue,
     image: &images::Image,
-    earlier: &[images::Image],
-) -> Result<Vec<Scores>, TaskError> {
-    let cfg = &queue.config.matching;
+    others: &[images::Image],
+) -> Result<Vec<Photo>, TaskError> {
     let bags: HashMap<i64, Bag> = matches::words(&queue.pool, image.asset_id)
         .await?
         .into_iter()
@@ -55,16 +67,7 @@ async fn choose(
         .map(|(id, bytes)| (id, descriptor::decode(&bytes)))
         .collect();
     let my_cnn = cnn.get(&image.id);
-    let place = |i: &images::Image| Photo {
-        id: i.id,
-        survey_id: i.survey_id,
-        order: (i.captured_at.clone(), i.id),
-        gps: i.gps_lat.zip(i.gps_lon),
-        s_sift: None,
-        s_cnn: None,
-    };
-    // Scores only for the photos that can be chosen; the survey gives the capture sequence.
-    let others: Vec<Photo> = earlier
+    Ok(others
         .iter()
         .map(|i| Photo {
             s_sift: mine
@@ -76,7 +79,18 @@ async fn choose(
                 .and_then(|(m, o)| descriptor::similarity(m, o)),
             ..place(i)
         })
-        .collect();
+        .collect())
+}
+
+/// Retrieval: the earlier-indexed photos worth matching with `image`, with their scores.
+async fn choose(
+    queue: &crate::queue::Queue,
+    image: &images::Image,
+    earlier: &[images::Image],
+) -> Result<Vec<Scores>, TaskError> {
+    let cfg = &queue.config.matching;
+    // Scores only for the photos that can be chosen; the survey gives the capture sequence.
+    let others = scored(queue, image, earlier).await?;
     let survey: Vec<Photo> = images::for_survey(&queue.pool, image.survey_id)
         .await?
         .iter()
@@ -252,6 +266,20 @@ fn pair_all(
     Ok(out)
 }
 
+/// Which photos a match task pairs its photo with.
+enum Partners {
+    /// Retrieval's candidates among the photos whose inputs changed before this one's, and
+    /// any matched before (their old result is stale now).
+    Retrieved,
+    /// These, and only these (the overlap graph's closure).
+    Given(Vec<i64>),
+}
+
+#[derive(serde::Deserialize)]
+struct PairsPayload {
+    pairs: Vec<i64>,
+}
+
 #[async_trait]
 impl TaskHandler for Match {
     fn kind(&self) -> &'static str {
@@ -259,73 +287,121 @@ impl TaskHandler for Match {
     }
 
     async fn run(&self, ctx: &TaskContext, task: &Task) -> Result<(), TaskError> {
-        let queue = &ctx.queue;
-        let image_id = task
-            .image_id
-            .ok_or_else(|| TaskError::Input("match task without an image".into()))?;
-        let Some(image) = images::get(&queue.pool, image_id).await? else {
-            let tx = ctx.begin().await?;
-            return ctx.succeed(tx, task).await;
-        };
-        if image.indexed_at.is_none() {
-            return Err(TaskError::Transient("the photo is not indexed yet".into()));
-        }
-        let read = |id: i64| {
-            let path = queue.blobs.features_path(id);
-            async move { tokio::fs::read(&path).await }
-        };
-        let own = read(image_id)
-            .await
-            .map_err(|e| TaskError::Transient(format!("reading features: {e}")))?;
-        let own_defects = defects_of(detections::for_image(&queue.pool, image_id).await?);
-        // Pairs with the photos whose inputs changed before this one's; among those, the ones
-        // retrieval ranks as candidates, and any matched before (their old result is stale now).
-        let older = images::changed_before(&queue.pool, &image).await?;
-        let mut chosen = choose(queue, &image, &older).await?;
-        for other in matches::paired_with(&queue.pool, image_id).await? {
-            if older.iter().any(|o| o.id == other) && !chosen.iter().any(|c| c.image_id == other) {
-                chosen.push(Scores {
-                    image_id: other,
-                    s_sift: None,
-                    s_cnn: None,
-                    s: None,
-                });
-            }
-        }
-        let mut candidates = Vec::new();
-        for scores in chosen {
-            let Ok(features) = read(scores.image_id).await else {
-                continue;
-            };
-            let defects = defects_of(detections::for_image(&queue.pool, scores.image_id).await?);
-            candidates.push(Candidate {
-                scores,
-                features,
-                defects,
-            });
-        }
-        let others: Vec<i64> = candidates.iter().map(|c| c.scores.image_id).collect();
-        let cfg = queue.config.matching.clone();
-        let results = queue
-            .cpu
-            .run(move || pair_all(image_id, &own, &own_defects, &candidates, &cfg))
-            .await
-            .map_err(|e| TaskError::Transient(format!("match worker: {e}")))?
-            .map_err(TaskError::Input)?;
-
-        let mut tx = ctx.begin().await?;
-        matches::clear_pairs(&mut tx, image_id, &others).await?;
-        for r in &results {
-            matches::insert_overlap(&mut tx, image.asset_id, &r.overlap).await?;
-            for (a, b, n, agree, points) in &r.defects {
-                matches::insert_defect_match(&mut tx, image.asset_id, *a, *b, *n, *agree, points)
-                    .await?;
-            }
-        }
-        images::set_stage(&mut tx, image_id, Stage::Matched).await?;
-        let mut chains = queue.new_task(CHAINS);
-        chains.asset_id = Some(image.asset_id);
-        tasks::enqueue_once(&mut tx, &chains).await?;
-        ctx.succeed(tx, task).await
+        match_photo(ctx, task, Partners::Retrieved).await
     }
+}
+
+pub struct MatchPairs;
+
+#[async_trait]
+impl TaskHandler for MatchPairs {
+    fn kind(&self) -> &'static str {
+        MATCH_PAIRS
+    }
+
+    async fn run(&self, ctx: &TaskContext, task: &Task) -> Result<(), TaskError> {
+        let payload: PairsPayload = serde_json::from_str(&task.payload)
+            .map_err(|e| TaskError::Input(format!("bad payload: {e}")))?;
+        match_photo(ctx, task, Partners::Given(payload.pairs)).await
+    }
+}
+
+async fn match_photo(ctx: &TaskContext, task: &Task, partners: Partners) -> Result<(), TaskError> {
+    let queue = &ctx.queue;
+    let image_id = task
+        .image_id
+        .ok_or_else(|| TaskError::Input("match task without an image".into()))?;
+    let Some(image) = images::get(&queue.pool, image_id).await? else {
+        let tx = ctx.begin().await?;
+        return ctx.succeed(tx, task).await;
+    };
+    if image.indexed_at.is_none() {
+        return Err(TaskError::Transient("the photo is not indexed yet".into()));
+    }
+    let read = |id: i64| {
+        let path = queue.blobs.features_path(id);
+        async move { tokio::fs::read(&path).await }
+    };
+    let own = read(image_id)
+        .await
+        .map_err(|e| TaskError::Transient(format!("reading features: {e}")))?;
+    let own_defects = defects_of(detections::for_image(&queue.pool, image_id).await?);
+    let chosen = match partners {
+        Partners::Retrieved => {
+            let older = images::changed_before(&queue.pool, &image).await?;
+            let mut chosen = choose(queue, &image, &older).await?;
+            for other in matches::paired_with(&queue.pool, image_id).await? {
+                if older.iter().any(|o| o.id == other)
+                    && !chosen.iter().any(|c| c.image_id == other)
+                {
+                    chosen.push(Scores {
+                        image_id: other,
+                        s_sift: None,
+                        s_cnn: None,
+                        s: None,
+                    });
+                }
+            }
+            chosen
+        }
+        Partners::Given(ids) => {
+            let mut photos = Vec::new();
+            for id in ids {
+                if let Some(other) = images::get(&queue.pool, id).await? {
+                    if other.asset_id == image.asset_id
+                        && other.indexed_at.is_some()
+                        && id != image_id
+                    {
+                        photos.push(other);
+                    }
+                }
+            }
+            let alpha = queue.config.matching.alpha;
+            scored(queue, &image, &photos)
+                .await?
+                .into_iter()
+                .map(|p| Scores {
+                    image_id: p.id,
+                    s_sift: p.s_sift,
+                    s_cnn: p.s_cnn,
+                    s: fused(p.s_sift, p.s_cnn, alpha),
+                })
+                .collect()
+        }
+    };
+    let mut candidates = Vec::new();
+    for scores in chosen {
+        let Ok(features) = read(scores.image_id).await else {
+            continue;
+        };
+        let defects = defects_of(detections::for_image(&queue.pool, scores.image_id).await?);
+        candidates.push(Candidate {
+            scores,
+            features,
+            defects,
+        });
+    }
+    let others: Vec<i64> = candidates.iter().map(|c| c.scores.image_id).collect();
+    let cfg = queue.config.matching.clone();
+    let results = queue
+        .cpu
+        .run(move || pair_all(image_id, &own, &own_defects, &candidates, &cfg))
+        .await
+        .map_err(|e| TaskError::Transient(format!("match worker: {e}")))?
+        .map_err(TaskError::Input)?;
+
+    let mut tx = ctx.begin().await?;
+    matches::clear_pairs(&mut tx, image_id, &others).await?;
+    for r in &results {
+        matches::insert_overlap(&mut tx, image.asset_id, &r.overlap).await?;
+        for (a, b, n, agree, points) in &r.defects {
+            matches::insert_defect_match(&mut tx, image.asset_id, *a, *b, *n, *agree, points)
+                .await?;
+        }
+    }
+    images::set_stage(&mut tx, image_id, Stage::Matched).await?;
+    let mut chains = queue.new_task(CHAINS);
+    chains.asset_id = Some(image.asset_id);
+    tasks::enqueue_once(&mut tx, &chains).await?;
+    ctx.succeed(tx, task).await
 }

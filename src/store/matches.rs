@@ -129,6 +129,30 @@ pub async fn descriptors(
         .await
 }
 
+/// The asset's verified pairs, with the homography (image_a -> image_b) where one was kept.
+pub async fn verified_pairs(
+    db: impl SqliteExecutor<'_>,
+    asset_id: i64,
+) -> Result<Vec<(i64, i64, Option<String>)>, sqlx::Error> {
+    sqlx::query_as(
+        "SELECT image_a, image_b, homography FROM overlaps WHERE asset_id = ? AND verified = 1 ORDER BY image_a, image_b",
+    )
+    .bind(asset_id)
+    .fetch_all(db)
+    .await
+}
+
+/// Every pair of the asset that was matched, verified or not (image_a < image_b).
+pub async fn matched_pairs(
+    db: impl SqliteExecutor<'_>,
+    asset_id: i64,
+) -> Result<Vec<(i64, i64)>, sqlx::Error> {
+    sqlx::query_as("SELECT image_a, image_b FROM overlaps WHERE asset_id = ?")
+        .bind(asset_id)
+        .fetch_all(db)
+        .await
+}
+
 /// The photos `image` was matched with before.
 pub async fn paired_with(db: impl SqliteExecutor<'_>, image: i64) -> Result<Vec<i64>, sqlx::Error> {
     sqlx::query_scalar("SELECT CASE WHEN image_a = ?1 THEN image_b ELSE image_a END FROM overlaps WHERE image_a = ?1 OR image_b = ?1")

@@ -1,0 +1,155 @@
+//! Closing the overlap graph: photo pairs retrieval never proposed, found through a verified
+//! partner they share. On a plane (a deck, a wall, a pier face) the two homographies through
+//! the partner predict how much the pair overlaps, so only pairs predicted to overlap are tried;
+//! where no such prediction exists, pairs with several partners in common are.
+//! The pairs this proposes do not depend on the order in which matching ran: it is run again
+//! after every match until it proposes nothing.
+
+use std::collections::{BTreeMap, HashMap, HashSet};
+
+use crate::vision::geometry::{apply, clip_convex, inverse, mul, polygon_area, Mat3};
+
+/// A verified pair, `h` mapping a to b where a homography explained it.
+#[derive(Debug, Clone)]
+pub struct Edge {
+    pub a: i64,
+    pub b: i64,
+    pub h: Option<Mat3>,
+}
+
+#[derive(Debug, Clone, Copy)]
+pub struct Closure {
+    /// Predicted overlap (of the smaller footprint) a pair needs through some partner …
+    pub min_overlap: f64,
+    /// … or, with no homography path, this many verified partners in common.
+    pub common: usize,
+}
+
+/// How much of the smaller photo the other covers when `h` maps photo a (`size_a`) into photo
+/// b (`size_b`); None when the corners do not map (the plane turns away).
+pub fn footprint_overlap(h: &Mat3, size_a: (u32, u32), size_b: (u32, u32)) -> Option<f64> {
+    let (wa, ha) = (f64::from(size_a.0), f64::from(size_a.1));
+    let (wb, hb) = (f64::from(size_b.0), f64::from(size_b.1));
+    let corners = [(0.0, 0.0), (wa, 0.0), (wa, ha), (0.0, ha)];
+    let mapped: Vec<(f64, f64)> = corners
+        .iter()
+        .map(|&(x, y)| apply(h, x, y))
+        .collect::<Option<_>>()?;
+    let rect = [(0.0, 0.0), (wb, 0.0), (wb, hb), (0.0, hb)];
+    let area_a = polygon_area(&mapped).abs();
+    if !area_a.is_finite() || area_a < 1.0 {
+        return None;
+    }
+    let shared = polygon_area(&clip_convex(&mapped, &rect)).abs();
+    Some(shared / area_a.min(wb * hb))
+}
+
+/// The pairs to match next: not matched yet (`matched`), sharing a verified partner, and
+/// predicted to overlap (or with `common` partners in common where nothing predicts).
+pub fn candidates(
+    edges: &[Edge],
+    matched: &HashSet<(i64, i64)>,
+    sizes: &HashMap<i64, (u32, u32)>,
+    rule: Closure,
+) -> Vec<(i64, i64)> {
+    // Each photo's verified partners, with the homography from the photo to the partner.
+    let mut partners: BTreeMap<i64, Vec<(i64, Option<Mat3>)>> = BTreeMap::new();
+    for e in edges {
+        partners.entry(e.a).or_default().push((e.b, e.h));
+        partners
+            .entry(e.b)
+            .or_default()
+            .push((e.a, e.h.as_ref().and_then(inverse)));
+    }
+    // (x, z) -> (paths through a partner, best predicted overlap)
+    let mut found: BTreeMap<(i64, i64), (usize, Option<f64>)> = BTreeMap::new();
+    for (&_y, list) in &partners {
+        for (i, &(x, hyx)) in list.iter().enumerate() {
+            for &(z, hyz) in &list[i + 1..] {
+                let (lo, hi) = (x.min(z), x.max(z));
+                if lo == hi || matched.contains(&(lo, hi)) {
+                    continue;
+                }
+                // x -> y -> z: the inverse of (y -> x), then (y -> z).
+                let predicted = match (hyx.as_ref().and_then(inverse), hyz) {
+                    (Some(hxy), Some(hyz)) => match (sizes.get(&x), sizes.get(&z)) {
+                        (Some(&sx), Some(&sz)) => footprint_overlap(&mul(&hyz, &hxy), sx, sz),
+                        _ => None,
+                    },
+                    _ => None,
+                };
+                let entry = found.entry((lo, hi)).or_insert((0, None));
+                entry.0 += 1;
+                if let Some(p) = predicted {
+                    entry.1 = Some(entry.1.map_or(p, |q: f64| q.max(p)));
+                }
+            }
+        }
+    }
+    found
+        .into_iter()
+        .filter(|(_, (paths, predicted))| match predicted {
+            Some(p) => *p >= rule.min_overlap,
+            None => *paths >= rule.common,
+        })
+        .map(|(pair, _)| pair)
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn shift(dx: f64, dy: f64) -> Mat3 {
+        [[1.0, 0.0, dx], [0.0, 1.0, dy], [0.0, 0.0, 1.0]]
+    }
+
+    #[test]
+    fn overlap_of_shifted_footprints() {
+        let s = (100, 100);
+        assert!((footprint_overlap(&shift(-50.0, 0.0), s, s).unwrap() - 0.5).abs() < 1e-9);
+        assert!((footprint_overlap(&shift(-30.0, -30.0), s, s).unwrap() - 0.49).abs() < 1e-9);
+        assert_eq!(footprint_overlap(&shift(-150.0, 0.0), s, s), Some(0.0));
+    }
+
+    #[test]
+    fn proposes_pairs_the_homographies_say_overlap() {
+        // Photos 1..=4 along a line, each 40 px right of the last (100 px wide): 1~2, 2~3, 3~4
+        // verified. Through 2, 1 and 3 overlap by 20 %; through 3, 2 and 4 too; 1 and 4 share
+        // no partner. A homography maps a point of `a` into `b`: x_b = x_a - 40.
+        let edges: Vec<Edge> = [(1, 2), (2, 3), (3, 4)]
+            .iter()
+            .map(|&(a, b)| Edge {
+                a,
+                b,
+                h: Some(shift(-40.0, 0.0)),
+            })
+            .collect();
+        let sizes: HashMap<i64, (u32, u32)> = (1..=4).map(|i| (i, (100, 100))).collect();
+        let rule = Closure {
+            min_overlap: 0.1,
+            common: 2,
+        };
+        let none = HashSet::new();
+        assert_eq!(
+            candidates(&edges, &none, &sizes, rule),
+            vec![(1, 3), (2, 4)]
+        );
+        // Asking for more overlap than 20 % proposes nothing; matched pairs are not proposed.
+        let strict = Closure {
+            min_overlap: 0.3,
+            ..rule
+        };
+        assert!(candidates(&edges, &none, &sizes, strict).is_empty());
+        let done: HashSet<(i64, i64)> = [(1, 3)].into();
+        assert_eq!(candidates(&edges, &done, &sizes, rule), vec![(2, 4)]);
+        // Without homographies, one partner in common is not enough; two are.
+        let bare: Vec<Edge> = [(1, 2), (2, 3), (1, 4), (4, 3)]
+            .iter()
+            .map(|&(a, b)| Edge { a, b, h: None })
+            .collect();
+        assert_eq!(candidates(&bare, &none, &sizes, rule), vec![(1, 3), (2, 4)]);
+        let one = Closure { common: 3, ..rule };
+        assert!(candidates(&bare, &none, &sizes, one).is_empty());
+    }
+}
