@@ -320,7 +320,7 @@ async fn run_variant(
             tasks: ms.len(),
             median_ms: percentile(&ms, 0.5),
             p95_ms: percentile(&ms, 0.95),
-            total_s: ms.iter().sum::<f64>() / 1000.0,
+            total_s: ms.iter().sum::<f64>() / 1000.0 + 0.0,
         });
     }
     let pairs_matched: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM overlaps WHERE asset_id = ?")

@@ -45,28 +45,14 @@ pub enum DescriptorError {
 const MASK_GREY: f32 = 0.5;
 
 impl Descriptor {
-    pub fn load(
-        env: &ort::environment::Environment,
-        path: &Path,
-        name: &str,
-        (width, height): (u32, u32),
-        sessions: usize,
-    ) -> Result<Self, ort::Error> {
-        let sessions = (0..sessions.max(1))
-            .map(|_| {
-                Session::builder(env)?
-                    .with_intra_op_spinning(false)?
-                    .with_intra_threads(1)?
-                    .commit_from_file(path)
-                    .map(Mutex::new)
-            })
-            .collect::<Result<Vec<_>, _>>()?;
-        Ok(Self {
-            sessions,
+    /// `sessions` of one model, run at `width` × `height`.
+    pub fn new(sessions: Vec<Session>, name: &str, (width, height): (u32, u32)) -> Self {
+        Self {
+            sessions: sessions.into_iter().map(Mutex::new).collect(),
             width,
             height,
             name: name.to_string(),
-        })
+        }
     }
 
     /// The photo's descriptor; `masked(x, y)` (full-resolution pixels) marks what to paint out.

@@ -96,12 +96,24 @@ fn sha256_file(path: &Path) -> std::io::Result<String> {
     Ok(hex::encode(hasher.finalize()))
 }
 
-/// Checks each model's hash and that ONNX Runtime accepts it.
+/// A session as every model runs here: one intra-op thread, no spinning (the workers share
+/// the cores).
+pub fn open_session(
+    env: &ort::environment::Environment,
+    path: &Path,
+) -> Result<ort::session::Session, ort::Error> {
+    ort::session::Session::builder(env)?
+        .with_intra_op_spinning(false)?
+        .with_intra_threads(1)?
+        .commit_from_file(path)
+}
+
+/// Checks the model's hash and that ONNX Runtime accepts it: its first session.
 fn load_model(
     env: &ort::environment::Environment,
     models_dir: &Path,
     entry: &ModelEntry,
-) -> Result<(), String> {
+) -> Result<ort::session::Session, String> {
     let path = models_dir.join(&entry.file);
     let digest = sha256_file(&path).map_err(|e| format!("{}: {e}", path.display()))?;
     if !digest.eq_ignore_ascii_case(&entry.sha256) {
@@ -110,15 +122,7 @@ fn load_model(
             path.display()
         ));
     }
-    ort::session::Session::builder(env)
-        .map_err(|e| e.to_string())?
-        .with_intra_op_spinning(false)
-        .map_err(|e| e.to_string())?
-        .with_intra_threads(1)
-        .map_err(|e| e.to_string())?
-        .commit_from_file(&path)
-        .map_err(|e| e.to_string())?;
-    Ok(())
+    open_session(env, &path).map_err(|e| e.to_string())
 }
 
 /// Loads ONNX Runtime and every model of the manifest; `sessions` is how many of each model may
@@ -138,12 +142,14 @@ pub fn load(models_dir: &Path, library: &Path, sessions: usize) -> RuntimeStatus
             .models
             .iter()
             .map(|m| {
-                let mut result =
-                    environment(library).and_then(|env| load_model(env, models_dir, m));
-                if result.is_ok() && m.task == "descriptor" {
-                    result = load_descriptor(library, models_dir, m, sessions)
-                        .map(|d| descriptor = Some(std::sync::Arc::new(d)));
-                }
+                let result = environment(library).and_then(|env| {
+                    let first = load_model(env, models_dir, m)?;
+                    if m.task == "descriptor" {
+                        let d = load_descriptor(env, models_dir, m, first, sessions)?;
+                        descriptor = Some(std::sync::Arc::new(d));
+                    }
+                    Ok(())
+                });
                 ModelStatus {
                     name: m.name.clone(),
                     task: m.task.clone(),
@@ -171,15 +177,19 @@ pub fn load(models_dir: &Path, library: &Path, sessions: usize) -> RuntimeStatus
 }
 
 fn load_descriptor(
-    library: &Path,
+    env: &ort::environment::Environment,
     models_dir: &Path,
     m: &ModelEntry,
+    first: ort::session::Session,
     sessions: usize,
 ) -> Result<super::descriptor::Descriptor, String> {
     let [w, h] = m
         .input_size
         .ok_or_else(|| format!("{}: a descriptor model needs input_size = [w, h]", m.name))?;
-    let env = environment(library)?;
-    super::descriptor::Descriptor::load(env, &models_dir.join(&m.file), &m.name, (w, h), sessions)
-        .map_err(|e| e.to_string())
+    let path = models_dir.join(&m.file);
+    let mut all = vec![first];
+    for _ in 1..sessions.max(1) {
+        all.push(open_session(env, &path).map_err(|e| e.to_string())?);
+    }
+    Ok(super::descriptor::Descriptor::new(all, &m.name, (w, h)))
 }
