@@ -204,6 +204,15 @@ fn draw_shapes(canvas: &mut Mat, shapes: &[(Vector<Vector<Point>>, Scalar)]) -> 
 
 const FONT: i32 = imgproc::FONT_HERSHEY_SIMPLEX;
 
+/// One keypoint match: a line with a dot at each end.
+fn match_line(canvas: &mut Mat, a: Point, b: Point, colour: Scalar) -> Result<()> {
+    imgproc::line(canvas, a, b, colour, 1, imgproc::LINE_AA, 0)?;
+    for q in [a, b] {
+        imgproc::circle(canvas, q, 3, colour, imgproc::FILLED, imgproc::LINE_AA, 0)?;
+    }
+    Ok(())
+}
+
 /// A text label on a filled box; `at` is the top-left corner. Returns the box height.
 fn label(canvas: &mut Mat, text: &str, at: (i32, i32), colour: Scalar, size: f64) -> Result<i32> {
     let mut baseline = 0;
@@ -399,18 +408,7 @@ pub fn chain_view(title: &str, cells: &[Cell], links: &[Link], more: usize) -> R
             let (Some(a), Some(b)) = (to_canvas(pa, p[0], p[1]), to_canvas(pb, p[2], p[3])) else {
                 continue;
             };
-            imgproc::line(&mut canvas, a, b, colour, 1, imgproc::LINE_AA, 0)?;
-            for q in [a, b] {
-                imgproc::circle(
-                    &mut canvas,
-                    q,
-                    3,
-                    colour,
-                    imgproc::FILLED,
-                    imgproc::LINE_AA,
-                    0,
-                )?;
-            }
+            match_line(&mut canvas, a, b, colour)?;
         }
     }
     let heading = if more > 0 {
@@ -471,18 +469,7 @@ pub fn pair_view(
             (f64::from(p[2]) * sb).round() as i32 + bx,
             (f64::from(p[3]) * sb).round() as i32 + HEADER,
         );
-        imgproc::line(&mut canvas, pa, pb, colour, 1, imgproc::LINE_AA, 0)?;
-        for q in [pa, pb] {
-            imgproc::circle(
-                &mut canvas,
-                q,
-                3,
-                colour,
-                imgproc::FILLED,
-                imgproc::LINE_AA,
-                0,
-            )?;
-        }
+        match_line(&mut canvas, pa, pb, colour)?;
     }
     imgproc::put_text(
         &mut canvas,
