@@ -320,6 +320,7 @@ async fn run_variant(
             tasks: ms.len(),
             median_ms: percentile(&ms, 0.5),
             p95_ms: percentile(&ms, 0.95),
+            // An empty sum is -0.0; adding 0.0 prints it as 0.0.
             total_s: ms.iter().sum::<f64>() / 1000.0 + 0.0,
         });
     }

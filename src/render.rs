@@ -204,6 +204,22 @@ fn draw_shapes(canvas: &mut Mat, shapes: &[(Vector<Vector<Point>>, Scalar)]) -> 
 
 const FONT: i32 = imgproc::FONT_HERSHEY_SIMPLEX;
 
+/// The white line of text across the top band of a view.
+fn heading_line(canvas: &mut Mat, text: &str) -> Result<()> {
+    imgproc::put_text(
+        canvas,
+        text,
+        Point::new(GAP, 23),
+        FONT,
+        0.6,
+        Scalar::all(255.0),
+        1,
+        imgproc::LINE_AA,
+        false,
+    )?;
+    Ok(())
+}
+
 /// One keypoint match: a line with a dot at each end.
 fn match_line(canvas: &mut Mat, a: Point, b: Point, colour: Scalar) -> Result<()> {
     imgproc::line(canvas, a, b, colour, 1, imgproc::LINE_AA, 0)?;
@@ -352,25 +368,21 @@ pub fn chain_view(title: &str, cells: &[Cell], links: &[Link], more: usize) -> R
         } else {
             f64::from(CELL) / f64::from(win.width.max(win.height))
         };
-        let small = resized(&cell.crop, scale)?;
-        let (col, row) = ((i % COLUMNS) as i32, (i / COLUMNS) as i32);
-        let cx = GAP + col * (CELL + GAP) + (CELL - small.cols()) / 2;
-        let cy = HEADER + row * (CELL + CAPTION + GAP) + (CELL - small.rows()) / 2;
-        let mut target = Mat::roi_mut(&mut canvas, Rect::new(cx, cy, small.cols(), small.rows()))?;
-        small.copy_to(&mut target)?;
+        // The outline is drawn on the crop, which then goes into its cell once.
+        let mut small = resized(&cell.crop, scale)?;
         let origin = (f64::from(win.x), f64::from(win.y));
         let contours = outlines(&cell.mask, *win)?;
-        let mut cellview =
-            Mat::roi_mut(&mut canvas, Rect::new(cx, cy, small.cols(), small.rows()))?
-                .try_clone()?;
         draw_shapes(
-            &mut cellview,
+            &mut small,
             &[(
                 placed(&contours, origin, scale, (0, 0)),
                 class_colour(&cell.class),
             )],
         )?;
-        cellview.copy_to(&mut Mat::roi_mut(
+        let (col, row) = ((i % COLUMNS) as i32, (i / COLUMNS) as i32);
+        let cx = GAP + col * (CELL + GAP) + (CELL - small.cols()) / 2;
+        let cy = HEADER + row * (CELL + CAPTION + GAP) + (CELL - small.rows()) / 2;
+        small.copy_to(&mut Mat::roi_mut(
             &mut canvas,
             Rect::new(cx, cy, small.cols(), small.rows()),
         )?)?;
@@ -416,17 +428,7 @@ pub fn chain_view(title: &str, cells: &[Cell], links: &[Link], more: usize) -> R
     } else {
         title.to_string()
     };
-    imgproc::put_text(
-        &mut canvas,
-        &heading,
-        Point::new(GAP, 23),
-        FONT,
-        0.6,
-        Scalar::all(255.0),
-        1,
-        imgproc::LINE_AA,
-        false,
-    )?;
+    heading_line(&mut canvas, &heading)?;
     Ok(canvas)
 }
 
@@ -471,17 +473,7 @@ pub fn pair_view(
         );
         match_line(&mut canvas, pa, pb, colour)?;
     }
-    imgproc::put_text(
-        &mut canvas,
-        caption,
-        Point::new(GAP, 23),
-        FONT,
-        0.6,
-        Scalar::all(255.0),
-        1,
-        imgproc::LINE_AA,
-        false,
-    )?;
+    heading_line(&mut canvas, caption)?;
     Ok(canvas)
 }
 
