@@ -6,6 +6,71 @@ use std::collections::HashMap;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
+/// OpenAPI schemas for the fixed-length arrays serde reads as tuples: `[id, id]`, `[id, id,
+/// votes]`, `[height, width]`, `[x, y, w, h]` (utoipa alone would not state their lengths).
+mod tuple_schemas {
+    use utoipa::openapi::schema::{
+        Array, ArrayBuilder, ArrayItems, Object, ObjectBuilder, SchemaType, Type,
+    };
+
+    fn of(t: Type) -> Object {
+        ObjectBuilder::new().schema_type(t).build()
+    }
+
+    fn fixed(items: Vec<Object>, nullable: bool) -> Array {
+        let n = items.len();
+        let ty: SchemaType = if nullable {
+            [Type::Array, Type::Null].into_iter().collect()
+        } else {
+            Type::Array.into()
+        };
+        ArrayBuilder::new()
+            .schema_type(ty)
+            .prefix_items(items)
+            .items(ArrayItems::False)
+            .min_items(Some(n))
+            .max_items(Some(n))
+            .build()
+    }
+
+    fn list_of(item: Array) -> Array {
+        ArrayBuilder::new()
+            .schema_type(
+                [Type::Array, Type::Null]
+                    .into_iter()
+                    .collect::<SchemaType>(),
+            )
+            .items(ArrayItems::RefOrSchema(Box::new(
+                utoipa::openapi::Schema::Array(item).into(),
+            )))
+            .build()
+    }
+
+    pub fn id_pairs() -> Array {
+        list_of(fixed(vec![of(Type::Integer), of(Type::Integer)], false))
+    }
+
+    pub fn id_pairs_with_votes() -> Array {
+        list_of(fixed(
+            vec![of(Type::Integer), of(Type::Integer), of(Type::Number)],
+            false,
+        ))
+    }
+
+    pub fn size() -> Array {
+        let dim = ObjectBuilder::new()
+            .schema_type(Type::Integer)
+            .minimum(Some(0))
+            .maximum(Some(u32::MAX))
+            .build();
+        fixed(vec![dim.clone(), dim], false)
+    }
+
+    pub fn bbox() -> Array {
+        fixed(vec![of(Type::Number); 4], true)
+    }
+}
+
 /// COCO with defect ids: the truth format and the asset export (ARCHITECTURE.md).
 #[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq, ToSchema)]
 pub struct CocoFile {
@@ -16,12 +81,15 @@ pub struct CocoFile {
     pub annotations: Vec<CocoAnnotation>,
     /// Export only: the direct matches, `[annotation_id, annotation_id, votes]`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(schema_with = tuple_schemas::id_pairs_with_votes)]
     pub defect_matches: Option<Vec<(i64, i64, f64)>>,
     /// Truth only (optional): occurrence pairs that share a visible part of their defect.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(schema_with = tuple_schemas::id_pairs)]
     pub defect_pairs: Option<Vec<(i64, i64)>>,
     /// Export only (optional): verified overlapping image pairs, by image id.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(schema_with = tuple_schemas::id_pairs)]
     pub overlaps: Option<Vec<(i64, i64)>>,
 }
 
@@ -45,6 +113,7 @@ pub struct CocoAnnotation {
     pub image_id: i64,
     pub category_id: i64,
     #[serde(default)]
+    #[schema(schema_with = tuple_schemas::bbox)]
     pub bbox: Option<[f64; 4]>,
     pub segmentation: Segmentation,
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -57,7 +126,11 @@ pub struct CocoAnnotation {
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq, ToSchema)]
 #[serde(untagged)]
 pub enum Segmentation {
-    Rle { size: [u32; 2], counts: String },
+    Rle {
+        #[schema(schema_with = tuple_schemas::size)]
+        size: [u32; 2],
+        counts: String,
+    },
     Polygons(Vec<Vec<f64>>),
 }
 
@@ -69,6 +142,8 @@ pub enum MaskError {
     BadCounts(String),
     #[error("a polygon needs at least 3 points with finite coordinates")]
     BadPolygon,
+    #[error("a polygon point ({0}, {1}) lies more than an image size outside the {2}×{3} image")]
+    PolygonOutside(f64, f64, u32, u32),
     #[error("the image is too large for a mask ({0} pixels)")]
     TooLarge(u64),
 }
@@ -198,6 +273,15 @@ impl Mask {
                 return Err(MaskError::BadPolygon);
             }
             let points: Vec<(f64, f64)> = poly.chunks(2).map(|p| (p[0], p[1])).collect();
+            // Annotation tools overshoot the border by a little; a point a whole image away
+            // is not an annotation of this image.
+            let (w, h) = (f64::from(width), f64::from(height));
+            if let Some(&(x, y)) = points
+                .iter()
+                .find(|(x, y)| *x < -w || *x > 2.0 * w || *y < -h || *y > 2.0 * h)
+            {
+                return Err(MaskError::PolygonOutside(x, y, width, height));
+            }
             for y in 0..height {
                 let cy = f64::from(y) + 0.5;
                 let mut xs = Vec::new();
@@ -475,9 +559,14 @@ mod tests {
             Mask::from_polygons(10, 10, &[vec![2.0, 2.0, 6.0, 2.0, 6.0, 5.0, 2.0, 5.0]]).unwrap();
         assert_eq!(m.area(), 12);
         assert_eq!(m.bbox(), Some([2, 2, 4, 3]));
-        // Off the image: clipped, not a panic.
-        let m = Mask::from_polygons(4, 4, &[vec![-5.0, -5.0, 50.0, -5.0, 50.0, 50.0]]).unwrap();
+        // Over the border by up to an image size: clipped, not a panic.
+        let m = Mask::from_polygons(4, 4, &[vec![-3.0, -3.0, 7.0, -3.0, 7.0, 7.0]]).unwrap();
         assert!(m.area() > 0);
+        // Further out, not an annotation of this image.
+        assert!(matches!(
+            Mask::from_polygons(4, 4, &[vec![-5.0, -5.0, 50.0, -5.0, 50.0, 50.0]]),
+            Err(MaskError::PolygonOutside(..))
+        ));
         assert!(Mask::from_polygons(4, 4, &[vec![1.0, 1.0]]).is_err());
     }
 

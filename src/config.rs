@@ -43,6 +43,9 @@ pub struct MatchingConfig {
     pub transitive_min_overlap: f64,
     /// … or, with no homography to predict from, with this many verified partners in common.
     pub transitive_common: usize,
+    /// … or with a smaller predicted overlap that carries a defect of one photo onto a defect
+    /// of the same class in the other (where defect matches come from).
+    pub transitive_defects: bool,
     /// Geometric verification (MAGSAC homography / fundamental matrix) and mask agreement.
     /// Off is the paper's rule, kept for comparison: every ratio-test match votes.
     pub verify: bool,
@@ -78,8 +81,9 @@ impl Default for MatchingConfig {
             min_inliers: 15,
             verify: true,
             transitive: true,
-            transitive_min_overlap: 0.05,
+            transitive_min_overlap: 0.15,
             transitive_common: 3,
+            transitive_defects: true,
             utility_dilate_px: 8,
             vote_dilate_px: 10,
             min_votes: 3,
@@ -123,6 +127,9 @@ pub struct Limits {
     pub upload_timeout_secs: u64,
     /// Most unfinished tasks before new work is refused with 503.
     pub max_pending_tasks: i64,
+    /// Uploads are refused (507) unless the data dir's disk keeps this much free after them,
+    /// so the database can always commit and the work that follows has room.
+    pub min_free_disk_bytes: u64,
     /// Widest picture (overlay, chain or pair view) that may be asked for, pixels.
     pub max_render_width: u32,
     /// A picture not drawn within this is refused with 503 (ask again later).
@@ -202,6 +209,7 @@ impl Default for Limits {
             request_timeout_secs: 30,
             upload_timeout_secs: 900,
             max_pending_tasks: 200_000,
+            min_free_disk_bytes: 256 << 20,
             max_render_width: 4096,
             render_timeout_secs: 20,
             render_cache_bytes: 512 << 20,

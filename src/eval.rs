@@ -88,6 +88,25 @@ pub struct Report {
     pub unmatched_images: usize,
 }
 
+/// Retrieval: the `found` photo pairs (by file name, either order) against the true overlaps.
+pub fn overlap_score<'a>(
+    truth: &OverlapTruth,
+    found: impl IntoIterator<Item = (&'a str, &'a str)>,
+) -> Score {
+    let key = |a: &str, b: &str| {
+        if a < b {
+            (a.to_string(), b.to_string())
+        } else {
+            (b.to_string(), a.to_string())
+        }
+    };
+    let truth_set: HashSet<(String, String)> =
+        truth.pairs.iter().map(|p| key(&p.a, &p.b)).collect();
+    let found_set: HashSet<(String, String)> = found.into_iter().map(|(a, b)| key(a, b)).collect();
+    let tp = found_set.intersection(&truth_set).count();
+    Score::new(tp, found_set.len(), tp, truth_set.len())
+}
+
 struct Occurrence {
     id: i64,
     image: String,
@@ -356,26 +375,17 @@ pub fn evaluate(
     // Retrieval.
     let retrieval = match (overlaps, &predicted.overlaps) {
         (Some(t), Some(found)) => {
-            let key = |a: &str, b: &str| {
-                if a < b {
-                    (a.to_string(), b.to_string())
-                } else {
-                    (b.to_string(), a.to_string())
-                }
-            };
-            let truth_set: HashSet<(String, String)> =
-                t.pairs.iter().map(|p| key(&p.a, &p.b)).collect();
             let names: HashMap<i64, &str> = predicted
                 .images
                 .iter()
                 .map(|i| (i.id, i.file_name.as_str()))
                 .collect();
-            let found_set: HashSet<(String, String)> = found
-                .iter()
-                .filter_map(|(a, b)| Some(key(names.get(a)?, names.get(b)?)))
-                .collect();
-            let tp = found_set.intersection(&truth_set).count();
-            Some(Score::new(tp, found_set.len(), tp, truth_set.len()))
+            Some(overlap_score(
+                t,
+                found
+                    .iter()
+                    .filter_map(|(a, b)| Some((*names.get(a)?, *names.get(b)?))),
+            ))
         }
         _ => None,
     };

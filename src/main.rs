@@ -63,6 +63,13 @@ enum Command {
         /// Pairs sharing less of the smaller footprint are not true overlaps.
         #[arg(long, default_value_t = 0.15)]
         min_overlap: f64,
+        /// Compose the wall from real photos with crack masks found under this folder (repeat
+        /// for several), e.g. ../shared/data/uav75; without it the wall is procedural.
+        #[arg(long)]
+        source: Vec<PathBuf>,
+        /// The source photos' own resolution, mm per pixel.
+        #[arg(long, default_value_t = 1.0)]
+        source_mm_per_px: f64,
     },
     /// Run the service end to end on a simulated survey and report timings and scores.
     Bench {
@@ -75,13 +82,24 @@ enum Command {
         photos: usize,
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// Simulate from real photos with crack masks under this folder (see `simulate --source`).
+        #[arg(long)]
+        source: Vec<PathBuf>,
+        /// Instead of a simulated survey, real photos with known cameras (scene folders of
+        /// `images/` and `gt_dense_cameras/`, e.g. ../shared/data/strecha): true overlaps come
+        /// from the cameras, so retrieval is scored on real photos.
+        #[arg(long, conflicts_with_all = ["input", "source"])]
+        cameras: Option<PathBuf>,
         /// Scratch folder (service data dirs are wiped and rebuilt here).
         #[arg(long, default_value = "target/bench")]
         work: PathBuf,
-        /// Comma-separated: retrieval (the defaults), exhaustive (every pair), k20 (top_k 20),
+        /// Comma-separated: colmap (the peer: COLMAP 3.8 on the same photos, CPU SIFT and
+        /// exhaustive matching; needs `apt-get install colmap`), retrieval (the defaults),
+        /// exhaustive (every pair), k20 (top_k 20),
         /// gps (plus photos taken within 2.5 m), gps-nearest (plus the 8 nearest by GPS),
         /// sift (S = S_SIFT), cnn (S = S_CNN), alpha=A (S = A·S_SIFT + (1-A)·S_CNN), k=K (top_k),
-        /// closure=O (the overlap the closure needs predicted),
+        /// closure=O (the overlap the closure needs predicted), closure-overlap=O (the same, without
+        /// also trying pairs predicted to bring defects together),
         /// votes-only (the paper's rule: votes from ratio-test matches, no geometric check),
         /// no-transitive (without closing the overlap graph), closure-any (closing it through
         /// every shared partner, predicted overlap or not).
@@ -181,6 +199,8 @@ fn main() -> anyhow::Result<()> {
             side_overlap,
             years,
             min_overlap,
+            source,
+            source_mm_per_px,
         } => {
             let started = std::time::Instant::now();
             let options = trestle::simulate::Options {
@@ -194,6 +214,8 @@ fn main() -> anyhow::Result<()> {
                 side_overlap,
                 years,
                 min_overlap,
+                source,
+                source_mm_per_px,
             };
             let summary = trestle::simulate::run(&options)?;
             println!("{}", serde_json::to_string(&summary)?);
@@ -210,6 +232,8 @@ fn main() -> anyhow::Result<()> {
             mode,
             photos,
             seed,
+            source,
+            cameras,
             work,
             variants,
             out,
@@ -218,12 +242,26 @@ fn main() -> anyhow::Result<()> {
                 log_level: "warn".into(),
                 ..Config::default()
             });
-            let input = match input {
-                Some(dir) => dir,
-                None => {
+            let input = match (input, cameras) {
+                (Some(dir), _) => dir,
+                (None, Some(root)) => {
+                    let name = root
+                        .file_name()
+                        .map_or("cameras".into(), |n| n.to_string_lossy().into_owned());
+                    let dir = work.join(format!("cameras-{name}"));
+                    std::fs::create_dir_all(&dir)?;
+                    let (photos, pairs) = trestle::bench::cameras::prepare(&root, &dir, 0.15)?;
+                    eprintln!(
+                        "bench: {photos} photos from {}, {pairs} true overlaps from their cameras",
+                        root.display()
+                    );
+                    dir
+                }
+                (None, None) => {
                     let dir = work.join(format!(
-                        "sim-{}-{photos}-{seed}",
-                        serde_json::to_value(mode)?.as_str().unwrap_or("uav")
+                        "sim-{}{}-{photos}-{seed}",
+                        serde_json::to_value(mode)?.as_str().unwrap_or("uav"),
+                        if source.is_empty() { "" } else { "-real" }
                     ));
                     if !dir.join("truth.json").exists() {
                         let options = trestle::simulate::Options {
@@ -237,6 +275,8 @@ fn main() -> anyhow::Result<()> {
                             side_overlap: 0.6,
                             years: 3,
                             min_overlap: 0.15,
+                            source: source.clone(),
+                            source_mm_per_px: 1.0,
                         };
                         trestle::simulate::run(&options)?;
                     }
@@ -245,9 +285,14 @@ fn main() -> anyhow::Result<()> {
             };
             let base = Config::load(cli.config.as_deref(), serde_json::json!({}))?;
             let mut list = Vec::new();
+            let mut colmap = None;
             for name in variants.split(',').map(str::trim).filter(|v| !v.is_empty()) {
                 let mut config = base.clone();
                 match name {
+                    "colmap" => {
+                        colmap = Some(base.clone());
+                        continue;
+                    }
                     "retrieval" => {}
                     "exhaustive" => config.matching.top_k = usize::MAX,
                     "k20" => config.matching.top_k = 20,
@@ -270,8 +315,12 @@ fn main() -> anyhow::Result<()> {
                             ("closure", Some(o)) if o <= 1.0 => {
                                 config.matching.transitive_min_overlap = o
                             }
+                            ("closure-overlap", Some(o)) if o <= 1.0 => {
+                                config.matching.transitive_min_overlap = o;
+                                config.matching.transitive_defects = false;
+                            }
                             _ => anyhow::bail!(
-                                "unknown variant {other:?} (retrieval, exhaustive, k20, gps, gps-nearest, sift, cnn, alpha=A, k=K, closure=O, votes-only, no-transitive, closure-any)"
+                                "unknown variant {other:?} (colmap, retrieval, exhaustive, k20, gps, gps-nearest, sift, cnn, alpha=A, k=K, closure=O, closure-overlap=O, votes-only, no-transitive, closure-any)"
                             ),
                         }
                     }
@@ -282,6 +331,7 @@ fn main() -> anyhow::Result<()> {
                 input,
                 work,
                 variants: list,
+                colmap,
             };
             let result = tokio::runtime::Builder::new_multi_thread()
                 .enable_all()
@@ -325,6 +375,8 @@ fn main() -> anyhow::Result<()> {
                     side_overlap: 0.6,
                     years: 1,
                     min_overlap: 0.15,
+                    source: vec![],
+                    source_mm_per_px: 1.0,
                 })?;
             }
             let mut config = Config::load(cli.config.as_deref(), serde_json::json!({}))?;

@@ -93,6 +93,15 @@ async fn count_processing(db: &Path) -> i64 {
     n
 }
 
+/// `make test` runs a short form; `CRASH_CYCLES=50 CRASH_UPLOADERS=20` is the long one (README,
+/// reliability). Not `TRESTLE_*`: the server would read those as config and refuse them.
+fn env_count(name: &str, default: u32) -> u32 {
+    std::env::var(name)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
 #[test]
 fn kill_nine_while_uploading_loses_nothing_acknowledged() {
     let dir = tempfile::tempdir().unwrap();
@@ -101,7 +110,8 @@ fn kill_nine_while_uploading_loses_nothing_acknowledged() {
     let mut rng = rand::thread_rng();
     let mut acked: HashMap<i64, String> = HashMap::new();
     let mut survey = None;
-    let cycles = 6;
+    let cycles = env_count("CRASH_CYCLES", 6);
+    let uploaders = env_count("CRASH_UPLOADERS", 4);
     let mut interrupted = 0;
     for cycle in 0..cycles {
         if cycle > 0 {
@@ -117,24 +127,24 @@ fn kill_nine_while_uploading_loses_nothing_acknowledged() {
         }
         let mut server = Server::start(dir.path(), ENV);
         let s = *survey.get_or_insert_with(|| rt.block_on(server.new_survey()));
-        let uploaders: Vec<_> = (0..4)
+        let running: Vec<_> = (0..uploaders)
             .map(|u| {
                 rt.spawn(upload_until_killed(
                     server.remote.clone(),
                     s,
-                    cycle * 10 + u,
+                    cycle * 100 + u,
                 ))
             })
             .collect();
         std::thread::sleep(Duration::from_millis(rng.gen_range(1000..3000)));
         server.kill9();
-        for u in uploaders {
+        for u in running {
             acked.extend(rt.block_on(u).unwrap());
         }
         interrupted += rt.block_on(count_processing(&db));
     }
     eprintln!(
-        "{} uploads acknowledged, {interrupted} tasks killed mid-run over {cycles} crashes",
+        "{} uploads acknowledged by {uploaders} uploaders, {interrupted} tasks killed mid-run over {cycles} crashes",
         acked.len()
     );
     assert!(
@@ -177,14 +187,32 @@ fn kill_nine_while_uploading_loses_nothing_acknowledged() {
     }
     drop(server);
 
-    // The database is sound, and every file on disk belongs to a row.
-    let (integrity, hashes) = rt.block_on(async {
+    // The database is sound, the index holds exactly the stored photos, and every file on disk
+    // belongs to a row.
+    let (integrity, hashes, indexed, images) = rt.block_on(async {
         let pool = trestle::store::open(&db).await.unwrap();
         let integrity = trestle::store::integrity_check(&pool).await.unwrap();
         let hashes = trestle::store::images::all_hashes(&pool).await.unwrap();
-        (integrity, hashes)
+        let ids = |sql: &'static str| {
+            let pool = pool.clone();
+            async move {
+                let mut v: Vec<i64> = sqlx::query_scalar(sql).fetch_all(&pool).await.unwrap();
+                v.sort_unstable();
+                v
+            }
+        };
+        let indexed = ids("SELECT image_id FROM image_index").await;
+        let images = ids("SELECT id FROM images").await;
+        (integrity, hashes, indexed, images)
     });
     assert_eq!(integrity, "ok");
+    assert_eq!(indexed, images, "the index holds exactly the stored photos");
+    let mut acked_ids: Vec<i64> = acked.keys().copied().collect();
+    acked_ids.sort_unstable();
+    assert!(
+        acked_ids.iter().all(|id| images.binary_search(id).is_ok()),
+        "every acknowledged photo is stored"
+    );
     let blobs = files_under(&dir.path().join("blobs/sha256"));
     for blob in &blobs {
         let name = blob.file_name().unwrap().to_string_lossy().to_string();

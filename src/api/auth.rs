@@ -21,7 +21,7 @@ macro_rules! scopes {
     ($( $variant:ident => $name:literal ),* $(,)?) => {
         /// What a key may do. `*` is every scope.
         #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, ToSchema)]
-        pub enum Scope { $( #[serde(rename = $name)] $variant, )* }
+        pub enum Scope { $( #[serde(rename = $name)] #[schema(rename = $name)] $variant, )* }
 
         impl Scope {
             pub const ALL: &'static [Scope] = &[ $( Scope::$variant, )* ];

@@ -69,7 +69,9 @@ pub struct ChainQuery {
     pub survey: Option<i64>,
     /// Only chains with at least this many occurrences.
     pub min_size: Option<usize>,
+    #[param(minimum = 1, maximum = 1000)]
     pub limit: Option<i64>,
+    #[param(minimum = 0, maximum = 2147483647)]
     pub offset: Option<i64>,
 }
 
@@ -94,7 +96,9 @@ list_type!(OverlapList, Overlap);
 pub struct OverlapQuery {
     /// Only verified pairs (default false: every pair that was matched).
     pub verified: Option<bool>,
+    #[param(minimum = 1, maximum = 1000)]
     pub limit: Option<i64>,
+    #[param(minimum = 0, maximum = 2147483647)]
     pub offset: Option<i64>,
 }
 

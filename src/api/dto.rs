@@ -20,8 +20,10 @@ pub fn ts_opt(ms: Option<i64>) -> Option<DateTime<Utc>> {
 #[into_params(parameter_in = Query)]
 pub struct PageQuery {
     /// Rows per page, 1..=1000 (default 50).
+    #[param(minimum = 1, maximum = 1000)]
     pub limit: Option<i64>,
     /// Rows to skip (default 0).
+    #[param(minimum = 0, maximum = 2147483647)]
     pub offset: Option<i64>,
 }
 

@@ -14,10 +14,21 @@ impl<S: Send + Sync, T: DeserializeOwned> FromRequest<S> for ApiJson<T> {
     type Rejection = ApiError;
 
     async fn from_request(req: Request, state: &S) -> Result<Self, Self::Rejection> {
-        match axum::Json::<T>::from_request(req, state).await {
-            Ok(axum::Json(value)) => Ok(ApiJson(value)),
-            Err(rejection) => Err(json_rejection(rejection)),
+        // Every body of this API is a JSON object: serde would also read a struct from an
+        // array (`[null, null]` as a PATCH), so anything else is refused first.
+        let raw = axum::Json::<Box<serde_json::value::RawValue>>::from_request(req, state)
+            .await
+            .map_err(json_rejection)?
+            .0;
+        if !raw.get().trim_start().starts_with('{') {
+            return Err(ApiError::new(
+                ErrorCode::InvalidJson,
+                "the body must be a JSON object",
+            ));
         }
+        axum::Json::<T>::from_bytes(raw.get().as_bytes())
+            .map(|axum::Json(value)| ApiJson(value))
+            .map_err(json_rejection)
     }
 }
 

@@ -151,7 +151,7 @@ pub struct UploadResult {
 #[derive(ToSchema)]
 #[allow(dead_code)]
 pub struct UploadForm {
-    #[schema(value_type = Vec<String>, format = Binary)]
+    #[schema(value_type = Vec<String>, format = Binary, min_items = 1)]
     file: Vec<Vec<u8>>,
 }
 
@@ -273,14 +273,20 @@ fn intake_error(e: IntakeError, limits: &crate::config::Limits) -> ApiError {
         (status = 413, description = "A file, the request or the number of files is over its limit", body = crate::error::ErrorBody),
         (status = 415, description = "Not a supported image, or its name contradicts its content", body = crate::error::ErrorBody),
         (status = 422, description = "Undecodable, or over the pixel limit", body = crate::error::ErrorBody),
+        (status = 507, description = "The server's disk is low: nothing was stored (Retry-After)", body = crate::error::ErrorBody),
     ),
     security(("api_key" = ["images.upload"])))]
 pub async fn upload_images(
     State(state): State<AppState>,
     Authorized(caller, _): Authorized<scope::ImagesUpload>,
     ApiPath(survey_id): ApiPath<i64>,
+    headers: axum::http::HeaderMap,
     multipart: Result<Multipart, MultipartRejection>,
 ) -> ApiResult<Response> {
+    let content_length = headers
+        .get(axum::http::header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
     let survey = visible_survey(&state, &caller, survey_id).await?;
     let mut multipart = multipart.map_err(|e| {
         ApiError::new(
@@ -289,6 +295,19 @@ pub async fn upload_images(
         )
     })?;
     let limits = &state.queue.config.limits;
+    let free = state.queue.blobs.free_bytes().map_err(io_error)?;
+    let declared = content_length.unwrap_or(0);
+    if free < limits.min_free_disk_bytes.saturating_add(declared) {
+        return Err(ApiError::new(
+            ErrorCode::InsufficientStorage,
+            format!(
+                "the server is low on storage ({} MiB free, {} MiB kept in reserve): nothing was stored",
+                free >> 20,
+                limits.min_free_disk_bytes >> 20
+            ),
+        )
+        .retry_after(300));
+    }
     let mut temps = TempFiles::default();
     let mut incoming = Vec::new();
     while let Some(mut field) = multipart.next_field().await.map_err(multipart_error)? {
@@ -481,7 +500,7 @@ pub(super) async fn send_file(
 
 #[utoipa::path(get, path = "/v1/images/{image_id}/file", tag = "images",
     params(("image_id" = i64, Path, description = "Image id")),
-    responses((status = 200, description = "The original bytes, as uploaded", content_type = "application/octet-stream", body = Vec<u8>)),
+    responses((status = 200, description = "The original bytes, as uploaded", content_type = "image/*", body = Vec<u8>)),
     security(("api_key" = ["assets.read"])))]
 pub async fn get_image_file(
     State(state): State<AppState>,

@@ -61,8 +61,13 @@ pub struct KeyList {
 #[serde(deny_unknown_fields)]
 pub struct CreateKey {
     /// E.g. "tablet 3, bridge 17".
+    #[schema(
+        pattern = r"^[^\x00-\x08\x0b-\x1f\x7f-\x9f]*[^\s\x00-\x1f\x7f-\x9f][^\x00-\x08\x0b-\x1f\x7f-\x9f]*$",
+        max_length = 200
+    )]
     pub name: String,
     /// At least one of `assets.read`, `assets.write`, `images.upload`, `tasks.read`, `tasks.cancel`, `keys.admin`, `*`.
+    #[schema(min_items = 1)]
     pub scopes: Vec<Scope>,
     /// Restrict the key to these assets (a field tablet's key uploads to one bridge only).
     pub asset_ids: Option<Vec<i64>>,

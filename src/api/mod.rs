@@ -169,7 +169,7 @@ impl Modify for SecurityAndErrors {
 
 /// The v1 routes and their OpenAPI document.
 pub fn api_router() -> (Router<AppState>, OpenApiDoc) {
-    OpenApiRouter::with_openapi(ApiDoc::openapi())
+    let parts = OpenApiRouter::with_openapi(ApiDoc::openapi())
         .routes(routes!(assets::create_asset, assets::list_assets))
         .routes(routes!(
             assets::get_asset,
@@ -205,7 +205,11 @@ pub fn api_router() -> (Router<AppState>, OpenApiDoc) {
         .routes(routes!(ops::healthz))
         .routes(routes!(ops::readyz))
         .routes(routes!(ops::metrics))
-        .split_for_parts()
+        .split_for_parts();
+    // The routes join the document after ApiDoc's modifiers ran: add their errors now.
+    let (router, mut doc) = parts;
+    SecurityAndErrors.modify(&mut doc);
+    (router, doc)
 }
 
 pub fn openapi() -> OpenApiDoc {

@@ -35,7 +35,8 @@ const STYLE: &str = "v1";
 #[into_params(parameter_in = Query)]
 pub struct PictureQuery {
     /// Width of the picture in pixels (default: the photo's own width for overlays, the natural
-    /// layout width for views, which are only ever shrunk).
+    /// layout width for views, which are only ever shrunk). At most `limits.max_render_width`.
+    #[param(minimum = 16, maximum = 4096)]
     pub width: Option<u32>,
 }
 

@@ -26,6 +26,7 @@ pub enum Source {
 
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, ToSchema, PartialEq, Eq, Default)]
 #[serde(rename_all = "snake_case")]
+#[schema(as = SurveyDetection)]
 pub enum Detection {
     /// The bundled models detect defects.
     #[default]
@@ -93,6 +94,10 @@ list_type!(SurveyList, Survey);
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct CreateSurvey {
+    #[schema(
+        pattern = r"^[^\x00-\x08\x0b-\x1f\x7f-\x9f]*[^\s\x00-\x1f\x7f-\x9f][^\x00-\x08\x0b-\x1f\x7f-\x9f]*$",
+        max_length = 200
+    )]
     pub name: String,
     /// `YYYY-MM-DD`.
     pub captured_on: NaiveDate,

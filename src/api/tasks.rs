@@ -67,13 +67,16 @@ list_type!(TaskList, Task);
 #[into_params(parameter_in = Query)]
 pub struct TaskQuery {
     /// `enqueued | processing | succeeded | failed | canceled`
+    #[param(pattern = "^(enqueued|processing|succeeded|failed|canceled)$")]
     pub status: Option<String>,
     pub kind: Option<String>,
     #[param(rename = "asset")]
     #[serde(rename = "asset")]
     pub asset: Option<i64>,
     pub image: Option<i64>,
+    #[param(minimum = 1, maximum = 1000)]
     pub limit: Option<i64>,
+    #[param(minimum = 0, maximum = 2147483647)]
     pub offset: Option<i64>,
 }
 

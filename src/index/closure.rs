@@ -1,7 +1,9 @@
 //! Closing the overlap graph: photo pairs retrieval never proposed, found through a verified
 //! partner they share. On a plane (a deck, a wall, a pier face) the two homographies through
 //! the partner predict how much the pair overlaps, so only pairs predicted to overlap are tried;
-//! where no such prediction exists, pairs with several partners in common are.
+//! where no such prediction exists, pairs with several partners in common are. A pair predicted
+//! to overlap less is still tried when the prediction carries a defect of one photo onto a
+//! defect of the same class in the other: that is where defect matches come from.
 //! The pairs this proposes do not depend on the order in which matching ran: it is run again
 //! after every match until it proposes nothing.
 
@@ -21,8 +23,43 @@ pub struct Edge {
 pub struct Closure {
     /// Predicted overlap (of the smaller footprint) a pair needs through some partner …
     pub min_overlap: f64,
-    /// … or, with no homography path, this many verified partners in common.
+    /// … or, with no homography path, this many verified partners in common …
     pub common: usize,
+    /// … or any predicted overlap that brings a defect of one onto a defect of the other.
+    pub defects: bool,
+}
+
+/// A defect's class and bounding box (x, y, w, h), in its photo's pixels.
+pub type Region = (String, [f64; 4]);
+
+/// Slack around a mapped box: predictions through two homographies are a few pixels off.
+const DEFECT_MARGIN_PX: f64 = 20.0;
+
+/// Whether `h` (photo a to photo b) carries some region of `a` onto a region of `b` of the
+/// same class (bounding boxes, with a margin).
+pub fn defects_meet(h: &Mat3, a: &[Region], b: &[Region]) -> bool {
+    a.iter().any(|(class, [x, y, w, hh])| {
+        let Some(mapped) = [(*x, *y), (x + w, *y), (x + w, y + hh), (*x, y + hh)]
+            .iter()
+            .map(|&(px, py)| apply(h, px, py))
+            .collect::<Option<Vec<_>>>()
+        else {
+            return false;
+        };
+        let (x0, x1) = mapped.iter().fold((f64::MAX, f64::MIN), |(lo, hi), p| {
+            (lo.min(p.0), hi.max(p.0))
+        });
+        let (y0, y1) = mapped.iter().fold((f64::MAX, f64::MIN), |(lo, hi), p| {
+            (lo.min(p.1), hi.max(p.1))
+        });
+        b.iter().any(|(other, [bx, by, bw, bh])| {
+            other == class
+                && x0 <= bx + bw + DEFECT_MARGIN_PX
+                && x1 >= bx - DEFECT_MARGIN_PX
+                && y0 <= by + bh + DEFECT_MARGIN_PX
+                && y1 >= by - DEFECT_MARGIN_PX
+        })
+    })
 }
 
 /// How much of the smaller photo the other covers when `h` maps photo a (`size_a`) into photo
@@ -45,13 +82,16 @@ pub fn footprint_overlap(h: &Mat3, size_a: (u32, u32), size_b: (u32, u32)) -> Op
 }
 
 /// The pairs to match next: not matched yet (`matched`), sharing a verified partner, and
-/// predicted to overlap (or with `common` partners in common where nothing predicts).
+/// predicted to overlap (or with `common` partners in common where nothing predicts, or
+/// predicted to bring their `defects` together).
 pub fn candidates(
     edges: &[Edge],
     matched: &HashSet<(i64, i64)>,
     sizes: &HashMap<i64, (u32, u32)>,
+    defects: &HashMap<i64, Vec<Region>>,
     rule: Closure,
 ) -> Vec<(i64, i64)> {
+    let none = Vec::new();
     // Each photo's verified partners, with the homography from the photo to the partner.
     let mut partners: BTreeMap<i64, Vec<(i64, Option<Mat3>)>> = BTreeMap::new();
     for e in edges {
@@ -61,8 +101,8 @@ pub fn candidates(
             .or_default()
             .push((e.a, e.h.as_ref().and_then(inverse)));
     }
-    // (x, z) -> (paths through a partner, best predicted overlap)
-    let mut found: BTreeMap<(i64, i64), (usize, Option<f64>)> = BTreeMap::new();
+    // (x, z) -> (paths through a partner, best predicted overlap, defects predicted to meet)
+    let mut found: BTreeMap<(i64, i64), (usize, Option<f64>, bool)> = BTreeMap::new();
     for (&_y, list) in &partners {
         for (i, &(x, hyx)) in list.iter().enumerate() {
             for &(z, hyz) in &list[i + 1..] {
@@ -71,25 +111,33 @@ pub fn candidates(
                     continue;
                 }
                 // x -> y -> z: the inverse of (y -> x), then (y -> z).
-                let predicted = match (hyx.as_ref().and_then(inverse), hyz) {
-                    (Some(hxy), Some(hyz)) => match (sizes.get(&x), sizes.get(&z)) {
-                        (Some(&sx), Some(&sz)) => footprint_overlap(&mul(&hyz, &hxy), sx, sz),
-                        _ => None,
-                    },
+                let hxz = match (hyx.as_ref().and_then(inverse), hyz) {
+                    (Some(hxy), Some(hyz)) => Some(mul(&hyz, &hxy)),
                     _ => None,
                 };
-                let entry = found.entry((lo, hi)).or_insert((0, None));
+                let predicted = match (&hxz, sizes.get(&x), sizes.get(&z)) {
+                    (Some(h), Some(&sx), Some(&sz)) => footprint_overlap(h, sx, sz),
+                    _ => None,
+                };
+                let entry = found.entry((lo, hi)).or_insert((0, None, false));
                 entry.0 += 1;
-                if let Some(p) = predicted {
+                if let (Some(p), Some(h)) = (predicted, &hxz) {
                     entry.1 = Some(entry.1.map_or(p, |q: f64| q.max(p)));
+                    if rule.defects && !entry.2 && p > 0.0 {
+                        entry.2 = defects_meet(
+                            h,
+                            defects.get(&x).unwrap_or(&none),
+                            defects.get(&z).unwrap_or(&none),
+                        );
+                    }
                 }
             }
         }
     }
     found
         .into_iter()
-        .filter(|(_, (paths, predicted))| match predicted {
-            Some(p) => *p >= rule.min_overlap,
+        .filter(|(_, (paths, predicted, meet))| match predicted {
+            Some(p) => *p >= rule.min_overlap || *meet,
             None => *paths >= rule.common,
         })
         .map(|(pair, _)| pair)
@@ -129,10 +177,12 @@ mod tests {
         let rule = Closure {
             min_overlap: 0.1,
             common: 2,
+            defects: true,
         };
         let none = HashSet::new();
+        let no_defects = HashMap::new();
         assert_eq!(
-            candidates(&edges, &none, &sizes, rule),
+            candidates(&edges, &none, &sizes, &no_defects, rule),
             vec![(1, 3), (2, 4)]
         );
         // Asking for more overlap than 20 % proposes nothing; matched pairs are not proposed.
@@ -140,16 +190,41 @@ mod tests {
             min_overlap: 0.3,
             ..rule
         };
-        assert!(candidates(&edges, &none, &sizes, strict).is_empty());
+        assert!(candidates(&edges, &none, &sizes, &no_defects, strict).is_empty());
+        // … unless the prediction brings a crack of 2 onto a crack of 4: 2's crack at x 85..95
+        // lands at 5..15 in 4 (80 px left); a crack of 1 at the same place lands off 3's crack.
+        let crack = |x: f64| ("crack".to_string(), [x, 40.0, 10.0, 20.0]);
+        let defects: HashMap<i64, Vec<Region>> = [
+            (1, vec![crack(85.0)]),
+            (2, vec![crack(85.0)]),
+            (3, vec![crack(70.0)]),
+            (4, vec![crack(8.0)]),
+        ]
+        .into();
+        assert_eq!(
+            candidates(&edges, &none, &sizes, &defects, strict),
+            vec![(2, 4)]
+        );
+        let blind = Closure {
+            defects: false,
+            ..strict
+        };
+        assert!(candidates(&edges, &none, &sizes, &defects, blind).is_empty());
         let done: HashSet<(i64, i64)> = [(1, 3)].into();
-        assert_eq!(candidates(&edges, &done, &sizes, rule), vec![(2, 4)]);
+        assert_eq!(
+            candidates(&edges, &done, &sizes, &no_defects, rule),
+            vec![(2, 4)]
+        );
         // Without homographies, one partner in common is not enough; two are.
         let bare: Vec<Edge> = [(1, 2), (2, 3), (1, 4), (4, 3)]
             .iter()
             .map(|&(a, b)| Edge { a, b, h: None })
             .collect();
-        assert_eq!(candidates(&bare, &none, &sizes, rule), vec![(1, 3), (2, 4)]);
+        assert_eq!(
+            candidates(&bare, &none, &sizes, &no_defects, rule),
+            vec![(1, 3), (2, 4)]
+        );
         let one = Closure { common: 3, ..rule };
-        assert!(candidates(&bare, &none, &sizes, one).is_empty());
+        assert!(candidates(&bare, &none, &sizes, &no_defects, one).is_empty());
     }
 }

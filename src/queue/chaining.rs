@@ -7,7 +7,7 @@ use std::collections::{BTreeMap, HashMap, HashSet};
 
 use async_trait::async_trait;
 
-use super::{TaskContext, TaskError, TaskHandler, CHAINS, MATCH_PAIRS};
+use super::{TaskContext, TaskError, TaskHandler, CHAINS, MATCH_PAIRS, NOT_DEFECTS};
 use crate::chains::{components, keep_ids};
 use crate::config::MatchingConfig;
 use crate::index::closure::{self, Closure, Edge};
@@ -96,13 +96,26 @@ pub async fn pending_pairs(
         .iter()
         .map(|i| (i.id, images::oriented_size(i)))
         .collect();
+    let mut defects: HashMap<i64, Vec<closure::Region>> = HashMap::new();
+    if cfg.transitive_defects {
+        for d in detections::for_asset(&mut **tx, asset_id).await? {
+            if !NOT_DEFECTS.contains(&d.class.as_str()) {
+                defects.entry(d.image_id).or_default().push((
+                    d.class,
+                    [d.bbox_x, d.bbox_y, d.bbox_w, d.bbox_h].map(|v| v as f64),
+                ));
+            }
+        }
+    }
     Ok(closure::candidates(
         &edges,
         &matched,
         &sizes,
+        &defects,
         Closure {
             min_overlap: cfg.transitive_min_overlap,
             common: cfg.transitive_common,
+            defects: cfg.transitive_defects,
         },
     ))
 }

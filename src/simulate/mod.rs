@@ -6,6 +6,7 @@
 
 pub mod camera;
 pub mod render;
+pub mod source;
 pub mod surface;
 
 use std::collections::{BTreeSet, HashMap};
@@ -46,6 +47,10 @@ pub struct Options {
     pub years: usize,
     /// Pairs sharing less than this fraction of the smaller footprint are not listed as overlaps.
     pub min_overlap: f64,
+    /// Folders of real photos with crack masks to compose the wall from; empty: procedural.
+    pub source: Vec<PathBuf>,
+    /// The source photos' resolution (their mm per pixel) before they are resized onto the wall.
+    pub source_mm_per_px: f64,
 }
 
 struct Shot {
@@ -70,6 +75,19 @@ pub struct Plan {
     pub seed: u64,
     pub mm_per_px: f64,
     pub surveys: Vec<SurveyPlan>,
+    /// Where the wall came from when it was composed from real photos.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub source: Option<SourceUsed>,
+}
+
+#[derive(Serialize)]
+pub struct SourceUsed {
+    pub folders: Vec<String>,
+    pub photos_found: usize,
+    pub photos_used: usize,
+    /// How much each source photo was resized by to fill its cell of the wall.
+    pub scale: f64,
+    pub cracks: usize,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -125,7 +143,54 @@ fn effects(rng: &mut StdRng, mode: Mode, year: usize) -> Effects {
     }
 }
 
-fn plan_uav(opts: &Options, rng: &mut StdRng) -> (Scene, Vec<Shot>, Vec<SurveyPlan>) {
+/// The wall: procedural, or composed from `opts.source` (then `cracks` is the sources' own).
+fn wall(
+    opts: &Options,
+    width: u32,
+    height: u32,
+    cracks: usize,
+    years: usize,
+) -> anyhow::Result<(Scene, Option<SourceUsed>)> {
+    if opts.source.is_empty() {
+        return Ok((
+            Scene::generate(width, height, cracks, years, opts.seed),
+            None,
+        ));
+    }
+    let found = source::find(&opts.source)?;
+    let photos = found
+        .iter()
+        .map(|(photo, mask)| source::load(photo, mask))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let scene = Scene::compose(
+        width,
+        height,
+        photos,
+        years,
+        opts.source_mm_per_px,
+        opts.seed,
+    )?;
+    let used = scene.composite.as_ref().map(|c| SourceUsed {
+        folders: opts
+            .source
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect(),
+        photos_found: found.len(),
+        photos_used: c.sources_used,
+        scale: (c.scale * 1000.0).round() / 1000.0,
+        cracks: scene.cracks.len(),
+    });
+    anyhow::ensure!(
+        !scene.cracks.is_empty(),
+        "the source photos' masks hold no crack of at least 40 pixels"
+    );
+    Ok((scene, used))
+}
+
+type Planned = (Scene, Option<SourceUsed>, Vec<Shot>, Vec<SurveyPlan>);
+
+fn plan_uav(opts: &Options, rng: &mut StdRng) -> anyhow::Result<Planned> {
     let (w, h) = (opts.width, opts.height);
     let focal = 1.25 * f64::from(w);
     // 1.2 surface pixels (1.2 mm) per photo pixel, whatever the photo size.
@@ -145,7 +210,7 @@ fn plan_uav(opts: &Options, rng: &mut StdRng) -> (Scene, Vec<Shot>, Vec<SurveyPl
     let sw = ((cols - 1) as f64 * dx + fw + 2.0 * margin) as u32;
     let sh = ((rows - 1) as f64 * dy + fh + 2.0 * margin) as u32;
     let cracks = ((f64::from(sw) * f64::from(sh)) / 2.5e6).round().max(3.0) as usize;
-    let scene = Scene::generate(sw, sh, cracks, 1, opts.seed);
+    let (scene, used) = wall(opts, sw, sh, cracks, 1)?;
     let mut shots = Vec::with_capacity(n);
     'rows: for r in 0..rows {
         for c in 0..cols {
@@ -186,14 +251,14 @@ fn plan_uav(opts: &Options, rng: &mut StdRng) -> (Scene, Vec<Shot>, Vec<SurveyPl
         source: "uav".into(),
         photos: shots.iter().map(|s| s.file_name.clone()).collect(),
     }];
-    (scene, shots, surveys)
+    Ok((scene, used, shots, surveys))
 }
 
-fn plan_manual(opts: &Options, rng: &mut StdRng) -> (Scene, Vec<Shot>, Vec<SurveyPlan>) {
+fn plan_manual(opts: &Options, rng: &mut StdRng) -> anyhow::Result<Planned> {
     let (w, h) = (opts.width, opts.height);
     let focal = 1.25 * f64::from(w);
     let years = opts.years.max(1);
-    let scene = Scene::generate(7200, 4800, 14, years, opts.seed);
+    let (scene, used) = wall(opts, 7200, 4800, 14, years)?;
     let n = opts.photos.max(1);
     let mut shots = Vec::with_capacity(n);
     let mut surveys: Vec<SurveyPlan> = (0..years)
@@ -212,7 +277,10 @@ fn plan_manual(opts: &Options, rng: &mut StdRng) -> (Scene, Vec<Shot>, Vec<Surve
             let len = crack.length_by_year[year].min(crack.points.len());
             crack.points[rng.gen_range(0..len)]
         } else {
-            (rng.gen_range(800.0..6400.0), rng.gen_range(800.0..4000.0))
+            (
+                rng.gen_range(800.0..f64::from(scene.width) - 800.0),
+                rng.gen_range(800.0..f64::from(scene.height) - 800.0),
+            )
         };
         // Zoom up to 3x: 0.4 to 1.2 surface pixels per photo pixel.
         let footprint = rng.gen_range(0.4..1.2) * f64::from(w);
@@ -241,7 +309,7 @@ fn plan_manual(opts: &Options, rng: &mut StdRng) -> (Scene, Vec<Shot>, Vec<Surve
             ),
         });
     }
-    (scene, shots, surveys)
+    Ok((scene, used, shots, surveys))
 }
 
 /// What a photo shows: its cracks and rulers, as truth annotations.
@@ -255,6 +323,11 @@ fn observe(scene: &Scene, shot: &Shot) -> Vec<Seen> {
         })
     };
     let mut seen = Vec::new();
+    let mut raster = scene
+        .composite
+        .as_ref()
+        .map(|c| render::label_masks(c, cam))
+        .unwrap_or_default();
     for crack in &scene.cracks {
         let len = crack.length_by_year[shot.year].min(crack.points.len());
         let path = &crack.points[..len];
@@ -264,7 +337,13 @@ fn observe(scene: &Scene, shot: &Shot) -> Vec<Seen> {
         if visible.len() < 2 {
             continue;
         }
-        let mask = render::crack_mask(path, crack.width, &to_photo, w, h);
+        let mask = match crack.label {
+            Some(label) => match raster.remove(&label) {
+                Some(mask) => mask,
+                None => continue,
+            },
+            None => render::crack_mask(path, crack.width, &to_photo, w, h),
+        };
         let Some(bbox) = mask.bbox() else { continue };
         if mask.area() < 20 {
             continue;
@@ -309,9 +388,9 @@ fn gps(scene: &Scene, cam: &Camera) -> (f64, f64, f64) {
 
 pub fn run(opts: &Options) -> anyhow::Result<Summary> {
     let mut rng = StdRng::seed_from_u64(opts.seed);
-    let (scene, shots, surveys) = match opts.mode {
-        Mode::Uav => plan_uav(opts, &mut rng),
-        Mode::Manual => plan_manual(opts, &mut rng),
+    let (scene, used, shots, surveys) = match opts.mode {
+        Mode::Uav => plan_uav(opts, &mut rng)?,
+        Mode::Manual => plan_manual(opts, &mut rng)?,
     };
     let photo_dir = opts.out.join("photos");
     std::fs::create_dir_all(&photo_dir)?;
@@ -361,14 +440,14 @@ pub fn run(opts: &Options) -> anyhow::Result<Summary> {
         }
     }
     let results = results.into_inner().unwrap_or_else(|e| e.into_inner());
-    write_truth(opts, &scene, &shots, surveys, results)
+    write_truth(opts, &scene, &shots, (surveys, used), results)
 }
 
 fn write_truth(
     opts: &Options,
     scene: &Scene,
     shots: &[Shot],
-    surveys: Vec<SurveyPlan>,
+    (surveys, source): (Vec<SurveyPlan>, Option<SourceUsed>),
     results: HashMap<usize, Vec<Seen>>,
 ) -> anyhow::Result<Summary> {
     let mut truth = CocoFile {
@@ -474,6 +553,7 @@ fn write_truth(
             seed: opts.seed,
             mm_per_px: scene.mm_per_px,
             surveys,
+            source,
         },
     )?;
     Ok(summary)
@@ -501,6 +581,8 @@ mod tests {
             side_overlap: 0.6,
             years: 2,
             min_overlap: 0.15,
+            source: vec![],
+            source_mm_per_px: 1.0,
         }
     }
 
@@ -553,5 +635,108 @@ mod tests {
                 .unwrap();
         assert_eq!(plan["surveys"].as_array().unwrap().len(), 2);
         assert_eq!(plan["surveys"][1]["captured_on"], "2025-06-11");
+    }
+
+    /// How much darker the photo is under its crack annotations than elsewhere (grey levels).
+    fn crack_contrast(dir: &Path) -> Vec<f64> {
+        let truth: CocoFile =
+            serde_json::from_slice(&std::fs::read(dir.join("truth.json")).unwrap()).unwrap();
+        let mut out = Vec::new();
+        for img in &truth.images {
+            let photo = image::open(dir.join("photos").join(&img.file_name))
+                .unwrap()
+                .to_luma8();
+            let mean_all = photo.pixels().map(|p| f64::from(p[0])).sum::<f64>()
+                / f64::from(img.width * img.height);
+            for a in truth
+                .annotations
+                .iter()
+                .filter(|a| a.image_id == img.id && a.category_id == CRACK)
+            {
+                let m = Mask::from_segmentation(&a.segmentation, img.width, img.height).unwrap();
+                let (mut sum, mut n) = (0.0, 0.0);
+                for (i, &v) in m.data.iter().enumerate() {
+                    if v != 0 {
+                        sum += f64::from(photo.as_raw()[i]);
+                        n += 1.0;
+                    }
+                }
+                out.push(mean_all - sum / n);
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn a_wall_from_source_photos_keeps_their_cracks() {
+        // Source photos: grey concrete with one dark crack each, its mask beside it.
+        let src = tempfile::tempdir().unwrap();
+        std::fs::create_dir_all(src.path().join("img")).unwrap();
+        std::fs::create_dir_all(src.path().join("masks")).unwrap();
+        for k in 0..12u32 {
+            let row = 20 + 7 * k;
+            let photo = image::RgbImage::from_fn(160, 120, |x, y| {
+                let v = 150 + ((x * 7 + y * 13 + k) % 23) as u8;
+                if y.abs_diff(row) <= 1 && (20..140).contains(&x) {
+                    image::Rgb([40, 40, 40])
+                } else {
+                    image::Rgb([v, v, v])
+                }
+            });
+            let mask = image::GrayImage::from_fn(160, 120, |x, y| {
+                image::Luma([if y.abs_diff(row) <= 1 && (20..140).contains(&x) {
+                    255
+                } else {
+                    0
+                }])
+            });
+            photo
+                .save(src.path().join(format!("img/s{k}.png")))
+                .unwrap();
+            mask.save(src.path().join(format!("masks/s{k}.png")))
+                .unwrap();
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let mut opts = small(Mode::Uav, dir.path());
+        opts.source = vec![src.path().to_path_buf()];
+        let summary = run(&opts).unwrap();
+        assert!(
+            summary.annotations > 0 && summary.defect_pairs > 0,
+            "{summary:?}"
+        );
+        let plan: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.path().join("surveys.json")).unwrap())
+                .unwrap();
+        assert_eq!(plan["source"]["photos_found"], 12);
+        // Every crack annotation lies on dark crack pixels of its photo.
+        let contrast = crack_contrast(dir.path());
+        assert!(!contrast.is_empty());
+        assert!(
+            contrast.iter().all(|&c| c > 40.0),
+            "crack masks off the cracks: {contrast:?}"
+        );
+    }
+
+    #[test]
+    fn a_wall_from_uav75_keeps_its_cracks() {
+        let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/uav75");
+        if !data.exists() {
+            eprintln!("skipping: {} is absent", data.display());
+            return;
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let mut opts = small(Mode::Manual, dir.path());
+        opts.source = vec![data];
+        opts.width = 640;
+        opts.height = 480;
+        let summary = run(&opts).unwrap();
+        assert!(summary.annotations > 0, "{summary:?}");
+        // Real cracks are thin and their labels line-wise: most masks sit on darker pixels.
+        let contrast = crack_contrast(dir.path());
+        let darker = contrast.iter().filter(|&&c| c > 5.0).count();
+        assert!(
+            darker * 10 >= contrast.len() * 8,
+            "crack masks off the cracks: {contrast:?}"
+        );
     }
 }

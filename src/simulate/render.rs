@@ -5,7 +5,10 @@ use image::RgbImage;
 use rand::rngs::StdRng;
 use rand::Rng;
 
+use std::collections::HashMap;
+
 use super::camera::Camera;
+use super::source::Composite;
 use super::surface::segment_distance;
 use crate::coco::Mask;
 use crate::vision::geometry::{apply, Mat3};
@@ -141,6 +144,36 @@ pub fn crack_mask(points: &[(f64, f64)], width: f64, to_photo: &Mat3, w: u32, h:
         }
     }
     mask
+}
+
+/// The masks of the composite's cracks in the photo (nearest surface pixel), by label.
+pub fn label_masks(composite: &Composite, camera: &Camera) -> HashMap<u16, Mask> {
+    let h = camera.photo_to_surface();
+    let (w, ht) = (camera.width, camera.height);
+    let (sw, sh) = composite.image.dimensions();
+    let mut masks: HashMap<u16, Mask> = HashMap::new();
+    for y in 0..ht {
+        for x in 0..w {
+            let Some((sx, sy)) = apply(&h, f64::from(x) + 0.5, f64::from(y) + 0.5) else {
+                continue;
+            };
+            if sx < 0.0 || sy < 0.0 || sx >= f64::from(sw) || sy >= f64::from(sh) {
+                continue;
+            }
+            let label = composite.label(sx as u32, sy as u32);
+            if label != 0 {
+                masks
+                    .entry(label)
+                    .or_insert_with(|| Mask {
+                        width: w,
+                        height: ht,
+                        data: vec![0; (w * ht) as usize],
+                    })
+                    .set(x, y);
+            }
+        }
+    }
+    masks
 }
 
 pub fn polygon_mask(corners: &[(f64, f64)], to_photo: &Mat3, w: u32, h: u32) -> Option<Mask> {

@@ -5,6 +5,8 @@ use image::{Rgb, RgbImage};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
+use super::source::{self, Composite, SourcePhoto};
+
 pub struct Crack {
     pub defect_id: i64,
     /// The full-grown path, surface pixels.
@@ -12,6 +14,9 @@ pub struct Crack {
     pub width: f64,
     /// How many points of the path exist in each year (cracks grow).
     pub length_by_year: Vec<usize>,
+    /// A crack of a real photo: its id in the composite's label map. Its `points` are then its
+    /// visibility cells, not a path, and it does not grow.
+    pub label: Option<u16>,
 }
 
 pub struct Ruler {
@@ -27,6 +32,8 @@ pub struct Scene {
     pub rulers: Vec<Ruler>,
     pub joint_spacing: u32,
     pub seed: u64,
+    /// A wall composed from real photos (`--source`) instead of the procedural texture.
+    pub composite: Option<Composite>,
 }
 
 fn hash(x: i64, y: i64, seed: u64) -> f32 {
@@ -97,9 +104,82 @@ impl Scene {
                 points,
                 width: rng.gen_range(1.5..4.0),
                 length_by_year,
+                label: None,
             });
         }
-        // The same ruler, laid beside several different cracks.
+        let rulers = place_rulers(&list, &mut rng);
+        Self {
+            width,
+            height,
+            mm_per_px: 1.0,
+            cracks: list,
+            rulers,
+            joint_spacing: 900,
+            seed,
+            composite: None,
+        }
+    }
+
+    /// A `width`×`height` wall composed from real photos and their crack masks, at
+    /// `source_mm_per_px` divided by the scale the sources were resized by.
+    pub fn compose(
+        width: u32,
+        height: u32,
+        sources: Vec<SourcePhoto>,
+        years: usize,
+        source_mm_per_px: f64,
+        seed: u64,
+    ) -> anyhow::Result<Self> {
+        let mut rng = StdRng::seed_from_u64(seed);
+        let mut composite = source::compose(sources, width, height, &mut rng)?;
+        let cells = source::crack_cells(&composite.labels, width);
+        let mut cracks: Vec<Crack> = cells
+            .into_iter()
+            .enumerate()
+            .filter(|(_, c)| !c.is_empty())
+            .map(|(k, points)| Crack {
+                defect_id: k as i64 + 1,
+                length_by_year: vec![points.len(); years.max(1)],
+                points,
+                width: 0.0,
+                label: Some(k as u16 + 1),
+            })
+            .collect();
+        let rulers = place_rulers(&cracks, &mut rng);
+        // A ruler hides what lies under it.
+        for ruler in &rulers {
+            for_each_in_ruler(ruler, width, height, |x, y| {
+                composite.labels[y as usize * width as usize + x as usize] = 0;
+            });
+        }
+        let cells = source::crack_cells(&composite.labels, width);
+        cracks.retain_mut(|c| {
+            let k = usize::from(c.label.unwrap_or(0)).wrapping_sub(1);
+            match cells.get(k) {
+                Some(points) if !points.is_empty() => {
+                    c.length_by_year = vec![points.len(); years.max(1)];
+                    c.points = points.clone();
+                    true
+                }
+                _ => false,
+            }
+        });
+        Ok(Self {
+            width,
+            height,
+            mm_per_px: source_mm_per_px / composite.scale,
+            cracks,
+            rulers,
+            joint_spacing: 0,
+            seed,
+            composite: Some(composite),
+        })
+    }
+}
+
+/// The same ruler, laid beside several different cracks.
+fn place_rulers(list: &[Crack], rng: &mut StdRng) -> Vec<Ruler> {
+    {
         let mut rulers = Vec::new();
         for crack in list.iter().step_by(3).take(6) {
             let (x, y) = crack.points[crack.points.len() / 2];
@@ -115,19 +195,20 @@ impl Scene {
             ];
             rulers.push(Ruler { corners });
         }
-        Self {
-            width,
-            height,
-            mm_per_px: 1.0,
-            cracks: list,
-            rulers,
-            joint_spacing: 900,
-            seed,
-        }
+        rulers
     }
+}
 
+impl Scene {
     /// The wall as it looked in `year`: texture, joints, rulers and that year's cracks.
     pub fn render(&self, year: usize) -> RgbImage {
+        if let Some(composite) = &self.composite {
+            let mut img = composite.image.clone();
+            for ruler in &self.rulers {
+                draw_ruler(&mut img, ruler);
+            }
+            return img;
+        }
         let (w, h) = (self.width, self.height);
         let mut img = RgbImage::new(w, h);
         let seed = self.seed;
@@ -277,8 +358,8 @@ const DIGITS: [[u8; 5]; 10] = [
     [7, 5, 7, 1, 7],
 ];
 
-/// A yellow ruler with tick marks every 10 px and numbers every 100 px.
-fn draw_ruler(img: &mut RgbImage, ruler: &Ruler) {
+/// Calls `f(x, y, s, t)` for every wall pixel inside the ruler, `s` along it and `t` across.
+fn for_each_ruler_pixel(ruler: &Ruler, w: u32, h: u32, mut f: impl FnMut(u32, u32, f64, f64)) {
     let [o, a, _, d] = ruler.corners;
     let (ux, uy) = ((a.0 - o.0), (a.1 - o.1));
     let len = (ux * ux + uy * uy).sqrt();
@@ -286,13 +367,12 @@ fn draw_ruler(img: &mut RgbImage, ruler: &Ruler) {
     let (vx, vy) = ((d.0 - o.0), (d.1 - o.1));
     let thick = (vx * vx + vy * vy).sqrt();
     let (vx, vy) = (vx / thick, vy / thick);
-    let (w, h) = img.dimensions();
     let xs = ruler.corners.iter().map(|c| c.0);
     let ys = ruler.corners.iter().map(|c| c.1);
     let x0 = xs.clone().fold(f64::MAX, f64::min).max(0.0) as u32;
-    let x1 = (xs.fold(f64::MIN, f64::max) as u32).min(w - 1);
+    let x1 = (xs.fold(f64::MIN, f64::max).max(0.0) as u32).min(w - 1);
     let y0 = ys.clone().fold(f64::MAX, f64::min).max(0.0) as u32;
-    let y1 = (ys.fold(f64::MIN, f64::max) as u32).min(h - 1);
+    let y1 = (ys.fold(f64::MIN, f64::max).max(0.0) as u32).min(h - 1);
     for y in y0..=y1 {
         for x in x0..=x1 {
             let (px, py) = (f64::from(x) + 0.5 - o.0, f64::from(y) + 0.5 - o.1);
@@ -300,27 +380,39 @@ fn draw_ruler(img: &mut RgbImage, ruler: &Ruler) {
             if s < 0.0 || s > len || t < 0.0 || t > thick {
                 continue;
             }
-            let mut color = Rgb([235, 200, 40]);
-            let tick_len = if (s as i64) % 100 < 2 {
-                22.0
-            } else if (s as i64) % 50 < 2 {
-                16.0
-            } else {
-                10.0
-            };
-            if (s as i64) % 10 < 2 && t < tick_len {
-                color = Rgb([20, 20, 20]);
-            }
-            // The centimetre number, in a 3×5 font scaled by 4, below the long ticks.
-            let cm = (s / 100.0).floor() as usize;
-            let (gx, gy) = (s - cm as f64 * 100.0 - 6.0, t - 24.0);
-            if (0.0..12.0).contains(&gx) && (0.0..20.0).contains(&gy) {
-                let bits = DIGITS[cm % 10][(gy / 4.0) as usize];
-                if bits & (4 >> ((gx / 4.0) as u8)) != 0 {
-                    color = Rgb([20, 20, 20]);
-                }
-            }
-            img.put_pixel(x, y, color);
+            f(x, y, s, t);
         }
     }
+}
+
+fn for_each_in_ruler(ruler: &Ruler, w: u32, h: u32, mut f: impl FnMut(u32, u32)) {
+    for_each_ruler_pixel(ruler, w, h, |x, y, _, _| f(x, y));
+}
+
+/// A yellow ruler with tick marks every 10 px and numbers every 100 px.
+fn draw_ruler(img: &mut RgbImage, ruler: &Ruler) {
+    let (w, h) = img.dimensions();
+    for_each_ruler_pixel(ruler, w, h, |x, y, s, t| {
+        let mut color = Rgb([235, 200, 40]);
+        let tick_len = if (s as i64) % 100 < 2 {
+            22.0
+        } else if (s as i64) % 50 < 2 {
+            16.0
+        } else {
+            10.0
+        };
+        if (s as i64) % 10 < 2 && t < tick_len {
+            color = Rgb([20, 20, 20]);
+        }
+        // The centimetre number, in a 3×5 font scaled by 4, below the long ticks.
+        let cm = (s / 100.0).floor() as usize;
+        let (gx, gy) = (s - cm as f64 * 100.0 - 6.0, t - 24.0);
+        if (0.0..12.0).contains(&gx) && (0.0..20.0).contains(&gy) {
+            let bits = DIGITS[cm % 10][(gy / 4.0) as usize];
+            if bits & (4 >> ((gx / 4.0) as u8)) != 0 {
+                color = Rgb([20, 20, 20]);
+            }
+        }
+        img.put_pixel(x, y, color);
+    });
 }

@@ -49,6 +49,26 @@ pub struct SweepReport {
 
 const HEAD_LEN: usize = 64;
 
+/// Bytes free to unprivileged writers on the file system holding `path` (statvfs).
+pub fn free_bytes(path: &Path) -> std::io::Result<u64> {
+    use std::os::unix::ffi::OsStrExt;
+    let c = std::ffi::CString::new(path.as_os_str().as_bytes())
+        .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidInput, e))?;
+    let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
+    // SAFETY: `c` is a valid NUL-terminated path and `st` a writable statvfs.
+    if unsafe { libc::statvfs(c.as_ptr(), &mut st) } != 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    Ok(st.f_bavail.saturating_mul(st.f_frsize))
+}
+
+impl BlobStore {
+    /// Bytes free where uploads are written.
+    pub fn free_bytes(&self) -> std::io::Result<u64> {
+        free_bytes(&self.tmp)
+    }
+}
+
 impl TempBlob {
     pub async fn write(&mut self, chunk: &[u8]) -> std::io::Result<()> {
         if self.head.len() < HEAD_LEN {

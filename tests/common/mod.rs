@@ -636,6 +636,8 @@ pub fn simulate_uav(dir: &Path, photos: usize, seed: u64) {
         side_overlap: 0.6,
         years: 1,
         min_overlap: 0.15,
+        source: vec![],
+        source_mm_per_px: 1.0,
     };
     trestle::simulate::run(&options).unwrap();
 }

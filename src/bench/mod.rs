@@ -3,6 +3,9 @@
 //! exports and evaluates; it reports per-stage task timings, throughput, pairs matched, peak
 //! memory and the scores, as markdown and JSON.
 
+pub mod cameras;
+pub mod colmap;
+
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -22,6 +25,8 @@ pub struct BenchOptions {
     pub work: PathBuf,
     /// Variants to run, each on a fresh service: (label, config edit).
     pub variants: Vec<(String, Config)>,
+    /// Also run COLMAP on the same photos, with the feature budget of this config.
+    pub colmap: Option<Config>,
 }
 
 #[derive(Debug, Serialize)]
@@ -52,6 +57,7 @@ pub struct BenchResult {
     pub machine: String,
     pub peak_rss_mib: f64,
     pub variants: Vec<VariantResult>,
+    pub colmap: Option<colmap::ColmapResult>,
 }
 
 fn multipart(files: &[(String, Vec<u8>)]) -> (String, Vec<u8>) {
@@ -367,12 +373,40 @@ pub async fn run(opts: &BenchOptions) -> anyhow::Result<BenchResult> {
         eprintln!("bench: running {label}");
         variants.push(run_variant(&opts.input, &opts.work, label, config.clone()).await?);
     }
+    let peak = peak_rss_mib();
+    let colmap = match &opts.colmap {
+        Some(config) => {
+            eprintln!("bench: running COLMAP");
+            Some(
+                colmap::run(
+                    &opts.input,
+                    &opts.work,
+                    config.matching.max_features,
+                    config.matching.max_side,
+                    config.matching.min_inliers as i64,
+                )
+                .await?,
+            )
+        }
+        None => None,
+    };
     Ok(BenchResult {
         input: opts.input.display().to_string(),
         machine: format!("{} cores", crate::config::cores()),
-        peak_rss_mib: peak_rss_mib(),
+        peak_rss_mib: peak,
         variants,
+        colmap,
     })
+}
+
+/// "P / R", or "–" where there was nothing to score (no truth and no prediction).
+fn pr(score: Option<crate::eval::Score>) -> String {
+    match score {
+        Some(s) if s.truth > 0 || s.predicted > 0 => {
+            format!("{:.3} / {:.3}", s.precision, s.recall)
+        }
+        _ => "–".to_string(),
+    }
 }
 
 impl BenchResult {
@@ -383,14 +417,11 @@ impl BenchResult {
         );
         out.push_str("| variant | photos | wall s | photos/min | pairs matched (of exhaustive) | verified | pairwise P/R | chain P/R | retrieval P/R |\n|---|---|---|---|---|---|---|---|---|\n");
         for v in &self.variants {
-            let pw = v.report.pairwise.map_or("–".to_string(), |s| {
-                format!("{:.3} / {:.3}", s.precision, s.recall)
-            });
-            let rt = v.report.retrieval.map_or("–".to_string(), |s| {
-                format!("{:.3} / {:.3}", s.precision, s.recall)
-            });
+            let pw = pr(v.report.pairwise);
+            let rt = pr(v.report.retrieval);
+            let chains = pr(Some(v.report.chains));
             out.push_str(&format!(
-                "| {} | {} | {:.1} | {:.1} | {} ({}) | {} | {} | {:.3} / {:.3} | {} |\n",
+                "| {} | {} | {:.1} | {:.1} | {} ({}) | {} | {} | {} | {} |\n",
                 v.label,
                 v.photos,
                 v.wall_s,
@@ -399,8 +430,26 @@ impl BenchResult {
                 v.exhaustive_pairs,
                 v.pairs_verified,
                 pw,
-                v.report.chains.precision,
-                v.report.chains.recall,
+                chains,
+                rt
+            ));
+        }
+        if let Some(c) = &self.colmap {
+            let rt = pr(c.retrieval);
+            out.push_str(&format!(
+                "\n## Peer: {}\n\nCPU SIFT (max_num_features {}, long side {} px; {:.0} keypoints kept per photo), exhaustive matching with its own geometric verification (a pair counts at {} inliers or more), {} threads.\n\n| photos | extract s | match s | total s | pairs matched | verified | retrieval P/R |\n|---|---|---|---|---|---|---|\n| {} | {:.1} | {:.1} | {:.1} | {} | {} | {} |\n",
+                c.version,
+                c.max_features,
+                c.max_image_size,
+                c.mean_keypoints,
+                c.min_inliers,
+                crate::config::cores(),
+                c.photos,
+                c.extract_s,
+                c.match_s,
+                c.extract_s + c.match_s,
+                c.pairs_matched,
+                c.pairs_verified,
                 rt
             ));
         }

@@ -1,0 +1,436 @@
+//! A wall composed from real photos with crack masks (`trestle simulate --source`): the photos
+//! are laid out in a grid, each resized to cover its cell, with linearly blended seams; their
+//! crack masks become crack instances (connected components, gaps of up to 2 px bridged), each
+//! one physical defect of the wall.
+//!
+//! A source folder is searched recursively for photos that have a mask twin: a file of the same
+//! stem in a sibling folder whose name contains `mask` or `lab` (uav75's `train_img`/`train_lab`,
+//! CrackForest's `image`/`masks_png_derived`, uavcrack's `images`/`masks`). A mask pixel is
+//! crack where its red channel is at least 250 (uav75 marks planking 204: not a crack).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use image::{imageops::FilterType, GrayImage, RgbImage};
+use rand::rngs::StdRng;
+use rand::seq::SliceRandom;
+
+/// A source photo and its crack mask (255 = crack), the same size.
+pub struct SourcePhoto {
+    pub name: String,
+    pub image: RgbImage,
+    pub cracks: GrayImage,
+}
+
+/// Cracks smaller than this (composed surface pixels) are dropped: not a defect anyone reports.
+const MIN_CRACK_PIXELS: usize = 40;
+/// Visibility cells: two photos share a part of a crack when they both see 3 of its cells.
+pub const CELL: u32 = 6;
+
+fn is_photo(p: &Path) -> bool {
+    matches!(
+        p.extension()
+            .and_then(|e| e.to_str())
+            .map(str::to_ascii_lowercase)
+            .as_deref(),
+        Some("jpg" | "jpeg" | "png" | "bmp" | "tif" | "tiff")
+    )
+}
+
+fn mask_twin(photo: &Path) -> Option<PathBuf> {
+    let folder = photo.parent()?;
+    let parent = folder.parent()?;
+    let stem = photo.file_stem()?.to_str()?;
+    let mut siblings: Vec<PathBuf> = std::fs::read_dir(parent)
+        .ok()?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_dir() && p != folder)
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.contains("mask") || n.contains("lab"))
+        })
+        .collect();
+    siblings.sort();
+    siblings.iter().find_map(|dir| {
+        ["png", "PNG", "bmp", "jpg"]
+            .iter()
+            .map(|ext| dir.join(format!("{stem}.{ext}")))
+            .find(|p| p.is_file())
+    })
+}
+
+fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> std::io::Result<()> {
+    let mut entries: Vec<PathBuf> = std::fs::read_dir(dir)?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .collect();
+    entries.sort();
+    for p in entries {
+        if p.is_dir() {
+            walk(&p, out)?;
+        } else if is_photo(&p) {
+            out.push(p);
+        }
+    }
+    Ok(())
+}
+
+/// Every photo with a mask twin under `dirs`, in path order (mask folders are not photos).
+pub fn find(dirs: &[PathBuf]) -> anyhow::Result<Vec<(PathBuf, PathBuf)>> {
+    let mut pairs = Vec::new();
+    for dir in dirs {
+        let mut files = Vec::new();
+        walk(dir, &mut files).with_context(|| format!("reading {}", dir.display()))?;
+        for photo in files {
+            let in_mask_folder = photo
+                .parent()
+                .and_then(|p| p.file_name())
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.contains("mask") || n.contains("lab"));
+            if in_mask_folder {
+                continue;
+            }
+            if let Some(mask) = mask_twin(&photo) {
+                pairs.push((photo, mask));
+            }
+        }
+    }
+    if pairs.is_empty() {
+        anyhow::bail!(
+            "no photo with a crack mask under {:?} (a mask is a file of the same stem in a sibling folder named *mask* or *lab*)",
+            dirs
+        );
+    }
+    Ok(pairs)
+}
+
+pub fn load(photo: &Path, mask: &Path) -> anyhow::Result<SourcePhoto> {
+    let image = image::open(photo)
+        .with_context(|| format!("decoding {}", photo.display()))?
+        .to_rgb8();
+    let raw = image::open(mask)
+        .with_context(|| format!("decoding {}", mask.display()))?
+        .to_rgb8();
+    if raw.dimensions() != image.dimensions() {
+        anyhow::bail!(
+            "{} is {:?} but its mask is {:?}",
+            photo.display(),
+            image.dimensions(),
+            raw.dimensions()
+        );
+    }
+    let cracks = GrayImage::from_fn(raw.width(), raw.height(), |x, y| {
+        image::Luma([if raw.get_pixel(x, y)[0] >= 250 {
+            255
+        } else {
+            0
+        }])
+    });
+    Ok(SourcePhoto {
+        name: photo.display().to_string(),
+        image,
+        cracks,
+    })
+}
+
+/// The composed wall: its picture and, per pixel, the crack it shows (0: none).
+pub struct Composite {
+    pub image: RgbImage,
+    pub labels: Vec<u16>,
+    /// How much the sources were enlarged (below 1: reduced) to fill the wall.
+    pub scale: f64,
+    pub sources_used: usize,
+}
+
+impl Composite {
+    pub fn label(&self, x: u32, y: u32) -> u16 {
+        self.labels[(y as usize) * self.image.width() as usize + x as usize]
+    }
+}
+
+/// Lays `sources` (shuffled by `rng`) over a `width`×`height` wall, each used at most once.
+pub fn compose(
+    mut sources: Vec<SourcePhoto>,
+    width: u32,
+    height: u32,
+    rng: &mut StdRng,
+) -> anyhow::Result<Composite> {
+    anyhow::ensure!(!sources.is_empty(), "no source photos");
+    sources.shuffle(rng);
+    let (w, h) = (f64::from(width), f64::from(height));
+    // The largest pitch whose grid needs no more cells than there are sources.
+    let mut pitch = (w * h / sources.len() as f64).sqrt().max(16.0);
+    let cells = |p: f64| ((w / p).ceil() as usize, (h / p).ceil() as usize);
+    while {
+        let (c, r) = cells(pitch);
+        c * r > sources.len()
+    } {
+        pitch *= 1.01;
+    }
+    let (cols, rows) = cells(pitch);
+    let pitch = pitch.ceil() as u32;
+    let seam = (pitch / 12).max(2);
+    let side = pitch + seam;
+    let mean_short = sources
+        .iter()
+        .map(|s| f64::from(s.image.width().min(s.image.height())))
+        .sum::<f64>()
+        / sources.len() as f64;
+    let used = cols * rows;
+
+    let n = width as usize * height as usize;
+    let mut acc = vec![0f32; n * 3];
+    let mut weight = vec![0f32; n];
+    let mut crack = vec![false; n];
+    // A weight that ramps over the seam on inner edges; the cells' ramps sum to one.
+    let ramp = |t: u32, inner_before: bool, inner_after: bool| -> f32 {
+        let mut v = 1.0f32;
+        if inner_before && t < seam {
+            v = v.min((t as f32 + 0.5) / seam as f32);
+        }
+        if inner_after && t >= pitch {
+            v = v.min(1.0 - (t - pitch) as f32 / seam as f32 - 0.5 / seam as f32);
+        }
+        v.max(0.0)
+    };
+    for (k, src) in sources.iter().take(used).enumerate() {
+        let (ci, cj) = ((k % cols) as u32, (k / cols) as u32);
+        // Cover the cell, then crop its centre.
+        let (sw, sh) = src.image.dimensions();
+        let s = f64::from(side) / f64::from(sw.min(sh));
+        let (rw, rh) = (
+            ((f64::from(sw) * s).round() as u32).max(side),
+            ((f64::from(sh) * s).round() as u32).max(side),
+        );
+        let img = image::imageops::resize(&src.image, rw, rh, FilterType::Triangle);
+        let mask = image::imageops::resize(&src.cracks, rw, rh, FilterType::Triangle);
+        let (ox, oy) = ((rw - side) / 2, (rh - side) / 2);
+        let (x0, y0) = (ci * pitch, cj * pitch);
+        for ty in 0..side {
+            let y = y0 + ty;
+            if y >= height {
+                break;
+            }
+            let wy = ramp(ty, cj > 0, cj + 1 < rows as u32);
+            for tx in 0..side {
+                let x = x0 + tx;
+                if x >= width {
+                    break;
+                }
+                let wgt = wy * ramp(tx, ci > 0, ci + 1 < cols as u32);
+                if wgt <= 0.0 {
+                    continue;
+                }
+                let i = y as usize * width as usize + x as usize;
+                let p = img.get_pixel(ox + tx, oy + ty);
+                for c in 0..3 {
+                    acc[i * 3 + c] += wgt * f32::from(p[c]);
+                }
+                weight[i] += wgt;
+                // The cell whose weight is largest owns the pixel's crack label.
+                let owner = tx >= seam / 2 || ci == 0;
+                let owner = owner && (ty >= seam / 2 || cj == 0);
+                let owner = owner
+                    && (tx < pitch + seam / 2 || ci + 1 == cols as u32)
+                    && (ty < pitch + seam / 2 || cj + 1 == rows as u32);
+                if owner && mask.get_pixel(ox + tx, oy + ty)[0] >= 64 {
+                    crack[i] = true;
+                }
+            }
+        }
+    }
+    let mut image = RgbImage::new(width, height);
+    for (i, px) in image.pixels_mut().enumerate() {
+        let wgt = weight[i].max(1e-6);
+        for c in 0..3 {
+            px[c] = (acc[i * 3 + c] / wgt).round().clamp(0.0, 255.0) as u8;
+        }
+    }
+    drop(acc);
+    let labels = components(&crack, width, height)?;
+    Ok(Composite {
+        image,
+        labels,
+        scale: f64::from(side) / mean_short,
+        sources_used: used,
+    })
+}
+
+/// Connected components of the crack pixels, bridging gaps of up to 2 px (line-wise labels of
+/// thin cracks break up); components under `MIN_CRACK_PIXELS` are dropped. Ids start at 1.
+fn components(crack: &[bool], width: u32, height: u32) -> anyhow::Result<Vec<u16>> {
+    let (w, h) = (width as i64, height as i64);
+    let mut labels = vec![0u16; crack.len()];
+    let mut next: u32 = 1;
+    let mut stack = Vec::new();
+    let mut members = Vec::new();
+    for start in 0..crack.len() {
+        if !crack[start] || labels[start] != 0 {
+            continue;
+        }
+        anyhow::ensure!(next <= u32::from(u16::MAX), "more than 65535 cracks");
+        let id = next as u16;
+        labels[start] = id;
+        stack.push(start);
+        members.clear();
+        while let Some(i) = stack.pop() {
+            members.push(i);
+            let (x, y) = ((i as i64) % w, (i as i64) / w);
+            for dy in -2..=2 {
+                for dx in -2..=2 {
+                    let (nx, ny) = (x + dx, y + dy);
+                    if nx < 0 || ny < 0 || nx >= w || ny >= h {
+                        continue;
+                    }
+                    let j = (ny * w + nx) as usize;
+                    if crack[j] && labels[j] == 0 {
+                        labels[j] = id;
+                        stack.push(j);
+                    }
+                }
+            }
+        }
+        if members.len() < MIN_CRACK_PIXELS {
+            for &i in &members {
+                labels[i] = u16::MAX;
+            }
+        } else {
+            next += 1;
+        }
+    }
+    for l in &mut labels {
+        if *l == u16::MAX {
+            *l = 0;
+        }
+    }
+    Ok(labels)
+}
+
+/// Each crack's visibility cells (centres, surface pixels), indexed by label - 1.
+pub fn crack_cells(labels: &[u16], width: u32) -> Vec<Vec<(f64, f64)>> {
+    let mut cells: Vec<std::collections::BTreeSet<(u32, u32)>> = Vec::new();
+    for (i, &l) in labels.iter().enumerate() {
+        if l == 0 {
+            continue;
+        }
+        let k = usize::from(l) - 1;
+        if cells.len() <= k {
+            cells.resize_with(k + 1, Default::default);
+        }
+        let (x, y) = (i as u32 % width, i as u32 / width);
+        cells[k].insert((x / CELL, y / CELL));
+    }
+    cells
+        .into_iter()
+        .map(|set| {
+            set.into_iter()
+                .map(|(cx, cy)| {
+                    (
+                        f64::from(cx * CELL) + f64::from(CELL) / 2.0,
+                        f64::from(cy * CELL) + f64::from(CELL) / 2.0,
+                    )
+                })
+                .collect()
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    fn source(name: &str, shade: u8, crack_row: Option<u32>) -> SourcePhoto {
+        let image = RgbImage::from_fn(100, 80, |_, y| {
+            if crack_row == Some(y) {
+                image::Rgb([0, 0, 0])
+            } else {
+                image::Rgb([shade, shade, shade])
+            }
+        });
+        let cracks = GrayImage::from_fn(100, 80, |x, y| {
+            image::Luma([if crack_row == Some(y) && (10..90).contains(&x) {
+                255
+            } else {
+                0
+            }])
+        });
+        SourcePhoto {
+            name: name.into(),
+            image,
+            cracks,
+        }
+    }
+
+    #[test]
+    fn cells_blend_and_cracks_become_instances() {
+        let sources = vec![
+            source("a", 180, Some(40)),
+            source("b", 210, None),
+            source("c", 180, Some(20)),
+            source("d", 210, Some(60)),
+        ];
+        let mut rng = StdRng::seed_from_u64(3);
+        let c = compose(sources, 200, 200, &mut rng).unwrap();
+        assert_eq!(c.sources_used, 4);
+        assert_eq!(c.image.dimensions(), (200, 200));
+        // Three cracked sources: three instances, each labelled on dark pixels.
+        let ids: std::collections::BTreeSet<u16> =
+            c.labels.iter().copied().filter(|&l| l > 0).collect();
+        assert_eq!(ids, (1..=3).collect());
+        // Crack pixels are dark, but for those in a seam, where a neighbour's wall blends in.
+        let (mut dark, mut all) = (0, 0);
+        for (i, &l) in c.labels.iter().enumerate() {
+            if l > 0 {
+                all += 1;
+                let v = c.image.get_pixel(i as u32 % 200, i as u32 / 200)[0];
+                dark += usize::from(v < 160);
+            }
+        }
+        assert!(
+            dark * 10 >= all * 9,
+            "{dark} of {all} crack pixels are dark"
+        );
+        // A seam blends: somewhere between two cells of shades 180 and 210 a pixel is between.
+        assert!(c.image.pixels().any(|p| p[0] > 185 && p[0] < 205));
+        let cells = crack_cells(&c.labels, 200);
+        assert_eq!(cells.len(), 3);
+        assert!(cells.iter().all(|c| c.len() >= 10));
+    }
+
+    #[test]
+    fn finds_mask_twins_in_sibling_folders() {
+        let dir = tempfile::tempdir().unwrap();
+        for (img, lab) in [("train_img", "train_lab"), ("image", "masks_png_derived")] {
+            std::fs::create_dir_all(dir.path().join("set").join(img)).unwrap();
+            std::fs::create_dir_all(dir.path().join("set").join(lab)).unwrap();
+        }
+        let s = source("x", 120, Some(10));
+        s.image
+            .save(dir.path().join("set/train_img/p1.jpg"))
+            .unwrap();
+        s.cracks
+            .save(dir.path().join("set/train_lab/p1.png"))
+            .unwrap();
+        s.image.save(dir.path().join("set/image/p2.jpg")).unwrap();
+        // p3 has no mask: not a source.
+        s.image.save(dir.path().join("set/image/p3.jpg")).unwrap();
+        s.cracks
+            .save(dir.path().join("set/masks_png_derived/p2.png"))
+            .unwrap();
+        let found = find(&[dir.path().to_path_buf()]).unwrap();
+        let names: Vec<String> = found
+            .iter()
+            .map(|(p, _)| p.file_name().unwrap().to_string_lossy().into_owned())
+            .collect();
+        assert_eq!(names, ["p2.jpg", "p1.jpg"]);
+        let loaded = load(&found[1].0, &found[1].1).unwrap();
+        assert_eq!(
+            loaded.cracks.pixels().filter(|p| p[0] == 255).count(),
+            80,
+            "the mask's crack row survives the load"
+        );
+        let empty = tempfile::tempdir().unwrap();
+        assert!(find(&[empty.path().to_path_buf()]).is_err());
+    }
+}
