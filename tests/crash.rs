@@ -49,21 +49,33 @@ async fn upload_until_killed(remote: Remote, survey: i64, seed: u32) -> HashMap<
     acked
 }
 
+/// Waits until no task is left; fails only when no task finishes for a minute (a long run
+/// leaves minutes of queued work, and the overlap-graph closure adds work as it goes: neither is
+/// a hang).
 async fn wait_all_finished(remote: &Remote) -> Value {
-    let deadline = Instant::now() + Duration::from_secs(120);
+    let count = |status: &'static str| async move {
+        remote
+            .get_json(&format!("/v1/tasks?status={status}&limit=1"))
+            .await["total"]
+            .as_i64()
+            .unwrap()
+    };
+    let mut finished = -1;
+    let mut progress_at = Instant::now();
     loop {
-        let mut pending = 0;
-        for status in ["enqueued", "processing"] {
-            pending += remote
-                .get_json(&format!("/v1/tasks?status={status}&limit=1"))
-                .await["total"]
-                .as_i64()
-                .unwrap();
-        }
+        let pending = count("enqueued").await + count("processing").await;
         if pending == 0 {
             return remote.get_json("/v1/tasks?limit=1000").await;
         }
-        assert!(Instant::now() < deadline, "tasks never finished");
+        let done = count("succeeded").await + count("failed").await + count("canceled").await;
+        if done != finished {
+            finished = done;
+            progress_at = Instant::now();
+        }
+        assert!(
+            progress_at.elapsed() < Duration::from_secs(60),
+            "no task finished for a minute: {pending} left"
+        );
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
 }
@@ -112,6 +124,8 @@ fn kill_nine_while_uploading_loses_nothing_acknowledged() {
     let mut survey = None;
     let cycles = env_count("CRASH_CYCLES", 6);
     let uploaders = env_count("CRASH_UPLOADERS", 4);
+    // Kills fall 1 s to this long after each start.
+    let window_ms = u64::from(env_count("CRASH_WINDOW_MS", 3000).max(1001));
     let mut interrupted = 0;
     for cycle in 0..cycles {
         if cycle > 0 {
@@ -136,7 +150,7 @@ fn kill_nine_while_uploading_loses_nothing_acknowledged() {
                 ))
             })
             .collect();
-        std::thread::sleep(Duration::from_millis(rng.gen_range(1000..3000)));
+        std::thread::sleep(Duration::from_millis(rng.gen_range(1000..window_ms)));
         server.kill9();
         for u in running {
             acked.extend(rt.block_on(u).unwrap());
