@@ -107,6 +107,18 @@ pub struct CocoCategory {
     pub name: String,
 }
 
+/// The categories of a truth file, as ARCHITECTURE.md lists them: crack 1, corrosion 2, ruler 3.
+pub fn truth_categories() -> Vec<CocoCategory> {
+    ["crack", "corrosion", "ruler"]
+        .iter()
+        .zip(1..)
+        .map(|(name, id)| CocoCategory {
+            id,
+            name: (*name).to_string(),
+        })
+        .collect()
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq, ToSchema)]
 pub struct CocoAnnotation {
     pub id: i64,

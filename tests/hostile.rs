@@ -59,15 +59,7 @@ fn jpeg_with_absurd_exif() -> Vec<u8> {
     }
     let mut tiff = std::io::Cursor::new(Vec::new());
     writer.write(&mut tiff, false).unwrap();
-    let tiff = tiff.into_inner();
-    let plain = jpeg(120, 90, 5);
-    let mut out = plain[..2].to_vec();
-    out.extend_from_slice(&[0xFF, 0xE1]);
-    out.extend_from_slice(&((2 + 6 + tiff.len()) as u16).to_be_bytes());
-    out.extend_from_slice(b"Exif\0\0");
-    out.extend_from_slice(&tiff);
-    out.extend_from_slice(&plain[2..]);
-    out
+    trestle::simulate::render::insert_exif(&jpeg(120, 90, 5), &tiff.into_inner())
 }
 
 async fn raw_json(app: &TestApp, method: Method, uri: &str, body: String) -> Reply {

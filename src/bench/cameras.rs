@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use serde_json::json;
 
-use crate::coco::{CocoCategory, CocoFile, CocoImage};
+use crate::coco::{CocoFile, CocoImage};
 use crate::eval::{OverlapPair, OverlapTruth};
 use crate::vision::geometry::{clip_convex, polygon_area};
 
@@ -194,20 +194,7 @@ pub fn prepare(root: &Path, out: &Path, min_overlap: f64) -> anyhow::Result<(usi
     }
     std::fs::create_dir_all(&photos_dir)?;
     let mut truth = CocoFile {
-        categories: vec![
-            CocoCategory {
-                id: 1,
-                name: "crack".into(),
-            },
-            CocoCategory {
-                id: 2,
-                name: "corrosion".into(),
-            },
-            CocoCategory {
-                id: 3,
-                name: "ruler".into(),
-            },
-        ],
+        categories: crate::coco::truth_categories(),
         ..CocoFile::default()
     };
     let mut overlaps = OverlapTruth::default();

@@ -98,12 +98,12 @@ pub async fn pending_pairs(
         .collect();
     let mut defects: HashMap<i64, Vec<closure::Region>> = HashMap::new();
     if cfg.transitive_defects {
-        for d in detections::for_asset(&mut **tx, asset_id).await? {
-            if !NOT_DEFECTS.contains(&d.class.as_str()) {
-                defects.entry(d.image_id).or_default().push((
-                    d.class,
-                    [d.bbox_x, d.bbox_y, d.bbox_w, d.bbox_h].map(|v| v as f64),
-                ));
+        for (image, class, bbox) in detections::boxes_for_asset(&mut **tx, asset_id).await? {
+            if !NOT_DEFECTS.contains(&class.as_str()) {
+                defects
+                    .entry(image)
+                    .or_default()
+                    .push((class, bbox.map(|v| v as f64)));
             }
         }
     }

@@ -18,7 +18,7 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
 
-use crate::coco::{CocoAnnotation, CocoCategory, CocoFile, CocoImage, Segmentation};
+use crate::coco::{CocoAnnotation, CocoFile, CocoImage, Segmentation};
 use crate::eval::{OverlapPair, OverlapTruth};
 use crate::vision::geometry::{apply, clip_convex, polygon_area};
 use camera::{Camera, View};
@@ -451,20 +451,7 @@ fn write_truth(
     results: HashMap<usize, Vec<Seen>>,
 ) -> anyhow::Result<Summary> {
     let mut truth = CocoFile {
-        categories: vec![
-            CocoCategory {
-                id: CRACK,
-                name: "crack".into(),
-            },
-            CocoCategory {
-                id: 2,
-                name: "corrosion".into(),
-            },
-            CocoCategory {
-                id: RULER,
-                name: "ruler".into(),
-            },
-        ],
+        categories: crate::coco::truth_categories(),
         ..CocoFile::default()
     };
     // (defect id) -> [(annotation id, visible path points)]

@@ -263,12 +263,16 @@ pub fn with_exif(jpeg: &[u8], captured: &str, lat: f64, lon: f64, alt: f64) -> V
     if writer.write(&mut tiff, false).is_err() {
         return jpeg.to_vec();
     }
-    let tiff = tiff.into_inner();
+    insert_exif(jpeg, &tiff.into_inner())
+}
+
+/// Puts an EXIF (APP1) segment holding `tiff` right after the JPEG's SOI marker.
+pub fn insert_exif(jpeg: &[u8], tiff: &[u8]) -> Vec<u8> {
     let mut out = jpeg[..2].to_vec();
     out.extend_from_slice(&[0xFF, 0xE1]);
     out.extend_from_slice(&((2 + 6 + tiff.len()) as u16).to_be_bytes());
     out.extend_from_slice(b"Exif\0\0");
-    out.extend_from_slice(&tiff);
+    out.extend_from_slice(tiff);
     out.extend_from_slice(&jpeg[2..]);
     out
 }

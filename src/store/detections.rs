@@ -93,6 +93,23 @@ pub async fn for_image(
         .await
 }
 
+/// Each detection's photo, class and bounding box `[x, y, w, h]`, without its mask.
+pub async fn boxes_for_asset(
+    db: impl SqliteExecutor<'_>,
+    asset_id: i64,
+) -> Result<Vec<(i64, String, [i64; 4])>, sqlx::Error> {
+    let rows: Vec<(i64, String, i64, i64, i64, i64)> = sqlx::query_as(
+        "SELECT image_id, class, bbox_x, bbox_y, bbox_w, bbox_h FROM detections WHERE asset_id = ? ORDER BY id",
+    )
+    .bind(asset_id)
+    .fetch_all(db)
+    .await?;
+    Ok(rows
+        .into_iter()
+        .map(|(image, class, x, y, w, h)| (image, class, [x, y, w, h]))
+        .collect())
+}
+
 pub async fn for_asset(
     db: impl SqliteExecutor<'_>,
     asset_id: i64,
