@@ -404,11 +404,11 @@ async fn a_full_file_system_answers_507_and_keeps_the_database_sound() {
     );
     let pool = &app.service.state.queue.pool;
     assert_eq!(trestle::store::integrity_check(pool).await.unwrap(), "ok");
-    assert_eq!(
-        std::fs::read_dir(data.join("blobs/tmp")).unwrap().count(),
-        0,
-        "the partial temp file was removed"
-    );
+    let left: Vec<_> = std::fs::read_dir(data.join("blobs/tmp"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert!(left.is_empty(), "temp files left behind: {left:?}");
     let stored = app
         .get(&format!("/v1/surveys/{survey}/images"))
         .await

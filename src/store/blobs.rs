@@ -181,9 +181,7 @@ impl BlobStore {
         let dest = self.thumbnail_path(sha256);
         let dir = dest.parent().expect("thumbnail path has a parent");
         tokio::fs::create_dir_all(dir).await?;
-        let tmp = self.tmp.join(format!("{}.thumb", uuid::Uuid::new_v4()));
-        tokio::fs::write(&tmp, jpeg).await?;
-        tokio::fs::rename(&tmp, &dest).await?;
+        self.write_atomically("thumb", jpeg, &dest, false).await?;
         Ok(dest)
     }
 
@@ -204,9 +202,7 @@ impl BlobStore {
         let dest = self.render_path(key, extension);
         let dir = dest.parent().expect("render path has a parent");
         tokio::fs::create_dir_all(dir).await?;
-        let tmp = self.tmp.join(format!("{}.render", uuid::Uuid::new_v4()));
-        tokio::fs::write(&tmp, bytes).await?;
-        tokio::fs::rename(&tmp, &dest).await?;
+        self.write_atomically("render", bytes, &dest, false).await?;
         Ok(dest)
     }
 
@@ -246,11 +242,36 @@ impl BlobStore {
 
     /// Writes atomically: a reader sees the old file or the new one, never half of one.
     pub async fn write_features(&self, image_id: i64, bytes: Vec<u8>) -> std::io::Result<()> {
-        let tmp = self.tmp.join(format!("{}.feat", uuid::Uuid::new_v4()));
-        let mut file = tokio::fs::File::create(&tmp).await?;
-        file.write_all(&bytes).await?;
-        file.sync_all().await?;
-        tokio::fs::rename(&tmp, self.features_path(image_id)).await
+        self.write_atomically("feat", &bytes, &self.features_path(image_id), true)
+            .await
+    }
+
+    /// Writes `bytes` to a temp file and renames it onto `dest`, so a reader sees the old file
+    /// or the new one. On any failure (a full disk mid-write, say) the temp file is removed.
+    async fn write_atomically(
+        &self,
+        kind: &str,
+        bytes: &[u8],
+        dest: &Path,
+        sync: bool,
+    ) -> std::io::Result<()> {
+        let tmp = self.tmp.join(format!("{}.{kind}", uuid::Uuid::new_v4()));
+        let written = async {
+            let mut file = tokio::fs::File::create(&tmp).await?;
+            file.write_all(bytes).await?;
+            // tokio hands writes to a blocking thread: flush surfaces their errors here.
+            file.flush().await?;
+            if sync {
+                file.sync_all().await?;
+            }
+            drop(file);
+            tokio::fs::rename(&tmp, dest).await
+        }
+        .await;
+        if written.is_err() {
+            let _ = tokio::fs::remove_file(&tmp).await;
+        }
+        written
     }
 
     /// Removes the features of photos that no longer exist.
@@ -385,5 +406,20 @@ mod tests {
         let swept = store.sweep(&HashSet::new(), Duration::ZERO).await.unwrap();
         assert_eq!(swept.orphan_blobs, 1);
         assert!(!dest.exists());
+    }
+
+    #[tokio::test]
+    async fn a_failed_atomic_write_leaves_no_temp_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = BlobStore::open(dir.path()).await.unwrap();
+        // A rename onto a non-empty directory fails after the bytes were written.
+        let dest = store.features_path(7);
+        std::fs::create_dir_all(dest.join("in-the-way")).unwrap();
+        assert!(store.write_features(7, vec![1, 2, 3]).await.is_err());
+        assert_eq!(std::fs::read_dir(&store.tmp).unwrap().count(), 0);
+        std::fs::remove_dir_all(&dest).unwrap();
+        store.write_features(7, vec![1, 2, 3]).await.unwrap();
+        assert_eq!(std::fs::read(&dest).unwrap(), [1, 2, 3]);
+        assert_eq!(std::fs::read_dir(&store.tmp).unwrap().count(), 0);
     }
 }
