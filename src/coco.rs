@@ -342,6 +342,40 @@ impl Mask {
     }
 }
 
+/// COCO compressed RLE of a `width`×`height` mask whose set pixels all lie in the crop
+/// `[x0, y0, w, h]` (row-major, 0 or 1), without building the full-size mask.
+pub fn rle_of_crop(width: u32, height: u32, [x0, y0, w, h]: [u32; 4], crop: &[u8]) -> String {
+    let mut counts: Vec<u32> = Vec::new();
+    let mut current = 0u8;
+    let mut run = 0u64;
+    let mut push = |value: u8, n: u64, counts: &mut Vec<u32>| {
+        if n == 0 {
+            return;
+        }
+        if value != current {
+            counts.push(run as u32);
+            run = 0;
+            current = value;
+        }
+        run += n;
+    };
+    push(0, u64::from(x0) * u64::from(height), &mut counts);
+    for x in 0..w {
+        push(0, u64::from(y0), &mut counts);
+        for y in 0..h {
+            push(crop[(y * w + x) as usize].min(1), 1, &mut counts);
+        }
+        push(0, u64::from(height - y0 - h), &mut counts);
+    }
+    push(
+        0,
+        u64::from(width - x0 - w) * u64::from(height),
+        &mut counts,
+    );
+    counts.push(run as u32);
+    encode_counts(&counts)
+}
+
 /// A dilated mask, cropped to its bounding box.
 pub struct MaskCrop {
     pub x0: i64,
@@ -508,6 +542,31 @@ mod tests {
             m.set(x, y);
         }
         m
+    }
+
+    #[test]
+    fn rle_of_a_crop_is_the_rle_of_the_full_mask() {
+        let (w, h) = (23u32, 17u32);
+        let mut full = Mask::new(w, h).unwrap();
+        let [x0, y0, cw, ch] = [4u32, 3, 9, 11];
+        let mut crop = vec![0u8; (cw * ch) as usize];
+        for y in 0..ch {
+            for x in 0..cw {
+                if (x * 7 + y * 3) % 5 < 2 || (x == 0 && y == 0) {
+                    crop[(y * cw + x) as usize] = 1;
+                    full.set(x0 + x, y0 + y);
+                }
+            }
+        }
+        assert_eq!(rle_of_crop(w, h, [x0, y0, cw, ch], &crop), full.to_rle());
+        // A crop flush with the corner and the far edges.
+        let mut all = Mask::new(4, 3).unwrap();
+        for y in 0..3 {
+            for x in 0..4 {
+                all.set(x, y);
+            }
+        }
+        assert_eq!(rle_of_crop(4, 3, [0, 0, 4, 3], &[1; 12]), all.to_rle());
     }
 
     #[test]

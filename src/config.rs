@@ -22,6 +22,26 @@ pub struct Config {
     pub queue: QueueConfig,
     pub rate_limit: RateLimit,
     pub matching: MatchingConfig,
+    pub detection: DetectionConfig,
+}
+
+/// Running the detection models (task `detect`, surveys with `detection: model`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct DetectionConfig {
+    /// Tile side in pixels; 0 uses each model's native input size (`input_size`).
+    pub tile: u32,
+    /// Pixels that neighbouring tiles share; predictions are blended across them.
+    pub overlap: u32,
+}
+
+impl Default for DetectionConfig {
+    fn default() -> Self {
+        Self {
+            tile: 0,
+            overlap: 64,
+        }
+    }
 }
 
 /// Features, retrieval and defect matching.
@@ -185,6 +205,7 @@ impl Default for Config {
             queue: QueueConfig::default(),
             rate_limit: RateLimit::default(),
             matching: MatchingConfig::default(),
+            detection: DetectionConfig::default(),
         }
     }
 }

@@ -233,6 +233,93 @@ fn pixel_iou(
     Ok(totals)
 }
 
+/// Pixel scores of a segmentation class, the model card's definitions
+/// (models/training/crack_eval.py computes the same in Python):
+/// IoU = TP / (TP + FP + FN) and accuracy = TP / (TP + FN) over the whole set; pixel accuracy
+/// over all pixels; F1 at 2 px from precision = predicted pixels within 2 px (Chebyshev) of a
+/// true one and recall = true pixels within 2 px of a predicted one.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+pub struct PixelTally {
+    pub tp: u64,
+    pub fp: u64,
+    pub fn_: u64,
+    pub total: u64,
+    pub correct: u64,
+    pub predicted: u64,
+    pub predicted_near: u64,
+    pub truth: u64,
+    pub truth_near: u64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct PixelScores {
+    pub iou: f64,
+    pub accuracy: f64,
+    pub pixel_accuracy: f64,
+    pub precision_2px: f64,
+    pub recall_2px: f64,
+    pub f1_2px: f64,
+}
+
+impl PixelTally {
+    /// Adds one image: `predicted` and `truth` are row-major 0/1 masks of `width`.
+    pub fn add(&mut self, predicted: &[u8], truth: &[u8], width: usize) {
+        let near_truth = dilate_square(truth, width, 2);
+        let near_predicted = dilate_square(predicted, width, 2);
+        for i in 0..truth.len() {
+            let (p, t) = (predicted[i] != 0, truth[i] != 0);
+            self.tp += u64::from(p && t);
+            self.fp += u64::from(p && !t);
+            self.fn_ += u64::from(!p && t);
+            self.correct += u64::from(p == t);
+            self.predicted += u64::from(p);
+            self.predicted_near += u64::from(p && near_truth[i] != 0);
+            self.truth += u64::from(t);
+            self.truth_near += u64::from(t && near_predicted[i] != 0);
+        }
+        self.total += truth.len() as u64;
+    }
+
+    pub fn scores(&self) -> PixelScores {
+        let ratio = |a: u64, b: u64| a as f64 / b.max(1) as f64;
+        let p = ratio(self.predicted_near, self.predicted);
+        let r = ratio(self.truth_near, self.truth);
+        PixelScores {
+            iou: ratio(self.tp, self.tp + self.fp + self.fn_),
+            accuracy: ratio(self.tp, self.tp + self.fn_),
+            pixel_accuracy: ratio(self.correct, self.total),
+            precision_2px: p,
+            recall_2px: r,
+            f1_2px: if p + r > 0.0 {
+                2.0 * p * r / (p + r)
+            } else {
+                0.0
+            },
+        }
+    }
+}
+
+/// A (2r+1)-square dilation of a row-major 0/1 mask (separable: rows, then columns).
+fn dilate_square(mask: &[u8], width: usize, r: usize) -> Vec<u8> {
+    let height = mask.len() / width.max(1);
+    let mut rows = vec![0u8; mask.len()];
+    for y in 0..height {
+        for x in 0..width {
+            let (a, b) = (x.saturating_sub(r), (x + r).min(width - 1));
+            rows[y * width + x] =
+                u8::from(mask[y * width + a..=y * width + b].iter().any(|&v| v != 0));
+        }
+    }
+    let mut out = vec![0u8; mask.len()];
+    for y in 0..height {
+        let (a, b) = (y.saturating_sub(r), (y + r).min(height - 1));
+        for x in 0..width {
+            out[y * width + x] = u8::from((a..=b).any(|yy| rows[yy * width + x] != 0));
+        }
+    }
+    out
+}
+
 pub fn evaluate(
     truth: &CocoFile,
     predicted: &CocoFile,

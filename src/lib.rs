@@ -58,6 +58,7 @@ impl Service {
             config: config.clone(),
             wake: Arc::new(Notify::new()),
             descriptor: runtime.descriptor.clone(),
+            segmenters: runtime.segmenters.clone(),
         };
 
         // Nothing else runs yet: every `processing` task was orphaned by the last exit, and

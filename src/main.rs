@@ -109,6 +109,25 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// The detection model through the service's Rust path: the model card's test scores
+    /// recomputed on its test files, time per 512×512 tile and per 12 MP photo, peak memory.
+    BenchDetection {
+        /// The real data root the test files are relative to.
+        #[arg(long, default_value = "../shared/data")]
+        data: PathBuf,
+        /// The export's scores and test file list.
+        #[arg(long, default_value = "models/crack-seg.scores.json")]
+        scores: PathBuf,
+        #[arg(long, default_value_t = 10)]
+        tile_runs: usize,
+        #[arg(long, default_value_t = 3)]
+        photo_runs: usize,
+        #[arg(long, default_value = "target/bench")]
+        work: PathBuf,
+        /// Markdown report; a .json beside it holds the figures.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Simulate a small survey procedurally, run it through the service on --data-dir (kept, for
     /// the viewer) and print its chain metrics. Do not run it while a server uses the same data dir.
     Demo {
@@ -337,6 +356,50 @@ fn main() -> anyhow::Result<()> {
                 .enable_all()
                 .build()?
                 .block_on(trestle::bench::run(&options))?;
+            let report = result.markdown();
+            print!("{report}");
+            if let Some(out) = out {
+                std::fs::write(&out, &report)?;
+                std::fs::write(
+                    out.with_extension("json"),
+                    serde_json::to_string_pretty(&result)?,
+                )?;
+            }
+            Ok(())
+        }
+        Command::BenchDetection {
+            data,
+            scores,
+            tile_runs,
+            photo_runs,
+            work,
+            out,
+        } => {
+            let config = Config::load(cli.config.as_deref(), serde_json::json!({}))?;
+            init_logging(&Config {
+                log_level: "warn".into(),
+                ..Config::default()
+            });
+            if !data.exists() {
+                anyhow::bail!(
+                    "{} does not exist: the test photos live there",
+                    data.display()
+                );
+            }
+            let options = trestle::bench::detection::DetectionBenchOptions {
+                data,
+                models: config.models.dir.clone(),
+                onnxruntime: config.models.onnxruntime.clone(),
+                scores,
+                tiling: trestle::vision::detect::Tiling {
+                    tile: config.detection.tile,
+                    overlap: config.detection.overlap,
+                },
+                tile_runs,
+                photo_runs,
+                work,
+            };
+            let result = trestle::bench::detection::run(&options)?;
             let report = result.markdown();
             print!("{report}");
             if let Some(out) = out {

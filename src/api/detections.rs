@@ -40,6 +40,18 @@ pub struct Detection {
     pub external_id: Option<i64>,
     /// The chain (physical defect) it belongs to, if matched.
     pub chain_id: Option<i64>,
+    /// The model that made it, `name@version` (`GET /v1/models`); null for imported ones.
+    pub model: Option<String>,
+    /// Simplified outlines in photo pixels, COCO polygon style (model detections).
+    pub polygons: Option<Vec<Vec<f64>>>,
+    /// Widest point of the region, pixels (model detections).
+    pub max_width_px: Option<f64>,
+    /// The photo's scale, read from a detected ruler's tick marks; null without one.
+    pub mm_per_px: Option<f64>,
+    /// `length_px` in millimetres, where the scale is known.
+    pub length_mm: Option<f64>,
+    /// `max_width_px` in millimetres, where the scale is known.
+    pub max_width_mm: Option<f64>,
 }
 
 #[derive(Debug, Serialize, ToSchema)]
@@ -92,6 +104,15 @@ pub fn to_dto(d: detections::Detection, chain_id: Option<i64>) -> Detection {
         source: d.source,
         external_id: d.external_id,
         chain_id,
+        polygons: d
+            .polygons
+            .as_deref()
+            .and_then(|p| serde_json::from_str(p).ok()),
+        length_mm: d.mm_per_px.map(|s| d.length_px * s),
+        max_width_mm: d.mm_per_px.zip(d.width_px).map(|(s, w)| w * s),
+        max_width_px: d.width_px,
+        mm_per_px: d.mm_per_px,
+        model: d.model,
     }
 }
 
@@ -145,6 +166,10 @@ fn detection(
         mask_width: w,
         mask_height: h,
         external_id,
+        model: None,
+        width_px: None,
+        polygons: None,
+        mm_per_px: None,
     }))
 }
 

@@ -8,6 +8,7 @@ pub mod dto;
 pub mod extract;
 pub mod images;
 pub mod keys;
+pub mod models;
 pub mod ops;
 pub mod pictures;
 pub mod request_id;
@@ -202,6 +203,7 @@ pub fn api_router() -> (Router<AppState>, OpenApiDoc) {
         .routes(routes!(tasks::cancel_task))
         .routes(routes!(keys::create_key, keys::list_keys))
         .routes(routes!(keys::delete_key))
+        .routes(routes!(models::list_models))
         .routes(routes!(ops::healthz))
         .routes(routes!(ops::readyz))
         .routes(routes!(ops::metrics))

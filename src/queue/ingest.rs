@@ -47,7 +47,10 @@ impl TaskHandler for Ingest {
             .map_err(|e| TaskError::Transient(format!("writing thumbnail: {e}")))?;
         let mut tx = ctx.begin().await?;
         images::set_ingested(&mut tx, image.id, &meta).await?;
-        let mut next = queue.new_task(super::INDEX);
+        // Photos of a `detection: model` survey are detected first (the index masks rulers).
+        let survey = crate::store::surveys::get(&mut *tx, image.survey_id).await?;
+        let detect = !queue.segmenters.is_empty() && survey.is_some_and(|s| s.detection == "model");
+        let mut next = queue.new_task(if detect { super::DETECT } else { super::INDEX });
         next.priority = 8;
         next.asset_id = Some(image.asset_id);
         next.survey_id = Some(image.survey_id);

@@ -3,6 +3,7 @@
 //! the only glue between stored rows and computation.
 
 pub mod chaining;
+pub mod detect;
 pub mod index;
 pub mod ingest;
 pub mod intake;
@@ -25,6 +26,8 @@ pub use worker::{start_workers, sweep_orphans, Workers};
 
 /// Task kinds of this service. Each has exactly one handler.
 pub const INGEST: &str = "ingest";
+/// Runs the detection models on a photo of a `detection: model` survey.
+pub const DETECT: &str = "detect";
 pub const INDEX: &str = "index";
 pub const MATCH: &str = "match";
 /// Matching of given pairs: the photos that overlap a photo's verified partners (see `chains`).
@@ -115,6 +118,8 @@ pub struct Queue {
     pub wake: Arc<Notify>,
     /// The CNN descriptor of retrieval, if models.toml lists one.
     pub descriptor: Option<Arc<crate::vision::descriptor::Descriptor>>,
+    /// The detection models, if models.toml lists any.
+    pub segmenters: Vec<Arc<crate::vision::detect::Segmenter>>,
 }
 
 impl Queue {
@@ -169,6 +174,7 @@ pub trait TaskHandler: Send + Sync + 'static {
 pub fn handlers() -> Vec<Arc<dyn TaskHandler>> {
     vec![
         Arc::new(ingest::Ingest),
+        Arc::new(detect::Detect),
         Arc::new(index::Index),
         Arc::new(pairing::Match),
         Arc::new(pairing::MatchPairs),

@@ -23,6 +23,14 @@ pub struct Detection {
     pub external_id: Option<i64>,
     pub created_at: i64,
     pub length_px: f64,
+    /// The model (name and version) that made it; None for imported detections.
+    pub model: Option<String>,
+    /// Widest point, pixels (model detections).
+    pub width_px: Option<f64>,
+    /// Simplified outlines as JSON `[[x0, y0, x1, y1, …], …]` (model detections).
+    pub polygons: Option<String>,
+    /// The photo's scale where a ruler gave one.
+    pub mm_per_px: Option<f64>,
 }
 
 pub struct NewDetection {
@@ -36,6 +44,10 @@ pub struct NewDetection {
     pub mask_width: u32,
     pub mask_height: u32,
     pub external_id: Option<i64>,
+    pub model: Option<String>,
+    pub width_px: Option<f64>,
+    pub polygons: Option<String>,
+    pub mm_per_px: Option<f64>,
 }
 
 /// Replaces the photo's detections from `source`; matches and chain memberships of the old
@@ -57,8 +69,9 @@ pub async fn replace(
     for d in new {
         let id: i64 = sqlx::query_scalar(
             "INSERT INTO detections (image_id, asset_id, class, score, bbox_x, bbox_y, bbox_w, bbox_h, area, rle,
-                                     mask_width, mask_height, source, external_id, created_at, length_px)
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+                                     mask_width, mask_height, source, external_id, created_at, length_px,
+                                     model, width_px, polygons, mm_per_px)
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
         )
         .bind(image_id)
         .bind(asset_id)
@@ -76,6 +89,10 @@ pub async fn replace(
         .bind(d.external_id)
         .bind(now)
         .bind(d.length_px)
+        .bind(&d.model)
+        .bind(d.width_px)
+        .bind(&d.polygons)
+        .bind(d.mm_per_px)
         .fetch_one(&mut **tx)
         .await?;
         ids.push(id);

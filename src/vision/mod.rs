@@ -2,6 +2,7 @@
 
 pub mod decode;
 pub mod descriptor;
+pub mod detect;
 pub mod exif;
 pub mod features;
 pub mod geometry;

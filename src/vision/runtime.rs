@@ -18,6 +18,38 @@ pub struct ModelEntry {
     /// The model's fixed input, `[width, height]` (descriptor models need it).
     #[serde(default)]
     pub input_size: Option<[u32; 2]>,
+    /// `semantic` and `instance`: the output classes in order (index 0 background).
+    #[serde(default)]
+    pub classes: Vec<String>,
+    /// The classes reported as detections (default: every class but the first).
+    #[serde(default)]
+    pub detect: Vec<String>,
+    /// Per-class probability thresholds (default 0.5).
+    #[serde(default)]
+    pub thresholds: std::collections::HashMap<String, f32>,
+    /// Input normalisation of RGB in [0, 1]: (x - mean) / std, per channel.
+    #[serde(default)]
+    pub mean: Option<[f32; 3]>,
+    #[serde(default)]
+    pub std: Option<[f32; 3]>,
+    /// `softmax` (default), `sigmoid` or `none` (the output is probabilities).
+    #[serde(default)]
+    pub activation: Option<String>,
+    /// Regions smaller than this many pixels are dropped (default 30).
+    #[serde(default)]
+    pub min_area: Option<u64>,
+    /// Recorded on each detection; default: the start of the SHA-256.
+    #[serde(default)]
+    pub version: Option<String>,
+}
+
+impl ModelEntry {
+    /// The manifest's `version`, else the first 12 hex digits of the file's SHA-256.
+    pub fn version(&self) -> String {
+        self.version
+            .clone()
+            .unwrap_or_else(|| self.sha256.chars().take(12).collect())
+    }
 }
 
 #[derive(Debug, Clone, Default, Deserialize)]
@@ -32,6 +64,9 @@ pub struct ModelStatus {
     pub task: String,
     pub loaded: bool,
     pub error: Option<String>,
+    /// The manifest's `version`, else the start of the file's SHA-256.
+    pub version: Option<String>,
+    pub classes: Vec<String>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -42,6 +77,23 @@ pub struct RuntimeStatus {
     /// The retrieval descriptor (a `descriptor` model), ready to run.
     #[serde(skip)]
     pub descriptor: Option<std::sync::Arc<super::descriptor::Descriptor>>,
+    /// The detection models (`semantic`), ready to run, in manifest order.
+    #[serde(skip)]
+    pub segmenters: Vec<std::sync::Arc<super::detect::Segmenter>>,
+}
+
+impl ModelStatus {
+    /// What the manifest says of a model, not yet loaded.
+    fn of(m: &ModelEntry) -> Self {
+        Self {
+            name: m.name.clone(),
+            task: m.task.clone(),
+            loaded: false,
+            error: None,
+            version: Some(m.version()),
+            classes: m.classes.clone(),
+        }
+    }
 }
 
 impl RuntimeStatus {
@@ -131,12 +183,15 @@ pub fn load(models_dir: &Path, library: &Path, sessions: usize) -> RuntimeStatus
     let onnxruntime = init_onnxruntime(library);
     let manifest = read_manifest(models_dir);
     let mut descriptor = None;
+    let mut segmenters = Vec::new();
     let models = match (&onnxruntime, manifest) {
         (_, Err(error)) => vec![ModelStatus {
             name: "models.toml".into(),
             task: "manifest".into(),
             loaded: false,
             error: Some(error),
+            version: None,
+            classes: Vec::new(),
         }],
         (Ok(_), Ok(manifest)) => manifest
             .models
@@ -147,14 +202,22 @@ pub fn load(models_dir: &Path, library: &Path, sessions: usize) -> RuntimeStatus
                     if m.task == "descriptor" {
                         let d = load_descriptor(env, models_dir, m, first, sessions)?;
                         descriptor = Some(std::sync::Arc::new(d));
+                    } else if m.task == "semantic" {
+                        let all = more_sessions(env, models_dir, m, first, sessions)?;
+                        let s = super::detect::Segmenter::new(m, all).map_err(|e| e.to_string())?;
+                        segmenters.push(std::sync::Arc::new(s));
+                    } else {
+                        return Err(format!(
+                            "{}: task {:?} is not supported here (semantic, descriptor)",
+                            m.name, m.task
+                        ));
                     }
                     Ok(())
                 });
                 ModelStatus {
-                    name: m.name.clone(),
-                    task: m.task.clone(),
                     loaded: result.is_ok(),
                     error: result.err(),
+                    ..ModelStatus::of(m)
                 }
             })
             .collect(),
@@ -162,10 +225,8 @@ pub fn load(models_dir: &Path, library: &Path, sessions: usize) -> RuntimeStatus
             .models
             .iter()
             .map(|m| ModelStatus {
-                name: m.name.clone(),
-                task: m.task.clone(),
-                loaded: false,
                 error: Some("ONNX Runtime is not loaded".into()),
+                ..ModelStatus::of(m)
             })
             .collect(),
     };
@@ -173,7 +234,24 @@ pub fn load(models_dir: &Path, library: &Path, sessions: usize) -> RuntimeStatus
         onnxruntime,
         models,
         descriptor,
+        segmenters,
     }
+}
+
+/// The first session and `sessions - 1` more of the same model (one per CPU worker).
+fn more_sessions(
+    env: &ort::environment::Environment,
+    models_dir: &Path,
+    m: &ModelEntry,
+    first: ort::session::Session,
+    sessions: usize,
+) -> Result<Vec<ort::session::Session>, String> {
+    let path = models_dir.join(&m.file);
+    let mut all = vec![first];
+    for _ in 1..sessions.max(1) {
+        all.push(open_session(env, &path).map_err(|e| e.to_string())?);
+    }
+    Ok(all)
 }
 
 fn load_descriptor(
@@ -186,10 +264,6 @@ fn load_descriptor(
     let [w, h] = m
         .input_size
         .ok_or_else(|| format!("{}: a descriptor model needs input_size = [w, h]", m.name))?;
-    let path = models_dir.join(&m.file);
-    let mut all = vec![first];
-    for _ in 1..sessions.max(1) {
-        all.push(open_session(env, &path).map_err(|e| e.to_string())?);
-    }
+    let all = more_sessions(env, models_dir, m, first, sessions)?;
     Ok(super::descriptor::Descriptor::new(all, &m.name, (w, h)))
 }

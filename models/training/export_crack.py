@@ -1,0 +1,138 @@
+"""Exports the trained crack model to ONNX, checks it against PyTorch, picks the crack threshold
+on the validation sets and scores the test sets through ONNX Runtime with the service's tiling.
+
+    python models/training/export_crack.py --checkpoint /tmp/crack-train/best.pt \
+        --data ../shared/data --out models/crack-seg-effnetlite0.onnx
+
+Input `image`: float32 [1, 3, H, W], RGB in [0, 1], H and W multiples of 32 (the service
+uses 512×512 tiles). Output `logits`: float32 [1, 3, H, W] (background, crack, planking).
+Writes the scores to models/crack-seg.scores.json; MODEL_CARD.md quotes them and
+`trestle bench detection` recomputes them through the Rust path.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import time
+
+import numpy as np
+import torch
+
+import crack_data
+from crack_eval import evaluate, tiled_probability, Tally
+from crack_model import CrackNet
+
+THRESHOLDS = [0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9]
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--checkpoint", default="/tmp/crack-train/best.pt")
+    ap.add_argument("--data", default="../shared/data")
+    ap.add_argument("--out", default="models/crack-seg-effnetlite0.onnx")
+    ap.add_argument("--scores", default="models/crack-seg.scores.json")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--manifest", default=None,
+                    help="models.toml: its crack-seg table gets the new sha256 and threshold")
+    ap.add_argument("--every", type=int, default=1, help="score every n-th test image (a quick look)")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    model = CrackNet(pretrained=False)
+    model.load_state_dict(torch.load(args.checkpoint, map_location="cpu"))
+    model.eval()
+
+    # The threshold: best mean crack IoU over the uavcrack and cfd validation sets (uav75's
+    # validation photos are its test photos, so they take no part in any choice).
+    val = {n: crack_data.load(args.data, n, "val") for n in ("uavcrack", "cfd")}
+    best_t, best_iou = 0.5, -1.0
+    with torch.no_grad():
+        probs = {
+            n: [(torch.from_numpy(s.label) == crack_data.CRACK,
+                 model(torch.from_numpy(s.image.copy()).permute(2, 0, 1).float()[None] / 255.0)
+                 .softmax(1)[0, crack_data.CRACK]) for s in samples[::2]]
+            for n, samples in val.items()
+        }
+    for t in THRESHOLDS:
+        ious = []
+        for pairs in probs.values():
+            tally = Tally()
+            for truth, p in pairs:
+                tally.add(p >= t, truth)
+            ious.append(tally.scores()["iou"])
+        if np.mean(ious) > best_iou:
+            best_t, best_iou = t, float(np.mean(ious))
+    print(f"threshold {best_t} (validation IoU {best_iou:.4f})", flush=True)
+
+    dummy = torch.rand(1, 3, 512, 512)
+    torch.onnx.export(
+        model, dummy, args.out, input_names=["image"], output_names=["logits"],
+        dynamic_axes={"image": {2: "height", 3: "width"}, "logits": {2: "height", 3: "width"}},
+        opset_version=17, dynamo=False,
+    )
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = args.threads
+    session = ort.InferenceSession(args.out, options, providers=["CPUExecutionProvider"])
+    run = lambda x: session.run(None, {"image": x})[0]
+
+    # The check: ONNX against PyTorch on a real test photo.
+    test = {n: crack_data.load(args.data, n, "test") for n in ("uavcrack", "uav75", "cfd")}
+    sample = test["uav75"][0]
+    x = sample.image.astype(np.float32).transpose(2, 0, 1)[None] / 255.0
+    with torch.no_grad():
+        reference = model(torch.from_numpy(x)).numpy()
+    diff = float(np.abs(run(x) - reference).max())
+    print(f"ONNX vs PyTorch on {sample.name}: max |logit difference| = {diff:.2e}", flush=True)
+    assert diff < 1e-3, diff
+
+    scores = {}
+    for name, samples in test.items():
+        t0 = time.time()
+        tally = Tally()
+        samples = samples[:: args.every]
+        for s in samples:
+            p = tiled_probability(run, s.image)
+            tally.add(torch.from_numpy(p >= best_t), torch.from_numpy(s.label) == crack_data.CRACK)
+        scores[name] = {k: round(v, 4) for k, v in tally.scores().items() if k != "images"}
+        scores[name]["images"] = len(samples)
+        print(name, scores[name], f"{time.time() - t0:.0f} s", flush=True)
+    digest = hashlib.sha256(open(args.out, "rb").read()).hexdigest()
+    import os
+    rel = lambda p: os.path.relpath(p, args.data)
+    files = {n: {"crack": crack_data.CRACK_RULE[n],
+                 "pairs": [[rel(s.image_path), rel(s.label_path)] for s in samples[:: args.every]]}
+             for n, samples in test.items()}
+    with open(args.scores, "w") as f:
+        json.dump({"model": args.out.split("/")[-1], "sha256": digest, "threshold": best_t,
+                   "validation_iou": round(best_iou, 4), "onnx_vs_torch_max_diff": diff,
+                   "tile": 512, "overlap": 64, "test": scores, "test_files": files}, f, indent=1)
+        f.write("\n")
+    print(f"sha256 = \"{digest}\"\nthresholds = {{ crack = {best_t} }}")
+    if args.manifest:
+        update_manifest(args.manifest, "crack-seg", digest, best_t)
+
+
+def update_manifest(path: str, name: str, digest: str, threshold: float):
+    """Rewrites the sha256 and crack threshold of the [[model]] table named `name`."""
+    import re
+
+    text = open(path).read()
+    tables = text.split("[[model]]")
+    for i, table in enumerate(tables):
+        if re.search(rf'^name = "{re.escape(name)}"$', table, re.M):
+            table = re.sub(r'^sha256 = ".*"$', f'sha256 = "{digest}"', table, flags=re.M)
+            table = re.sub(r"^thresholds = .*$", f"thresholds = {{ crack = {threshold} }}",
+                           table, flags=re.M)
+            tables[i] = table
+            break
+    else:
+        raise SystemExit(f"{path} has no [[model]] named {name}")
+    open(path, "w").write("[[model]]".join(tables))
+    print(f"updated {path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,154 @@
+"""Trains the crack segmentation model on the real data in ../shared/data, on the CPU, in
+epochs with a checkpoint after each; run again with the same --work to resume.
+
+    python models/training/train_crack.py --data ../shared/data --work /tmp/crack-train \
+        --epochs 40
+
+Each epoch is --steps batches of --batch random 256×256 crops, drawn uavcrack 40 %, uav75
+35 %, cfd 25 % (training splits of crack_data.py), with flips, quarter turns, a random scale
+(0.75-1.33) and colour jitter. Loss: class-weighted cross-entropy (background 1, crack 3,
+planking 1) plus the soft Dice loss of the crack class, so that 1-3 px cracks count.
+AdamW, lr 1e-3 (encoder 3e-4), cosine over all epochs after a 1-epoch warm-up.
+The best epoch by validation crack IoU is kept as best.pt.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import random
+import time
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+import crack_data
+from crack_model import CrackNet
+from crack_eval import evaluate
+
+CROP = 256
+WEIGHTS = torch.tensor([1.0, 3.0, 1.0])
+MIX = [("uavcrack", 0.40), ("uav75", 0.35), ("cfd", 0.25)]
+
+
+def augment(sample: crack_data.Sample, rng: random.Random):
+    img = torch.from_numpy(sample.image.copy()).permute(2, 0, 1).float() / 255.0
+    lab = torch.from_numpy(sample.label.copy()).long()
+    s = math.exp(rng.uniform(math.log(0.75), math.log(1.33)))
+    h, w = lab.shape
+    nh, nw = max(CROP, round(h * s)), max(CROP, round(w * s))
+    if (nh, nw) != (h, w):
+        img = F.interpolate(img[None], size=(nh, nw), mode="bilinear", align_corners=False)[0]
+        # Thin cracks must survive a downscale: a pixel is crack if any crack falls in it.
+        onehot = F.one_hot(lab, 3).permute(2, 0, 1).float()[None]
+        soft = F.interpolate(onehot, size=(nh, nw), mode="bilinear", align_corners=False)[0]
+        lab = soft.argmax(0)
+        lab[soft[crack_data.CRACK] > 0.25] = crack_data.CRACK
+    h, w = lab.shape
+    y, x = rng.randint(0, h - CROP), rng.randint(0, w - CROP)
+    img, lab = img[:, y : y + CROP, x : x + CROP], lab[y : y + CROP, x : x + CROP]
+    if rng.random() < 0.5:
+        img, lab = img.flip(-1), lab.flip(-1)
+    if rng.random() < 0.5:
+        img, lab = img.flip(-2), lab.flip(-2)
+    k = rng.randint(0, 3)
+    img, lab = torch.rot90(img, k, (-2, -1)), torch.rot90(lab, k, (-2, -1))
+    # Colour: brightness, contrast, per-channel gain, a little noise.
+    img = img * rng.uniform(0.7, 1.3) + rng.uniform(-0.1, 0.1)
+    mean = img.mean()
+    img = (img - mean) * rng.uniform(0.7, 1.3) + mean
+    img = img * torch.tensor([rng.uniform(0.9, 1.1) for _ in range(3)]).view(3, 1, 1)
+    img = img + torch.randn_like(img) * rng.uniform(0, 0.03)
+    return img.clamp(0, 1), lab
+
+
+def loss_fn(logits, labels):
+    ce = F.cross_entropy(logits, labels, weight=WEIGHTS)
+    p = logits.softmax(1)[:, crack_data.CRACK]
+    t = (labels == crack_data.CRACK).float()
+    inter = (p * t).sum()
+    dice = 1 - (2 * inter + 1) / (p.sum() + t.sum() + 1)
+    return ce + dice
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--data", default="../shared/data")
+    ap.add_argument("--work", default="/tmp/crack-train")
+    ap.add_argument("--epochs", type=int, default=40)
+    ap.add_argument("--steps", type=int, default=60)
+    ap.add_argument("--batch", type=int, default=8)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    os.makedirs(args.work, exist_ok=True)
+    train = {name: crack_data.load(args.data, name, "train") for name, _ in MIX}
+    val = {
+        name: crack_data.load(args.data, name, "val") for name in ("uavcrack", "cfd", "uav75")
+    }
+    print({k: len(v) for k, v in train.items()}, {k: len(v) for k, v in val.items()}, flush=True)
+
+    model = CrackNet()
+    enc = [p for n, p in model.named_parameters() if n.startswith("net.")]
+    dec = [p for n, p in model.named_parameters() if not n.startswith("net.")]
+    opt = torch.optim.AdamW([{"params": enc, "lr": 3e-4}, {"params": dec, "lr": 1e-3}],
+                            weight_decay=1e-4)
+    base = [g["lr"] for g in opt.param_groups]
+    state_path = os.path.join(args.work, "last.pt")
+    log_path = os.path.join(args.work, "log.jsonl")
+    start, best = 0, -1.0
+    if os.path.exists(state_path):
+        state = torch.load(state_path, map_location="cpu")
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["opt"])
+        start, best = state["epoch"] + 1, state["best"]
+        print(f"resumed after epoch {state['epoch']}, best val IoU {best:.4f}", flush=True)
+    total = args.epochs * args.steps
+    for epoch in range(start, args.epochs):
+        rng = random.Random(args.seed * 100003 + epoch)
+        model.train()
+        t0, losses = time.time(), []
+        for step in range(args.steps):
+            it = epoch * args.steps + step
+            scale = (it + 1) / args.steps if epoch == 0 else 0.5 * (1 + math.cos(math.pi * it / total))
+            for g, lr in zip(opt.param_groups, base):
+                g["lr"] = lr * scale
+            batch = []
+            for _ in range(args.batch):
+                name = rng.choices([m[0] for m in MIX], [m[1] for m in MIX])[0]
+                batch.append(augment(rng.choice(train[name]), rng))
+            x = torch.stack([b[0] for b in batch])
+            y = torch.stack([b[1] for b in batch])
+            loss = loss_fn(model(x), y)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(loss.item())
+        train_s = time.time() - t0
+        scores = {name: evaluate(model, samples, threshold=0.5, every=2 if name == "uavcrack" else 1)
+                  for name, samples in val.items()}
+        # The choice of the kept epoch uses uavcrack and cfd validation only; uav75 val is also
+        # the uav75 test set, so it is reported, never selected on.
+        sel = (scores["uavcrack"]["iou"] + scores["cfd"]["iou"]) / 2
+        record = {
+            "epoch": epoch, "loss": float(np.mean(losses)), "train_s": round(train_s, 1),
+            "val": {k: {m: round(v[m], 4) for m in ("iou", "f1_2px")} for k, v in scores.items()},
+            "select": round(sel, 4),
+        }
+        print(json.dumps(record), flush=True)
+        with open(log_path, "a") as f:
+            f.write(json.dumps(record) + "\n")
+        if sel > best:
+            best = sel
+            torch.save(model.state_dict(), os.path.join(args.work, "best.pt"))
+        torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "epoch": epoch,
+                    "best": best}, state_path + ".tmp")
+        os.replace(state_path + ".tmp", state_path)
+
+
+if __name__ == "__main__":
+    main()

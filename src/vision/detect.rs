@@ -1,0 +1,668 @@
+//! Detection with a semantic segmentation model (models.toml task `semantic`: logits
+//! `[1, C, H, W]`): the photo is cut into overlapping tiles at the model's native scale (thin
+//! cracks are lost by downscaling), each tile's class probabilities are blended into the whole
+//! photo with weights that fall off towards the tile edges, and every connected region above its
+//! class threshold becomes one detection, with its mask, outline and crack measurements.
+
+use std::collections::HashMap;
+use std::path::Path;
+use std::sync::Mutex;
+
+use opencv::core::{Mat, Point, Vector, CV_32F, CV_32S, CV_8U};
+use opencv::prelude::*;
+use opencv::{imgcodecs, imgproc};
+use ort::session::Session;
+use ort::value::Tensor;
+
+use super::runtime::ModelEntry;
+use crate::coco;
+
+#[derive(Debug, thiserror::Error)]
+pub enum DetectError {
+    #[error("opencv: {0}")]
+    OpenCv(#[from] opencv::Error),
+    #[error("onnx runtime: {0}")]
+    Ort(#[from] ort::Error),
+    #[error("the photo could not be read")]
+    Unreadable,
+    #[error("the model gave an output of shape {0:?}; [1, {1}, {2}, {2}] was expected")]
+    Shape(Vec<i64>, usize, u32),
+    #[error("{0}")]
+    Manifest(String),
+}
+
+/// How a photo is cut into tiles. `tile = 0` uses the model's native input size.
+#[derive(Debug, Clone, Copy)]
+pub struct Tiling {
+    pub tile: u32,
+    pub overlap: u32,
+}
+
+/// How the model's output becomes probabilities.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Activation {
+    Softmax,
+    Sigmoid,
+    /// The model outputs probabilities already.
+    None,
+}
+
+/// A class the model reports as detections, with its threshold.
+#[derive(Debug, Clone)]
+pub struct Reported {
+    pub index: usize,
+    pub class: String,
+    pub threshold: f32,
+}
+
+/// A loaded segmentation model: one session per CPU worker, and what the manifest says.
+pub struct Segmenter {
+    sessions: Vec<Mutex<Session>>,
+    pub name: String,
+    /// `ModelEntry::version`, recorded on each detection.
+    pub version: String,
+    pub classes: Vec<String>,
+    pub reported: Vec<Reported>,
+    pub tile: u32,
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
+    pub activation: Activation,
+    pub min_area: u64,
+}
+
+impl std::fmt::Debug for Segmenter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Segmenter")
+            .field("name", &self.name)
+            .field("version", &self.version)
+            .field("classes", &self.classes)
+            .field("tile", &self.tile)
+            .finish()
+    }
+}
+
+/// Per-pixel probabilities of the reported classes over the whole photo, row-major.
+pub struct Probabilities {
+    pub width: u32,
+    pub height: u32,
+    /// One map per entry of `Segmenter::reported`, in that order.
+    pub maps: Vec<Vec<f32>>,
+}
+
+/// One detected region, in the photo's (EXIF-oriented) pixels.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Found {
+    pub class: String,
+    /// Mean probability over the region.
+    pub score: f64,
+    pub bbox: [u32; 4],
+    pub area: u64,
+    /// COCO compressed RLE of the full-size mask.
+    pub rle: String,
+    /// Simplified outlines, COCO polygon style `[x0, y0, x1, y1, …]`.
+    pub polygons: Vec<Vec<f64>>,
+    /// Length of the region's skeleton, pixels.
+    pub length_px: f64,
+    /// Widest point: twice the largest distance from the skeleton to the region's edge, less one.
+    pub width_px: f64,
+}
+
+impl Segmenter {
+    /// Builds the model from its manifest entry; `sessions` are opened by the caller.
+    pub fn new(entry: &ModelEntry, sessions: Vec<Session>) -> Result<Self, DetectError> {
+        let bad = |m: String| DetectError::Manifest(format!("{}: {m}", entry.name));
+        if entry.classes.is_empty() {
+            return Err(bad("a semantic model needs `classes`".into()));
+        }
+        let tile = match entry.input_size {
+            Some([w, h]) if w == h && w >= 32 => w,
+            Some(other) => return Err(bad(format!("input_size {other:?}: square tiles only"))),
+            None => 512,
+        };
+        let reported_names: Vec<String> = if entry.detect.is_empty() {
+            entry.classes.iter().skip(1).cloned().collect()
+        } else {
+            entry.detect.clone()
+        };
+        let mut reported = Vec::new();
+        for class in reported_names {
+            let index = entry
+                .classes
+                .iter()
+                .position(|c| *c == class)
+                .ok_or_else(|| bad(format!("`detect` names {class:?}, not one of `classes`")))?;
+            let threshold = entry.thresholds.get(&class).copied().unwrap_or(0.5);
+            if !(0.0..=1.0).contains(&threshold) {
+                return Err(bad(format!("threshold of {class:?} is not in [0, 1]")));
+            }
+            reported.push(Reported {
+                index,
+                class,
+                threshold,
+            });
+        }
+        let activation = match entry.activation.as_deref().unwrap_or("softmax") {
+            "softmax" => Activation::Softmax,
+            "sigmoid" => Activation::Sigmoid,
+            "none" => Activation::None,
+            other => {
+                return Err(bad(format!(
+                    "activation {other:?} (softmax, sigmoid, none)"
+                )))
+            }
+        };
+        Ok(Self {
+            sessions: sessions.into_iter().map(Mutex::new).collect(),
+            name: entry.name.clone(),
+            version: entry.version(),
+            classes: entry.classes.clone(),
+            reported,
+            tile,
+            mean: entry.mean.unwrap_or([0.0; 3]),
+            std: entry.std.unwrap_or([1.0; 3]),
+            activation,
+            min_area: entry.min_area.unwrap_or(30),
+        })
+    }
+
+    /// Reads the photo upright (EXIF orientation applied) and detects in it: the upright size
+    /// and the regions found.
+    pub fn detect(
+        &self,
+        photo: &Path,
+        tiling: Tiling,
+    ) -> Result<((u32, u32), Vec<Found>), DetectError> {
+        let bgr = read_upright(photo)?;
+        let probabilities = self.probabilities(&bgr, tiling)?;
+        drop(bgr);
+        let size = (probabilities.width, probabilities.height);
+        Ok((size, self.instances(&probabilities)?))
+    }
+
+    /// Runs the model tile by tile over an 8-bit BGR image.
+    pub fn probabilities(&self, bgr: &Mat, tiling: Tiling) -> Result<Probabilities, DetectError> {
+        let tile = if tiling.tile == 0 {
+            self.tile
+        } else {
+            tiling.tile
+        };
+        let overlap = tiling.overlap.min(tile / 2);
+        let (width, height) = (bgr.cols() as u32, bgr.rows() as u32);
+        let continuous = if bgr.is_continuous() {
+            None
+        } else {
+            Some(bgr.try_clone()?)
+        };
+        let bytes = continuous.as_ref().unwrap_or(bgr).data_bytes()?;
+        let n = (width as usize) * (height as usize);
+        let mut maps = vec![vec![0f32; n]; self.reported.len()];
+        let mut weights = vec![0f32; n];
+        let ramp = ramp(tile, overlap);
+        let t = tile as usize;
+        let mut input = vec![0f32; 3 * t * t];
+        let mut session = self.session();
+        for &y0 in &starts(height, tile, overlap) {
+            for &x0 in &starts(width, tile, overlap) {
+                // Past the photo's edge (a photo smaller than a tile), mirror it.
+                for ty in 0..t {
+                    let sy = mirror(y0 as i64 + ty as i64, height);
+                    for tx in 0..t {
+                        let sx = mirror(x0 as i64 + tx as i64, width);
+                        let at = (sy * width as usize + sx) * 3;
+                        for c in 0..3 {
+                            // OpenCV holds BGR; models take RGB.
+                            let v = f32::from(bytes[at + 2 - c]) / 255.0;
+                            input[c * t * t + ty * t + tx] = (v - self.mean[c]) / self.std[c];
+                        }
+                    }
+                }
+                let tensor = Tensor::from_array(([1usize, 3, t, t], input.clone()))?;
+                let outputs = session.run(ort::inputs![tensor])?;
+                let (shape, logits) = outputs[0].try_extract_tensor::<f32>()?;
+                let dims: Vec<i64> = shape.iter().copied().collect();
+                let classes = self.classes.len();
+                if dims != [1, classes as i64, t as i64, t as i64] {
+                    return Err(DetectError::Shape(dims, classes, tile));
+                }
+                let plane = t * t;
+                for ty in 0..t {
+                    let y = y0 as usize + ty;
+                    if y >= height as usize {
+                        break;
+                    }
+                    for tx in 0..t {
+                        let x = x0 as usize + tx;
+                        if x >= width as usize {
+                            break;
+                        }
+                        let p = ty * t + tx;
+                        let w = ramp[ty] * ramp[tx];
+                        let at = y * width as usize + x;
+                        weights[at] += w;
+                        let denominator = match self.activation {
+                            Activation::Softmax => {
+                                let max = (0..classes)
+                                    .map(|c| logits[c * plane + p])
+                                    .fold(f32::NEG_INFINITY, f32::max);
+                                let sum: f32 = (0..classes)
+                                    .map(|c| (logits[c * plane + p] - max).exp())
+                                    .sum();
+                                Some((max, sum))
+                            }
+                            _ => None,
+                        };
+                        for (map, r) in maps.iter_mut().zip(&self.reported) {
+                            let v = logits[r.index * plane + p];
+                            let prob = match (self.activation, denominator) {
+                                (Activation::Softmax, Some((max, sum))) => (v - max).exp() / sum,
+                                (Activation::Sigmoid, _) => 1.0 / (1.0 + (-v).exp()),
+                                _ => v,
+                            };
+                            map[at] += w * prob;
+                        }
+                    }
+                }
+            }
+        }
+        drop(session);
+        for map in &mut maps {
+            for (v, w) in map.iter_mut().zip(&weights) {
+                *v /= w.max(1e-12);
+            }
+        }
+        Ok(Probabilities {
+            width,
+            height,
+            maps,
+        })
+    }
+
+    /// Connected regions above each class's threshold, small ones dropped.
+    pub fn instances(&self, probabilities: &Probabilities) -> Result<Vec<Found>, DetectError> {
+        let mut found = Vec::new();
+        for (map, reported) in probabilities.maps.iter().zip(&self.reported) {
+            let binary: Vec<u8> = map
+                .iter()
+                .map(|&p| u8::from(p >= reported.threshold))
+                .collect();
+            found.extend(regions(
+                &binary,
+                probabilities.width,
+                probabilities.height,
+                map,
+                &reported.class,
+                self.min_area,
+            )?);
+        }
+        Ok(found)
+    }
+
+    fn session(&self) -> std::sync::MutexGuard<'_, Session> {
+        self.sessions
+            .iter()
+            .find_map(|s| s.try_lock().ok())
+            .unwrap_or_else(|| {
+                self.sessions[0]
+                    .lock()
+                    .unwrap_or_else(std::sync::PoisonError::into_inner)
+            })
+    }
+}
+
+/// The photo as 8-bit BGR, EXIF orientation applied (as every mask of the service is drawn).
+pub fn read_upright(photo: &Path) -> Result<Mat, DetectError> {
+    let path = photo.to_str().ok_or(DetectError::Unreadable)?;
+    let bgr = imgcodecs::imread(path, imgcodecs::IMREAD_COLOR)?;
+    if bgr.empty() {
+        return Err(DetectError::Unreadable);
+    }
+    Ok(bgr)
+}
+
+/// Where tiles start along one side: the first at 0, the last flush with the end, evenly spaced
+/// so neighbours overlap by at least `overlap`.
+pub fn starts(len: u32, tile: u32, overlap: u32) -> Vec<u32> {
+    if len <= tile {
+        return vec![0];
+    }
+    let stride = (tile - overlap).max(1);
+    let n = (len - overlap).div_ceil(stride).max(2);
+    let span = f64::from(len - tile);
+    (0..n)
+        .map(|i| (span * f64::from(i) / f64::from(n - 1)).round() as u32)
+        .collect()
+}
+
+/// Blending weight across a tile: 1 in the middle, falling linearly over `overlap` pixels to
+/// the edges (never quite 0, so a pixel seen by one tile only keeps its value).
+fn ramp(tile: u32, overlap: u32) -> Vec<f32> {
+    let o = overlap.max(1) as f32;
+    (0..tile)
+        .map(|i| {
+            let from_edge = (i.min(tile - 1 - i) as f32 + 0.5) / o;
+            from_edge.clamp(0.01, 1.0)
+        })
+        .collect()
+}
+
+/// Reflects an index past either end back into `0..len` (len ≥ 1).
+fn mirror(i: i64, len: u32) -> usize {
+    let len = i64::from(len);
+    if len == 1 {
+        return 0;
+    }
+    let period = 2 * (len - 1);
+    let m = i.rem_euclid(period);
+    (if m < len { m } else { period - m }) as usize
+}
+
+/// Every 8-connected region of `binary` with at least `min_area` pixels, measured.
+pub fn regions(
+    binary: &[u8],
+    width: u32,
+    height: u32,
+    probability: &[f32],
+    class: &str,
+    min_area: u64,
+) -> Result<Vec<Found>, DetectError> {
+    let mut image = Mat::new_rows_cols_with_default(
+        height as i32,
+        width as i32,
+        CV_8U,
+        opencv::core::Scalar::all(0.0),
+    )?;
+    image.data_bytes_mut()?.copy_from_slice(binary);
+    let mut labels = Mat::default();
+    let mut stats = Mat::default();
+    let mut centroids = Mat::default();
+    let n = imgproc::connected_components_with_stats(
+        &image,
+        &mut labels,
+        &mut stats,
+        &mut centroids,
+        8,
+        CV_32S,
+    )?;
+    drop(image);
+    let labels: &[i32] = labels.data_typed()?;
+    let mut out = Vec::new();
+    for id in 1..n {
+        let stat = |k: i32| -> Result<i32, opencv::Error> { Ok(*stats.at_2d::<i32>(id, k)?) };
+        let area = stat(imgproc::CC_STAT_AREA)? as u64;
+        if area < min_area {
+            continue;
+        }
+        let (x0, y0) = (
+            stat(imgproc::CC_STAT_LEFT)? as u32,
+            stat(imgproc::CC_STAT_TOP)? as u32,
+        );
+        let (cw, ch) = (
+            stat(imgproc::CC_STAT_WIDTH)? as u32,
+            stat(imgproc::CC_STAT_HEIGHT)? as u32,
+        );
+        let mut crop = vec![0u8; (cw * ch) as usize];
+        let mut sum = 0f64;
+        for y in 0..ch {
+            for x in 0..cw {
+                let at = ((y0 + y) * width + x0 + x) as usize;
+                if labels[at] == id {
+                    crop[(y * cw + x) as usize] = 1;
+                    sum += f64::from(probability[at]);
+                }
+            }
+        }
+        let (length_px, width_px) = skeleton_measure(&crop, cw, ch)?;
+        out.push(Found {
+            class: class.to_string(),
+            score: sum / area as f64,
+            bbox: [x0, y0, cw, ch],
+            area,
+            rle: coco::rle_of_crop(width, height, [x0, y0, cw, ch], &crop),
+            polygons: outline(&crop, cw, ch, x0, y0)?,
+            length_px,
+            width_px,
+        });
+    }
+    Ok(out)
+}
+
+/// Outer contours of a crop, simplified (Douglas-Peucker, 1 px), in photo pixels.
+fn outline(crop: &[u8], w: u32, h: u32, x0: u32, y0: u32) -> Result<Vec<Vec<f64>>, DetectError> {
+    let mut mat =
+        Mat::new_rows_cols_with_default(h as i32, w as i32, CV_8U, opencv::core::Scalar::all(0.0))?;
+    mat.data_bytes_mut()?.copy_from_slice(crop);
+    let mut contours: Vector<Vector<Point>> = Vector::new();
+    imgproc::find_contours(
+        &mat,
+        &mut contours,
+        imgproc::RETR_EXTERNAL,
+        imgproc::CHAIN_APPROX_SIMPLE,
+        Point::new(x0 as i32, y0 as i32),
+    )?;
+    let mut out = Vec::new();
+    for contour in contours.iter() {
+        let mut simple: Vector<Point> = Vector::new();
+        imgproc::approx_poly_dp(&contour, &mut simple, 1.0, true)?;
+        // A COCO polygon needs three points; a 1-2 px blob keeps its raw contour or is boxed.
+        let points: Vec<Point> = if simple.len() >= 3 {
+            simple.to_vec()
+        } else if contour.len() >= 3 {
+            contour.to_vec()
+        } else {
+            let p = contour.get(0)?;
+            vec![p, Point::new(p.x + 1, p.y), Point::new(p.x + 1, p.y + 1)]
+        };
+        out.push(
+            points
+                .iter()
+                .flat_map(|p| [f64::from(p.x), f64::from(p.y)])
+                .collect(),
+        );
+    }
+    Ok(out)
+}
+
+/// Skeleton length (8-connected steps, diagonals √2) and widest point of a crop mask.
+pub fn skeleton_measure(crop: &[u8], w: u32, h: u32) -> Result<(f64, f64), DetectError> {
+    // Pad by one so the region never touches the border.
+    let (pw, ph) = (w as usize + 2, h as usize + 2);
+    let mut padded = vec![0u8; pw * ph];
+    for y in 0..h as usize {
+        for x in 0..w as usize {
+            padded[(y + 1) * pw + x + 1] = crop[y * w as usize + x];
+        }
+    }
+    let mut mat = Mat::new_rows_cols_with_default(
+        ph as i32,
+        pw as i32,
+        CV_8U,
+        opencv::core::Scalar::all(0.0),
+    )?;
+    mat.data_bytes_mut()?.copy_from_slice(&padded);
+    let mut dist = Mat::default();
+    imgproc::distance_transform(
+        &mat,
+        &mut dist,
+        imgproc::DIST_L2,
+        imgproc::DIST_MASK_PRECISE,
+        CV_32F,
+    )?;
+    let dist: &[f32] = dist.data_typed()?;
+    let skeleton = thin(padded, pw, ph);
+    let on = |x: usize, y: usize| skeleton[y * pw + x] != 0;
+    let mut length = 0f64;
+    let mut widest = 0f32;
+    for y in 1..ph - 1 {
+        for x in 1..pw - 1 {
+            if !on(x, y) {
+                continue;
+            }
+            widest = widest.max(dist[y * pw + x]);
+            // Each link once: right and down count 1; a diagonal counts √2 unless an
+            // orthogonal path already joins the two pixels.
+            length += f64::from(u8::from(on(x + 1, y))) + f64::from(u8::from(on(x, y + 1)));
+            if on(x + 1, y + 1) && !on(x + 1, y) && !on(x, y + 1) {
+                length += std::f64::consts::SQRT_2;
+            }
+            if on(x - 1, y + 1) && !on(x - 1, y) && !on(x, y + 1) {
+                length += std::f64::consts::SQRT_2;
+            }
+        }
+    }
+    // A lone pixel (or a 2×2 blob thinned to one) still has the length of one pixel.
+    let length = length.max(f64::from(u8::from(skeleton.iter().any(|&v| v != 0))));
+    Ok((length, (2.0 * f64::from(widest) - 1.0).max(1.0)))
+}
+
+/// Zhang-Suen thinning of a 0/1 image whose border is 0.
+fn thin(mut img: Vec<u8>, w: usize, h: usize) -> Vec<u8> {
+    let mut changed = true;
+    let mut remove = Vec::new();
+    while changed {
+        changed = false;
+        for pass in 0..2 {
+            remove.clear();
+            for y in 1..h - 1 {
+                for x in 1..w - 1 {
+                    if img[y * w + x] == 0 {
+                        continue;
+                    }
+                    let p = |dx: i64, dy: i64| {
+                        img[((y as i64 + dy) as usize) * w + (x as i64 + dx) as usize]
+                    };
+                    // Neighbours clockwise from north: P2..P9.
+                    let n = [
+                        p(0, -1),
+                        p(1, -1),
+                        p(1, 0),
+                        p(1, 1),
+                        p(0, 1),
+                        p(-1, 1),
+                        p(-1, 0),
+                        p(-1, -1),
+                    ];
+                    let b: u8 = n.iter().sum();
+                    if !(2..=6).contains(&b) {
+                        continue;
+                    }
+                    let a = (0..8).filter(|&i| n[i] == 0 && n[(i + 1) % 8] == 1).count();
+                    if a != 1 {
+                        continue;
+                    }
+                    let (p2, p4, p6, p8) = (n[0], n[2], n[4], n[6]);
+                    let ok = if pass == 0 {
+                        p2 * p4 * p6 == 0 && p4 * p6 * p8 == 0
+                    } else {
+                        p2 * p4 * p8 == 0 && p2 * p6 * p8 == 0
+                    };
+                    if ok {
+                        remove.push(y * w + x);
+                    }
+                }
+            }
+            for &i in &remove {
+                img[i] = 0;
+            }
+            changed |= !remove.is_empty();
+        }
+    }
+    img
+}
+
+/// The defect classes the service knows and which loaded model, if any, detects each: what
+/// `GET /v1/models` reports ("corrosion: no bundled model").
+pub fn coverage<'a>(
+    known: &[&'a str],
+    segmenters: &'a [std::sync::Arc<Segmenter>],
+) -> Vec<(&'a str, Option<&'a str>)> {
+    let mut by_class: HashMap<&str, &str> = HashMap::new();
+    for s in segmenters {
+        for r in &s.reported {
+            by_class.entry(r.class.as_str()).or_insert(s.name.as_str());
+        }
+    }
+    let mut out: Vec<(&str, Option<&str>)> = known
+        .iter()
+        .map(|c| (*c, by_class.get(c).copied()))
+        .collect();
+    for s in segmenters {
+        for r in &s.reported {
+            if !known.contains(&r.class.as_str()) && !out.iter().any(|(c, _)| *c == r.class) {
+                out.push((r.class.as_str(), Some(s.name.as_str())));
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tiles_cover_the_side_and_overlap() {
+        assert_eq!(starts(300, 512, 64), vec![0]);
+        assert_eq!(starts(512, 512, 64), vec![0]);
+        let s = starts(4000, 512, 64);
+        assert_eq!(*s.first().unwrap(), 0);
+        assert_eq!(*s.last().unwrap(), 4000 - 512);
+        for pair in s.windows(2) {
+            assert!(pair[1] - pair[0] <= 512 - 64, "{s:?}");
+        }
+        assert_eq!(mirror(-1, 10), 1);
+        assert_eq!(mirror(10, 10), 8);
+        assert_eq!(mirror(5, 1), 0);
+    }
+
+    #[test]
+    fn a_line_measures_its_length_and_width() {
+        // A 3-px-wide horizontal bar, 40 px long.
+        let (w, h) = (40u32, 5u32);
+        let mut crop = vec![0u8; (w * h) as usize];
+        for y in 1..4 {
+            for x in 0..w {
+                crop[(y * w + x) as usize] = 1;
+            }
+        }
+        let (length, width) = skeleton_measure(&crop, w, h).unwrap();
+        assert!((34.0..=40.0).contains(&length), "{length}");
+        assert!((2.5..=3.5).contains(&width), "{width}");
+        // A 1-px diagonal of 20 pixels: length 19·√2.
+        let mut diag = vec![0u8; 400];
+        for i in 0..20 {
+            diag[i * 20 + i] = 1;
+        }
+        let (length, width) = skeleton_measure(&diag, 20, 20).unwrap();
+        assert!(
+            (length - 19.0 * std::f64::consts::SQRT_2).abs() < 1.5,
+            "{length}"
+        );
+        assert_eq!(width, 1.0);
+    }
+
+    #[test]
+    fn regions_are_split_measured_and_small_ones_dropped() {
+        let (w, h) = (60u32, 30u32);
+        let mut binary = vec![0u8; (w * h) as usize];
+        let mut prob = vec![0.1f32; (w * h) as usize];
+        for x in 5..45 {
+            binary[(10 * w + x) as usize] = 1;
+            prob[(10 * w + x) as usize] = 0.9;
+        }
+        // A 2×2 speck, under the minimum area.
+        for (x, y) in [(50, 20), (51, 20), (50, 21), (51, 21)] {
+            binary[(y * w + x) as usize] = 1;
+        }
+        let found = regions(&binary, w, h, &prob, "crack", 10).unwrap();
+        assert_eq!(found.len(), 1);
+        let f = &found[0];
+        assert_eq!(f.bbox, [5, 10, 40, 1]);
+        assert_eq!(f.area, 40);
+        assert!((f.score - 0.9).abs() < 1e-6);
+        assert!((f.length_px - 39.0).abs() < 1.01, "{}", f.length_px);
+        let mask = coco::Mask::from_rle([h, w], &f.rle).unwrap();
+        assert_eq!(mask.area(), 40);
+        assert!(mask.get(5, 10) && mask.get(44, 10) && !mask.get(45, 10));
+        assert!(!f.polygons.is_empty() && f.polygons[0].len() >= 6);
+    }
+}

@@ -1,0 +1,132 @@
+//! The bundled crack model on real photos (../shared/data; skipped with a message without it):
+//! the Rust pre- and post-processing reproduce the model card's scores, and a photo uploaded
+//! to a `detection: model` survey comes back with crack detections that lie on its cracks.
+
+mod common;
+
+use std::path::PathBuf;
+
+use axum::http::StatusCode;
+use common::*;
+use trestle::bench::detection::{read_label, score_set, ExportScores};
+use trestle::eval::PixelTally;
+use trestle::vision::detect::Tiling;
+
+fn data() -> Option<PathBuf> {
+    let dir = repo().join("../shared/data");
+    if dir.join("uav75/val_img").is_dir() {
+        Some(dir)
+    } else {
+        eprintln!("skipping: ../shared/data/uav75 is absent");
+        None
+    }
+}
+
+fn export() -> ExportScores {
+    serde_json::from_slice(&std::fs::read(repo().join("models/crack-seg.scores.json")).unwrap())
+        .unwrap()
+}
+
+fn segmenter() -> std::sync::Arc<trestle::vision::detect::Segmenter> {
+    let runtime = trestle::vision::runtime::load(
+        &repo().join("models"),
+        &repo().join(".deps/onnxruntime/libonnxruntime.so.1.31.1"),
+        1,
+    );
+    assert!(runtime.ready(), "{:?}", runtime.models);
+    runtime.segmenters[0].clone()
+}
+
+#[test]
+fn the_rust_path_reproduces_the_model_card_on_uav75() {
+    let Some(data) = data() else { return };
+    let export = export();
+    let files = &export.test_files["uav75"];
+    let python = &export.test["uav75"];
+    let segmenter = segmenter();
+    let tiling = Tiling {
+        tile: 0,
+        overlap: 64,
+    };
+    let rust = score_set(&segmenter, &data, files, "crack", tiling).unwrap();
+    // Same tiles, same blending, same threshold: only float rounding may differ.
+    assert!(
+        (rust.iou - python.iou).abs() < 0.005,
+        "{rust:?} vs {python:?}"
+    );
+    assert!(
+        (rust.f1_2px - python.f1_2px).abs() < 0.005,
+        "{rust:?} vs {python:?}"
+    );
+    // And the model is of some use: most true crack pixels are found within 2 px.
+    assert!(rust.recall_2px > 0.5, "{rust:?}");
+}
+
+#[tokio::test]
+async fn a_photo_of_a_cracked_bridge_gets_crack_detections_on_its_cracks() {
+    let Some(data) = data() else { return };
+    let export = export();
+    let [image, label] = &export.test_files["uav75"].pairs[0];
+    let photo = std::fs::read(data.join(image)).unwrap();
+    let app = TestApp::start().await;
+    let (asset, survey) = app.asset_with_survey("Bridge").await;
+    let r = app.upload(survey, &[("DSC.jpg", &photo)]).await;
+    assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.json());
+    let image_id = r.json()["files"][0]["image_id"].as_i64().unwrap();
+    app.wait_idle(asset).await;
+
+    let models = app.get("/v1/models").await.json();
+    let crack = models["classes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["class"] == "crack")
+        .unwrap();
+    let version = crack["model"].as_str().expect("a model detects cracks");
+    let corrosion = models["classes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["class"] == "corrosion")
+        .unwrap();
+    assert!(corrosion["model"].is_null(), "{models}");
+    assert!(corrosion["note"]
+        .as_str()
+        .unwrap()
+        .contains("no bundled model"));
+
+    let list = app
+        .get(&format!("/v1/images/{image_id}/detections"))
+        .await
+        .json();
+    let items = list["items"].as_array().unwrap();
+    assert!(!items.is_empty(), "no detections on a cracked photo");
+    let (w, h, truth) = read_label(&data.join(label), &export.test_files["uav75"].crack).unwrap();
+    let mut predicted = vec![0u8; truth.len()];
+    for d in items {
+        assert_eq!(d["class"], "crack");
+        assert_eq!(d["source"], "model");
+        assert_eq!(d["model"], version);
+        let score = d["score"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&score));
+        assert!(d["length_px"].as_f64().unwrap() >= 1.0);
+        assert!(d["max_width_px"].as_f64().unwrap() >= 1.0);
+        assert!(d["mm_per_px"].is_null() && d["length_mm"].is_null());
+        let polygon = &d["polygons"][0];
+        assert!(polygon.as_array().unwrap().len() >= 6, "{d}");
+        let size = [h, w];
+        assert_eq!(d["segmentation"]["size"], serde_json::json!(size));
+        let mask =
+            trestle::coco::Mask::from_rle(size, d["segmentation"]["counts"].as_str().unwrap())
+                .unwrap();
+        assert_eq!(mask.area() as i64, d["area"].as_i64().unwrap());
+        for (p, m) in predicted.iter_mut().zip(&mask.data) {
+            *p |= *m;
+        }
+    }
+    // The stored masks, drawn over the photo, follow its labelled cracks.
+    let mut tally = PixelTally::default();
+    tally.add(&predicted, &truth, w as usize);
+    let s = tally.scores();
+    assert!(s.precision_2px > 0.5 && s.recall_2px > 0.5, "{s:?}");
+}
