@@ -130,3 +130,80 @@ async fn a_photo_of_a_cracked_bridge_gets_crack_detections_on_its_cracks() {
     let s = tally.scores();
     assert!(s.precision_2px > 0.5 && s.recall_2px > 0.5, "{s:?}");
 }
+
+/// A photo with a red bar, 1200×900 (larger than the instance model's 800 px, so it is scaled).
+fn red_bar_png() -> Vec<u8> {
+    let img = image::RgbImage::from_fn(1200, 900, |x, y| {
+        if (300..700).contains(&x) && (200..260).contains(&y) {
+            image::Rgb([230, 20, 20])
+        } else {
+            let v = (90 + (x * 7 + y * 13) % 40) as u8;
+            image::Rgb([v, v, v])
+        }
+    });
+    let mut out = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut out, image::ImageFormat::Png).unwrap();
+    out.into_inner()
+}
+
+/// A models folder holding only the Mask R-CNN-convention fixture (tests/fixtures).
+fn instance_models(dir: &std::path::Path) {
+    let onnx = repo().join("tests/fixtures/instance-red.onnx");
+    let bytes = std::fs::read(&onnx).unwrap();
+    std::fs::write(dir.join("instance-red.onnx"), &bytes).unwrap();
+    let sha = {
+        use sha2::Digest;
+        hex::encode(sha2::Sha256::digest(&bytes))
+    };
+    std::fs::write(
+        dir.join("models.toml"),
+        format!(
+            "[[model]]\nname = \"red-things\"\nfile = \"instance-red.onnx\"\ntask = \"instance\"\n\
+             sha256 = \"{sha}\"\ninput_size = [800, 800]\nclasses = [\"background\", \"ruler\", \"crack\"]\n"
+        ),
+    )
+    .unwrap();
+}
+
+#[tokio::test]
+async fn an_instance_model_is_registered_in_the_manifest_without_code_changes() {
+    let models = tempfile::tempdir().unwrap();
+    instance_models(models.path());
+    let dir = models.path().to_path_buf();
+    let app = TestApp::start_with(|c| c.models.dir = dir).await;
+    let (asset, survey) = app.asset_with_survey("Bridge").await;
+    let r = app.upload(survey, &[("bar.png", &red_bar_png())]).await;
+    assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.json());
+    let image_id = r.json()["files"][0]["image_id"].as_i64().unwrap();
+    app.wait_idle(asset).await;
+    let list = app
+        .get(&format!("/v1/images/{image_id}/detections"))
+        .await
+        .json();
+    let items = list["items"].as_array().unwrap();
+    // Label 1 is a ruler at 0.9; label 2 (a crack at 0.2) is under its 0.5 threshold.
+    assert_eq!(items.len(), 1, "{list}");
+    let d = &items[0];
+    assert_eq!(d["class"], "ruler");
+    assert!((d["score"].as_f64().unwrap() - 0.9).abs() < 1e-6);
+    assert!(d["model"].as_str().unwrap().starts_with("red-things@"));
+    let bbox: Vec<i64> = d["bbox"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_i64().unwrap())
+        .collect();
+    let expected = [300, 200, 400, 60];
+    for (got, want) in bbox.iter().zip(expected) {
+        assert!((got - want).abs() <= 3, "{bbox:?} vs {expected:?}");
+    }
+    assert_eq!(d["segmentation"]["size"], serde_json::json!([900, 1200]));
+    let models = app.get("/v1/models").await.json();
+    let ruler = models["classes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["class"] == "ruler")
+        .unwrap();
+    assert!(ruler["model"].as_str().unwrap().starts_with("red-things@"));
+}

@@ -202,13 +202,13 @@ pub fn load(models_dir: &Path, library: &Path, sessions: usize) -> RuntimeStatus
                     if m.task == "descriptor" {
                         let d = load_descriptor(env, models_dir, m, first, sessions)?;
                         descriptor = Some(std::sync::Arc::new(d));
-                    } else if m.task == "semantic" {
+                    } else if m.task == "semantic" || m.task == "instance" {
                         let all = more_sessions(env, models_dir, m, first, sessions)?;
                         let s = super::detect::Segmenter::new(m, all).map_err(|e| e.to_string())?;
                         segmenters.push(std::sync::Arc::new(s));
                     } else {
                         return Err(format!(
-                            "{}: task {:?} is not supported here (semantic, descriptor)",
+                            "{}: task {:?} is not supported here (semantic, instance, descriptor)",
                             m.name, m.task
                         ));
                     }
