@@ -124,6 +124,11 @@ enum Command {
         photo_runs: usize,
         #[arg(long, default_value = "target/bench")]
         work: PathBuf,
+        /// The ruler model's rendered test set (export_ruler.py --test-out), to score it too.
+        #[arg(long)]
+        rulers: Option<PathBuf>,
+        #[arg(long, default_value = "models/ruler-seg.scores.json")]
+        ruler_scores: PathBuf,
         /// Markdown report; a .json beside it holds the figures.
         #[arg(long)]
         out: Option<PathBuf>,
@@ -373,6 +378,8 @@ fn main() -> anyhow::Result<()> {
             tile_runs,
             photo_runs,
             work,
+            rulers,
+            ruler_scores,
             out,
         } => {
             let config = Config::load(cli.config.as_deref(), serde_json::json!({}))?;
@@ -398,6 +405,8 @@ fn main() -> anyhow::Result<()> {
                 tile_runs,
                 photo_runs,
                 work,
+                rulers,
+                ruler_scores,
             };
             let result = trestle::bench::detection::run(&options)?;
             let report = result.markdown();

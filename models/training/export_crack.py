@@ -115,8 +115,8 @@ def main():
         update_manifest(args.manifest, "crack-seg", digest, best_t)
 
 
-def update_manifest(path: str, name: str, digest: str, threshold: float):
-    """Rewrites the sha256 and crack threshold of the [[model]] table named `name`."""
+def update_manifest(path: str, name: str, digest: str, threshold: float, cls: str = "crack"):
+    """Rewrites the sha256 and the class threshold of the [[model]] table named `name`."""
     import re
 
     text = open(path).read()
@@ -124,7 +124,7 @@ def update_manifest(path: str, name: str, digest: str, threshold: float):
     for i, table in enumerate(tables):
         if re.search(rf'^name = "{re.escape(name)}"$', table, re.M):
             table = re.sub(r'^sha256 = ".*"$', f'sha256 = "{digest}"', table, flags=re.M)
-            table = re.sub(r"^thresholds = .*$", f"thresholds = {{ crack = {threshold} }}",
+            table = re.sub(r"^thresholds = .*$", f"thresholds = {{ {cls} = {threshold} }}",
                            table, flags=re.M)
             tables[i] = table
             break

@@ -34,7 +34,7 @@ WEIGHTS = torch.tensor([1.0, 3.0, 1.0])
 MIX = [("uavcrack", 0.40), ("uav75", 0.35), ("cfd", 0.25)]
 
 
-def augment(sample: crack_data.Sample, rng: random.Random):
+def augment(sample: crack_data.Sample, rng: random.Random, classes: int = 3):
     img = torch.from_numpy(sample.image.copy()).permute(2, 0, 1).float() / 255.0
     lab = torch.from_numpy(sample.label.copy()).long()
     s = math.exp(rng.uniform(math.log(0.75), math.log(1.33)))
@@ -43,7 +43,7 @@ def augment(sample: crack_data.Sample, rng: random.Random):
     if (nh, nw) != (h, w):
         img = F.interpolate(img[None], size=(nh, nw), mode="bilinear", align_corners=False)[0]
         # Thin cracks must survive a downscale: a pixel is crack if any crack falls in it.
-        onehot = F.one_hot(lab, 3).permute(2, 0, 1).float()[None]
+        onehot = F.one_hot(lab, classes).permute(2, 0, 1).float()[None]
         soft = F.interpolate(onehot, size=(nh, nw), mode="bilinear", align_corners=False)[0]
         lab = soft.argmax(0)
         lab[soft[crack_data.CRACK] > 0.25] = crack_data.CRACK
@@ -65,8 +65,9 @@ def augment(sample: crack_data.Sample, rng: random.Random):
     return img.clamp(0, 1), lab
 
 
-def loss_fn(logits, labels):
-    ce = F.cross_entropy(logits, labels, weight=WEIGHTS)
+def loss_fn(logits, labels, weights=WEIGHTS):
+    """Class-weighted cross-entropy plus the soft Dice loss of class 1 (crack, or ruler)."""
+    ce = F.cross_entropy(logits, labels, weight=weights)
     p = logits.softmax(1)[:, crack_data.CRACK]
     t = (labels == crack_data.CRACK).float()
     inter = (p * t).sum()

@@ -24,6 +24,30 @@ pub struct DetectionBenchOptions {
     pub photo_runs: usize,
     /// Where the 12 MP test photo is written.
     pub work: PathBuf,
+    /// The ruler model's rendered test set (written by export_ruler.py), if scored.
+    pub rulers: Option<PathBuf>,
+    /// The ruler export's scores.
+    pub ruler_scores: PathBuf,
+}
+
+/// The ruler model on its rendered test set, through the Rust path.
+#[derive(Debug, Serialize)]
+pub struct RulerResult {
+    pub model: String,
+    pub version: String,
+    pub images: usize,
+    pub rulers: usize,
+    pub iou: f64,
+    pub ap50: f64,
+    /// The export's figures, for comparison.
+    pub python_iou: Option<f64>,
+    pub python_ap50: Option<f64>,
+    /// Photos whose scale was read from their detected rulers, and the median relative error
+    /// of those readings against the rendered scale.
+    pub scale_read: usize,
+    pub scale_median_error: Option<f64>,
+    pub scale_within_5pct: usize,
+    pub tile_ms_median: f64,
 }
 
 /// What `export_crack.py` wrote: the model card's figures and the files they came from.
@@ -70,6 +94,7 @@ pub struct DetectionBench {
     pub peak_rss_mib_before_photo: f64,
     pub peak_rss_mib: f64,
     pub sets: Vec<SetResult>,
+    pub ruler: Option<RulerResult>,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -171,11 +196,20 @@ pub fn run(opts: &DetectionBenchOptions) -> anyhow::Result<DetectionBench> {
     if let Some(m) = runtime.models.iter().find(|m| !m.loaded) {
         anyhow::bail!("model {} not loaded: {:?}", m.name, m.error);
     }
-    let segmenter: Arc<Segmenter> = runtime
-        .segmenters
-        .first()
-        .cloned()
-        .ok_or_else(|| anyhow::anyhow!("models.toml lists no semantic model"))?;
+    let reporting = |class: &str| {
+        runtime
+            .segmenters
+            .iter()
+            .find(|s| s.reported.iter().any(|r| r.class == class))
+            .cloned()
+    };
+    let segmenter: Arc<Segmenter> =
+        reporting("crack").ok_or_else(|| anyhow::anyhow!("models.toml lists no crack model"))?;
+    let ruler = match (&opts.rulers, reporting("ruler")) {
+        (Some(dir), Some(model)) => Some(score_rulers(&model, dir, &opts.ruler_scores, opts)?),
+        (Some(_), None) => anyhow::bail!("--rulers given, but models.toml lists no ruler model"),
+        _ => None,
+    };
     let tile = if opts.tiling.tile == 0 {
         segmenter.tile
     } else {
@@ -241,8 +275,139 @@ pub fn run(opts: &DetectionBenchOptions) -> anyhow::Result<DetectionBench> {
         peak_rss_mib_before_photo: before,
         peak_rss_mib: super::peak_rss_mib(),
         sets,
+        ruler,
     }
     .checked(&export.sha256)
+}
+
+#[derive(Debug, Deserialize)]
+struct RulerTruth {
+    px_per_mm: f64,
+}
+
+#[derive(Debug, Deserialize)]
+struct RulerExport {
+    sha256: String,
+    test: RulerExportScores,
+}
+
+#[derive(Debug, Deserialize)]
+struct RulerExportScores {
+    iou: f64,
+    ap50: f64,
+}
+
+/// VOC all-point AP at IoU 0.5. `predictions`: (score, image, index into that image's found);
+/// `ious[image][found][truth]`.
+pub fn ap50(predictions: &[(f64, usize, usize)], ious: &[Vec<Vec<f64>>], truths: usize) -> f64 {
+    if truths == 0 {
+        return 0.0;
+    }
+    let mut order: Vec<_> = predictions.to_vec();
+    order.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let mut used: Vec<Vec<bool>> = ious
+        .iter()
+        .map(|found| vec![false; found.first().map_or(0, Vec::len)])
+        .collect();
+    let (mut tp, mut curve) = (0usize, Vec::new());
+    for (n, (_, image, k)) in order.iter().enumerate() {
+        let row = &ious[*image][*k];
+        let best = (0..row.len()).max_by(|&a, &b| row[a].total_cmp(&row[b]));
+        if let Some(j) = best.filter(|&j| row[j] >= 0.5 && !used[*image][j]) {
+            used[*image][j] = true;
+            tp += 1;
+        }
+        curve.push((tp as f64 / truths as f64, tp as f64 / (n + 1) as f64));
+    }
+    let mut ap = 0.0;
+    let mut previous = 0.0;
+    for k in 0..curve.len() {
+        let precision = curve[k..].iter().map(|c| c.1).fold(0.0, f64::max);
+        ap += (curve[k].0 - previous) * precision;
+        previous = curve[k].0;
+    }
+    ap
+}
+
+fn score_rulers(
+    segmenter: &Segmenter,
+    dir: &Path,
+    scores: &Path,
+    opts: &DetectionBenchOptions,
+) -> anyhow::Result<RulerResult> {
+    let truth: std::collections::BTreeMap<String, RulerTruth> =
+        serde_json::from_slice(&std::fs::read(dir.join("truth.json"))?)?;
+    let export: Option<RulerExport> = std::fs::read(scores)
+        .ok()
+        .and_then(|b| serde_json::from_slice(&b).ok());
+    if let Some(e) = &export {
+        anyhow::ensure!(
+            e.sha256.starts_with(&segmenter.version),
+            "{} is for model {}, models.toml loads {}",
+            scores.display(),
+            e.sha256,
+            segmenter.version
+        );
+    }
+    let mut tally = PixelTally::default();
+    let (mut predictions, mut ious, mut total) = (Vec::new(), Vec::new(), 0usize);
+    let (mut errors, mut tile_ms) = (Vec::new(), Vec::new());
+    for (image, (name, t)) in truth.iter().enumerate() {
+        let photo = dir.join(format!("{name}.jpg"));
+        let started = Instant::now();
+        let ((w, h), found) = segmenter.detect(&photo, opts.tiling)?;
+        tile_ms.push(started.elapsed().as_secs_f64() * 1000.0);
+        let ids = image::open(dir.join(format!("{name}.png")))?.to_luma8();
+        anyhow::ensure!(ids.dimensions() == (w, h), "{name}: label size");
+        let n = ids.pixels().map(|p| p[0]).max().unwrap_or(0) as usize;
+        total += n;
+        let truth_mask: Vec<u8> = ids.pixels().map(|p| u8::from(p[0] > 0)).collect();
+        let mut predicted = vec![0u8; truth_mask.len()];
+        let mut per_found = Vec::new();
+        for (k, f) in found.iter().enumerate() {
+            let [x0, y0, cw, ch] = f.bbox;
+            let mut inter = vec![0u64; n + 1];
+            for y in 0..ch {
+                for x in 0..cw {
+                    if f.crop[(y * cw + x) as usize] != 0 {
+                        let at = ((y0 + y) * w + x0 + x) as usize;
+                        predicted[at] = 1;
+                        inter[ids.as_raw()[at] as usize] += 1;
+                    }
+                }
+            }
+            let row = (1..=n)
+                .map(|id| {
+                    let size = ids.pixels().filter(|p| p[0] as usize == id).count() as u64;
+                    inter[id] as f64 / (f.area + size - inter[id]).max(1) as f64
+                })
+                .collect();
+            per_found.push(row);
+            predictions.push((f.score, image, k));
+        }
+        ious.push(per_found);
+        tally.add(&predicted, &truth_mask, w as usize);
+        let rulers: Vec<_> = found.iter().filter(|f| f.class == "ruler").collect();
+        if let Some(read) = crate::vision::scale::read(&photo, &rulers)? {
+            let want = 1.0 / t.px_per_mm;
+            errors.push((read - want).abs() / want);
+        }
+    }
+    errors.sort_by(f64::total_cmp);
+    Ok(RulerResult {
+        model: segmenter.name.clone(),
+        version: segmenter.version.clone(),
+        images: truth.len(),
+        rulers: total,
+        iou: tally.scores().iou,
+        ap50: ap50(&predictions, &ious, total),
+        python_iou: export.as_ref().map(|e| e.test.iou),
+        python_ap50: export.as_ref().map(|e| e.test.ap50),
+        scale_read: errors.len(),
+        scale_median_error: errors.get(errors.len() / 2).copied(),
+        scale_within_5pct: errors.iter().filter(|e| **e <= 0.05).count(),
+        tile_ms_median: median(tile_ms),
+    })
 }
 
 impl DetectionBench {
@@ -296,6 +461,50 @@ impl DetectionBench {
                 set.seconds
             );
         }
+        if let Some(r) = &self.ruler {
+            let py = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.3}"));
+            s += &format!(
+                "\nRuler model {} ({}) on {} rendered test photos ({} rulers; trained and tested on rendered rulers only), through the Rust path:\n\n\
+                 | ruler IoU | AP50 | IoU (Python) | AP50 (Python) | scale read | within 5 % | median error | time per 512×512 photo |\n|---|---|---|---|---|---|---|---|\n\
+                 | {:.3} | {:.3} | {} | {} | {} of {} | {} | {} | {:.0} ms |\n",
+                r.model,
+                r.version,
+                r.images,
+                r.rulers,
+                r.iou,
+                r.ap50,
+                py(r.python_iou),
+                py(r.python_ap50),
+                r.scale_read,
+                r.images,
+                r.scale_within_5pct,
+                r.scale_median_error
+                    .map_or("–".to_string(), |e| format!("{:.1} %", e * 100.0)),
+                r.tile_ms_median
+            );
+        }
         s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ap50_is_the_voc_all_point_area() {
+        // Image 0: one truth, found by the best prediction; a second prediction misses.
+        // Image 1: two truths, one found.
+        let ious = vec![vec![vec![0.8], vec![0.3]], vec![vec![0.6, 0.1]]];
+        let predictions = [(0.9, 0, 0), (0.8, 0, 1), (0.7, 1, 0)];
+        let ap = ap50(&predictions, &ious, 3);
+        assert!(
+            (ap - (1.0 / 3.0 + (1.0 / 3.0) * (2.0 / 3.0))).abs() < 1e-9,
+            "{ap}"
+        );
+        // The same truth found twice counts once.
+        let twice = vec![vec![vec![0.9], vec![0.8]]];
+        assert!((ap50(&[(0.9, 0, 0), (0.8, 0, 1)], &twice, 1) - 1.0).abs() < 1e-9);
+        assert_eq!(ap50(&[], &[], 0), 0.0);
     }
 }

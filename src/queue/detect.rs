@@ -36,9 +36,20 @@ impl TaskHandler for Detect {
         let found = queue
             .cpu
             .run(move || -> Result<Vec<NewDetection>, DetectError> {
-                let mut out = Vec::new();
+                let mut all = Vec::new();
                 for s in &segmenters {
-                    let ((w, h), found) = s.detect(&path, tiling)?;
+                    let (size, found) = s.detect(&path, tiling)?;
+                    all.push((s, size, found));
+                }
+                // A ruler whose ticks can be read gives every detection of the photo its size.
+                let rulers: Vec<_> = all
+                    .iter()
+                    .flat_map(|(_, _, found)| found.iter())
+                    .filter(|f| super::MASKED_OUT.contains(&f.class.as_str()))
+                    .collect();
+                let mm_per_px = crate::vision::scale::read(&path, &rulers)?;
+                let mut out = Vec::new();
+                for (s, (w, h), found) in all {
                     for f in found {
                         out.push(NewDetection {
                             class: f.class,
@@ -55,7 +66,7 @@ impl TaskHandler for Detect {
                             polygons: Some(
                                 serde_json::to_string(&f.polygons).expect("numbers serialise"),
                             ),
-                            mm_per_px: None,
+                            mm_per_px,
                         });
                     }
                 }

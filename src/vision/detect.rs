@@ -119,6 +119,8 @@ pub struct Found {
     pub length_px: f64,
     /// Widest point: twice the largest distance from the skeleton to the region's edge, less one.
     pub width_px: f64,
+    /// The mask inside `bbox`, row-major, 0 or 1.
+    pub crop: Vec<u8>,
 }
 
 impl Segmenter {
@@ -581,6 +583,7 @@ fn measure(
         polygons: outline(crop, cw, ch, x0, y0)?,
         length_px,
         width_px,
+        crop: crop.to_vec(),
     })
 }
 

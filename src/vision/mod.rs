@@ -8,4 +8,5 @@ pub mod features;
 pub mod geometry;
 pub mod matching;
 pub mod runtime;
+pub mod scale;
 pub mod votes;
