@@ -361,16 +361,7 @@ fn main() -> anyhow::Result<()> {
                 .enable_all()
                 .build()?
                 .block_on(trestle::bench::run(&options))?;
-            let report = result.markdown();
-            print!("{report}");
-            if let Some(out) = out {
-                std::fs::write(&out, &report)?;
-                std::fs::write(
-                    out.with_extension("json"),
-                    serde_json::to_string_pretty(&result)?,
-                )?;
-            }
-            Ok(())
+            write_report(&result.markdown(), &result, out.as_deref())
         }
         Command::BenchDetection {
             data,
@@ -409,16 +400,7 @@ fn main() -> anyhow::Result<()> {
                 ruler_scores,
             };
             let result = trestle::bench::detection::run(&options)?;
-            let report = result.markdown();
-            print!("{report}");
-            if let Some(out) = out {
-                std::fs::write(&out, &report)?;
-                std::fs::write(
-                    out.with_extension("json"),
-                    serde_json::to_string_pretty(&result)?,
-                )?;
-            }
-            Ok(())
+            write_report(&result.markdown(), &result, out.as_deref())
         }
         Command::Demo {
             data_dir,
@@ -593,4 +575,21 @@ async fn shutdown_signal() {
         _ = term.recv() => {}
         _ = tokio::signal::ctrl_c() => {}
     }
+}
+
+/// Prints a bench report and, with `--out`, writes it and its figures (a .json beside it).
+fn write_report(
+    markdown: &str,
+    figures: &impl serde::Serialize,
+    out: Option<&std::path::Path>,
+) -> anyhow::Result<()> {
+    print!("{markdown}");
+    if let Some(out) = out {
+        std::fs::write(out, markdown)?;
+        std::fs::write(
+            out.with_extension("json"),
+            serde_json::to_string_pretty(figures)?,
+        )?;
+    }
+    Ok(())
 }

@@ -21,7 +21,8 @@ import numpy as np
 import torch
 
 import crack_data
-from crack_eval import evaluate, tiled_probability, Tally
+import fit
+from crack_eval import Tally, tiled_probability
 from crack_model import CrackNet
 
 THRESHOLDS = [0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9]
@@ -65,28 +66,9 @@ def main():
             best_t, best_iou = t, float(np.mean(ious))
     print(f"threshold {best_t} (validation IoU {best_iou:.4f})", flush=True)
 
-    dummy = torch.rand(1, 3, 512, 512)
-    torch.onnx.export(
-        model, dummy, args.out, input_names=["image"], output_names=["logits"],
-        dynamic_axes={"image": {2: "height", 3: "width"}, "logits": {2: "height", 3: "width"}},
-        opset_version=17, dynamo=False,
-    )
-    import onnxruntime as ort
-
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = args.threads
-    session = ort.InferenceSession(args.out, options, providers=["CPUExecutionProvider"])
-    run = lambda x: session.run(None, {"image": x})[0]
-
-    # The check: ONNX against PyTorch on a real test photo.
     test = {n: crack_data.load(args.data, n, "test") for n in ("uavcrack", "uav75", "cfd")}
-    sample = test["uav75"][0]
-    x = sample.image.astype(np.float32).transpose(2, 0, 1)[None] / 255.0
-    with torch.no_grad():
-        reference = model(torch.from_numpy(x)).numpy()
-    diff = float(np.abs(run(x) - reference).max())
-    print(f"ONNX vs PyTorch on {sample.name}: max |logit difference| = {diff:.2e}", flush=True)
-    assert diff < 1e-3, diff
+    # The check: ONNX against PyTorch on a real test photo.
+    run, diff = fit.export_onnx(model, args.out, test["uav75"][0].image, args.threads)
 
     scores = {}
     for name, samples in test.items():

@@ -21,11 +21,11 @@ import numpy as np
 import torch
 from PIL import Image
 
-import crack_data
+import fit
 from crack_eval import Tally, tiled_probability
 from crack_model import CrackNet
 from export_crack import update_manifest
-from train_ruler import SIZE, rendered, surfaces
+from train_ruler import rendered, surfaces
 
 THRESHOLDS = [0.3, 0.4, 0.5, 0.6, 0.7, 0.8]
 MIN_AREA = 200
@@ -115,23 +115,7 @@ def main():
 
     vrng = random.Random(12345)
     val = [rendered(s, vrng) for s in surfaces(args.data, "val")[:40]]
-    torch.onnx.export(
-        model, torch.rand(1, 3, SIZE, SIZE), args.out, input_names=["image"],
-        output_names=["logits"],
-        dynamic_axes={"image": {2: "height", 3: "width"}, "logits": {2: "height", 3: "width"}},
-        opset_version=17, dynamo=False,
-    )
-    import onnxruntime as ort
-
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = args.threads
-    session = ort.InferenceSession(args.out, options, providers=["CPUExecutionProvider"])
-    run = lambda x: session.run(None, {"image": x})[0]
-    x = val[0].image.astype(np.float32).transpose(2, 0, 1)[None] / 255.0
-    with torch.no_grad():
-        diff = float(np.abs(run(x) - model(torch.from_numpy(x)).numpy()).max())
-    print(f"ONNX vs PyTorch: max |logit difference| = {diff:.2e}", flush=True)
-    assert diff < 1e-3, diff
+    run, diff = fit.export_onnx(model, args.out, val[0].image, args.threads)
 
     val_probs = [(tiled_probability(run, s.image), s.label == 1) for s in val]
     best_t, best_iou = 0.5, -1.0

@@ -10,7 +10,6 @@ mild perspective, a drop shadow, blur, noise and a lighting change.
 
 from __future__ import annotations
 
-import math
 import random
 
 import numpy as np
@@ -44,8 +43,6 @@ def _ruler(length_mm: int, px_per_mm: float, height_px: int, rng: random.Random)
         x = x0 + mm * px_per_mm
         tick = h * (0.45 if mm % 10 == 0 else 0.32 if mm % 5 == 0 else 0.2)
         d.line([(x, 0), (x, tick)], fill=marks + (255,), width=line)
-        if rng.random() < 0.5:  # some rulers are marked on both edges
-            pass
         if mm % 10 == 0 and mm > 0:
             d.text((x + 2, tick + 1), str(mm // 10), fill=marks + (255,), font=font)
     return img

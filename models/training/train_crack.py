@@ -26,6 +26,7 @@ import torch
 import torch.nn.functional as F
 
 import crack_data
+import fit
 from crack_model import CrackNet
 from crack_eval import evaluate
 
@@ -94,30 +95,16 @@ def main():
     print({k: len(v) for k, v in train.items()}, {k: len(v) for k, v in val.items()}, flush=True)
 
     model = CrackNet()
-    enc = [p for n, p in model.named_parameters() if n.startswith("net.")]
-    dec = [p for n, p in model.named_parameters() if not n.startswith("net.")]
-    opt = torch.optim.AdamW([{"params": enc, "lr": 3e-4}, {"params": dec, "lr": 1e-3}],
-                            weight_decay=1e-4)
-    base = [g["lr"] for g in opt.param_groups]
-    state_path = os.path.join(args.work, "last.pt")
+    opt, base = fit.optimiser(model)
     log_path = os.path.join(args.work, "log.jsonl")
-    start, best = 0, -1.0
-    if os.path.exists(state_path):
-        state = torch.load(state_path, map_location="cpu")
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["opt"])
-        start, best = state["epoch"] + 1, state["best"]
-        print(f"resumed after epoch {state['epoch']}, best val IoU {best:.4f}", flush=True)
+    start, best = fit.resume(args.work, model, opt)
     total = args.epochs * args.steps
     for epoch in range(start, args.epochs):
         rng = random.Random(args.seed * 100003 + epoch)
         model.train()
         t0, losses = time.time(), []
         for step in range(args.steps):
-            it = epoch * args.steps + step
-            scale = (it + 1) / args.steps if epoch == 0 else 0.5 * (1 + math.cos(math.pi * it / total))
-            for g, lr in zip(opt.param_groups, base):
-                g["lr"] = lr * scale
+            fit.set_rate(opt, base, epoch, epoch * args.steps + step, args.steps, total)
             batch = []
             for _ in range(args.batch):
                 name = rng.choices([m[0] for m in MIX], [m[1] for m in MIX])[0]
@@ -143,12 +130,9 @@ def main():
         print(json.dumps(record), flush=True)
         with open(log_path, "a") as f:
             f.write(json.dumps(record) + "\n")
-        if sel > best:
-            best = sel
-            torch.save(model.state_dict(), os.path.join(args.work, "best.pt"))
-        torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "epoch": epoch,
-                    "best": best}, state_path + ".tmp")
-        os.replace(state_path + ".tmp", state_path)
+        improved = sel > best
+        best = max(best, sel)
+        fit.checkpoint(args.work, model, opt, epoch, best, improved)
 
 
 if __name__ == "__main__":

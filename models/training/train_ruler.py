@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 import crack_data
+import fit
 import ruler_render
 from crack_eval import evaluate
 from crack_model import CrackNet
@@ -66,28 +67,15 @@ def main():
     val = [rendered(s, vrng) for s in surfaces(args.data, "val")[:40]]
     print(f"{len(train)} training surfaces, {len(val)} validation renders", flush=True)
     model = CrackNet(classes=2)
-    enc = [p for n, p in model.named_parameters() if n.startswith("net.")]
-    dec = [p for n, p in model.named_parameters() if not n.startswith("net.")]
-    opt = torch.optim.AdamW([{"params": enc, "lr": 3e-4}, {"params": dec, "lr": 1e-3}],
-                            weight_decay=1e-4)
-    base = [g["lr"] for g in opt.param_groups]
-    state_path = os.path.join(args.work, "last.pt")
-    start, best = 0, -1.0
-    if os.path.exists(state_path):
-        state = torch.load(state_path, map_location="cpu")
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["opt"])
-        start, best = state["epoch"] + 1, state["best"]
+    opt, base = fit.optimiser(model)
+    start, best = fit.resume(args.work, model, opt)
     total = args.epochs * args.steps
     for epoch in range(start, args.epochs):
         rng = random.Random(7 * 100003 + epoch)
         model.train()
         t0, losses = time.time(), []
         for step in range(args.steps):
-            it = epoch * args.steps + step
-            scale = (it + 1) / args.steps if epoch == 0 else 0.5 * (1 + math.cos(math.pi * it / total))
-            for g, lr in zip(opt.param_groups, base):
-                g["lr"] = lr * scale
+            fit.set_rate(opt, base, epoch, epoch * args.steps + step, args.steps, total)
             batch = [augment(rendered(rng.choice(train), rng), rng, classes=2)
                      for _ in range(args.batch)]
             x = torch.stack([b[0] for b in batch])
@@ -103,12 +91,9 @@ def main():
         print(json.dumps(record), flush=True)
         with open(os.path.join(args.work, "log.jsonl"), "a") as f:
             f.write(json.dumps(record) + "\n")
-        if score["iou"] > best:
-            best = score["iou"]
-            torch.save(model.state_dict(), os.path.join(args.work, "best.pt"))
-        torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "epoch": epoch,
-                    "best": best}, state_path + ".tmp")
-        os.replace(state_path + ".tmp", state_path)
+        improved = score["iou"] > best
+        best = max(best, score["iou"])
+        fit.checkpoint(args.work, model, opt, epoch, best, improved)
 
 
 if __name__ == "__main__":

@@ -3,7 +3,6 @@
 //! models/MODEL_CARD.md), with rulers painted out first. S_CNN of two photos is their dot product.
 
 use std::path::Path;
-use std::sync::Mutex;
 
 use opencv::core::{Mat, Size};
 use opencv::prelude::*;
@@ -11,9 +10,11 @@ use opencv::{imgcodecs, imgproc};
 use ort::session::Session;
 use ort::value::Tensor;
 
+use super::runtime::Sessions;
+
 /// One session per CPU worker (`Session::run` takes `&mut self`).
 pub struct Descriptor {
-    sessions: Vec<Mutex<Session>>,
+    sessions: Sessions,
     pub width: u32,
     pub height: u32,
     pub name: String,
@@ -48,7 +49,7 @@ impl Descriptor {
     /// `sessions` of one model, run at `width` × `height`.
     pub fn new(sessions: Vec<Session>, name: &str, (width, height): (u32, u32)) -> Self {
         Self {
-            sessions: sessions.into_iter().map(Mutex::new).collect(),
+            sessions: Sessions::new(sessions),
             width,
             height,
             name: name.to_string(),
@@ -64,17 +65,7 @@ impl Descriptor {
         let input = self.input(photo, masked)?;
         let (w, h) = (self.width as usize, self.height as usize);
         let tensor = Tensor::from_array(([1usize, 3, h, w], input))?;
-        // A free session if there is one; otherwise wait for the first.
-        let slot = self
-            .sessions
-            .iter()
-            .find_map(|s| s.try_lock().ok())
-            .unwrap_or_else(|| {
-                self.sessions[0]
-                    .lock()
-                    .unwrap_or_else(std::sync::PoisonError::into_inner)
-            });
-        let mut session = slot;
+        let mut session = self.sessions.get();
         let outputs = session.run(ort::inputs![tensor])?;
         let (_, values) = outputs[0].try_extract_tensor::<f32>()?;
         if values.is_empty() || values.len() > 16_384 {

@@ -6,7 +6,6 @@
 
 use std::collections::HashMap;
 use std::path::Path;
-use std::sync::Mutex;
 
 use opencv::core::{Mat, Point, Vector, CV_32F, CV_32S, CV_8U};
 use opencv::prelude::*;
@@ -14,7 +13,7 @@ use opencv::{imgcodecs, imgproc};
 use ort::session::Session;
 use ort::value::Tensor;
 
-use super::runtime::ModelEntry;
+use super::runtime::{ModelEntry, Sessions};
 use crate::coco;
 
 #[derive(Debug, thiserror::Error)]
@@ -57,7 +56,7 @@ pub struct Reported {
 
 /// A loaded segmentation model: one session per CPU worker, and what the manifest says.
 pub struct Segmenter {
-    sessions: Vec<Mutex<Session>>,
+    sessions: Sessions,
     pub name: String,
     /// `ModelEntry::version`, recorded on each detection.
     pub version: String,
@@ -174,7 +173,7 @@ impl Segmenter {
             }
         };
         Ok(Self {
-            sessions: sessions.into_iter().map(Mutex::new).collect(),
+            sessions: Sessions::new(sessions),
             name: entry.name.clone(),
             version: entry.version(),
             classes: entry.classes.clone(),
@@ -239,7 +238,7 @@ impl Segmenter {
             }
         }
         let tensor = Tensor::from_array(([3usize, h, w], input))?;
-        let mut session = self.session();
+        let mut session = self.sessions.get();
         let outputs = session.run(ort::inputs![tensor])?;
         let shape_error = |i: usize, dims: Vec<i64>| {
             DetectError::Manifest(format!(
@@ -341,7 +340,7 @@ impl Segmenter {
         let ramp = ramp(tile, overlap);
         let t = tile as usize;
         let mut input = vec![0f32; 3 * t * t];
-        let mut session = self.session();
+        let mut session = self.sessions.get();
         for &y0 in &starts(height, tile, overlap) {
             for &x0 in &starts(width, tile, overlap) {
                 // Past the photo's edge (a photo smaller than a tile), mirror it.
@@ -436,17 +435,6 @@ impl Segmenter {
             )?);
         }
         Ok(found)
-    }
-
-    fn session(&self) -> std::sync::MutexGuard<'_, Session> {
-        self.sessions
-            .iter()
-            .find_map(|s| s.try_lock().ok())
-            .unwrap_or_else(|| {
-                self.sessions[0]
-                    .lock()
-                    .unwrap_or_else(std::sync::PoisonError::into_inner)
-            })
     }
 }
 

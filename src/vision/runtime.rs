@@ -102,6 +102,35 @@ impl RuntimeStatus {
     }
 }
 
+/// One model's sessions, one per CPU worker (`Session::run` takes `&mut self`).
+pub struct Sessions(Vec<std::sync::Mutex<ort::session::Session>>);
+
+impl Sessions {
+    pub fn new(sessions: Vec<ort::session::Session>) -> Self {
+        Self(sessions.into_iter().map(std::sync::Mutex::new).collect())
+    }
+
+    pub fn len(&self) -> usize {
+        self.0.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.0.is_empty()
+    }
+
+    /// A free session if there is one; otherwise waits for the first.
+    pub fn get(&self) -> std::sync::MutexGuard<'_, ort::session::Session> {
+        self.0
+            .iter()
+            .find_map(|s| s.try_lock().ok())
+            .unwrap_or_else(|| {
+                self.0[0]
+                    .lock()
+                    .unwrap_or_else(std::sync::PoisonError::into_inner)
+            })
+    }
+}
+
 static ORT: OnceLock<Result<(ort::environment::Environment, String), String>> = OnceLock::new();
 
 /// Loads the shared library once per process (ONNX Runtime allows one environment).
