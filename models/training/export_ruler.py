@@ -6,7 +6,7 @@ scores it through ONNX Runtime with the service's tiling: ruler pixel IoU and in
         --data ../shared/data --out models/ruler-seg-effnetlite0.onnx --test-out target/ruler-test
 
 The test renders lie on the test surfaces (uav75 val, cfd test, uavcrack test photos), seed
-999: `test-NNN.jpg`, `test-NNN.png` (instance ids 1..N) and `truth.json` (px per mm each).
+999: `test-NNN.jpg`, `test-NNN.png` (instance ids 1..N) and `truth.json` (px per mm of each ruler drawn).
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import torch
 from PIL import Image
 
 import fit
+import ruler_render
 from crack_eval import Tally, tiled_probability
 from crack_model import CrackNet
 from export_crack import update_manifest
@@ -133,12 +134,12 @@ def main():
     test_surfaces = surfaces(args.data, "test")
     truth_meta, tally, predictions, truths = {}, Tally(), [], {}
     for i in range(args.renders):
-        img, mask, px_per_mm = __import__("ruler_render").render(trng.choice(test_surfaces), trng)
+        img, mask, scales = ruler_render.render(trng.choice(test_surfaces), trng)
         ids, n = label(mask > 0)
         name = f"test-{i:03d}"
         Image.fromarray(img).save(os.path.join(args.test_out, name + ".jpg"), quality=95)
         Image.fromarray(ids.astype(np.uint8)).save(os.path.join(args.test_out, name + ".png"))
-        truth_meta[name] = {"px_per_mm": px_per_mm, "rulers": n}
+        truth_meta[name] = {"px_per_mm": scales, "instances": n}
         # Scored on the JPEG as the service reads it.
         saved = np.asarray(Image.open(os.path.join(args.test_out, name + ".jpg")).convert("RGB"))
         p = tiled_probability(run, saved)

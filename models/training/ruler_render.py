@@ -4,8 +4,10 @@ black body, millimetre tick marks (longer every 5 and 10), numbers every centime
 crack-width gauge card (bars of growing width with their labels), under a random rotation, a
 mild perspective, a drop shadow, blur, noise and a lighting change.
 
-`render(surface, rng)` returns (image, mask, px_per_mm): the mask holds 1 on every ruler pixel
-(instances are its connected components; at most two rulers per image, never touching).
+`render(surface, rng)` returns (image, mask, scales): the mask holds 1 on every ruler pixel
+(instances are its connected components; at most two per image, never touching), and scales
+lists the pixels per millimetre of each ruler drawn (gauges have no millimetre ticks: they are
+not listed), after any shrinking to fit the photo.
 """
 
 from __future__ import annotations
@@ -92,8 +94,11 @@ def render(surface: np.ndarray, rng: random.Random):
     mask = np.zeros((h, w), np.uint8)
     placed = []
     px_per_mm = rng.uniform(1.5, 6.0)
+    scales = []
     for _ in range(1 if rng.random() < 0.7 else 2):
-        if rng.random() < 0.8:
+        shrink = 1.0
+        is_ruler = rng.random() < 0.8
+        if is_ruler:
             length = rng.randint(8, 30) * 10
             obj = _ruler(length, px_per_mm, int(px_per_mm * rng.uniform(6, 12)), rng)
         else:
@@ -101,8 +106,8 @@ def render(surface: np.ndarray, rng: random.Random):
         obj = _warp(obj, rng.uniform(0, 360), rng)
         ow, oh = obj.size
         if ow >= w or oh >= h:
-            scale = 0.9 * min(w / ow, h / oh)
-            obj = obj.resize((max(1, int(ow * scale)), max(1, int(oh * scale))))
+            shrink = 0.9 * min(w / ow, h / oh)
+            obj = obj.resize((max(1, int(ow * shrink)), max(1, int(oh * shrink))))
             ow, oh = obj.size
         for _attempt in range(10):
             x, y = rng.randint(0, w - ow), rng.randint(0, h - oh)
@@ -112,6 +117,8 @@ def render(surface: np.ndarray, rng: random.Random):
         else:
             continue
         placed.append(box)
+        if is_ruler:
+            scales.append(px_per_mm * shrink)
         alpha = np.asarray(obj)[..., 3]
         # Drop shadow: the silhouette, darkened and offset.
         shadow = Image.new("RGBA", obj.size, (0, 0, 0, 0))
@@ -128,4 +135,4 @@ def render(surface: np.ndarray, rng: random.Random):
     out = np.asarray(img).astype(np.float32)
     out = out * rng.uniform(0.75, 1.25) + rng.uniform(-15, 15)
     out += np.random.default_rng(rng.randint(0, 2**31)).normal(0, rng.uniform(0, 5), out.shape)
-    return np.clip(out, 0, 255).astype(np.uint8), mask, px_per_mm
+    return np.clip(out, 0, 255).astype(np.uint8), mask, scales

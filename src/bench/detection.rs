@@ -249,12 +249,16 @@ pub fn run(opts: &DetectionBenchOptions) -> anyhow::Result<DetectionBench> {
     let mut photo_s = Vec::new();
     let mut photo_size = [0, 0];
     let mut detections = 0;
+    // As the detect task does it: every detection model on the photo, one after the other.
     for _ in 0..opts.photo_runs.max(1) {
         let started = Instant::now();
-        let ((w, h), found) = segmenter.detect(&photo, opts.tiling)?;
+        detections = 0;
+        for s in &runtime.segmenters {
+            let ((w, h), found) = s.detect(&photo, opts.tiling)?;
+            photo_size = [w, h];
+            detections += found.len();
+        }
         photo_s.push(started.elapsed().as_secs_f64());
-        photo_size = [w, h];
-        detections = found.len();
     }
     DetectionBench {
         model: export.model,
@@ -282,7 +286,8 @@ pub fn run(opts: &DetectionBenchOptions) -> anyhow::Result<DetectionBench> {
 
 #[derive(Debug, Deserialize)]
 struct RulerTruth {
-    px_per_mm: f64,
+    /// Pixels per millimetre of each ruler drawn (gauges are not listed).
+    px_per_mm: Vec<f64>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -389,8 +394,13 @@ fn score_rulers(
         tally.add(&predicted, &truth_mask, w as usize);
         let rulers: Vec<_> = found.iter().filter(|f| f.class == "ruler").collect();
         if let Some(read) = crate::vision::scale::read(&photo, &rulers)? {
-            let want = 1.0 / t.px_per_mm;
-            errors.push((read - want).abs() / want);
+            // Against the nearest of the rulers drawn (a gauge alone has no scale to read).
+            let error = t
+                .px_per_mm
+                .iter()
+                .map(|px| (read * px - 1.0).abs())
+                .fold(f64::INFINITY, f64::min);
+            errors.push(error);
         }
     }
     errors.sort_by(f64::total_cmp);
@@ -427,7 +437,7 @@ impl DetectionBench {
             self.model, self.version, self.machine, self.tile, self.overlap, self.threshold
         );
         s += &format!(
-            "| timing | median | runs |\n|---|---|---|\n| one 512×512 photo (one tile, regions included) | {:.0} ms | {} |\n| one {}×{} photo ({:.1} MP, read, tiled, regions) | {:.2} s | {} |\n\n",
+            "| timing | median | runs |\n|---|---|---|\n| one 512×512 photo, crack model (one tile, regions included) | {:.0} ms | {} |\n| one {}×{} photo ({:.1} MP, read, tiled, regions; every model of models.toml) | {:.2} s | {} |\n\n",
             self.tile_ms_median,
             self.tile_runs,
             self.photo_size[0],

@@ -58,8 +58,13 @@ pub struct RulerCrop<'a> {
 pub fn mm_per_px(ruler: &RulerCrop) -> Option<f64> {
     let axis = principal_axis(ruler)?;
     let periods = line_periods(ruler, &axis);
-    scale_from_periods(&periods)
+    scale_from_periods(&periods, axis.across)
 }
+
+/// Lines sampled across a ruler, and the longest period looked for (profile samples of 0.5 px:
+/// 10 mm at up to 15 px per mm).
+const MAX_LINES: usize = 48;
+const MAX_LAG: usize = 300;
 
 struct Axis {
     cx: f64,
@@ -143,12 +148,15 @@ fn sample(r: &RulerCrop, x: f64, y: f64) -> Option<f32> {
     )
 }
 
-/// The first clear period (pixels) of the grey profile along each line across the ruler.
-fn line_periods(r: &RulerCrop, axis: &Axis) -> Vec<f64> {
+/// Each line across the ruler whose grey profile repeats: where it crosses (`b`, pixels from
+/// the axis) and its first clear period (pixels).
+fn line_periods(r: &RulerCrop, axis: &Axis) -> Vec<(f64, f64)> {
     let step = 0.5;
     let (a0, a1) = (axis.along.0 + 2.0, axis.along.1 - 2.0);
     let (b0, b1) = axis.across;
     let mut out = Vec::new();
+    // At most MAX_LINES lines, evenly across: enough for the 1-5-10 pattern, bounded work.
+    let spacing = ((b1 - b0 - 2.0) / MAX_LINES as f64).max(1.0);
     let mut b = b0 + 1.0;
     while b <= b1 - 1.0 {
         let mut profile = Vec::new();
@@ -165,9 +173,9 @@ fn line_periods(r: &RulerCrop, axis: &Axis) -> Vec<f64> {
             a += step;
         }
         if let Some(p) = first_period(&profile) {
-            out.push(p * step);
+            out.push((b, p * step));
         }
-        b += 1.0;
+        b += spacing;
     }
     out
 }
@@ -187,7 +195,7 @@ fn first_period(profile: &[f64]) -> Option<f64> {
     if energy < 1e-6 * centred.len() as f64 {
         return None;
     }
-    let max_lag = centred.len() / 4;
+    let max_lag = (centred.len() / 4).min(MAX_LAG);
     let r: Vec<f64> = (0..=max_lag)
         .map(|lag| {
             centred
@@ -215,38 +223,55 @@ fn first_period(profile: &[f64]) -> Option<f64> {
         })
 }
 
-/// Clusters the line periods and reads the millimetre from the 1-5-10 pattern.
-fn scale_from_periods(periods: &[f64]) -> Option<f64> {
-    let mut sorted: Vec<f64> = periods.iter().copied().filter(|p| *p >= 1.5).collect();
-    sorted.sort_by(f64::total_cmp);
+/// Clusters the line periods and reads the millimetre from the 1-5-10 pattern. Ticks grow from
+/// one edge, so lines that repeat every millimetre lie nearer that edge than those repeating
+/// every 5 mm, and those nearer than the 10 mm ones: a reading must keep that order.
+fn scale_from_periods(lines: &[(f64, f64)], (b0, b1): (f64, f64)) -> Option<f64> {
+    let mut sorted: Vec<(f64, f64)> = lines.iter().copied().filter(|l| l.1 >= 3.0).collect();
+    sorted.sort_by(|a, b| a.1.total_cmp(&b.1));
     // Clusters of periods within 6 % of their first member, kept when 3 lines agree.
-    let mut clusters: Vec<Vec<f64>> = Vec::new();
-    for p in sorted {
+    let mut clusters: Vec<Vec<(f64, f64)>> = Vec::new();
+    for line in sorted {
         match clusters.last_mut() {
-            Some(c) if p <= c[0] * 1.06 => c.push(p),
-            _ => clusters.push(vec![p]),
+            Some(c) if line.1 <= c[0].1 * 1.06 => c.push(line),
+            _ => clusters.push(vec![line]),
         }
     }
-    let centres: Vec<f64> = clusters
+    // (period, mean distance of its lines from each edge)
+    let centres: Vec<(f64, f64, f64)> = clusters
         .iter()
         .filter(|c| c.len() >= 3)
         .map(|c| {
-            let mut c = c.clone();
-            c.sort_by(f64::total_cmp);
-            c[c.len() / 2]
+            let mut periods: Vec<f64> = c.iter().map(|l| l.1).collect();
+            periods.sort_by(f64::total_cmp);
+            let b = c.iter().map(|l| l.0).sum::<f64>() / c.len() as f64;
+            (periods[periods.len() / 2], b - b0, b1 - b)
         })
         .collect();
-    for (i, &small) in centres.iter().enumerate() {
-        for &large in &centres[i + 1..] {
-            let ratio = large / small;
-            if (ratio - 5.0).abs() < 0.3 {
-                return Some(1.0 / small); // 1 mm and 5 mm ticks
+    let near = |target: f64| {
+        centres
+            .iter()
+            .find(|c| (c.0 / target - 1.0).abs() < 0.06)
+            .copied()
+    };
+    let ordered = |steps: &[(f64, f64, f64)]| {
+        let from_first = steps.windows(2).all(|w| w[0].1 < w[1].1);
+        let from_second = steps.windows(2).all(|w| w[0].2 < w[1].2);
+        from_first || from_second
+    };
+    // Millimetre ticks resolved: periods of 1, 5 and 10 mm, in order from the edge.
+    for &mm in &centres {
+        if let (Some(five), Some(ten)) = (near(5.0 * mm.0), near(10.0 * mm.0)) {
+            if ordered(&[mm, five, ten]) {
+                return Some(1.0 / mm.0);
             }
-            if (ratio - 10.0).abs() < 0.5 {
-                return Some(1.0 / small); // 1 mm and 10 mm ticks
-            }
-            if (ratio - 2.0).abs() < 0.12 && small >= 8.0 {
-                return Some(5.0 / small); // 5 mm and 10 mm ticks (millimetres unresolved)
+        }
+    }
+    // Millimetres blurred away: 5 and 10 mm, nothing finer repeating, in order.
+    if let Some(&five) = centres.first().filter(|c| c.0 >= 8.0) {
+        if let Some(ten) = near(2.0 * five.0) {
+            if ordered(&[five, ten]) {
+                return Some(5.0 / five.0);
             }
         }
     }
