@@ -91,21 +91,12 @@ pub async fn list_models(
     let known: Vec<&str> = known.iter().map(String::as_str).collect();
     let classes = crate::vision::detect::coverage(&known, &runtime.segmenters)
         .into_iter()
-        .map(|(class, model)| {
-            let model = model.and_then(|name| {
-                runtime
-                    .segmenters
-                    .iter()
-                    .find(|s| s.name == name)
-                    .map(|s| format!("{}@{}", s.name, s.version))
-            });
-            ClassCoverage {
-                class: class.to_string(),
-                note: model.is_none().then(|| {
-                    "no bundled model: import its detections (detection: external)".to_string()
-                }),
-                model,
-            }
+        .map(|(class, model)| ClassCoverage {
+            class: class.to_string(),
+            note: model.is_none().then(|| {
+                "no bundled model: import its detections (detection: external)".to_string()
+            }),
+            model: model.map(|s| format!("{}@{}", s.name, s.version)),
         })
         .collect();
     Ok(Json(ModelList { items, classes }))

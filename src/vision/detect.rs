@@ -731,30 +731,27 @@ fn thin(mut img: Vec<u8>, w: usize, h: usize) -> Vec<u8> {
     img
 }
 
-/// The defect classes the service knows and which loaded model, if any, detects each: what
-/// `GET /v1/models` reports ("corrosion: no bundled model").
+/// The classes the service knows (and any other a model reports), each with the first loaded
+/// model that detects it, if any: what `GET /v1/models` reports ("corrosion: no bundled model").
 pub fn coverage<'a>(
     known: &[&'a str],
     segmenters: &'a [std::sync::Arc<Segmenter>],
-) -> Vec<(&'a str, Option<&'a str>)> {
-    let mut by_class: HashMap<&str, &str> = HashMap::new();
+) -> Vec<(&'a str, Option<&'a Segmenter>)> {
+    let mut by_class: HashMap<&str, &Segmenter> = HashMap::new();
+    let mut extra: Vec<&str> = Vec::new();
     for s in segmenters {
         for r in &s.reported {
-            by_class.entry(r.class.as_str()).or_insert(s.name.as_str());
-        }
-    }
-    let mut out: Vec<(&str, Option<&str>)> = known
-        .iter()
-        .map(|c| (*c, by_class.get(c).copied()))
-        .collect();
-    for s in segmenters {
-        for r in &s.reported {
-            if !known.contains(&r.class.as_str()) && !out.iter().any(|(c, _)| *c == r.class) {
-                out.push((r.class.as_str(), Some(s.name.as_str())));
+            by_class.entry(r.class.as_str()).or_insert(s);
+            if !known.contains(&r.class.as_str()) && !extra.contains(&r.class.as_str()) {
+                extra.push(r.class.as_str());
             }
         }
     }
-    out
+    known
+        .iter()
+        .chain(&extra)
+        .map(|c| (*c, by_class.get(c).copied()))
+        .collect()
 }
 
 #[cfg(test)]
