@@ -14,7 +14,9 @@ use rand::Rng;
 use serde_json::Value;
 
 const ENV: &[(&str, &str)] = &[
-    ("TRESTLE_QUEUE__LEASE_SECS", "2"),
+    // Long enough for a detect task of a debug build (both models on 4 tiles) to keep its lease
+    // on a loaded 2-core machine; a restart requeues the killed tasks whatever the lease.
+    ("TRESTLE_QUEUE__LEASE_SECS", "10"),
     ("TRESTLE_QUEUE__POLL_INTERVAL_MS", "50"),
     // Keep the index and match work that follows each upload small.
     ("TRESTLE_MATCHING__MAX_FEATURES", "400"),
