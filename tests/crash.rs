@@ -28,8 +28,9 @@ const ENV: &[(&str, &str)] = &[
 async fn upload_until_killed(remote: Remote, survey: i64, seed: u32) -> HashMap<i64, String> {
     let mut acked = HashMap::new();
     for batch in 0u32.. {
+        // One detection tile each (512 px): the detect, index and match work stays small.
         let photos: Vec<Vec<u8>> = (0..3)
-            .map(|i| jpeg(800, 600, seed * 10_000 + batch * 10 + i))
+            .map(|i| jpeg(512, 384, seed * 10_000 + batch * 10 + i))
             .collect();
         let files: Vec<(&str, &[u8])> = photos.iter().map(|p| ("p.jpg", p.as_slice())).collect();
         let Ok(response) = remote.upload(survey, &files).await else {
