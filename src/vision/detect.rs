@@ -494,13 +494,7 @@ pub fn regions(
     class: &str,
     min_area: u64,
 ) -> Result<Vec<Found>, DetectError> {
-    let mut image = Mat::new_rows_cols_with_default(
-        height as i32,
-        width as i32,
-        CV_8U,
-        opencv::core::Scalar::all(0.0),
-    )?;
-    image.data_bytes_mut()?.copy_from_slice(binary);
+    let image = mask_mat(binary, width as usize, height as usize)?;
     let mut labels = Mat::default();
     let mut stats = Mat::default();
     let mut centroids = Mat::default();
@@ -588,11 +582,21 @@ fn tight_box(crop: &[u8], w: u32, h: u32) -> Option<[u32; 4]> {
     (x0 != u32::MAX).then(|| [x0, y0, x1 - x0 + 1, y1 - y0 + 1])
 }
 
+/// A row-major 8-bit buffer as an OpenCV matrix of `height` rows.
+fn mask_mat(data: &[u8], width: usize, height: usize) -> Result<Mat, DetectError> {
+    let mut mat = Mat::new_rows_cols_with_default(
+        height as i32,
+        width as i32,
+        CV_8U,
+        opencv::core::Scalar::all(0.0),
+    )?;
+    mat.data_bytes_mut()?.copy_from_slice(data);
+    Ok(mat)
+}
+
 /// Outer contours of a crop, simplified (Douglas-Peucker, 1 px), in photo pixels.
 fn outline(crop: &[u8], w: u32, h: u32, x0: u32, y0: u32) -> Result<Vec<Vec<f64>>, DetectError> {
-    let mut mat =
-        Mat::new_rows_cols_with_default(h as i32, w as i32, CV_8U, opencv::core::Scalar::all(0.0))?;
-    mat.data_bytes_mut()?.copy_from_slice(crop);
+    let mat = mask_mat(crop, w as usize, h as usize)?;
     let mut contours: Vector<Vector<Point>> = Vector::new();
     imgproc::find_contours(
         &mat,
@@ -634,13 +638,7 @@ pub fn skeleton_measure(crop: &[u8], w: u32, h: u32) -> Result<(f64, f64), Detec
             padded[(y + 1) * pw + x + 1] = crop[y * w as usize + x];
         }
     }
-    let mut mat = Mat::new_rows_cols_with_default(
-        ph as i32,
-        pw as i32,
-        CV_8U,
-        opencv::core::Scalar::all(0.0),
-    )?;
-    mat.data_bytes_mut()?.copy_from_slice(&padded);
+    let mat = mask_mat(&padded, pw, ph)?;
     let mut dist = Mat::default();
     imgproc::distance_transform(
         &mat,
