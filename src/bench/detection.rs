@@ -249,12 +249,13 @@ pub fn run(opts: &DetectionBenchOptions) -> anyhow::Result<DetectionBench> {
     let mut photo_s = Vec::new();
     let mut photo_size = [0, 0];
     let mut detections = 0;
-    // As the detect task does it: every detection model on the photo, one after the other.
+    // As the detect task does it: the photo read once, every detection model on it in turn.
     for _ in 0..opts.photo_runs.max(1) {
         let started = Instant::now();
         detections = 0;
+        let bgr = read_upright(&photo)?;
         for s in &runtime.segmenters {
-            let ((w, h), found) = s.detect(&photo, opts.tiling)?;
+            let ((w, h), found) = s.detect_image(&bgr, opts.tiling)?;
             photo_size = [w, h];
             detections += found.len();
         }
@@ -360,7 +361,8 @@ fn score_rulers(
     for (image, (name, t)) in truth.iter().enumerate() {
         let photo = dir.join(format!("{name}.jpg"));
         let started = Instant::now();
-        let ((w, h), found) = segmenter.detect(&photo, opts.tiling)?;
+        let bgr = read_upright(&photo)?;
+        let ((w, h), found) = segmenter.detect_image(&bgr, opts.tiling)?;
         tile_ms.push(started.elapsed().as_secs_f64() * 1000.0);
         let ids = image::open(dir.join(format!("{name}.png")))?.to_luma8();
         anyhow::ensure!(ids.dimensions() == (w, h), "{name}: label size");
@@ -393,7 +395,7 @@ fn score_rulers(
         ious.push(per_found);
         tally.add(&predicted, &truth_mask, w as usize);
         let rulers: Vec<_> = found.iter().filter(|f| f.class == "ruler").collect();
-        if let Some(read) = crate::vision::scale::read(&photo, &rulers)? {
+        if let Some(read) = crate::vision::scale::read(&bgr, &rulers)? {
             // Against the nearest of the rulers drawn (a gauge alone has no scale to read).
             let error = t
                 .px_per_mm

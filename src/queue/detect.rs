@@ -36,9 +36,10 @@ impl TaskHandler for Detect {
         let found = queue
             .cpu
             .run(move || -> Result<Vec<NewDetection>, DetectError> {
+                let bgr = crate::vision::detect::read_upright(&path)?;
                 let mut all = Vec::new();
                 for s in &segmenters {
-                    let (size, found) = s.detect(&path, tiling)?;
+                    let (size, found) = s.detect_image(&bgr, tiling)?;
                     all.push((s, size, found));
                 }
                 // A ruler whose ticks can be read gives every detection of the photo its size.
@@ -47,7 +48,7 @@ impl TaskHandler for Detect {
                     .flat_map(|(_, _, found)| found.iter())
                     .filter(|f| super::MASKED_OUT.contains(&f.class.as_str()))
                     .collect();
-                let mm_per_px = crate::vision::scale::read(&path, &rulers)?;
+                let mm_per_px = crate::vision::scale::read(&bgr, &rulers)?;
                 let mut out = Vec::new();
                 for (s, (w, h), found) in all {
                     for f in found {

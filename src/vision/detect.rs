@@ -187,21 +187,17 @@ impl Segmenter {
         })
     }
 
-    /// Reads the photo upright (EXIF orientation applied) and detects in it: the upright size
-    /// and the regions found.
-    pub fn detect(
+    /// Detects in an upright 8-bit BGR photo (read once, then given to every model).
+    pub fn detect_image(
         &self,
-        photo: &Path,
+        bgr: &Mat,
         tiling: Tiling,
     ) -> Result<((u32, u32), Vec<Found>), DetectError> {
-        let bgr = read_upright(photo)?;
+        let size = (bgr.cols() as u32, bgr.rows() as u32);
         if self.task == Task::Instance {
-            let size = (bgr.cols() as u32, bgr.rows() as u32);
-            return Ok((size, self.detect_instances(&bgr)?));
+            return Ok((size, self.detect_instances(bgr)?));
         }
-        let probabilities = self.probabilities(&bgr, tiling)?;
-        drop(bgr);
-        let size = (probabilities.width, probabilities.height);
+        let probabilities = self.probabilities(bgr, tiling)?;
         Ok((size, self.instances(&probabilities)?))
     }
 

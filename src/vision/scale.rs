@@ -5,27 +5,18 @@
 //! only every 5 or 10. The scale is given only when two periods in the ratio 5 (1 and 5 mm) or 2
 //! (5 and 10 mm) agree across several lines; otherwise it is not read (None), never guessed.
 
-/// The photo's scale from its ruler detections (their median where several can be read).
+/// The photo's scale from its ruler detections (their median where several can be read);
+/// `bgr` is the upright photo the detections were made on.
 pub fn read(
-    photo: &std::path::Path,
+    bgr: &opencv::core::Mat,
     rulers: &[&super::detect::Found],
 ) -> Result<Option<f64>, opencv::Error> {
     use opencv::prelude::*;
     if rulers.is_empty() {
         return Ok(None);
     }
-    let Some(path) = photo.to_str() else {
-        return Ok(None);
-    };
-    let grey = opencv::imgcodecs::imread(path, opencv::imgcodecs::IMREAD_GRAYSCALE)?;
-    if grey.empty() {
-        return Ok(None);
-    }
-    let grey = if grey.is_continuous() {
-        grey
-    } else {
-        grey.try_clone()?
-    };
+    let mut grey = opencv::core::Mat::default();
+    opencv::imgproc::cvt_color_def(bgr, &mut grey, opencv::imgproc::COLOR_BGR2GRAY)?;
     let (w, bytes) = (grey.cols() as usize, grey.data_bytes()?);
     let mut readings: Vec<f64> = Vec::new();
     for ruler in rulers {
