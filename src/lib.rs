@@ -7,6 +7,7 @@ pub mod coco;
 pub mod config;
 pub mod error;
 pub mod eval;
+pub mod failpoint;
 pub mod index;
 pub mod queue;
 pub mod render;

@@ -535,6 +535,7 @@ fn init_logging(config: &Config) {
 }
 
 async fn serve(config: Config) -> anyhow::Result<()> {
+    trestle::failpoint::validate().map_err(|e| anyhow::anyhow!("FAILPOINTS: {e}"))?;
     tracing::info!(config = %serde_json::to_string(&config)?, "starting trestle {}", env!("CARGO_PKG_VERSION"));
     let listener = tokio::net::TcpListener::bind(&config.listen).await?;
     let service = Service::start(config).await?;

@@ -88,6 +88,8 @@ impl TaskHandler for Index {
             .write_features(image_id, features.encode())
             .await
             .map_err(|e| TaskError::Transient(format!("writing features: {e}")))?;
+        crate::failpoint::hit(crate::failpoint::INDEX_AFTER_FEATURES)
+            .map_err(|e| TaskError::Transient(e.to_string()))?;
         let mut tx = ctx.begin().await?;
         let words = bag.map(|b| b.encode());
         let cnn = cnn.map(|v| crate::vision::descriptor::encode(&v));

@@ -134,6 +134,8 @@ pub async fn accept(
     for (_, blob, ..) in &checked {
         queue.blobs.persist(blob).await.map_err(StoreError::Io)?;
     }
+    crate::failpoint::hit(crate::failpoint::BLOB_AFTER_RENAME)
+        .map_err(|e| StoreError::Io(e.into()))?;
     let mut tx = begin_write(&queue.pool).await?;
     let mut accepted = Vec::with_capacity(checked.len());
     for (file_name, blob, format, width, height) in checked {

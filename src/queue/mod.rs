@@ -102,6 +102,10 @@ impl CpuPool {
             .expect("cpu pool is never closed");
         tokio::task::spawn_blocking(move || {
             let _permit = permit;
+            if let Err(e) = crate::failpoint::hit(crate::failpoint::CPU_JOB) {
+                // A job has no error channel of its own: an injected error fails it as a panic does.
+                panic!("{e}");
+            }
             f()
         })
         .await
@@ -159,6 +163,8 @@ impl TaskContext {
             tx.rollback().await?;
             return Err(TaskError::LeaseLost);
         }
+        crate::failpoint::hit(crate::failpoint::TASK_BEFORE_COMMIT)
+            .map_err(|e| TaskError::Transient(e.to_string()))?;
         tx.commit().await?;
         Ok(())
     }

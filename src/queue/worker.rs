@@ -1,13 +1,16 @@
 //! Worker loops: claim, run with a heartbeat, record the outcome; stop cleanly on shutdown.
 
 use std::collections::HashMap;
+use std::panic::AssertUnwindSafe;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use futures_util::FutureExt;
 use tokio::task::JoinSet;
 use tokio_util::sync::CancellationToken;
 
 use super::{Queue, TaskContext, TaskError, TaskHandler};
+use crate::failpoint;
 use crate::store::tasks::{self, Lease, Task};
 use crate::store::{begin_write, images};
 
@@ -114,13 +117,21 @@ async fn run_one(
         tracing::info_span!("task", task_id = task.id, kind = %task.kind, attempt = task.attempts);
     let started = Instant::now();
     let outcome = {
-        let work = handler.run(ctx, &task);
+        // A panicking handler fails its attempt (retried like any transient error) instead of
+        // taking the worker loop down with it.
+        let work = AssertUnwindSafe(async {
+            failpoint::hit(failpoint::TASK_RUN).map_err(|e| TaskError::Transient(e.to_string()))?;
+            handler.run(ctx, &task).await
+        })
+        .catch_unwind();
         tokio::pin!(work);
         let mut beat = tokio::time::interval(Duration::from_millis((lease_ms / 3).max(50) as u64));
         beat.tick().await;
         loop {
             tokio::select! {
-                result = &mut work => break Outcome::Finished(result),
+                result = &mut work => break Outcome::Finished(result.unwrap_or_else(|panic| {
+                    Err(TaskError::Transient(format!("the handler panicked: {}", panic_message(panic.as_ref()))))
+                })),
                 _ = beat.tick() => match tasks::heartbeat(&ctx.queue.pool, task.id, &ctx.owner, lease_ms).await {
                     Ok(Lease::Held) => {}
                     Ok(Lease::CancelRequested) => break Outcome::Canceled,
@@ -166,6 +177,14 @@ async fn run_one(
         // The lease runs out and recovery requeues the task.
         tracing::error!(parent: &span, error = %e, "recording the task's outcome failed");
     }
+}
+
+fn panic_message(panic: &(dyn std::any::Any + Send)) -> &str {
+    panic
+        .downcast_ref::<&str>()
+        .copied()
+        .or_else(|| panic.downcast_ref::<String>().map(String::as_str))
+        .unwrap_or("(no message)")
 }
 
 async fn record_failure(

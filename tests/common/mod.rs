@@ -641,3 +641,63 @@ pub fn simulate_uav(dir: &Path, photos: usize, seed: u64) {
     };
     trestle::simulate::run(&options).unwrap();
 }
+
+/// Waits until no task is left; fails only when no task finishes for a minute (a long run
+/// leaves minutes of queued work, and the overlap-graph closure adds work as it goes: neither is
+/// a hang).
+pub async fn wait_all_finished(remote: &Remote) -> Value {
+    let count = |status: &'static str| async move {
+        remote
+            .get_json(&format!("/v1/tasks?status={status}&limit=1"))
+            .await["total"]
+            .as_i64()
+            .unwrap()
+    };
+    let mut finished = -1;
+    let mut progress_at = Instant::now();
+    loop {
+        let pending = count("enqueued").await + count("processing").await;
+        if pending == 0 {
+            return remote.get_json("/v1/tasks?limit=1000").await;
+        }
+        let done = count("succeeded").await + count("failed").await + count("canceled").await;
+        if done != finished {
+            finished = done;
+            progress_at = Instant::now();
+        }
+        assert!(
+            progress_at.elapsed() < Duration::from_secs(60),
+            "no task finished for a minute: {pending} left"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+pub fn files_under(dir: &Path) -> Vec<std::path::PathBuf> {
+    let mut out = vec![];
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
+            if e.file_type().unwrap().is_dir() {
+                stack.push(e.path());
+            } else {
+                out.push(e.path());
+            }
+        }
+    }
+    out
+}
+
+impl Server {
+    /// Waits up to `limit` for the process to end by itself; its exit code, None if it still runs.
+    pub fn wait_exit(&mut self, limit: Duration) -> Option<i32> {
+        let started = Instant::now();
+        while started.elapsed() < limit {
+            if let Some(status) = self.child.try_wait().unwrap() {
+                return Some(status.code().unwrap_or(-1));
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        None
+    }
+}
