@@ -102,9 +102,15 @@ enum Command {
         /// also trying pairs predicted to bring defects together),
         /// votes-only (the paper's rule: votes from ratio-test matches, no geometric check),
         /// no-transitive (without closing the overlap graph), closure-any (closing it through
-        /// every shared partner, predicted overlap or not).
+        /// every shared partner, predicted overlap or not), load (the defaults, with wrk on the
+        /// read endpoints while the survey processes; needs `apt-get install wrk`).
         #[arg(long, default_value = "retrieval,exhaustive")]
         variants: String,
+        /// The `load` variant: how long wrk runs, and with how many connections.
+        #[arg(long, default_value_t = 30)]
+        load_seconds: u64,
+        #[arg(long, default_value_t = 32)]
+        load_connections: u32,
         /// Markdown report; a .json beside it holds the figures.
         #[arg(long)]
         out: Option<PathBuf>,
@@ -260,6 +266,8 @@ fn main() -> anyhow::Result<()> {
             cameras,
             work,
             variants,
+            load_seconds,
+            load_connections,
             out,
         } => {
             init_logging(&Config {
@@ -317,7 +325,7 @@ fn main() -> anyhow::Result<()> {
                         colmap = Some(base.clone());
                         continue;
                     }
-                    "retrieval" => {}
+                    "retrieval" | "load" => {}
                     "exhaustive" => config.matching.top_k = usize::MAX,
                     "k20" => config.matching.top_k = 20,
                     "gps" => config.matching.gps_radius_m = 2.5,
@@ -356,12 +364,27 @@ fn main() -> anyhow::Result<()> {
                 work,
                 variants: list,
                 colmap,
+                load: trestle::bench::load::LoadOptions {
+                    seconds: load_seconds,
+                    connections: load_connections,
+                },
             };
             let result = tokio::runtime::Builder::new_multi_thread()
                 .enable_all()
                 .build()?
                 .block_on(trestle::bench::run(&options))?;
-            write_report(&result.markdown(), &result, out.as_deref())
+            write_report(&result.markdown(), &result, out.as_deref())?;
+            let errors: u64 = result
+                .variants
+                .iter()
+                .filter_map(|v| v.load.as_ref())
+                .map(|l| l.errors.total())
+                .sum();
+            anyhow::ensure!(
+                errors == 0,
+                "the load run had {errors} errors (see the report)"
+            );
+            Ok(())
         }
         Command::BenchDetection {
             data,

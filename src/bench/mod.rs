@@ -6,6 +6,7 @@
 pub mod cameras;
 pub mod colmap;
 pub mod detection;
+pub mod load;
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -28,6 +29,8 @@ pub struct BenchOptions {
     pub variants: Vec<(String, Config)>,
     /// Also run COLMAP on the same photos, with the feature budget of this config.
     pub colmap: Option<Config>,
+    /// For the variant named `load`: wrk on the read endpoints while the survey processes.
+    pub load: load::LoadOptions,
 }
 
 #[derive(Debug, Serialize)]
@@ -50,6 +53,8 @@ pub struct VariantResult {
     pub exhaustive_pairs: i64,
     pub stages: Vec<StageTiming>,
     pub report: Report,
+    /// The `load` variant only.
+    pub load: Option<load::LoadResult>,
 }
 
 #[derive(Debug, Serialize)]
@@ -294,6 +299,7 @@ async fn run_variant(
     work: &Path,
     label: &str,
     mut config: Config,
+    load: Option<load::LoadOptions>,
 ) -> anyhow::Result<VariantResult> {
     let data = work.join(label);
     if data.exists() {
@@ -304,8 +310,20 @@ async fn run_variant(
     let running = serve(config).await?;
     let truth: CocoFile = serde_json::from_slice(&std::fs::read(input.join("truth.json"))?)?;
     let started = Instant::now();
-    let (asset, photos) =
-        process(&running.client, input, &format!("bench {label}"), &truth).await?;
+    let name = format!("bench {label}");
+    let processing = process(&running.client, input, &name, &truth);
+    let (asset, photos, load) = match load {
+        Some(opts) => {
+            let (processed, loaded) =
+                tokio::join!(processing, load::run(&running.client, work, opts));
+            let (asset, photos) = processed?;
+            (asset, photos, Some(loaded?))
+        }
+        None => {
+            let (asset, photos) = processing.await?;
+            (asset, photos, None)
+        }
+    };
     let wall = started.elapsed().as_secs_f64();
     let report = score(&running.client, asset, input, &truth).await?;
     let service = &running.service;
@@ -352,6 +370,7 @@ async fn run_variant(
         exhaustive_pairs: n * (n - 1) / 2,
         stages,
         report,
+        load,
     })
 }
 
@@ -372,7 +391,8 @@ pub async fn run(opts: &BenchOptions) -> anyhow::Result<BenchResult> {
     let mut variants = Vec::new();
     for (label, config) in &opts.variants {
         eprintln!("bench: running {label}");
-        variants.push(run_variant(&opts.input, &opts.work, label, config.clone()).await?);
+        let load = (label == "load").then_some(opts.load);
+        variants.push(run_variant(&opts.input, &opts.work, label, config.clone(), load).await?);
     }
     let peak = peak_rss_mib();
     let colmap = match &opts.colmap {
@@ -453,6 +473,10 @@ impl BenchResult {
                 c.pairs_verified,
                 rt
             ));
+        }
+        for v in self.variants.iter().filter_map(|v| v.load.as_ref()) {
+            out.push('\n');
+            out.push_str(&v.markdown());
         }
         for v in &self.variants {
             out.push_str(&format!("\n## {}\n\n| stage | tasks | median ms | p95 ms | total s |\n|---|---|---|---|---|\n", v.label));
