@@ -492,11 +492,18 @@ fn decode_counts(s: &str) -> Result<Vec<u32>, MaskError> {
                     "the string ends inside a number".into(),
                 ));
             };
-            if !(48..48 + 64).contains(&byte) || k > 12 {
+            if !(48..48 + 64).contains(&byte) {
                 return Err(MaskError::BadCounts(format!(
                     "unexpected character {:?}",
                     byte as char
                 )));
+            }
+            // Seven characters hold 35 bits, more than any run of a u32 count or its
+            // difference needs; a longer number would shift past the i64 (found by fuzzing).
+            if k == 7 {
+                return Err(MaskError::BadCounts(
+                    "a number longer than 7 characters".into(),
+                ));
             }
             let c = i64::from(byte - 48);
             x |= (c & 0x1f) << (5 * k);
@@ -610,6 +617,8 @@ mod tests {
         );
         assert!(Mask::from_rle([3, 4], "4\u{7f}").is_err());
         assert!(Mask::from_rle([3, 4], "99999999999999999").is_err());
+        // 13 continued digits then a negative end: shifted past 64 bits (a fuzzing find).
+        assert!(Mask::from_rle([80, 80], "PPPPPPPPPPPPPP@").is_err());
         assert!(matches!(
             Mask::new(100_000, 100_000),
             Err(MaskError::TooLarge(_))

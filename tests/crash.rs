@@ -77,6 +77,18 @@ fn kill_nine_while_uploading_loses_nothing_acknowledged() {
     let db = dir.path().join("trestle.db");
     let rt = tokio::runtime::Runtime::new().unwrap();
     let mut rng = rand::thread_rng();
+    // A simulated survey with its truth imported is processed through the crashes too; its
+    // chains must come out as those of a clean run on the same photos with the same settings.
+    let sim = tempfile::tempdir().unwrap();
+    simulate_uav(sim.path(), 8, 9);
+    let clean_dir = tempfile::tempdir().unwrap();
+    let clean = Server::start(clean_dir.path(), ENV);
+    let clean_asset = rt.block_on(import_survey(&clean, sim.path()));
+    rt.block_on(wait_all_finished(&clean));
+    let expected = chain_partition(&rt.block_on(export(&clean, clean_asset)));
+    drop(clean);
+    assert!(!expected.is_empty(), "the simulated survey has chains");
+    let mut sim_asset = None;
     let mut acked: HashMap<i64, String> = HashMap::new();
     let mut survey = None;
     let cycles = env_count("CRASH_CYCLES", 6);
@@ -98,6 +110,7 @@ fn kill_nine_while_uploading_loses_nothing_acknowledged() {
         }
         let mut server = Server::start(dir.path(), ENV);
         let s = *survey.get_or_insert_with(|| rt.block_on(server.new_survey()));
+        sim_asset.get_or_insert_with(|| rt.block_on(import_survey(&server, sim.path())));
         let running: Vec<_> = (0..uploaders)
             .map(|u| {
                 rt.spawn(upload_until_killed(
@@ -129,7 +142,22 @@ fn kill_nine_while_uploading_loses_nothing_acknowledged() {
     );
 
     let server = Server::start(dir.path(), ENV);
+    let sim_done_before = rt.block_on(async {
+        let p = server
+            .get_json(&format!("/v1/assets/{}/progress", sim_asset.unwrap()))
+            .await;
+        p["tasks_pending"].clone()
+    });
     let tasks = rt.block_on(wait_all_finished(&server));
+    let got = chain_partition(&rt.block_on(export(&server, sim_asset.unwrap())));
+    eprintln!(
+        "the simulated survey: {} chains, {sim_done_before} of its tasks were left after the last crash",
+        got.len()
+    );
+    assert_eq!(
+        got, expected,
+        "the simulated survey's chains after the crashes equal those of a clean run"
+    );
     rt.block_on(async {
         for (id, sha) in &acked {
             let r = client()
@@ -258,6 +286,10 @@ fn chain_partition(export: &trestle::coco::CocoFile) -> std::collections::BTreeS
         .collect()
 }
 
+async fn export(remote: &Remote, asset: i64) -> trestle::coco::CocoFile {
+    serde_json::from_value(remote.get_json(&format!("/v1/assets/{asset}/export")).await).unwrap()
+}
+
 async fn import_survey(remote: &Remote, sim: &Path) -> i64 {
     let asset = remote
         .post_json("/v1/assets", serde_json::json!({"name": "bridge"}))
@@ -313,8 +345,7 @@ fn a_restart_in_the_middle_changes_no_result() {
     let export_of = |server: &Server, asset: i64| -> trestle::coco::CocoFile {
         rt.block_on(async {
             wait_all_finished(server).await;
-            serde_json::from_value(server.get_json(&format!("/v1/assets/{asset}/export")).await)
-                .unwrap()
+            export(server, asset).await
         })
     };
 

@@ -36,9 +36,25 @@ pub struct Exif {
 const XMP_SCAN_BYTES: u64 = 512 * 1024;
 
 pub fn read(path: &Path) -> std::io::Result<Exif> {
-    let mut out = Exif::default();
     let file = std::fs::File::open(path)?;
-    if let Ok(exif) = exif::Reader::new().read_from_container(&mut BufReader::new(file)) {
+    let mut head = Vec::new();
+    std::fs::File::open(path)?
+        .take(XMP_SCAN_BYTES)
+        .read_to_end(&mut head)?;
+    Ok(parse(&mut BufReader::new(file), &head))
+}
+
+/// The metadata of a photo held in memory (the fuzz target's entry point).
+pub fn from_bytes(bytes: &[u8]) -> Exif {
+    let head = &bytes[..bytes.len().min(XMP_SCAN_BYTES as usize)];
+    parse(&mut std::io::Cursor::new(bytes), head)
+}
+
+/// EXIF from the container, DJI gimbal angles from the XMP in its first bytes; whatever is
+/// unreadable or absurd stays unknown.
+fn parse<R: std::io::BufRead + std::io::Seek>(container: &mut R, head: &[u8]) -> Exif {
+    let mut out = Exif::default();
+    if let Ok(exif) = exif::Reader::new().read_from_container(container) {
         out.captured_at = capture_time(&exif);
         out.gps = gps(&exif);
         out.camera_make = ascii(&exif, Tag::Make);
@@ -49,12 +65,8 @@ pub fn read(path: &Path) -> std::io::Result<Exif> {
             .and_then(|v| u16::try_from(v).ok())
             .filter(|v| (1..=8).contains(v));
     }
-    let mut head = Vec::new();
-    std::fs::File::open(path)?
-        .take(XMP_SCAN_BYTES)
-        .read_to_end(&mut head)?;
-    out.gimbal = dji_gimbal(&head);
-    Ok(out)
+    out.gimbal = dji_gimbal(head);
+    out
 }
 
 fn ascii(exif: &exif::Exif, tag: Tag) -> Option<String> {
