@@ -28,9 +28,10 @@ const ENV: &[(&str, &str)] = &[
 async fn upload_until_killed(remote: Remote, survey: i64, seed: u32) -> HashMap<i64, String> {
     let mut acked = HashMap::new();
     for batch in 0u32.. {
-        // One detection tile each (512 px): the detect, index and match work stays small.
+        // One detection tile each (512 px): the detect, index and match work stays small. Unlike
+        // one another, so matching does not grow with the square of the uploads.
         let photos: Vec<Vec<u8>> = (0..3)
-            .map(|i| jpeg(512, 384, seed * 10_000 + batch * 10 + i))
+            .map(|i| noise_jpeg(512, 384, seed * 10_000 + batch * 10 + i))
             .collect();
         let files: Vec<(&str, &[u8])> = photos.iter().map(|p| ("p.jpg", p.as_slice())).collect();
         let Ok(response) = remote.upload(survey, &files).await else {
@@ -79,8 +80,9 @@ fn kill_nine_while_uploading_loses_nothing_acknowledged() {
     let mut rng = rand::thread_rng();
     // A simulated survey with its truth imported is processed through the crashes too; its
     // chains must come out as those of a clean run on the same photos with the same settings.
+    // (10 photos, seed 4: four cracks seen in several photos.)
     let sim = tempfile::tempdir().unwrap();
-    simulate_uav(sim.path(), 8, 9);
+    simulate_uav(sim.path(), 10, 4);
     let clean_dir = tempfile::tempdir().unwrap();
     let clean = Server::start(clean_dir.path(), ENV);
     let clean_asset = rt.block_on(import_survey(&clean, sim.path()));
@@ -151,8 +153,9 @@ fn kill_nine_while_uploading_loses_nothing_acknowledged() {
     let tasks = rt.block_on(wait_all_finished(&server));
     let got = chain_partition(&rt.block_on(export(&server, sim_asset.unwrap())));
     eprintln!(
-        "the simulated survey: {} chains, {sim_done_before} of its tasks were left after the last crash",
-        got.len()
+        "the simulated survey: {} chains ({} of several photos), {sim_done_before} of its tasks were left after the last crash",
+        got.len(),
+        got.iter().filter(|c| c.len() > 1).count()
     );
     assert_eq!(
         got, expected,

@@ -230,6 +230,23 @@ pub fn picture(w: u32, h: u32, seed: u32) -> image::RgbImage {
     })
 }
 
+/// A photo unlike any other seed's: random 8 px blocks. The [`picture`] patterns of different
+/// seeds are shifted copies of one another, so every pair of them verifies.
+pub fn noise_jpeg(w: u32, h: u32, seed: u32) -> Vec<u8> {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand::rngs::StdRng::seed_from_u64(u64::from(seed));
+    let (bw, bh) = (w.div_ceil(8), h.div_ceil(8));
+    let blocks: Vec<[u8; 3]> = (0..bw * bh).map(|_| rng.gen()).collect();
+    let img = image::RgbImage::from_fn(w, h, |x, y| {
+        image::Rgb(blocks[((y / 8) * bw + x / 8) as usize])
+    });
+    let mut out = std::io::Cursor::new(Vec::new());
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 85)
+        .encode_image(&img)
+        .unwrap();
+    out.into_inner()
+}
+
 pub fn jpeg(w: u32, h: u32, seed: u32) -> Vec<u8> {
     let mut out = std::io::Cursor::new(Vec::new());
     image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 85)
