@@ -24,14 +24,26 @@ const ENV: &[(&str, &str)] = &[
     ("TRESTLE_MATCHING__SEQUENCE_NEIGHBOURS", "1"),
 ];
 
-/// Keeps uploading batches until the server dies; returns what was acknowledged: image id -> sha256.
-async fn upload_until_killed(remote: Remote, survey: i64, seed: u32) -> HashMap<i64, String> {
+/// Each uploader's own photos, in batches of 3; after the last batch it starts again from the
+/// first, so later uploads are acknowledged duplicates and the work stays bounded however many
+/// cycles run (a long run's release build acknowledged 30 000 distinct photos otherwise).
+const BATCHES_PER_UPLOADER: u32 = 10;
+
+/// Keeps uploading batches until the server dies, from batch `next` of the uploader's round;
+/// returns what was acknowledged (image id -> sha256) and the batch to go on with.
+async fn upload_until_killed(
+    remote: Remote,
+    survey: i64,
+    uploader: u32,
+    mut next: u32,
+) -> (HashMap<i64, String>, u32) {
     let mut acked = HashMap::new();
-    for batch in 0u32.. {
+    loop {
+        let batch = next % BATCHES_PER_UPLOADER;
         // One detection tile each (512 px): the detect, index and match work stays small. Unlike
         // one another, so matching does not grow with the square of the uploads.
         let photos: Vec<Vec<u8>> = (0..3)
-            .map(|i| noise_jpeg(512, 384, seed * 10_000 + batch * 10 + i))
+            .map(|i| noise_jpeg(512, 384, uploader * 10_000 + batch * 10 + i))
             .collect();
         let files: Vec<(&str, &[u8])> = photos.iter().map(|p| ("p.jpg", p.as_slice())).collect();
         let Ok(response) = remote.upload(survey, &files).await else {
@@ -49,8 +61,9 @@ async fn upload_until_killed(remote: Remote, survey: i64, seed: u32) -> HashMap<
                 f["image"]["sha256"].as_str().unwrap().to_string(),
             );
         }
+        next += 1;
     }
-    acked
+    (acked, next)
 }
 
 async fn count_processing(db: &Path) -> i64 {
@@ -95,6 +108,7 @@ fn kill_nine_while_uploading_loses_nothing_acknowledged() {
     let mut survey = None;
     let cycles = env_count("CRASH_CYCLES", 6);
     let uploaders = env_count("CRASH_UPLOADERS", 4);
+    let mut next_batch = vec![0u32; uploaders as usize];
     // Kills fall 1 s to this long after each start.
     let window_ms = u64::from(env_count("CRASH_WINDOW_MS", 3000).max(1001));
     let mut interrupted = 0;
@@ -118,19 +132,23 @@ fn kill_nine_while_uploading_loses_nothing_acknowledged() {
                 rt.spawn(upload_until_killed(
                     server.remote.clone(),
                     s,
-                    cycle * 100 + u,
+                    u,
+                    next_batch[u as usize],
                 ))
             })
             .collect();
         std::thread::sleep(Duration::from_millis(rng.gen_range(1000..window_ms)));
         server.kill9();
-        for u in running {
-            acked.extend(rt.block_on(u).unwrap());
+        for (u, running) in running.into_iter().enumerate() {
+            let (got, next) = rt.block_on(running).unwrap();
+            acked.extend(got);
+            next_batch[u] = next;
         }
         interrupted += rt.block_on(count_processing(&db));
     }
     eprintln!(
-        "{} uploads acknowledged by {uploaders} uploaders, {interrupted} tasks killed mid-run over {cycles} crashes",
+        "{} uploads acknowledged ({} photos) by {uploaders} uploaders, {interrupted} tasks killed mid-run over {cycles} crashes",
+        next_batch.iter().sum::<u32>() * 3,
         acked.len()
     );
     assert!(
