@@ -126,7 +126,11 @@ fn kill_nine_while_uploading_loses_nothing_acknowledged() {
         }
         let mut server = Server::start(dir.path(), ENV);
         let s = *survey.get_or_insert_with(|| rt.block_on(server.new_survey()));
-        sim_asset.get_or_insert_with(|| rt.block_on(import_survey(&server, sim.path())));
+        // Half-way, when the uploads are mostly duplicates and the queue has room for it, so
+        // that the later crashes fall on its matching.
+        if cycle == cycles / 2 {
+            sim_asset = Some(rt.block_on(import_survey(&server, sim.path())));
+        }
         let running: Vec<_> = (0..uploaders)
             .map(|u| {
                 rt.spawn(upload_until_killed(
@@ -162,16 +166,20 @@ fn kill_nine_while_uploading_loses_nothing_acknowledged() {
     );
 
     let server = Server::start(dir.path(), ENV);
-    let sim_done_before = rt.block_on(async {
+    let sim_asset = sim_asset.expect("imported half-way");
+    let sim_left = rt.block_on(async {
         let p = server
-            .get_json(&format!("/v1/assets/{}/progress", sim_asset.unwrap()))
+            .get_json(&format!("/v1/assets/{sim_asset}/progress"))
             .await;
         p["tasks_pending"].clone()
     });
     let tasks = rt.block_on(wait_all_finished(&server));
-    let got = chain_partition(&rt.block_on(export(&server, sim_asset.unwrap())));
+    let got = chain_partition(&rt.block_on(export(&server, sim_asset)));
+    let sim_tasks = rt.block_on(server.get_json(&format!("/v1/tasks?asset={sim_asset}&limit=1")))
+        ["total"]
+        .clone();
     eprintln!(
-        "the simulated survey: {} chains ({} of several photos), {sim_done_before} of its tasks were left after the last crash",
+        "the simulated survey: {} chains ({} of several photos); {sim_left} of its {sim_tasks} tasks were left after the last crash",
         got.len(),
         got.iter().filter(|c| c.len() > 1).count()
     );
