@@ -89,17 +89,6 @@ end
     )
 }
 
-async fn pending(client: &Client, asset: i64) -> anyhow::Result<i64> {
-    let p = client
-        .send(
-            reqwest::Method::GET,
-            &format!("/v1/assets/{asset}/progress"),
-            None,
-        )
-        .await?;
-    Ok(p["tasks_pending"].as_i64().unwrap_or(0))
-}
-
 /// Waits for the bench's asset to have photos and queued work, then runs wrk against it.
 pub(super) async fn run(
     client: &Client,
@@ -107,24 +96,14 @@ pub(super) async fn run(
     opts: LoadOptions,
 ) -> anyhow::Result<LoadResult> {
     let (asset, survey, image) = loop {
-        let assets = client
-            .send(reqwest::Method::GET, "/v1/assets?limit=1", None)
-            .await?;
+        let assets = client.get("/v1/assets?limit=1").await?;
         if let Some(asset) = assets["items"][0]["id"].as_i64() {
             let surveys = client
-                .send(
-                    reqwest::Method::GET,
-                    &format!("/v1/assets/{asset}/surveys?limit=1"),
-                    None,
-                )
+                .get(&format!("/v1/assets/{asset}/surveys?limit=1"))
                 .await?;
             if let Some(survey) = surveys["items"][0]["id"].as_i64() {
                 let images = client
-                    .send(
-                        reqwest::Method::GET,
-                        &format!("/v1/surveys/{survey}/images?limit=1"),
-                        None,
-                    )
+                    .get(&format!("/v1/surveys/{survey}/images?limit=1"))
                     .await?;
                 let total = images["total"].as_i64().unwrap_or(0);
                 if let (true, Some(image)) = (total >= 10, images["items"][0]["id"].as_i64()) {
@@ -144,7 +123,7 @@ pub(super) async fn run(
     let script_path = work.join("load.lua");
     std::fs::write(&script_path, script(&endpoints, &client.key))?;
     let threads = crate::config::cores().clamp(1, 4) as u32;
-    let before = pending(client, asset).await?;
+    let before = client.tasks_pending(asset).await?;
     let output = tokio::process::Command::new("wrk")
         .arg(format!("-t{threads}"))
         .arg(format!("-c{}", opts.connections.max(threads)))
@@ -157,7 +136,7 @@ pub(super) async fn run(
         .output()
         .await
         .map_err(|e| anyhow::anyhow!("running wrk (apt-get install -y wrk): {e}"))?;
-    let after = pending(client, asset).await?;
+    let after = client.tasks_pending(asset).await?;
     let stdout = String::from_utf8_lossy(&output.stdout);
     anyhow::ensure!(
         output.status.success(),

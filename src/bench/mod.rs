@@ -123,6 +123,16 @@ impl Client {
         anyhow::ensure!(status.is_success(), "{path}: {status} {v}");
         Ok(v)
     }
+
+    async fn get(&self, path: &str) -> anyhow::Result<Value> {
+        self.send(reqwest::Method::GET, path, None).await
+    }
+
+    /// The asset's tasks not finished yet.
+    async fn tasks_pending(&self, asset: i64) -> anyhow::Result<i64> {
+        let p = self.get(&format!("/v1/assets/{asset}/progress")).await?;
+        Ok(p["tasks_pending"].as_i64().unwrap_or(0))
+    }
 }
 
 /// The service running in process on 127.0.0.1, with a client holding its admin key.
@@ -257,14 +267,7 @@ async fn process(
             .await?;
     }
     loop {
-        let p = client
-            .send(
-                reqwest::Method::GET,
-                &format!("/v1/assets/{asset}/progress"),
-                None,
-            )
-            .await?;
-        if p["tasks_pending"] == 0 {
+        if client.tasks_pending(asset).await? == 0 {
             break;
         }
         tokio::time::sleep(Duration::from_millis(250)).await;
