@@ -1,0 +1,49 @@
+//! The load harness of `trestle bench --variants load` end to end on a small simulated
+//! survey: wrk drives the read endpoints while the survey processes, and every request is
+//! answered without error. (`scripts/bootstrap --test` installs wrk.) The figures themselves
+//! come from the bench (README, reliability), never from a timed test.
+
+mod common;
+
+use common::*;
+use trestle::bench::{load::LoadOptions, BenchOptions};
+
+#[test]
+fn wrk_drives_the_read_endpoints_while_a_survey_processes() {
+    assert!(
+        std::process::Command::new("wrk")
+            .arg("--version")
+            .output()
+            .is_ok(),
+        "wrk is missing: run scripts/bootstrap --test (apt-get install -y wrk)"
+    );
+    let sim = tempfile::tempdir().unwrap();
+    simulate_uav(sim.path(), 12, 4);
+    let work = tempfile::tempdir().unwrap();
+    let options = BenchOptions {
+        input: sim.path().to_path_buf(),
+        work: work.path().to_path_buf(),
+        variants: vec![("load".into(), test_config(work.path()))],
+        colmap: None,
+        load: LoadOptions {
+            seconds: 3,
+            connections: 8,
+        },
+    };
+    let result = tokio::runtime::Runtime::new()
+        .unwrap()
+        .block_on(trestle::bench::run(&options))
+        .unwrap();
+    let variant = &result.variants[0];
+    assert_eq!(variant.photos, 12);
+    let load = variant.load.as_ref().expect("the load variant ran wrk");
+    assert!(load.requests > 50, "wrk sent {} requests", load.requests);
+    assert_eq!(load.errors.total(), 0, "{:?}", load.errors);
+    assert!(load.p50_ms > 0.0 && load.p50_ms <= load.p99_ms && load.p99_ms <= load.max_ms);
+    assert_eq!(load.endpoints.len(), 5);
+    assert!(
+        load.tasks_pending_before > 0,
+        "the load ran while the survey was processing"
+    );
+    assert!(result.markdown().contains("## Load: wrk"));
+}
