@@ -98,6 +98,7 @@ enum Command {
         /// exhaustive (every pair), k20 (top_k 20),
         /// gps (plus photos taken within 2.5 m), gps-nearest (plus the 8 nearest by GPS),
         /// sift (S = S_SIFT), cnn (S = S_CNN), alpha=A (S = A·S_SIFT + (1-A)·S_CNN), k=K (top_k),
+        /// inliers=N (min_inliers),
         /// closure=O (the overlap the closure needs predicted), closure-overlap=O (the same, without
         /// also trying pairs predicted to bring defects together),
         /// votes-only (the paper's rule: votes from ratio-test matches, no geometric check),
@@ -344,6 +345,7 @@ fn main() -> anyhow::Result<()> {
                         match (key, number) {
                             ("alpha", Some(a)) if a <= 1.0 => config.matching.alpha = a,
                             ("k", Some(k)) => config.matching.top_k = k as usize,
+                            ("inliers", Some(n)) => config.matching.min_inliers = n as _,
                             ("closure", Some(o)) if o <= 1.0 => {
                                 config.matching.transitive_min_overlap = o
                             }
