@@ -58,7 +58,6 @@ pub fn hit(_name: &'static str) -> Result<(), Injected> {
     Ok(())
 }
 
-#[cfg_attr(not(debug_assertions), allow(dead_code))]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Action {
     Exit,
@@ -76,7 +75,6 @@ struct Point {
 
 /// Parses `FAILPOINTS`; an unknown name or action is an error, so a typo cannot silently
 /// disarm a test.
-#[cfg_attr(not(debug_assertions), allow(dead_code))]
 fn parse(spec: &str) -> Result<Vec<(&'static str, Point)>, String> {
     let mut points = vec![];
     for item in spec.split(';').map(str::trim).filter(|s| !s.is_empty()) {
@@ -125,11 +123,6 @@ mod armed {
         })
     }
 
-    /// Checks the variable at start-up, so a bad one stops the server instead of a task.
-    pub fn validate() -> Result<(), String> {
-        parse(&std::env::var("FAILPOINTS").unwrap_or_default()).map(|_| ())
-    }
-
     pub fn hit(name: &'static str) -> Result<(), Injected> {
         let action = {
             let mut points = points().lock().unwrap_or_else(|p| p.into_inner());
@@ -155,12 +148,14 @@ mod armed {
     }
 }
 
-/// Refuses a malformed `FAILPOINTS` at start-up (debug builds; release builds have none).
+/// Refuses a malformed `FAILPOINTS` at start-up, so a bad one stops the server instead of a
+/// task (debug builds; release builds have no failure points to arm).
 pub fn validate() -> Result<(), String> {
-    #[cfg(debug_assertions)]
-    return armed::validate();
-    #[cfg(not(debug_assertions))]
-    Ok(())
+    if cfg!(debug_assertions) {
+        parse(&std::env::var("FAILPOINTS").unwrap_or_default()).map(|_| ())
+    } else {
+        Ok(())
+    }
 }
 
 #[cfg(test)]
