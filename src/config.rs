@@ -66,6 +66,9 @@ pub struct MatchingConfig {
     /// … or with a smaller predicted overlap that carries a defect of one photo onto a defect
     /// of the same class in the other (where defect matches come from).
     pub transitive_defects: bool,
+    /// Skip retrieval's candidates that the verified homographies already place apart (by
+    /// the closure's rule above): the photo is placed by the pairs it verifies, in order.
+    pub skip_placed_apart: bool,
     /// Geometric verification (MAGSAC homography / fundamental matrix) and mask agreement.
     /// Off is the paper's rule, kept for comparison: every ratio-test match votes.
     pub verify: bool,
@@ -104,6 +107,7 @@ impl Default for MatchingConfig {
             transitive_min_overlap: 0.15,
             transitive_common: 3,
             transitive_defects: true,
+            skip_placed_apart: true,
             utility_dilate_px: 8,
             vote_dilate_px: 10,
             min_votes: 3,

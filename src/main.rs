@@ -98,8 +98,8 @@ enum Command {
         /// exhaustive (every pair), k20 (top_k 20),
         /// gps (plus photos taken within 2.5 m), gps-nearest (plus the 8 nearest by GPS),
         /// sift (S = S_SIFT), cnn (S = S_CNN), alpha=A (S = A·S_SIFT + (1-A)·S_CNN), k=K (top_k),
-        /// inliers=N (min_inliers),
-        /// closure=O (the overlap the closure needs predicted), closure-overlap=O (the same, without
+        /// inliers=N (min_inliers), no-skip (match every retrieval candidate, even those the
+        /// verified homographies place apart), closure=O (the overlap the closure needs predicted), closure-overlap=O (the same, without
         /// also trying pairs predicted to bring defects together),
         /// votes-only (the paper's rule: votes from ratio-test matches, no geometric check),
         /// no-transitive (without closing the overlap graph), closure-any (closing it through
@@ -327,7 +327,11 @@ fn main() -> anyhow::Result<()> {
                         continue;
                     }
                     "retrieval" | "load" => {}
-                    "exhaustive" => config.matching.top_k = usize::MAX,
+                    "exhaustive" => {
+                        config.matching.top_k = usize::MAX;
+                        config.matching.skip_placed_apart = false;
+                    }
+                    "no-skip" => config.matching.skip_placed_apart = false,
                     "k20" => config.matching.top_k = 20,
                     "gps" => config.matching.gps_radius_m = 2.5,
                     "gps-nearest" => config.matching.gps_nearest = 8,
@@ -354,7 +358,7 @@ fn main() -> anyhow::Result<()> {
                                 config.matching.transitive_defects = false;
                             }
                             _ => anyhow::bail!(
-                                "unknown variant {other:?} (colmap, retrieval, exhaustive, k20, gps, gps-nearest, sift, cnn, alpha=A, k=K, closure=O, closure-overlap=O, votes-only, no-transitive, closure-any)"
+                                "unknown variant {other:?} (colmap, retrieval, exhaustive, no-skip, k20, gps, gps-nearest, sift, cnn, alpha=A, k=K, closure=O, closure-overlap=O, votes-only, no-transitive, closure-any)"
                             ),
                         }
                     }

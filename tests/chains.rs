@@ -170,3 +170,100 @@ async fn closing_the_overlap_graph_finds_the_pairs_retrieval_skipped() {
         assert!(with.contains(p), "{p:?} lost");
     }
 }
+
+/// Matched pairs by file name (the smaller first), and whether each was verified.
+async fn named_pairs(app: &TestApp, asset: i64, surveys: &[i64]) -> Vec<(String, String, bool)> {
+    let mut names: std::collections::HashMap<i64, String> = Default::default();
+    for survey in surveys {
+        let list = app
+            .get(&format!("/v1/surveys/{survey}/images?limit=1000"))
+            .await
+            .json();
+        for i in list["items"].as_array().unwrap() {
+            let name = i["file_name"].as_str().unwrap().to_string();
+            names.insert(i["id"].as_i64().unwrap(), name);
+        }
+    }
+    let mut out: Vec<(String, String, bool)> = pairs(app, asset)
+        .await
+        .into_iter()
+        .map(|(a, b, verified)| {
+            let (a, b) = (names[&a].clone(), names[&b].clone());
+            (a.clone().min(b.clone()), a.max(b), verified)
+        })
+        .collect();
+    out.sort();
+    out
+}
+
+/// A 12-photo flight as two surveys, the last 3 photos a year after the first 9: the pairs of
+/// the later photos, by name.
+async fn later_pairs(app: &TestApp, sim: &std::path::Path) -> Vec<(String, String, bool)> {
+    let names: Vec<String> = (1..=12).map(|i| format!("uav_{i:04}.jpg")).collect();
+    let asset = app
+        .post("/v1/assets", serde_json::json!({"name": "bridge"}))
+        .await
+        .json()["id"]
+        .as_i64()
+        .unwrap();
+    let first = external_survey(app, asset, sim, &names[..9], "2024-05-01").await;
+    let second = external_survey(app, asset, sim, &names[9..], "2025-05-01").await;
+    let later = &names[9..];
+    named_pairs(app, asset, &[first, second])
+        .await
+        .into_iter()
+        .filter(|(a, b, _)| later.contains(a) || later.contains(b))
+        .collect()
+}
+
+#[tokio::test]
+async fn candidates_the_verified_photos_place_apart_are_skipped() {
+    let sim = tempfile::tempdir().unwrap();
+    let dir = sim.path().to_path_buf();
+    tokio::task::spawn_blocking(move || simulate_uav(&dir, 12, 5))
+        .await
+        .unwrap();
+    // Every earlier photo is a candidate and nothing but retrieval proposes pairs. A small
+    // flight's photos nearly all overlap, so the rule asks for half of a footprint here, to give
+    // the placement something to skip.
+    let all = |c: &mut trestle::config::Config| {
+        c.matching.top_k = 1000;
+        c.matching.transitive = false;
+        c.matching.transitive_min_overlap = 0.5;
+        c.matching.transitive_defects = false;
+    };
+    let every = TestApp::start_with(|c| {
+        all(c);
+        c.matching.skip_placed_apart = false;
+    })
+    .await;
+    let every = later_pairs(&every, sim.path()).await;
+    // Each of the 3 later photos with the 9 earlier ones, and with each other.
+    assert_eq!(every.len(), 3 * 9 + 3, "{every:?}");
+
+    let placed = TestApp::start_with(all).await;
+    let placed = later_pairs(&placed, sim.path()).await;
+    assert!(
+        placed.len() < every.len() * 3 / 4,
+        "{} of {} pairs matched: {placed:?}",
+        placed.len(),
+        every.len()
+    );
+    // Nothing that truly overlaps more than the rule asks for is lost.
+    let truth: trestle::eval::OverlapTruth =
+        serde_json::from_slice(&std::fs::read(sim.path().join("overlaps.json")).unwrap()).unwrap();
+    let mut kept = 0;
+    for p in truth.pairs.iter().filter(|p| p.overlap >= 0.6) {
+        let (a, b) = (p.a.clone().min(p.b.clone()), p.a.clone().max(p.b.clone()));
+        let verified = (a, b, true);
+        if every.contains(&verified) {
+            assert!(
+                placed.contains(&verified),
+                "{verified:?} ({:.2} overlap) lost: {placed:?}",
+                p.overlap
+            );
+            kept += 1;
+        }
+    }
+    assert!(kept >= 3, "only {kept} later pairs overlap by 60 % or more");
+}

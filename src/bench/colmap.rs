@@ -17,8 +17,8 @@ use crate::eval::{overlap_score, OverlapTruth, Score};
 pub struct ColmapResult {
     pub version: String,
     pub photos: usize,
-    pub extract_s: f64,
-    pub match_s: f64,
+    pub extract: Timing,
+    pub matching: Timing,
     pub pairs_matched: usize,
     /// Pairs with at least `min_inliers` geometrically verified matches.
     pub pairs_verified: usize,
@@ -36,8 +36,28 @@ fn pair_ids(pair_id: i64) -> (i64, i64) {
     ((pair_id - b) / 2_147_483_647, b)
 }
 
-fn colmap(args: &[&str], log: &Path) -> anyhow::Result<f64> {
+/// CPU seconds (user + system) of this process's waited-for children so far.
+fn children_cpu_s() -> f64 {
+    // SAFETY: getrusage only writes the struct it is given.
+    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+    if unsafe { libc::getrusage(libc::RUSAGE_CHILDREN, &mut u) } != 0 {
+        return 0.0;
+    }
+    let secs = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 / 1e6;
+    secs(u.ru_utime) + secs(u.ru_stime)
+}
+
+/// Wall and CPU seconds of one step.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Timing {
+    pub wall_s: f64,
+    /// user + system over all its threads: what the step costs whatever else runs meanwhile.
+    pub cpu_s: f64,
+}
+
+fn colmap(args: &[&str], log: &Path) -> anyhow::Result<Timing> {
     let started = Instant::now();
+    let cpu = children_cpu_s();
     let out = Command::new("colmap").args(args).output().map_err(|e| {
         anyhow::anyhow!("colmap: {e} (install it with `apt-get install -y colmap`)")
     })?;
@@ -49,7 +69,10 @@ fn colmap(args: &[&str], log: &Path) -> anyhow::Result<f64> {
         out.status,
         log.display()
     );
-    Ok(started.elapsed().as_secs_f64())
+    Ok(Timing {
+        wall_s: started.elapsed().as_secs_f64(),
+        cpu_s: children_cpu_s() - cpu,
+    })
 }
 
 /// Runs COLMAP on `input/photos` in `work/colmap` (wiped first) with the feature budget our
@@ -86,7 +109,7 @@ pub async fn run(
         max_image_size.to_string(),
         min_inliers.to_string(),
     );
-    let extract_s = colmap(
+    let extract = colmap(
         &[
             "feature_extractor",
             "--database_path",
@@ -104,7 +127,7 @@ pub async fn run(
         ],
         &dir.join("feature_extractor.log"),
     )?;
-    let match_s = colmap(
+    let matching = colmap(
         &[
             "exhaustive_matcher",
             "--database_path",
@@ -154,8 +177,8 @@ pub async fn run(
     Ok(ColmapResult {
         version,
         photos: images.len(),
-        extract_s,
-        match_s,
+        extract,
+        matching,
         pairs_matched: pairs_matched as usize,
         pairs_verified: names.len(),
         min_inliers,

@@ -461,7 +461,7 @@ impl BenchResult {
         if let Some(c) = &self.colmap {
             let rt = pr(c.retrieval);
             out.push_str(&format!(
-                "\n## Peer: {}\n\nCPU SIFT (max_num_features {}, long side {} px; {:.0} keypoints kept per photo), exhaustive matching with its own geometric verification (a pair counts at {} inliers or more), {} threads.\n\n| photos | extract s | match s | total s | pairs matched | verified | retrieval P/R |\n|---|---|---|---|---|---|---|\n| {} | {:.1} | {:.1} | {:.1} | {} | {} | {} |\n",
+                "\n## Peer: {}\n\nCPU SIFT (max_num_features {}, long side {} px; {:.0} keypoints kept per photo), exhaustive matching with its own geometric verification (a pair counts at {} inliers or more), {} threads. Wall seconds, and CPU seconds (user + system, all threads).\n\n| photos | extract s (CPU) | match s (CPU) | total s (CPU) | pairs matched | verified | retrieval P/R |\n|---|---|---|---|---|---|---|\n| {} | {:.1} ({:.1}) | {:.1} ({:.1}) | {:.1} ({:.1}) | {} | {} | {} |\n",
                 c.version,
                 c.max_features,
                 c.max_image_size,
@@ -469,9 +469,12 @@ impl BenchResult {
                 c.min_inliers,
                 crate::config::cores(),
                 c.photos,
-                c.extract_s,
-                c.match_s,
-                c.extract_s + c.match_s,
+                c.extract.wall_s,
+                c.extract.cpu_s,
+                c.matching.wall_s,
+                c.matching.cpu_s,
+                c.extract.wall_s + c.matching.wall_s,
+                c.extract.cpu_s + c.matching.cpu_s,
                 c.pairs_matched,
                 c.pairs_verified,
                 rt

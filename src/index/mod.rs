@@ -4,6 +4,7 @@
 
 pub mod bow;
 pub mod closure;
+pub mod placement;
 pub mod vocabulary;
 
 use std::collections::HashSet;
@@ -73,16 +74,51 @@ fn metres((lat1, lon1): (f64, f64), (lat2, lon2): (f64, f64)) -> f64 {
     6_371_000.0 * 2.0 * a.sqrt().asin()
 }
 
-/// The candidates of `me` among `others`: the top-k by fused score (each score standardised
-/// over `others` first; the raw fused score must reach `min_score`),
-/// its capture-sequence neighbours in the same survey, and photos taken nearby. Without any
-/// score (no vocabulary, no CNN) every photo is a candidate.
+/// The candidates of `me` among `others`, in the order worth trying: its capture-sequence
+/// neighbours in the same survey (nearest first), photos taken nearby (nearest first), then the
+/// top-k by fused score (best first; each score standardised over `others` first, and the raw
+/// fused score must reach `min_score`). Without any score (no vocabulary, no CNN) every photo
+/// is a candidate.
 pub fn candidates(me: &Photo, others: &[Photo], survey: &[Photo], r: &Ranking) -> Vec<i64> {
     if others
         .iter()
         .all(|o| fused(o.s_sift, o.s_cnn, r.alpha).is_none())
     {
         return others.iter().map(|o| o.id).collect();
+    }
+    let allowed: HashSet<i64> = others.iter().map(|o| o.id).collect();
+    let mut out: Vec<i64> = Vec::new();
+    let push = |id: i64, out: &mut Vec<i64>| {
+        if allowed.contains(&id) && !out.contains(&id) {
+            out.push(id);
+        }
+    };
+    let mut sequence: Vec<&Photo> = survey
+        .iter()
+        .filter(|p| p.survey_id == me.survey_id)
+        .collect();
+    sequence.sort_by(|a, b| a.order.cmp(&b.order));
+    if let Some(pos) = sequence.iter().position(|p| p.id == me.id) {
+        for step in 1..=r.sequence_neighbours {
+            if let Some(before) = pos.checked_sub(step) {
+                push(sequence[before].id, &mut out);
+            }
+            if let Some(after) = sequence.get(pos + step) {
+                push(after.id, &mut out);
+            }
+        }
+    }
+    if let Some(here) = me.gps {
+        let mut by_distance: Vec<(f64, i64)> = others
+            .iter()
+            .filter_map(|o| o.gps.map(|g| (metres(here, g), o.id)))
+            .collect();
+        by_distance.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        for (i, &(d, id)) in by_distance.iter().enumerate() {
+            if i < r.gps_nearest || (r.gps_radius_m > 0.0 && d <= r.gps_radius_m) {
+                push(id, &mut out);
+            }
+        }
     }
     // Ranked by the fusion of standardised scores: S_SIFT and S_CNN spread very differently
     // (here about 0.3 against 0.05), so raw weights would not mean what `alpha` says.
@@ -103,39 +139,9 @@ pub fn candidates(me: &Photo, others: &[Photo], survey: &[Photo], r: &Ranking) -
         })
         .collect();
     scored.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
-    let mut chosen: HashSet<i64> = scored.iter().take(r.top_k).map(|(_, id)| *id).collect();
-    let mut sequence: Vec<&Photo> = survey
-        .iter()
-        .filter(|p| p.survey_id == me.survey_id)
-        .collect();
-    sequence.sort_by(|a, b| a.order.cmp(&b.order));
-    if let Some(pos) = sequence.iter().position(|p| p.id == me.id) {
-        let lo = pos.saturating_sub(r.sequence_neighbours);
-        let hi = (pos + r.sequence_neighbours).min(sequence.len() - 1);
-        chosen.extend(sequence[lo..=hi].iter().map(|p| p.id));
+    for &(_, id) in scored.iter().take(r.top_k) {
+        push(id, &mut out);
     }
-    if let Some(here) = me.gps {
-        let mut by_distance: Vec<(f64, i64)> = others
-            .iter()
-            .filter_map(|o| o.gps.map(|g| (metres(here, g), o.id)))
-            .collect();
-        by_distance.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        chosen.extend(by_distance.iter().take(r.gps_nearest).map(|(_, id)| *id));
-        if r.gps_radius_m > 0.0 {
-            chosen.extend(
-                by_distance
-                    .iter()
-                    .take_while(|(d, _)| *d <= r.gps_radius_m)
-                    .map(|(_, id)| *id),
-            );
-        }
-    }
-    let allowed: HashSet<i64> = others.iter().map(|o| o.id).collect();
-    let mut out: Vec<i64> = chosen
-        .into_iter()
-        .filter(|id| allowed.contains(id))
-        .collect();
-    out.sort_unstable();
     out
 }
 
@@ -174,8 +180,9 @@ mod tests {
         ];
         let mut survey = others.clone();
         survey.push(me.clone());
-        // 1 and 3 by score; 4 and 6 as neighbours of 5 in the sequence; 2 is under the minimum.
-        assert_eq!(candidates(&me, &others, &survey, &r), vec![1, 3, 4, 6]);
+        // 4 and 6 as neighbours of 5 in the sequence, first; then 1 and 3 by score; 2 is under
+        // the minimum.
+        assert_eq!(candidates(&me, &others, &survey, &r), vec![4, 6, 1, 3]);
     }
 
     #[test]

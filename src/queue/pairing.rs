@@ -10,6 +10,8 @@ use super::{
 };
 use crate::config::MatchingConfig;
 use crate::index::bow::{cosine, Bag, Weights};
+use crate::index::closure::{Closure, Edge, Region};
+use crate::index::placement::{worth_matching, Placement};
 use crate::index::{candidates, fused, Photo, Ranking};
 use crate::store::detections::{self, Detection};
 use crate::store::images::{self, Stage};
@@ -105,9 +107,11 @@ async fn choose(
         gps_nearest: cfg.gps_nearest,
     };
     let keep = candidates(&place(image), &others, &survey, &ranking);
-    Ok(others
-        .into_iter()
-        .filter(|o| keep.contains(&o.id))
+    let by_id: HashMap<i64, &Photo> = others.iter().map(|o| (o.id, o)).collect();
+    // In retrieval's order: the likeliest to verify first (they place the photo).
+    Ok(keep
+        .iter()
+        .filter_map(|id| by_id.get(id))
         .map(|o| Scores {
             image_id: o.id,
             s_sift: o.s_sift,
@@ -162,17 +166,36 @@ fn unverified(tentative: &[(usize, usize)], min_matches: usize) -> Option<Verifi
     })
 }
 
-/// The whole pairing of one photo, on the CPU pool.
+fn boxes(dets: &[Detection]) -> Vec<Region> {
+    dets.iter()
+        .map(|d| {
+            let b = [d.bbox_x, d.bbox_y, d.bbox_w, d.bbox_h];
+            (d.class.clone(), b.map(|v| v as f64))
+        })
+        .collect()
+}
+
+/// The whole pairing of one photo, on the CPU pool. With a `placement` (the asset's verified
+/// photos placed in common frames), candidates it places in the photo's group are matched only
+/// where the closure's rule would try them: each verified pair places the photo, and the
+/// candidates tried first are the likeliest to verify (see `index::candidates`).
 fn pair_all(
     image_id: i64,
     own: &[u8],
     own_defects: &[Detection],
     candidates: &[Candidate],
     cfg: &MatchingConfig,
+    mut placement: Option<Placement>,
 ) -> Result<Vec<PairResult>, String> {
     let fa = Features::decode(own).map_err(|e| e.to_string())?;
     let mut ia = Index::new(&fa).map_err(|e| e.to_string())?;
     let ra = regions(own_defects, cfg.vote_dilate_px);
+    let own_boxes = boxes(own_defects);
+    let rule = Closure {
+        min_overlap: cfg.transitive_min_overlap,
+        common: cfg.transitive_common,
+        defects: cfg.transitive_defects,
+    };
     let settings = MatchSettings {
         ratio: cfg.ratio,
         min_inliers: cfg.min_inliers,
@@ -181,6 +204,23 @@ fn pair_all(
     let mut out = Vec::with_capacity(candidates.len());
     for c in candidates {
         let fb = Features::decode(&c.features).map_err(|e| e.to_string())?;
+        let placed_apart = placement
+            .as_ref()
+            .and_then(|p| p.between(image_id, c.scores.image_id))
+            .and_then(|h| {
+                worth_matching(
+                    &h,
+                    (fa.width, fa.height),
+                    (fb.width, fb.height),
+                    &own_boxes,
+                    &boxes(&c.defects),
+                    &rule,
+                )
+            })
+            == Some(false);
+        if placed_apart {
+            continue;
+        }
         let mut ib = Index::new(&fb).map_err(|e| e.to_string())?;
         let tentative = mutual_matches(&fa, &mut ia, &fb, &mut ib, settings.ratio)
             .map_err(|e| e.to_string())?;
@@ -217,6 +257,9 @@ fn pair_all(
         if let Some(v) = verified {
             // Stored with the pair oriented image_a < image_b.
             let h_ab = v.homography;
+            if let (Some(p), Some(h)) = (placement.as_mut(), &h_ab) {
+                p.add(image_id, c.scores.image_id, h);
+            }
             let stored = if image_id < c.scores.image_id {
                 h_ab
             } else {
@@ -326,6 +369,26 @@ async fn match_photo(ctx: &TaskContext, task: &Task, partners: Partners) -> Resu
         .await
         .map_err(|e| TaskError::Transient(format!("reading features: {e}")))?;
     let own_defects = defects_of(detections::for_image(&queue.pool, image_id).await?);
+    // Retrieval's candidates are checked against where the verified photos place them; the
+    // closure's pairs were chosen that way already.
+    let placement = if matches!(partners, Partners::Retrieved)
+        && queue.config.matching.skip_placed_apart
+        && queue.config.matching.verify
+    {
+        let edges: Vec<Edge> = matches::verified_pairs(&queue.pool, image.asset_id)
+            .await?
+            .into_iter()
+            .filter(|(a, b, _)| *a != image_id && *b != image_id)
+            .map(|(a, b, h)| Edge {
+                a,
+                b,
+                h: h.and_then(|h| serde_json::from_str(&h).ok()),
+            })
+            .collect();
+        Some(Placement::new(&edges))
+    } else {
+        None
+    };
     let chosen = match partners {
         Partners::Retrieved => {
             let older = images::changed_before(&queue.pool, &image).await?;
@@ -385,7 +448,7 @@ async fn match_photo(ctx: &TaskContext, task: &Task, partners: Partners) -> Resu
     let cfg = queue.config.matching.clone();
     let results = queue
         .cpu
-        .run(move || pair_all(image_id, &own, &own_defects, &candidates, &cfg))
+        .run(move || pair_all(image_id, &own, &own_defects, &candidates, &cfg, placement))
         .await
         .map_err(|e| TaskError::Transient(format!("match worker: {e}")))?
         .map_err(TaskError::Input)?;
