@@ -51,19 +51,10 @@ async fn simulated_survey_chains_match_the_truth() {
 
 #[tokio::test]
 async fn a_later_survey_extends_existing_chains() {
-    let sim = tempfile::tempdir().unwrap();
-    let dir = sim.path().to_path_buf();
-    tokio::task::spawn_blocking(move || simulate_uav(&dir, 8, 5))
-        .await
-        .unwrap();
+    let sim = simulated_flight(8, 5).await;
     let names: Vec<String> = (1..=8).map(|i| format!("uav_{i:04}.jpg")).collect();
     let app = TestApp::start().await;
-    let asset = app
-        .post("/v1/assets", serde_json::json!({"name": "bridge"}))
-        .await
-        .json()["id"]
-        .as_i64()
-        .unwrap();
+    let asset = app.new_asset("bridge").await;
     let first = external_survey(&app, asset, sim.path(), &names[..5], "2024-05-01").await;
     let before = app.get(&format!("/v1/assets/{asset}/chains")).await.json();
     let before: Vec<(i64, i64)> = before["items"]
@@ -200,12 +191,7 @@ async fn named_pairs(app: &TestApp, asset: i64, surveys: &[i64]) -> Vec<(String,
 /// the later photos, by name.
 async fn later_pairs(app: &TestApp, sim: &std::path::Path) -> Vec<(String, String, bool)> {
     let names: Vec<String> = (1..=12).map(|i| format!("uav_{i:04}.jpg")).collect();
-    let asset = app
-        .post("/v1/assets", serde_json::json!({"name": "bridge"}))
-        .await
-        .json()["id"]
-        .as_i64()
-        .unwrap();
+    let asset = app.new_asset("bridge").await;
     let first = external_survey(app, asset, sim, &names[..9], "2024-05-01").await;
     let second = external_survey(app, asset, sim, &names[9..], "2025-05-01").await;
     let later = &names[9..];
@@ -218,11 +204,7 @@ async fn later_pairs(app: &TestApp, sim: &std::path::Path) -> Vec<(String, Strin
 
 #[tokio::test]
 async fn candidates_the_verified_photos_place_apart_are_skipped() {
-    let sim = tempfile::tempdir().unwrap();
-    let dir = sim.path().to_path_buf();
-    tokio::task::spawn_blocking(move || simulate_uav(&dir, 12, 5))
-        .await
-        .unwrap();
+    let sim = simulated_flight(12, 5).await;
     // Every earlier photo is a candidate and nothing but retrieval proposes pairs. A small
     // flight's photos nearly all overlap, so the rule asks for half of a footprint here, to give
     // the placement something to skip.

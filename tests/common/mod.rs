@@ -152,11 +152,16 @@ impl TestApp {
         self.upload_as(&self.admin.clone(), survey_id, files).await
     }
 
-    /// A new asset with one survey: (asset_id, survey_id).
-    pub async fn asset_with_survey(&self, name: &str) -> (i64, i64) {
+    /// A new asset: its id.
+    pub async fn new_asset(&self, name: &str) -> i64 {
         let asset = self.post("/v1/assets", json!({"name": name})).await;
         assert_eq!(asset.status, StatusCode::CREATED, "{:?}", asset.json());
-        let asset_id = asset.json()["id"].as_i64().unwrap();
+        asset.json()["id"].as_i64().unwrap()
+    }
+
+    /// A new asset with one survey: (asset_id, survey_id).
+    pub async fn asset_with_survey(&self, name: &str) -> (i64, i64) {
+        let asset_id = self.new_asset(name).await;
         let survey = self
             .post(
                 &format!("/v1/assets/{asset_id}/surveys"),
@@ -578,17 +583,8 @@ pub async fn simulated_asset(
     photos: usize,
     seed: u64,
 ) -> (i64, i64, tempfile::TempDir) {
-    let sim = tempfile::tempdir().unwrap();
-    let dir = sim.path().to_path_buf();
-    tokio::task::spawn_blocking(move || simulate_uav(&dir, photos, seed))
-        .await
-        .unwrap();
-    let asset = app
-        .post("/v1/assets", json!({"name": "simulated"}))
-        .await
-        .json()["id"]
-        .as_i64()
-        .unwrap();
+    let sim = simulated_flight(photos, seed).await;
+    let asset = app.new_asset("simulated").await;
     let names: Vec<String> = (1..=photos).map(|i| format!("uav_{i:04}.jpg")).collect();
     let survey = external_survey(app, asset, sim.path(), &names, "2024-05-01").await;
     (asset, survey, sim)
@@ -641,6 +637,16 @@ pub async fn external_survey(
 }
 
 /// Simulates a small UAV survey (800×600 photos) into `dir`.
+/// A simulated UAV flight in a new temporary folder (photos `uav_0001.jpg`, … and truth).
+pub async fn simulated_flight(photos: usize, seed: u64) -> tempfile::TempDir {
+    let sim = tempfile::tempdir().unwrap();
+    let dir = sim.path().to_path_buf();
+    tokio::task::spawn_blocking(move || simulate_uav(&dir, photos, seed))
+        .await
+        .unwrap();
+    sim
+}
+
 pub fn simulate_uav(dir: &Path, photos: usize, seed: u64) {
     let options = trestle::simulate::Options {
         mode: trestle::simulate::Mode::Uav,
