@@ -72,13 +72,21 @@ impl TaskHandler for Chains {
     }
 }
 
-/// The pairs the closure of the overlap graph still asks to match (see `index::closure`).
-pub async fn pending_pairs(
-    tx: &mut Tx,
+/// The closure's rule, from the matching config.
+pub fn closure_rule(cfg: &MatchingConfig) -> Closure {
+    Closure {
+        min_overlap: cfg.transitive_min_overlap,
+        common: cfg.transitive_common,
+        defects: cfg.transitive_defects,
+    }
+}
+
+/// The asset's verified pairs, with the homography (a to b) where one explained the pair.
+pub async fn verified_edges(
+    db: impl sqlx::SqliteExecutor<'_>,
     asset_id: i64,
-    cfg: &MatchingConfig,
-) -> Result<Vec<(i64, i64)>, sqlx::Error> {
-    let edges: Vec<Edge> = matches::verified_pairs(&mut **tx, asset_id)
+) -> Result<Vec<Edge>, sqlx::Error> {
+    Ok(matches::verified_pairs(db, asset_id)
         .await?
         .into_iter()
         .map(|(a, b, h)| Edge {
@@ -86,7 +94,16 @@ pub async fn pending_pairs(
             b,
             h: h.and_then(|h| serde_json::from_str(&h).ok()),
         })
-        .collect();
+        .collect())
+}
+
+/// The pairs the closure of the overlap graph still asks to match (see `index::closure`).
+pub async fn pending_pairs(
+    tx: &mut Tx,
+    asset_id: i64,
+    cfg: &MatchingConfig,
+) -> Result<Vec<(i64, i64)>, sqlx::Error> {
+    let edges = verified_edges(&mut **tx, asset_id).await?;
     let matched: HashSet<(i64, i64)> = matches::matched_pairs(&mut **tx, asset_id)
         .await?
         .into_iter()
@@ -112,10 +129,6 @@ pub async fn pending_pairs(
         &matched,
         &sizes,
         &defects,
-        Closure {
-            min_overlap: cfg.transitive_min_overlap,
-            common: cfg.transitive_common,
-            defects: cfg.transitive_defects,
-        },
+        closure_rule(cfg),
     ))
 }

@@ -5,12 +5,13 @@ use std::collections::HashMap;
 
 use async_trait::async_trait;
 
+use super::chaining::{closure_rule, verified_edges};
 use super::{
     regions, TaskContext, TaskError, TaskHandler, CHAINS, MATCH, MATCH_PAIRS, NOT_DEFECTS,
 };
 use crate::config::MatchingConfig;
 use crate::index::bow::{cosine, Bag, Weights};
-use crate::index::closure::{Closure, Edge, Region};
+use crate::index::closure::Region;
 use crate::index::placement::{worth_matching, Placement};
 use crate::index::{candidates, fused, Photo, Ranking};
 use crate::store::detections::{self, Detection};
@@ -191,11 +192,7 @@ fn pair_all(
     let mut ia = Index::new(&fa).map_err(|e| e.to_string())?;
     let ra = regions(own_defects, cfg.vote_dilate_px);
     let own_boxes = boxes(own_defects);
-    let rule = Closure {
-        min_overlap: cfg.transitive_min_overlap,
-        common: cfg.transitive_common,
-        defects: cfg.transitive_defects,
-    };
+    let rule = closure_rule(cfg);
     let settings = MatchSettings {
         ratio: cfg.ratio,
         min_inliers: cfg.min_inliers,
@@ -375,16 +372,8 @@ async fn match_photo(ctx: &TaskContext, task: &Task, partners: Partners) -> Resu
         && queue.config.matching.skip_placed_apart
         && queue.config.matching.verify
     {
-        let edges: Vec<Edge> = matches::verified_pairs(&queue.pool, image.asset_id)
-            .await?
-            .into_iter()
-            .filter(|(a, b, _)| *a != image_id && *b != image_id)
-            .map(|(a, b, h)| Edge {
-                a,
-                b,
-                h: h.and_then(|h| serde_json::from_str(&h).ok()),
-            })
-            .collect();
+        let mut edges = verified_edges(&queue.pool, image.asset_id).await?;
+        edges.retain(|e| e.a != image_id && e.b != image_id);
         Some(Placement::new(&edges))
     } else {
         None
