@@ -53,6 +53,8 @@ pub struct MatchingConfig {
     pub max_features: i32,
     /// Lowe's ratio test.
     pub ratio: f32,
+    /// FLANN's search effort: k-d tree leaves examined per descriptor (OpenCV's default is 32).
+    pub flann_checks: i32,
     /// A photo pair needs this many geometric inliers to count as overlapping.
     pub min_inliers: usize,
     /// Also match the pairs that share a verified partner (A~B and B~C: try A~C), until no such
@@ -69,6 +71,11 @@ pub struct MatchingConfig {
     /// Skip retrieval's candidates that the verified homographies already place apart (by
     /// the closure's rule above): the photo is placed by the pairs it verifies, in order.
     pub skip_placed_apart: bool,
+    /// A pair the verified photos place overlapping that fails plain matching is matched again
+    /// guided by that placement: each keypoint is compared only with the other photo's keypoints
+    /// within `guided_radius_px` of where the placement puts it (working-resolution pixels).
+    pub guided: bool,
+    pub guided_radius_px: f64,
     /// Geometric verification (MAGSAC homography / fundamental matrix) and mask agreement.
     /// Off is the paper's rule, kept for comparison: every ratio-test match votes.
     pub verify: bool,
@@ -101,6 +108,9 @@ impl Default for MatchingConfig {
             max_side: 2000,
             max_features: 6000,
             ratio: 0.8,
+            flann_checks: 32,
+            guided: true,
+            guided_radius_px: 100.0,
             min_inliers: 15,
             verify: true,
             transitive: true,

@@ -98,7 +98,7 @@ enum Command {
         /// exhaustive (every pair), k20 (top_k 20),
         /// gps (plus photos taken within 2.5 m), gps-nearest (plus the 8 nearest by GPS),
         /// sift (S = S_SIFT), cnn (S = S_CNN), alpha=A (S = A·S_SIFT + (1-A)·S_CNN), k=K (top_k),
-        /// inliers=N (min_inliers), no-skip (match every retrieval candidate, even those the
+        /// inliers=N (min_inliers), checks=N (flann_checks: FLANN's search effort), features=N (max_features), no-guided (no second, guided try of pairs the placement predicts to overlap), guided-radius=R (guided_radius_px), no-skip (match every retrieval candidate, even those the
         /// verified homographies place apart), closure=O (the overlap the closure needs predicted), closure-overlap=O (the same, without
         /// also trying pairs predicted to bring defects together),
         /// votes-only (the paper's rule: votes from ratio-test matches, no geometric check),
@@ -332,6 +332,7 @@ fn main() -> anyhow::Result<()> {
                         config.matching.skip_placed_apart = false;
                     }
                     "no-skip" => config.matching.skip_placed_apart = false,
+                    "no-guided" => config.matching.guided = false,
                     "k20" => config.matching.top_k = 20,
                     "gps" => config.matching.gps_radius_m = 2.5,
                     "gps-nearest" => config.matching.gps_nearest = 8,
@@ -350,6 +351,15 @@ fn main() -> anyhow::Result<()> {
                             ("alpha", Some(a)) if a <= 1.0 => config.matching.alpha = a,
                             ("k", Some(k)) => config.matching.top_k = k as usize,
                             ("inliers", Some(n)) => config.matching.min_inliers = n as _,
+                            ("checks", Some(n)) if n >= 1.0 => {
+                                config.matching.flann_checks = n as _
+                            }
+                            ("guided-radius", Some(r)) if r > 0.0 => {
+                                config.matching.guided_radius_px = r
+                            }
+                            ("features", Some(n)) if n >= 1.0 => {
+                                config.matching.max_features = n as _
+                            }
                             ("closure", Some(o)) if o <= 1.0 => {
                                 config.matching.transitive_min_overlap = o
                             }
@@ -358,7 +368,7 @@ fn main() -> anyhow::Result<()> {
                                 config.matching.transitive_defects = false;
                             }
                             _ => anyhow::bail!(
-                                "unknown variant {other:?} (colmap, retrieval, exhaustive, no-skip, k20, gps, gps-nearest, sift, cnn, alpha=A, k=K, closure=O, closure-overlap=O, votes-only, no-transitive, closure-any)"
+                                "unknown variant {other:?} (colmap, retrieval, exhaustive, no-skip, no-guided, k20, gps, gps-nearest, sift, cnn, alpha=A, k=K, inliers=N, checks=N, features=N, guided-radius=R, closure=O, closure-overlap=O, votes-only, no-transitive, closure-any)"
                             ),
                         }
                     }

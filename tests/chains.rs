@@ -249,3 +249,58 @@ async fn candidates_the_verified_photos_place_apart_are_skipped() {
     }
     assert!(kept >= 3, "only {kept} later pairs overlap by 60 % or more");
 }
+
+#[tokio::test]
+async fn pairs_the_placement_predicts_are_matched_again_under_the_prediction() {
+    let sim = simulated_flight(12, 5).await;
+    let names: Vec<String> = (1..=12).map(|i| format!("uav_{i:04}.jpg")).collect();
+    // A strict ratio test: against the whole photo, few true matches of the wider pairs stand
+    // out from the repeated concrete texture; against a neighbourhood more do. (Measured on
+    // this flight: 19-20 pairs verified plain, 24 guided.)
+    let strict = |c: &mut trestle::config::Config| c.matching.ratio = 0.4;
+    let run = |guided: bool| {
+        let names = names.clone();
+        let dir = sim.path().to_path_buf();
+        async move {
+            let app = TestApp::start_with(|c| {
+                strict(c);
+                c.matching.guided = guided;
+            })
+            .await;
+            let asset = app.new_asset("bridge").await;
+            let survey = external_survey(&app, asset, &dir, &names, "2024-05-01").await;
+            named_pairs(&app, asset, &[survey]).await
+        }
+    };
+    let plain = run(false).await;
+    let guided = run(true).await;
+    let verified = |pairs: &[(String, String, bool)]| -> Vec<(String, String)> {
+        pairs
+            .iter()
+            .filter(|p| p.2)
+            .map(|(a, b, _)| (a.clone(), b.clone()))
+            .collect()
+    };
+    let (plain, guided) = (verified(&plain), verified(&guided));
+    let gained: Vec<_> = guided.iter().filter(|p| !plain.contains(p)).collect();
+    assert!(
+        gained.len() >= 2,
+        "guided matching verified {} pairs against {} plain; gained {gained:?}",
+        guided.len(),
+        plain.len()
+    );
+    // Every pair it gains truly overlaps.
+    let truth: trestle::eval::OverlapTruth =
+        serde_json::from_slice(&std::fs::read(sim.path().join("overlaps.json")).unwrap()).unwrap();
+    let overlapping: Vec<(String, String)> = truth
+        .pairs
+        .iter()
+        .map(|p| (p.a.clone().min(p.b.clone()), p.a.clone().max(p.b.clone())))
+        .collect();
+    for p in &gained {
+        assert!(
+            overlapping.contains(p),
+            "{p:?} verified, but does not overlap"
+        );
+    }
+}

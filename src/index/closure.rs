@@ -81,6 +81,24 @@ pub fn footprint_overlap(h: &Mat3, size_a: (u32, u32), size_b: (u32, u32)) -> Op
     Some(shared / area_a.min(wb * hb))
 }
 
+/// Whether a pair predicted by `h` (photo a to photo b) is worth matching under the closure's
+/// rule: the predicted overlap reaches `min_overlap`, or a defect of one lands on a same-class
+/// defect of the other. None when `h` predicts nothing (the plane turns away).
+pub fn worth_matching(
+    h: &Mat3,
+    size_a: (u32, u32),
+    size_b: (u32, u32),
+    defects_a: &[Region],
+    defects_b: &[Region],
+    rule: &Closure,
+) -> Option<bool> {
+    let predicted = footprint_overlap(h, size_a, size_b)?;
+    Some(
+        predicted >= rule.min_overlap
+            || (rule.defects && predicted > 0.0 && defects_meet(h, defects_a, defects_b)),
+    )
+}
+
 /// The pairs to match next: not matched yet (`matched`), sharing a verified partner, and
 /// predicted to overlap (or with `common` partners in common where nothing predicts, or
 /// predicted to bring their `defects` together).
@@ -101,8 +119,9 @@ pub fn candidates(
             .or_default()
             .push((e.a, e.h.as_ref().and_then(inverse)));
     }
-    // (x, z) -> (paths through a partner, best predicted overlap, defects predicted to meet)
-    let mut found: BTreeMap<(i64, i64), (usize, Option<f64>, bool)> = BTreeMap::new();
+    // (x, z) -> (paths through a partner, whether some path predicts, whether one predicts
+    // the pair worth matching)
+    let mut found: BTreeMap<(i64, i64), (usize, bool, bool)> = BTreeMap::new();
     for (&_y, list) in &partners {
         for (i, &(x, hyx)) in list.iter().enumerate() {
             for &(z, hyz) in &list[i + 1..] {
@@ -115,30 +134,37 @@ pub fn candidates(
                     (Some(hxy), Some(hyz)) => Some(mul(&hyz, &hxy)),
                     _ => None,
                 };
-                let predicted = match (&hxz, sizes.get(&x), sizes.get(&z)) {
-                    (Some(h), Some(&sx), Some(&sz)) => footprint_overlap(h, sx, sz),
+                let entry = found.entry((lo, hi)).or_insert((0, false, false));
+                entry.0 += 1;
+                if entry.2 {
+                    continue;
+                }
+                let worth = match (&hxz, sizes.get(&x), sizes.get(&z)) {
+                    (Some(h), Some(&sx), Some(&sz)) => worth_matching(
+                        h,
+                        sx,
+                        sz,
+                        defects.get(&x).unwrap_or(&none),
+                        defects.get(&z).unwrap_or(&none),
+                        &rule,
+                    ),
                     _ => None,
                 };
-                let entry = found.entry((lo, hi)).or_insert((0, None, false));
-                entry.0 += 1;
-                if let (Some(p), Some(h)) = (predicted, &hxz) {
-                    entry.1 = Some(entry.1.map_or(p, |q: f64| q.max(p)));
-                    if rule.defects && !entry.2 && p > 0.0 {
-                        entry.2 = defects_meet(
-                            h,
-                            defects.get(&x).unwrap_or(&none),
-                            defects.get(&z).unwrap_or(&none),
-                        );
-                    }
+                if let Some(worth) = worth {
+                    entry.1 = true;
+                    entry.2 = worth;
                 }
             }
         }
     }
     found
         .into_iter()
-        .filter(|(_, (paths, predicted, meet))| match predicted {
-            Some(p) => *p >= rule.min_overlap || *meet,
-            None => *paths >= rule.common,
+        .filter(|(_, (paths, predicted, worth))| {
+            if *predicted {
+                *worth
+            } else {
+                *paths >= rule.common
+            }
         })
         .map(|(pair, _)| pair)
         .collect()
@@ -226,5 +252,49 @@ mod tests {
         );
         let one = Closure { common: 3, ..rule };
         assert!(candidates(&bare, &none, &sizes, &no_defects, one).is_empty());
+    }
+
+    #[test]
+    fn worth_matching_follows_the_closure_rule() {
+        let rule = Closure {
+            min_overlap: 0.15,
+            common: 3,
+            defects: true,
+        };
+        let s = (100, 100);
+        // 50 % overlap: worth it; 10 %: not, unless a crack lands on a crack; none: never.
+        assert_eq!(
+            worth_matching(&shift(-50.0, 0.0), s, s, &[], &[], &rule),
+            Some(true)
+        );
+        assert_eq!(
+            worth_matching(&shift(-90.0, 0.0), s, s, &[], &[], &rule),
+            Some(false)
+        );
+        let crack = |x: f64| ("crack".to_string(), [x, 40.0, 5.0, 20.0]);
+        let h = shift(-90.0, 0.0);
+        assert_eq!(
+            worth_matching(&h, s, s, &[crack(93.0)], &[crack(4.0)], &rule),
+            Some(true)
+        );
+        let blind = Closure {
+            defects: false,
+            ..rule
+        };
+        assert_eq!(
+            worth_matching(&h, s, s, &[crack(93.0)], &[crack(4.0)], &blind),
+            Some(false)
+        );
+        assert_eq!(
+            worth_matching(
+                &shift(-300.0, 0.0),
+                s,
+                s,
+                &[crack(93.0)],
+                &[crack(4.0)],
+                &rule
+            ),
+            Some(false)
+        );
     }
 }

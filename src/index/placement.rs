@@ -8,7 +8,7 @@
 
 use std::collections::{HashMap, VecDeque};
 
-use super::closure::{defects_meet, footprint_overlap, Closure, Edge, Region};
+use super::closure::Edge;
 use crate::vision::geometry::{inverse, mul, Mat3};
 
 const IDENTITY: Mat3 = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
@@ -101,24 +101,6 @@ impl Placement {
     }
 }
 
-/// Whether a pair predicted by `h` (photo a to photo b) is worth matching under the closure's
-/// rule: the predicted overlap reaches `min_overlap`, or a defect of one lands on a same-class
-/// defect of the other. None when `h` predicts nothing (the plane turns away).
-pub fn worth_matching(
-    h: &Mat3,
-    size_a: (u32, u32),
-    size_b: (u32, u32),
-    defects_a: &[Region],
-    defects_b: &[Region],
-    rule: &Closure,
-) -> Option<bool> {
-    let predicted = footprint_overlap(h, size_a, size_b)?;
-    Some(
-        predicted >= rule.min_overlap
-            || (rule.defects && predicted > 0.0 && defects_meet(h, defects_a, defects_b)),
-    )
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -208,49 +190,5 @@ mod tests {
         // Two unplaced photos make a group of their own.
         p.add(20, 21, &shift(5.0, 5.0));
         assert!(close(&p.between(21, 20).unwrap(), &shift(-5.0, -5.0)));
-    }
-
-    #[test]
-    fn worth_matching_follows_the_closure_rule() {
-        let rule = Closure {
-            min_overlap: 0.15,
-            common: 3,
-            defects: true,
-        };
-        let s = (100, 100);
-        // 50 % overlap: worth it; 10 %: not, unless a crack lands on a crack; none: never.
-        assert_eq!(
-            worth_matching(&shift(-50.0, 0.0), s, s, &[], &[], &rule),
-            Some(true)
-        );
-        assert_eq!(
-            worth_matching(&shift(-90.0, 0.0), s, s, &[], &[], &rule),
-            Some(false)
-        );
-        let crack = |x: f64| ("crack".to_string(), [x, 40.0, 5.0, 20.0]);
-        let h = shift(-90.0, 0.0);
-        assert_eq!(
-            worth_matching(&h, s, s, &[crack(93.0)], &[crack(4.0)], &rule),
-            Some(true)
-        );
-        let blind = Closure {
-            defects: false,
-            ..rule
-        };
-        assert_eq!(
-            worth_matching(&h, s, s, &[crack(93.0)], &[crack(4.0)], &blind),
-            Some(false)
-        );
-        assert_eq!(
-            worth_matching(
-                &shift(-300.0, 0.0),
-                s,
-                s,
-                &[crack(93.0)],
-                &[crack(4.0)],
-                &rule
-            ),
-            Some(false)
-        );
     }
 }

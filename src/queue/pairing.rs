@@ -11,8 +11,8 @@ use super::{
 };
 use crate::config::MatchingConfig;
 use crate::index::bow::{cosine, Bag, Weights};
-use crate::index::closure::Region;
-use crate::index::placement::{worth_matching, Placement};
+use crate::index::closure::{worth_matching, Region};
+use crate::index::placement::Placement;
 use crate::index::{candidates, fused, Photo, Ranking};
 use crate::store::detections::{self, Detection};
 use crate::store::images::{self, Stage};
@@ -21,7 +21,9 @@ use crate::store::tasks::{self, Task};
 use crate::vision::descriptor;
 use crate::vision::features::Features;
 use crate::vision::geometry::inverse;
-use crate::vision::matching::{mutual_matches, verify, Index, MatchSettings, Model, Verified};
+use crate::vision::matching::{
+    guided_matches, mutual_matches, verify, Index, MatchSettings, Model, Verified,
+};
 use crate::vision::votes::{agreement, votes};
 
 pub struct Match;
@@ -176,10 +178,12 @@ fn boxes(dets: &[Detection]) -> Vec<Region> {
         .collect()
 }
 
-/// The whole pairing of one photo, on the CPU pool. With a `placement` (the asset's verified
-/// photos placed in common frames), candidates it places in the photo's group are matched only
-/// where the closure's rule would try them: each verified pair places the photo, and the
-/// candidates tried first are the likeliest to verify (see `index::candidates`).
+/// The whole pairing of one photo, on the CPU pool. A `placement` (the asset's verified photos
+/// placed in common frames; each pair verified here places the photo too) predicts where a
+/// candidate lies. With `skip`, candidates it places in the photo's group are matched only where
+/// the closure's rule would try them (the candidates tried first are the likeliest to verify:
+/// see `index::candidates`). A pair predicted to overlap that fails plain matching is matched
+/// again, guided by the prediction (`matching.guided`).
 fn pair_all(
     image_id: i64,
     own: &[u8],
@@ -187,45 +191,57 @@ fn pair_all(
     candidates: &[Candidate],
     cfg: &MatchingConfig,
     mut placement: Option<Placement>,
+    skip: bool,
 ) -> Result<Vec<PairResult>, String> {
     let fa = Features::decode(own).map_err(|e| e.to_string())?;
-    let mut ia = Index::new(&fa).map_err(|e| e.to_string())?;
+    let mut ia = Index::new(&fa, cfg.flann_checks).map_err(|e| e.to_string())?;
     let ra = regions(own_defects, cfg.vote_dilate_px);
     let own_boxes = boxes(own_defects);
     let rule = closure_rule(cfg);
     let settings = MatchSettings {
         ratio: cfg.ratio,
         min_inliers: cfg.min_inliers,
+        checks: cfg.flann_checks,
         ..MatchSettings::default()
     };
     let mut out = Vec::with_capacity(candidates.len());
     for c in candidates {
         let fb = Features::decode(&c.features).map_err(|e| e.to_string())?;
-        let placed_apart = placement
+        let predicted = placement
             .as_ref()
             .and_then(|p| p.between(image_id, c.scores.image_id))
             .and_then(|h| {
-                worth_matching(
+                let worth = worth_matching(
                     &h,
                     (fa.width, fa.height),
                     (fb.width, fb.height),
                     &own_boxes,
                     &boxes(&c.defects),
                     &rule,
-                )
-            })
-            == Some(false);
-        if placed_apart {
+                )?;
+                Some((h, worth))
+            });
+        if skip && matches!(predicted, Some((_, false))) {
             continue;
         }
-        let mut ib = Index::new(&fb).map_err(|e| e.to_string())?;
-        let tentative = mutual_matches(&fa, &mut ia, &fb, &mut ib, settings.ratio)
+        let mut ib = Index::new(&fb, settings.checks).map_err(|e| e.to_string())?;
+        let mut tentative = mutual_matches(&fa, &mut ia, &fb, &mut ib, settings.ratio)
             .map_err(|e| e.to_string())?;
-        let verified = if cfg.verify {
+        let mut verified = if cfg.verify {
             verify(&fa, &fb, &tentative, &settings).map_err(|e| e.to_string())?
         } else {
             unverified(&tentative, settings.min_inliers)
         };
+        if let (None, true, Some((h, true))) = (&verified, cfg.verify && cfg.guided, predicted) {
+            // Keypoints are in the photo's pixels; the radius is at the working resolution.
+            let long = f64::from(fb.width.max(fb.height));
+            let radius = cfg.guided_radius_px * (long / f64::from(cfg.max_side.max(1))).max(1.0);
+            let guided = guided_matches(&fa, &fb, &h, radius, settings.ratio);
+            verified = verify(&fa, &fb, &guided, &settings).map_err(|e| e.to_string())?;
+            if verified.is_some() {
+                tentative = guided;
+            }
+        }
         let mut result = PairResult {
             overlap: NewOverlap {
                 image_a: image_id,
@@ -366,14 +382,18 @@ async fn match_photo(ctx: &TaskContext, task: &Task, partners: Partners) -> Resu
         .await
         .map_err(|e| TaskError::Transient(format!("reading features: {e}")))?;
     let own_defects = defects_of(detections::for_image(&queue.pool, image_id).await?);
-    // Retrieval's candidates are checked against where the verified photos place them; the
-    // closure's pairs were chosen that way already.
-    let placement = if matches!(partners, Partners::Retrieved)
-        && queue.config.matching.skip_placed_apart
-        && queue.config.matching.verify
-    {
+    // Where the verified photos place each other: retrieval's candidates are checked against
+    // it (the closure's pairs were chosen that way already), and pairs it predicts to overlap
+    // are matched again under the prediction when plain matching fails. Retrieval re-matches
+    // the photo, so its old pairs place nothing; the closure's pairs add to them.
+    let retrieved = matches!(partners, Partners::Retrieved);
+    let m = &queue.config.matching;
+    let skip = retrieved && m.skip_placed_apart && m.verify;
+    let placement = if skip || (m.guided && m.verify) {
         let mut edges = verified_edges(&queue.pool, image.asset_id).await?;
-        edges.retain(|e| e.a != image_id && e.b != image_id);
+        if retrieved {
+            edges.retain(|e| e.a != image_id && e.b != image_id);
+        }
         Some(Placement::new(&edges))
     } else {
         None
@@ -437,7 +457,17 @@ async fn match_photo(ctx: &TaskContext, task: &Task, partners: Partners) -> Resu
     let cfg = queue.config.matching.clone();
     let results = queue
         .cpu
-        .run(move || pair_all(image_id, &own, &own_defects, &candidates, &cfg, placement))
+        .run(move || {
+            pair_all(
+                image_id,
+                &own,
+                &own_defects,
+                &candidates,
+                &cfg,
+                placement,
+                skip,
+            )
+        })
         .await
         .map_err(|e| TaskError::Transient(format!("match worker: {e}")))?
         .map_err(TaskError::Input)?;

@@ -1,13 +1,13 @@
-//! Pairwise matching: FLANN nearest neighbours with the ratio test and a mutual check, then
-//! geometric verification with OpenCV's USAC MAGSAC, homography and fundamental matrix,
+//! Pairwise matching: FLANN nearest neighbours (randomised k-d trees, a configurable search
+//! effort) with the ratio test and a mutual check, then geometric verification with OpenCV's USAC MAGSAC, homography and fundamental matrix,
 //! keeping the better model.
 
-use opencv::core::{DMatch, Mat, Point2f, Vector};
+use opencv::core::{DMatch, Mat, Point2f, Ptr, Vector};
 use opencv::prelude::*;
-use opencv::{calib3d, features2d};
+use opencv::{calib3d, features2d, flann};
 
 use super::features::{FeatureError, Features};
-use super::geometry::Mat3;
+use super::geometry::{apply, Mat3};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -33,12 +33,19 @@ pub struct MatchSettings {
     pub homography_px: f64,
     pub fundamental_px: f64,
     pub min_inliers: usize,
+    /// Leaves of the k-d trees FLANN examines per query descriptor: more finds the true
+    /// nearest neighbour more often (the ratio test needs the true first and second).
+    pub checks: i32,
 }
+
+/// Randomised k-d trees per index (OpenCV's default).
+const TREES: i32 = 4;
 
 impl Default for MatchSettings {
     fn default() -> Self {
         Self {
             ratio: 0.8,
+            checks: 32,
             homography_px: 4.0,
             fundamental_px: 2.0,
             min_inliers: 15,
@@ -53,8 +60,11 @@ pub struct Index {
 }
 
 impl Index {
-    pub fn new(features: &Features) -> Result<Self, FeatureError> {
-        let mut matcher = features2d::FlannBasedMatcher::new_def()?;
+    /// `checks`: the search effort (see `MatchSettings::checks`).
+    pub fn new(features: &Features, checks: i32) -> Result<Self, FeatureError> {
+        let trees: Ptr<flann::IndexParams> = Ptr::new(flann::KDTreeIndexParams::new(TREES)?).into();
+        let search = Ptr::new(flann::SearchParams::new_1(checks.max(1), 0.0, true)?);
+        let mut matcher = features2d::FlannBasedMatcher::new(&trees, &search)?;
         if features.descriptors.len() >= 2 {
             let mut train = Vector::<Mat>::new();
             train.push(features.descriptor_mat()?);
@@ -122,6 +132,123 @@ pub fn mutual_matches(
         .enumerate()
         .filter_map(|(i, j)| j.filter(|j| b_to_a.get(j) == Some(&i)).map(|j| (i, j)))
         .collect())
+}
+
+/// Keypoints bucketed on a square grid, to find those near a point.
+struct Grid {
+    cell: f64,
+    cells: std::collections::HashMap<(i64, i64), Vec<usize>>,
+}
+
+impl Grid {
+    fn new(points: impl Iterator<Item = (usize, (f64, f64))>, cell: f64) -> Self {
+        let mut cells: std::collections::HashMap<(i64, i64), Vec<usize>> = Default::default();
+        for (i, (x, y)) in points {
+            cells
+                .entry(((x / cell).floor() as i64, (y / cell).floor() as i64))
+                .or_default()
+                .push(i);
+        }
+        Self { cell, cells }
+    }
+
+    /// Every point bucketed within one cell of (x, y): a superset of those within `cell`.
+    fn near(&self, (x, y): (f64, f64)) -> impl Iterator<Item = usize> + '_ {
+        let (cx, cy) = (
+            (x / self.cell).floor() as i64,
+            (y / self.cell).floor() as i64,
+        );
+        (cx - 1..=cx + 1)
+            .flat_map(move |i| (cy - 1..=cy + 1).map(move |j| (i, j)))
+            .filter_map(|k| self.cells.get(&k))
+            .flatten()
+            .copied()
+    }
+}
+
+fn distance2(a: &[u8; 128], b: &[u8; 128]) -> u32 {
+    a.iter()
+        .zip(b)
+        .map(|(&x, &y)| {
+            let d = i32::from(x) - i32::from(y);
+            (d * d) as u32
+        })
+        .sum()
+}
+
+/// The nearest of `candidates` to `query` by descriptor, where it passes the ratio test
+/// against the second nearest (both needed: a lone candidate proves nothing).
+fn nearest_among(
+    query: &[u8; 128],
+    candidates: impl Iterator<Item = usize>,
+    descriptors: &[[u8; 128]],
+    ratio: f32,
+) -> Option<usize> {
+    let (mut best, mut second) = ((u32::MAX, usize::MAX), u32::MAX);
+    for j in candidates {
+        let d = distance2(query, &descriptors[j]);
+        if d < best.0 {
+            second = best.0;
+            best = (d, j);
+        } else if d < second {
+            second = d;
+        }
+    }
+    let r2 = f64::from(ratio) * f64::from(ratio);
+    (second != u32::MAX && f64::from(best.0) < r2 * f64::from(second)).then_some(best.1)
+}
+
+/// Guided matching. Where a homography `h` (photo a to photo b, e.g. predicted through the
+/// verified photos between them) says where each keypoint of a lands in b, its nearest and
+/// second-nearest descriptors are looked for only among b's keypoints within `radius_px` of
+/// that place, and back from b among a's keypoints predicted within `radius_px`. The ratio
+/// test and the mutual check then compare a keypoint with its neighbourhood instead of the
+/// whole photo: repeated texture elsewhere no longer masks a true match, and a strong change of
+/// view, which leaves true matches less distinct, still passes. The radius must exceed the
+/// prediction's error; the matches still go through `verify`, which re-estimates the geometry.
+pub fn guided_matches(
+    a: &Features,
+    b: &Features,
+    h: &Mat3,
+    radius_px: f64,
+    ratio: f32,
+) -> Vec<(usize, usize)> {
+    if !(radius_px.is_finite() && radius_px > 0.0) {
+        return vec![];
+    }
+    let radius2 = radius_px * radius_px;
+    let mapped: Vec<Option<(f64, f64)>> = a
+        .keypoints
+        .iter()
+        .map(|k| apply(h, f64::from(k.x), f64::from(k.y)))
+        .map(|p| p.filter(|(x, y)| x.abs() < 1e7 && y.abs() < 1e7))
+        .collect();
+    let at_b = |j: usize| (f64::from(b.keypoints[j].x), f64::from(b.keypoints[j].y));
+    let close = |p: (f64, f64), q: (f64, f64)| (p.0 - q.0).powi(2) + (p.1 - q.1).powi(2) <= radius2;
+    let grid_b = Grid::new((0..b.keypoints.len()).map(|j| (j, at_b(j))), radius_px);
+    let grid_a = Grid::new(
+        mapped
+            .iter()
+            .enumerate()
+            .filter_map(|(i, p)| p.map(|p| (i, p))),
+        radius_px,
+    );
+    let mut out = Vec::new();
+    for (i, p) in mapped.iter().enumerate() {
+        let Some(p) = *p else { continue };
+        let near_b = grid_b.near(p).filter(|&j| close(p, at_b(j)));
+        let Some(j) = nearest_among(&a.descriptors[i], near_b, &b.descriptors, ratio) else {
+            continue;
+        };
+        let q = at_b(j);
+        let near_a = grid_a
+            .near(q)
+            .filter(|&k| mapped[k].is_some_and(|m| close(m, q)));
+        if nearest_among(&b.descriptors[j], near_a, &a.descriptors, ratio) == Some(i) {
+            out.push((i, j));
+        }
+    }
+    out
 }
 
 fn points(f: &Features, idx: impl Iterator<Item = usize>) -> Vector<Point2f> {
@@ -248,6 +375,61 @@ mod tests {
         path
     }
 
+    fn descriptors(n: usize, rng: &mut impl rand::Rng) -> Features {
+        Features {
+            width: 1,
+            height: 1,
+            keypoints: vec![],
+            descriptors: (0..n).map(|_| std::array::from_fn(|_| rng.gen())).collect(),
+        }
+    }
+
+    /// The exact nearest neighbour of each query, by brute force.
+    fn exact_nearest(query: &Features, train: &Features) -> Vec<usize> {
+        let dist = |a: &[u8; 128], b: &[u8; 128]| -> u32 {
+            a.iter()
+                .zip(b)
+                .map(|(&x, &y)| (i32::from(x) - i32::from(y)).pow(2) as u32)
+                .sum()
+        };
+        query
+            .descriptors
+            .iter()
+            .map(|q| {
+                (0..train.descriptors.len())
+                    .min_by_key(|&j| dist(q, &train.descriptors[j]))
+                    .unwrap()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn search_effort_decides_how_often_the_true_nearest_neighbour_is_found() {
+        // Uniform random descriptors: the hardest case for k-d trees.
+        let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+        let train = descriptors(1500, &mut rng);
+        let query = descriptors(300, &mut rng);
+        let truth = exact_nearest(&query, &train);
+        let found = |checks: i32| {
+            let mut index = Index::new(&train, checks).unwrap();
+            // A ratio of 1 keeps every first neighbour the search found.
+            let got = index
+                .nearest(&query.descriptor_mat().unwrap(), 1.0)
+                .unwrap();
+            got.iter()
+                .zip(&truth)
+                .filter(|(g, t)| **g == Some(**t))
+                .count()
+        };
+        let (low, high, unbounded) = (found(1), found(512), found(1_000_000));
+        // Unbounded, the search visits every leaf: exact (ties aside).
+        assert!(unbounded >= 297, "exact search found {unbounded} of 300");
+        assert!(
+            low < high && high <= unbounded && low < 150,
+            "true nearest neighbours found with 1, 512 and unbounded checks: {low}, {high}, {unbounded}"
+        );
+    }
+
     #[test]
     fn recovers_a_known_homography_and_rejects_unrelated_views() {
         let dir = tempfile::tempdir().unwrap();
@@ -276,9 +458,9 @@ mod tests {
         );
         assert!(fa.keypoints.len() > 300, "{} keypoints", fa.keypoints.len());
         let (mut ia, mut ib, mut i_f) = (
-            Index::new(&fa).unwrap(),
-            Index::new(&fb).unwrap(),
-            Index::new(&ff).unwrap(),
+            Index::new(&fa, 32).unwrap(),
+            Index::new(&fb, 32).unwrap(),
+            Index::new(&ff, 32).unwrap(),
         );
         let settings = MatchSettings::default();
 
@@ -311,5 +493,32 @@ mod tests {
             verify(&fa, &ff, &m, &settings).unwrap().is_none(),
             "views of different parts of the wall do not verify"
         );
+
+        // Guided by the true homography, the pair verifies with at least as many inliers.
+        let guided = guided_matches(&fa, &fb, &truth, 100.0, settings.ratio);
+        let g = verify(&fa, &fb, &guided, &settings)
+            .unwrap()
+            .expect("guided by the truth, the pair verifies");
+        assert!(
+            g.inliers.len() >= v.inliers.len(),
+            "guided {} inliers, plain {}",
+            g.inliers.len(),
+            v.inliers.len()
+        );
+        // A wrong prediction verifies nothing: the same pair predicted 300 px off, and the
+        // unrelated view predicted to lie exactly on the first.
+        let shifted = mul(
+            &[[1.0, 0.0, 300.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+            &truth,
+        );
+        let identity = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+        for (other, h, what) in [(&fb, &shifted, "300 px off"), (&ff, &identity, "unrelated")] {
+            let m = guided_matches(&fa, other, h, 100.0, settings.ratio);
+            assert!(
+                verify(&fa, other, &m, &settings).unwrap().is_none(),
+                "guided by a wrong prediction ({what}), {} matches verified",
+                m.len()
+            );
+        }
     }
 }
