@@ -110,7 +110,7 @@ impl Default for MatchingConfig {
             ratio: 0.8,
             flann_checks: 32,
             guided: true,
-            guided_radius_px: 100.0,
+            guided_radius_px: 50.0,
             min_inliers: 15,
             verify: true,
             transitive: true,

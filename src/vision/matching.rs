@@ -1,6 +1,7 @@
 //! Pairwise matching: FLANN nearest neighbours (randomised k-d trees, a configurable search
-//! effort) with the ratio test and a mutual check, then geometric verification with OpenCV's USAC MAGSAC, homography and fundamental matrix,
-//! keeping the better model.
+//! effort) with the ratio test and a mutual check, then geometric verification with OpenCV's
+//! USAC MAGSAC, homography and fundamental matrix, keeping the better model. Guided matching
+//! looks for a keypoint's match only near where a predicted homography puts it.
 
 use opencv::core::{DMatch, Mat, Point2f, Ptr, Vector};
 use opencv::prelude::*;
@@ -386,18 +387,12 @@ mod tests {
 
     /// The exact nearest neighbour of each query, by brute force.
     fn exact_nearest(query: &Features, train: &Features) -> Vec<usize> {
-        let dist = |a: &[u8; 128], b: &[u8; 128]| -> u32 {
-            a.iter()
-                .zip(b)
-                .map(|(&x, &y)| (i32::from(x) - i32::from(y)).pow(2) as u32)
-                .sum()
-        };
         query
             .descriptors
             .iter()
             .map(|q| {
                 (0..train.descriptors.len())
-                    .min_by_key(|&j| dist(q, &train.descriptors[j]))
+                    .min_by_key(|&j| distance2(q, &train.descriptors[j]))
                     .unwrap()
             })
             .collect()
@@ -495,7 +490,7 @@ mod tests {
         );
 
         // Guided by the true homography, the pair verifies with at least as many inliers.
-        let guided = guided_matches(&fa, &fb, &truth, 100.0, settings.ratio);
+        let guided = guided_matches(&fa, &fb, &truth, 50.0, settings.ratio);
         let g = verify(&fa, &fb, &guided, &settings)
             .unwrap()
             .expect("guided by the truth, the pair verifies");
@@ -513,7 +508,7 @@ mod tests {
         );
         let identity = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
         for (other, h, what) in [(&fb, &shifted, "300 px off"), (&ff, &identity, "unrelated")] {
-            let m = guided_matches(&fa, other, h, 100.0, settings.ratio);
+            let m = guided_matches(&fa, other, h, 50.0, settings.ratio);
             assert!(
                 verify(&fa, other, &m, &settings).unwrap().is_none(),
                 "guided by a wrong prediction ({what}), {} matches verified",
