@@ -19,7 +19,7 @@ use crate::store::images::{self, Stage};
 use crate::store::matches::{self, NewOverlap, PointPair};
 use crate::store::tasks::{self, Task};
 use crate::vision::descriptor;
-use crate::vision::features::Features;
+use crate::vision::features::{working_scale, Features};
 use crate::vision::geometry::inverse;
 use crate::vision::matching::{
     guided_matches, mutual_matches, verify, Index, MatchSettings, Model, Verified,
@@ -194,7 +194,6 @@ fn pair_all(
     skip: bool,
 ) -> Result<Vec<PairResult>, String> {
     let fa = Features::decode(own).map_err(|e| e.to_string())?;
-    let mut ia = Index::new(&fa, cfg.flann_checks).map_err(|e| e.to_string())?;
     let ra = regions(own_defects, cfg.vote_dilate_px);
     let own_boxes = boxes(own_defects);
     let rule = closure_rule(cfg);
@@ -204,6 +203,7 @@ fn pair_all(
         checks: cfg.flann_checks,
         ..MatchSettings::default()
     };
+    let mut ia = Index::new(&fa, settings.checks).map_err(|e| e.to_string())?;
     let mut out = Vec::with_capacity(candidates.len());
     for c in candidates {
         let fb = Features::decode(&c.features).map_err(|e| e.to_string())?;
@@ -234,8 +234,8 @@ fn pair_all(
         };
         if let (None, true, Some((h, true))) = (&verified, cfg.verify && cfg.guided, predicted) {
             // Keypoints are in the photo's pixels; the radius is at the working resolution.
-            let long = f64::from(fb.width.max(fb.height));
-            let radius = cfg.guided_radius_px * (long / f64::from(cfg.max_side.max(1))).max(1.0);
+            let radius =
+                cfg.guided_radius_px / working_scale(fb.width.max(fb.height), cfg.max_side);
             let guided = guided_matches(&fa, &fb, &h, radius, settings.ratio);
             verified = verify(&fa, &fb, &guided, &settings).map_err(|e| e.to_string())?;
             if verified.is_some() {

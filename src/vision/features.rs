@@ -67,12 +67,7 @@ pub fn extract(
         return Err(FeatureError::Unreadable);
     }
     let (w, h) = (full.cols(), full.rows());
-    let long = w.max(h) as f32;
-    let scale = if long > settings.max_side as f32 {
-        settings.max_side as f32 / long
-    } else {
-        1.0
-    };
+    let scale = working_scale(w.max(h) as u32, settings.max_side) as f32;
     let work = if scale < 1.0 {
         let mut small = Mat::default();
         let size = Size::new(
@@ -109,6 +104,16 @@ pub fn extract(
         out.descriptors.push(root_sift(row));
     }
     Ok(out)
+}
+
+/// Working pixels per photo pixel: photos with a long side over `max_side` are shrunk to it
+/// before SIFT (keypoints are stored back in the photo's pixels).
+pub fn working_scale(long_side: u32, max_side: u32) -> f64 {
+    if long_side > max_side && long_side > 0 {
+        f64::from(max_side) / f64::from(long_side)
+    } else {
+        1.0
+    }
 }
 
 fn root_sift(row: &[f32]) -> [u8; 128] {
