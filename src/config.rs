@@ -68,6 +68,12 @@ pub struct MatchingConfig {
     /// … or with a smaller predicted overlap that carries a defect of one photo onto a defect
     /// of the same class in the other (where defect matches come from).
     pub transitive_defects: bool,
+    /// The closure stops once the asset has matched this many pairs per drone photo (k·N, with
+    /// k = `top_k` by default) …
+    pub max_pairs_per_photo: usize,
+    /// … and per hand-held photo (these cluster on the defects, many views of one crack, and
+    /// need more pairs); the likeliest pairs (most verified partners in common) come first.
+    pub max_pairs_per_hand_held_photo: usize,
     /// Skip retrieval's candidates that the verified homographies already place apart (by
     /// the closure's rule above): the photo is placed by the pairs it verifies, in order.
     pub skip_placed_apart: bool,
@@ -76,6 +82,11 @@ pub struct MatchingConfig {
     /// within `guided_radius_px` of where the placement puts it (working-resolution pixels).
     pub guided: bool,
     pub guided_radius_px: f64,
+    /// A predicted pair that guided matching does not verify either is matched a third time:
+    /// the photo is warped into the other's view by the prediction and described there, so a
+    /// strong change of viewpoint or scale no longer changes the descriptors (then guided and
+    /// verified as usual). Costs one SIFT run per such pair.
+    pub rectify: bool,
     /// Geometric verification (MAGSAC homography / fundamental matrix) and mask agreement.
     /// Off is the paper's rule, kept for comparison: every ratio-test match votes.
     pub verify: bool,
@@ -111,9 +122,12 @@ impl Default for MatchingConfig {
             flann_checks: 32,
             guided: true,
             guided_radius_px: 50.0,
+            rectify: true,
             min_inliers: 15,
             verify: true,
             transitive: true,
+            max_pairs_per_photo: 10,
+            max_pairs_per_hand_held_photo: 20,
             transitive_min_overlap: 0.15,
             transitive_common: 3,
             transitive_defects: true,

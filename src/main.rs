@@ -95,10 +95,10 @@ enum Command {
         work: PathBuf,
         /// Comma-separated: colmap (the peer: COLMAP 3.8 on the same photos, CPU SIFT and
         /// exhaustive matching; needs `apt-get install colmap`), retrieval (the defaults),
-        /// exhaustive (every pair), k20 (top_k 20),
+        /// exhaustive (every pair), k20 (top_k 20, pair budgets 20 and 40 per photo),
         /// gps (plus photos taken within 2.5 m), gps-nearest (plus the 8 nearest by GPS),
         /// sift (S = S_SIFT), cnn (S = S_CNN), alpha=A (S = A·S_SIFT + (1-A)·S_CNN), k=K (top_k),
-        /// inliers=N (min_inliers), checks=N (flann_checks: FLANN's search effort), features=N (max_features), no-guided (no second, guided try of pairs the placement predicts to overlap), guided-radius=R (guided_radius_px), no-skip (match every retrieval candidate, even those the
+        /// inliers=N (min_inliers), checks=N (flann_checks: FLANN's search effort), features=N (max_features), no-guided (no second, guided try of pairs the placement predicts to overlap), guided-radius=R (guided_radius_px), budget=N (max_pairs_per_photo and max_pairs_per_hand_held_photo), no-rectify (no third try of a predicted pair, described from the other photo's view), no-skip (match every retrieval candidate, even those the
         /// verified homographies place apart), closure=O (the overlap the closure needs predicted), closure-overlap=O (the same, without
         /// also trying pairs predicted to bring defects together),
         /// votes-only (the paper's rule: votes from ratio-test matches, no geometric check),
@@ -329,11 +329,18 @@ fn main() -> anyhow::Result<()> {
                     "retrieval" | "load" => {}
                     "exhaustive" => {
                         config.matching.top_k = usize::MAX;
+                        config.matching.max_pairs_per_photo = usize::MAX;
+                        config.matching.max_pairs_per_hand_held_photo = usize::MAX;
                         config.matching.skip_placed_apart = false;
                     }
                     "no-skip" => config.matching.skip_placed_apart = false,
                     "no-guided" => config.matching.guided = false,
-                    "k20" => config.matching.top_k = 20,
+                    "no-rectify" => config.matching.rectify = false,
+                    "k20" => {
+                        config.matching.top_k = 20;
+                        config.matching.max_pairs_per_photo = 20;
+                        config.matching.max_pairs_per_hand_held_photo = 40;
+                    }
                     "gps" => config.matching.gps_radius_m = 2.5,
                     "gps-nearest" => config.matching.gps_nearest = 8,
                     "sift" => config.matching.alpha = 1.0,
@@ -349,10 +356,18 @@ fn main() -> anyhow::Result<()> {
                         let number = value.parse::<f64>().ok().filter(|v| *v >= 0.0);
                         match (key, number) {
                             ("alpha", Some(a)) if a <= 1.0 => config.matching.alpha = a,
-                            ("k", Some(k)) => config.matching.top_k = k as usize,
+                            ("k", Some(k)) => {
+                                config.matching.top_k = k as usize;
+                                config.matching.max_pairs_per_photo = k as usize;
+                                config.matching.max_pairs_per_hand_held_photo = 2 * k as usize;
+                            }
                             ("inliers", Some(n)) => config.matching.min_inliers = n as _,
                             ("checks", Some(n)) if n >= 1.0 => {
                                 config.matching.flann_checks = n as _
+                            }
+                            ("budget", Some(n)) if n >= 0.0 => {
+                                config.matching.max_pairs_per_photo = n as usize;
+                                config.matching.max_pairs_per_hand_held_photo = n as usize;
                             }
                             ("guided-radius", Some(r)) if r > 0.0 => {
                                 config.matching.guided_radius_px = r
@@ -368,7 +383,7 @@ fn main() -> anyhow::Result<()> {
                                 config.matching.transitive_defects = false;
                             }
                             _ => anyhow::bail!(
-                                "unknown variant {other:?} (colmap, retrieval, exhaustive, no-skip, no-guided, k20, gps, gps-nearest, sift, cnn, alpha=A, k=K, inliers=N, checks=N, features=N, guided-radius=R, closure=O, closure-overlap=O, votes-only, no-transitive, closure-any)"
+                                "unknown variant {other:?} (colmap, retrieval, exhaustive, no-skip, no-guided, no-rectify, k20, gps, gps-nearest, sift, cnn, alpha=A, k=K, inliers=N, checks=N, features=N, guided-radius=R, budget=N, closure=O, closure-overlap=O, votes-only, no-transitive, closure-any)"
                             ),
                         }
                     }

@@ -289,9 +289,8 @@ async fn pairs_the_placement_predicts_are_matched_again_under_the_prediction() {
         guided.len(),
         plain.len()
     );
-    // Every pair it gains truly overlaps.
-    let truth: trestle::eval::OverlapTruth =
-        serde_json::from_slice(&std::fs::read(sim.path().join("overlaps.json")).unwrap()).unwrap();
+    // Every pair it gains truly overlaps (if only by a sliver: the truth file lists 15 % up).
+    let truth = flight_overlaps(12, 5).await;
     let overlapping: Vec<(String, String)> = truth
         .pairs
         .iter()
@@ -303,4 +302,60 @@ async fn pairs_the_placement_predicts_are_matched_again_under_the_prediction() {
             "{p:?} verified, but does not overlap"
         );
     }
+}
+
+#[tokio::test]
+async fn the_closure_stops_at_the_pair_budget() {
+    // Retrieval: the previous photo only (11 pairs); the closure does the rest.
+    let narrow = |c: &mut trestle::config::Config| {
+        c.matching.top_k = 0;
+        c.matching.sequence_neighbours = 1;
+    };
+    let open = TestApp::start_with(|c| {
+        narrow(c);
+        c.matching.max_pairs_per_photo = 1000;
+    })
+    .await;
+    let (asset, _, _sim) = simulated_asset(&open, 12, 5).await;
+    let unbounded = pairs(&open, asset).await.len();
+
+    let per_photo = 1;
+    let capped = TestApp::start_with(|c| {
+        narrow(c);
+        c.matching.max_pairs_per_photo = per_photo;
+    })
+    .await;
+    let (asset, _, _sim) = simulated_asset(&capped, 12, 5).await;
+    let within = pairs(&capped, asset).await;
+    assert!(
+        unbounded > per_photo * 12,
+        "the closure alone matches {unbounded} pairs, within the budget: the test shows nothing"
+    );
+    assert!(
+        within.len() <= per_photo * 12,
+        "{} pairs matched, budget {}",
+        within.len(),
+        per_photo * 12
+    );
+    // It stopped for the budget: unbounded, the closure would still ask for pairs.
+    let mut uncapped = capped.service.state.queue.config.matching.clone();
+    uncapped.max_pairs_per_photo = 1000;
+    let mut tx = trestle::store::begin_write(&capped.service.state.queue.pool)
+        .await
+        .unwrap();
+    let left = trestle::queue::chaining::pending_pairs(&mut tx, asset, &uncapped)
+        .await
+        .unwrap();
+    let none_left = trestle::queue::chaining::pending_pairs(
+        &mut tx,
+        asset,
+        &capped.service.state.queue.config.matching,
+    )
+    .await
+    .unwrap();
+    drop(tx);
+    assert!(
+        !left.is_empty() && none_left.is_empty(),
+        "left {left:?}, within budget {none_left:?}"
+    );
 }

@@ -101,7 +101,8 @@ pub fn worth_matching(
 
 /// The pairs to match next: not matched yet (`matched`), sharing a verified partner, and
 /// predicted to overlap (or with `common` partners in common where nothing predicts, or
-/// predicted to bring their `defects` together).
+/// predicted to bring their `defects` together). Those with the most partners in common
+/// come first.
 pub fn candidates(
     edges: &[Edge],
     matched: &HashSet<(i64, i64)>,
@@ -157,7 +158,7 @@ pub fn candidates(
             }
         }
     }
-    found
+    let mut chosen: Vec<((i64, i64), usize)> = found
         .into_iter()
         .filter(|(_, (paths, predicted, worth))| {
             if *predicted {
@@ -166,8 +167,11 @@ pub fn candidates(
                 *paths >= rule.common
             }
         })
-        .map(|(pair, _)| pair)
-        .collect()
+        .map(|(pair, (paths, _, _))| (pair, paths))
+        .collect();
+    // Likeliest first: the pairs with the most verified partners in common.
+    chosen.sort_by_key(|&(pair, paths)| (std::cmp::Reverse(paths), pair));
+    chosen.into_iter().map(|(pair, _)| pair).collect()
 }
 
 #[cfg(test)]
@@ -296,5 +300,30 @@ mod tests {
             ),
             Some(false)
         );
+    }
+
+    #[test]
+    fn the_likeliest_pairs_come_first() {
+        // No homographies: 10 and 11 share four partners (1-4), 1 and 2 three (10-12), the
+        // other pairs two.
+        let edges: Vec<Edge> = [(1, 10), (1, 11), (1, 12), (2, 10), (2, 11), (2, 12)]
+            .into_iter()
+            .chain([(3, 10), (3, 11), (4, 10), (4, 11)])
+            .map(|(a, b)| Edge { a, b, h: None })
+            .collect();
+        let rule = Closure {
+            min_overlap: 0.1,
+            common: 2,
+            defects: false,
+        };
+        let found = candidates(
+            &edges,
+            &HashSet::new(),
+            &HashMap::new(),
+            &HashMap::new(),
+            rule,
+        );
+        assert_eq!(found[..2], [(10, 11), (1, 2)], "{found:?}");
+        assert!(found.contains(&(3, 4)) && found.len() == 9, "{found:?}");
     }
 }

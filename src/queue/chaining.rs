@@ -12,7 +12,7 @@ use crate::chains::{components, keep_ids};
 use crate::config::MatchingConfig;
 use crate::index::closure::{self, Closure, Edge};
 use crate::store::tasks::{self, Task};
-use crate::store::{chains, detections, images, matches, Tx};
+use crate::store::{chains, detections, images, matches, surveys, Tx};
 
 pub struct Chains;
 
@@ -97,7 +97,8 @@ pub async fn verified_edges(
         .collect())
 }
 
-/// The pairs the closure of the overlap graph still asks to match (see `index::closure`).
+/// The pairs the closure of the overlap graph still asks to match (see `index::closure`),
+/// within the asset's budget of matched pairs.
 pub async fn pending_pairs(
     tx: &mut Tx,
     asset_id: i64,
@@ -108,11 +109,19 @@ pub async fn pending_pairs(
         .await?
         .into_iter()
         .collect();
-    let sizes: HashMap<i64, (u32, u32)> = images::for_asset(&mut **tx, asset_id)
-        .await?
+    let photos = images::for_asset(&mut **tx, asset_id).await?;
+    let sizes: HashMap<i64, (u32, u32)> = photos
         .iter()
         .map(|i| (i.id, images::oriented_size(i)))
         .collect();
+    let sources = surveys::sources(&mut **tx, asset_id).await?;
+    let budget: usize = photos
+        .iter()
+        .map(|i| match sources.get(&i.survey_id).map(String::as_str) {
+            Some("manual") => cfg.max_pairs_per_hand_held_photo,
+            _ => cfg.max_pairs_per_photo,
+        })
+        .fold(0, usize::saturating_add);
     let mut defects: HashMap<i64, Vec<closure::Region>> = HashMap::new();
     if cfg.transitive_defects {
         for (image, class, bbox) in detections::boxes_for_asset(&mut **tx, asset_id).await? {
@@ -124,11 +133,18 @@ pub async fn pending_pairs(
             }
         }
     }
-    Ok(closure::candidates(
-        &edges,
-        &matched,
-        &sizes,
-        &defects,
-        closure_rule(cfg),
-    ))
+    let mut pairs = closure::candidates(&edges, &matched, &sizes, &defects, closure_rule(cfg));
+    // The closure tops the asset's matched pairs up to its budget (k per photo) and no
+    // further, likeliest pairs first, leaving room for the candidates of each photo retrieval
+    // has still to match (retrieval is not capped: a new photo always gets its candidates).
+    let waiting = photos.iter().filter(|i| i.matched_at.is_none()).count();
+    let per_photo = cfg
+        .top_k
+        .saturating_add(cfg.sequence_neighbours.saturating_mul(2))
+        .saturating_add(cfg.gps_nearest);
+    let left = budget
+        .saturating_sub(matched.len())
+        .saturating_sub(waiting.saturating_mul(per_photo));
+    pairs.truncate(left);
+    Ok(pairs)
 }

@@ -7,7 +7,8 @@ use async_trait::async_trait;
 
 use super::chaining::{closure_rule, verified_edges};
 use super::{
-    regions, TaskContext, TaskError, TaskHandler, CHAINS, MATCH, MATCH_PAIRS, NOT_DEFECTS,
+    regions, TaskContext, TaskError, TaskHandler, CHAINS, MASKED_OUT, MATCH, MATCH_PAIRS,
+    NOT_DEFECTS,
 };
 use crate::config::MatchingConfig;
 use crate::index::bow::{cosine, Bag, Weights};
@@ -19,8 +20,8 @@ use crate::store::images::{self, Stage};
 use crate::store::matches::{self, NewOverlap, PointPair};
 use crate::store::tasks::{self, Task};
 use crate::vision::descriptor;
-use crate::vision::features::{working_scale, Features};
-use crate::vision::geometry::inverse;
+use crate::vision::features::{working_scale, FeatureError, Features, Working};
+use crate::vision::geometry::{inverse, overlap_scale, Mat3};
 use crate::vision::matching::{
     guided_matches, mutual_matches, verify, Index, MatchSettings, Model, Verified,
 };
@@ -28,10 +29,52 @@ use crate::vision::votes::{agreement, votes};
 
 pub struct Match;
 
-struct Candidate {
-    scores: Scores,
+/// One end of a pair: its stored features and defects, and what a third try needs to
+/// describe it again from the other end's view (its pixels, its rulers to leave out).
+struct PairedPhoto {
     features: Vec<u8>,
     defects: Vec<Detection>,
+    path: std::path::PathBuf,
+    utilities: Vec<crate::vision::votes::Region>,
+}
+
+impl PairedPhoto {
+    async fn load(
+        queue: &crate::queue::Queue,
+        image: &images::Image,
+        features: Vec<u8>,
+    ) -> Result<Self, TaskError> {
+        let all = detections::for_image(&queue.pool, image.id).await?;
+        let utilities: Vec<Detection> = all
+            .iter()
+            .filter(|d| MASKED_OUT.contains(&d.class.as_str()))
+            .cloned()
+            .collect();
+        Ok(Self {
+            features,
+            defects: defects_of(all),
+            path: queue.blobs.path(&image.sha256),
+            utilities: regions(&utilities, queue.config.matching.utility_dilate_px),
+        })
+    }
+
+    fn on_utility(&self, x: f32, y: f32) -> bool {
+        self.utilities
+            .iter()
+            .any(|r| r.dilated.contains(f64::from(x), f64::from(y)))
+    }
+
+    /// None (and a warning) when the photo cannot be read: the third try is then skipped.
+    fn working(&self, max_side: u32) -> Option<Working> {
+        Working::load(&self.path, max_side)
+            .map_err(|e| tracing::warn!(path = %self.path.display(), "photo not read for rectified matching: {e}"))
+            .ok()
+    }
+}
+
+struct Candidate {
+    scores: Scores,
+    photo: PairedPhoto,
 }
 
 /// A chosen photo and its retrieval scores.
@@ -178,70 +221,281 @@ fn boxes(dets: &[Detection]) -> Vec<Region> {
         .collect()
 }
 
+/// A pair under a third try: each end's stored features and inputs.
+struct Ends<'a> {
+    a: (&'a Features, &'a PairedPhoto),
+    b: (&'a Features, &'a PairedPhoto),
+}
+
+/// A pair verified with one end described from the other's view (that end's new features).
+struct Rectified {
+    a: Option<Features>,
+    b: Option<Features>,
+    tentative: Vec<(usize, usize)>,
+    verified: Verified,
+}
+
+impl Ends<'_> {
+    /// The third try of a predicted pair: the end that sees the overlap finer is warped by the
+    /// prediction into the other's view and described there (so the warp shrinks, never
+    /// enlarges), then matched guided and verified as usual. `working` caches a's pixels.
+    fn rectified(
+        &self,
+        h_ab: &Mat3,
+        working: &mut Option<Option<Working>>,
+        cfg: &MatchingConfig,
+        settings: &MatchSettings,
+        radius: f64,
+    ) -> Result<Option<Rectified>, String> {
+        let ((fa, pa), (fb, pb)) = (self.a, self.b);
+        let size = |f: &Features| (f64::from(f.width), f64::from(f.height));
+        let working_px = |f: &Features| working_scale(f.width.max(f.height), cfg.max_side);
+        let Some(scale) = overlap_scale(h_ab, size(fa), size(fb)) else {
+            return Ok(None);
+        };
+        // Above 1, b's working pixels are finer than a's over the overlap: b is warped.
+        let b_finer = scale * (working_px(fb) / working_px(fa)).powi(2) > 1.0;
+        let failed = |e: FeatureError| e.to_string();
+        if b_finer {
+            let Some(h_ba) = inverse(h_ab) else {
+                return Ok(None);
+            };
+            let Some(photo) = pb.working(cfg.max_side) else {
+                return Ok(None);
+            };
+            let keep = |x: f32, y: f32| !pb.on_utility(x, y);
+            let seen = photo
+                .features_seen_from(
+                    &h_ba,
+                    (fa.width, fa.height),
+                    cfg.max_side,
+                    cfg.max_features,
+                    keep,
+                )
+                .map_err(failed)?;
+            let Some(fr) = seen else { return Ok(None) };
+            let m = guided_matches(fa, &fr, h_ab, radius, settings.ratio);
+            Ok(verify(fa, &fr, &m, settings)
+                .map_err(failed)?
+                .map(|verified| Rectified {
+                    a: None,
+                    b: Some(fr),
+                    tentative: m,
+                    verified,
+                }))
+        } else {
+            let photo = working.get_or_insert_with(|| pa.working(cfg.max_side));
+            let Some(photo) = photo else { return Ok(None) };
+            let keep = |x: f32, y: f32| !pa.on_utility(x, y);
+            let seen = photo
+                .features_seen_from(
+                    h_ab,
+                    (fb.width, fb.height),
+                    cfg.max_side,
+                    cfg.max_features,
+                    keep,
+                )
+                .map_err(failed)?;
+            let Some(fr) = seen else { return Ok(None) };
+            let m = guided_matches(&fr, fb, h_ab, radius, settings.ratio);
+            Ok(verify(&fr, fb, &m, settings)
+                .map_err(failed)?
+                .map(|verified| Rectified {
+                    a: Some(fr),
+                    b: None,
+                    tentative: m,
+                    verified,
+                }))
+        }
+    }
+}
+
 /// The whole pairing of one photo, on the CPU pool. A `placement` (the asset's verified photos
 /// placed in common frames; each pair verified here places the photo too) predicts where a
 /// candidate lies. With `skip`, candidates it places in the photo's group are matched only where
 /// the closure's rule would try them (the candidates tried first are the likeliest to verify:
 /// see `index::candidates`). A pair predicted to overlap that fails plain matching is matched
-/// again, guided by the prediction (`matching.guided`).
+/// again under the prediction (`matching.guided`, `matching.rectify`), and so, after the
+/// others, is a pair that failed before anything predicted it, once the pairs verified after
+/// it place it.
 fn pair_all(
     image_id: i64,
-    own: &[u8],
-    own_defects: &[Detection],
+    own: &PairedPhoto,
     candidates: &[Candidate],
     cfg: &MatchingConfig,
     mut placement: Option<Placement>,
     skip: bool,
 ) -> Result<Vec<PairResult>, String> {
-    let fa = Features::decode(own).map_err(|e| e.to_string())?;
-    let ra = regions(own_defects, cfg.vote_dilate_px);
-    let own_boxes = boxes(own_defects);
-    let rule = closure_rule(cfg);
-    let settings = MatchSettings {
-        ratio: cfg.ratio,
-        min_inliers: cfg.min_inliers,
-        checks: cfg.flann_checks,
-        ..MatchSettings::default()
+    let fa = Features::decode(&own.features).map_err(|e| e.to_string())?;
+    let mut pairing = Pairing {
+        image_id,
+        own,
+        own_boxes: boxes(&own.defects),
+        own_regions: regions(&own.defects, cfg.vote_dilate_px),
+        cfg,
+        rule: closure_rule(cfg),
+        settings: MatchSettings {
+            ratio: cfg.ratio,
+            min_inliers: cfg.min_inliers,
+            checks: cfg.flann_checks,
+            ..MatchSettings::default()
+        },
+        working: None,
     };
-    let mut ia = Index::new(&fa, settings.checks).map_err(|e| e.to_string())?;
-    let mut out = Vec::with_capacity(candidates.len());
+    let mut ia = Index::new(&fa, pairing.settings.checks).map_err(|e| e.to_string())?;
+    // (candidate, its features, what matching came to, whether the placement predicted it)
+    let mut tried: Vec<(&Candidate, Features, Tried, bool)> = Vec::with_capacity(candidates.len());
     for c in candidates {
-        let fb = Features::decode(&c.features).map_err(|e| e.to_string())?;
-        let predicted = placement
-            .as_ref()
-            .and_then(|p| p.between(image_id, c.scores.image_id))
-            .and_then(|h| {
-                let worth = worth_matching(
-                    &h,
-                    (fa.width, fa.height),
-                    (fb.width, fb.height),
-                    &own_boxes,
-                    &boxes(&c.defects),
-                    &rule,
-                )?;
-                Some((h, worth))
-            });
+        let fb = Features::decode(&c.photo.features).map_err(|e| e.to_string())?;
+        let predicted = pairing.predict(placement.as_ref(), &fa, c, &fb);
         if skip && matches!(predicted, Some((_, false))) {
             continue;
         }
-        let mut ib = Index::new(&fb, settings.checks).map_err(|e| e.to_string())?;
-        let mut tentative = mutual_matches(&fa, &mut ia, &fb, &mut ib, settings.ratio)
-            .map_err(|e| e.to_string())?;
-        let mut verified = if cfg.verify {
-            verify(&fa, &fb, &tentative, &settings).map_err(|e| e.to_string())?
+        let mut ib = Index::new(&fb, pairing.settings.checks).map_err(|e| e.to_string())?;
+        let tentative =
+            mutual_matches(&fa, &mut ia, &fb, &mut ib, cfg.ratio).map_err(|e| e.to_string())?;
+        let verified = if cfg.verify {
+            verify(&fa, &fb, &tentative, &pairing.settings).map_err(|e| e.to_string())?
         } else {
-            unverified(&tentative, settings.min_inliers)
+            unverified(&tentative, cfg.min_inliers)
         };
-        if let (None, true, Some((h, true))) = (&verified, cfg.verify && cfg.guided, predicted) {
-            // Keypoints are in the photo's pixels; the radius is at the working resolution.
-            let radius =
-                cfg.guided_radius_px / working_scale(fb.width.max(fb.height), cfg.max_side);
-            let guided = guided_matches(&fa, &fb, &h, radius, settings.ratio);
-            verified = verify(&fa, &fb, &guided, &settings).map_err(|e| e.to_string())?;
-            if verified.is_some() {
-                tentative = guided;
+        let mut t = Tried {
+            tentative,
+            verified,
+            a: None,
+            b: None,
+        };
+        if let (None, Some((h, true))) = (&t.verified, predicted) {
+            if let Some(again) = pairing.again(&fa, &fb, c, &h)? {
+                t = again;
             }
         }
+        t.place(placement.as_mut(), image_id, c.scores.image_id);
+        tried.push((c, fb, t, predicted.is_some()));
+    }
+    // Pairs that failed before the placement knew where they lie: the pairs verified since may
+    // place them now.
+    for (c, fb, t, was_predicted) in &mut tried {
+        if t.verified.is_some() || *was_predicted {
+            continue;
+        }
+        if let Some((h, true)) = pairing.predict(placement.as_ref(), &fa, c, fb) {
+            if let Some(again) = pairing.again(&fa, fb, c, &h)? {
+                *t = again;
+                t.place(placement.as_mut(), image_id, c.scores.image_id);
+            }
+        }
+    }
+    Ok(tried
+        .into_iter()
+        .map(|(c, fb, t, _)| pairing.result(&fa, c, fb, t))
+        .collect())
+}
+
+/// What matching a pair came to: its tentative matches and verdict, and the features they
+/// index where an end was described again from the other's view.
+struct Tried {
+    tentative: Vec<(usize, usize)>,
+    verified: Option<Verified>,
+    a: Option<Features>,
+    b: Option<Features>,
+}
+
+impl Tried {
+    /// A verified homography places the pair for the pairs after it.
+    fn place(&self, placement: Option<&mut Placement>, a: i64, b: i64) {
+        let h = self.verified.as_ref().and_then(|v| v.homography.as_ref());
+        if let (Some(p), Some(h)) = (placement, h) {
+            p.add(a, b, h);
+        }
+    }
+}
+
+/// One photo's pairing: what every pair shares.
+struct Pairing<'a> {
+    image_id: i64,
+    own: &'a PairedPhoto,
+    own_boxes: Vec<Region>,
+    /// The photo's defects as masks, for the votes.
+    own_regions: Vec<crate::vision::votes::Region>,
+    cfg: &'a MatchingConfig,
+    rule: crate::index::closure::Closure,
+    settings: MatchSettings,
+    /// The photo's pixels, read once, when a pair is first described from the other's view.
+    working: Option<Option<Working>>,
+}
+
+impl Pairing<'_> {
+    /// Where the placement puts the candidate (photo to candidate), and whether it is worth
+    /// matching there by the closure's rule.
+    fn predict(
+        &self,
+        placement: Option<&Placement>,
+        fa: &Features,
+        c: &Candidate,
+        fb: &Features,
+    ) -> Option<(Mat3, bool)> {
+        let h = placement?.between(self.image_id, c.scores.image_id)?;
+        let worth = worth_matching(
+            &h,
+            (fa.width, fa.height),
+            (fb.width, fb.height),
+            &self.own_boxes,
+            &boxes(&c.photo.defects),
+            &self.rule,
+        )?;
+        Some((h, worth))
+    }
+
+    /// A pair predicted to overlap (`h`) that plain matching did not verify, matched again:
+    /// guided by the prediction, then (`rectify`) with one end described from the other's
+    /// view. None when neither verifies.
+    fn again(
+        &mut self,
+        fa: &Features,
+        fb: &Features,
+        c: &Candidate,
+        h: &Mat3,
+    ) -> Result<Option<Tried>, String> {
+        let cfg = self.cfg;
+        if !(cfg.verify && cfg.guided) {
+            return Ok(None);
+        }
+        // Keypoints are in the photo's pixels; the radius is at the working resolution.
+        let radius = cfg.guided_radius_px / working_scale(fb.width.max(fb.height), cfg.max_side);
+        let guided = guided_matches(fa, fb, h, radius, cfg.ratio);
+        if let Some(v) = verify(fa, fb, &guided, &self.settings).map_err(|e| e.to_string())? {
+            return Ok(Some(Tried {
+                tentative: guided,
+                verified: Some(v),
+                a: None,
+                b: None,
+            }));
+        }
+        if !cfg.rectify {
+            return Ok(None);
+        }
+        let ends = Ends {
+            a: (fa, self.own),
+            b: (fb, &c.photo),
+        };
+        Ok(ends
+            .rectified(h, &mut self.working, cfg, &self.settings, radius)?
+            .map(|r| Tried {
+                tentative: r.tentative,
+                verified: Some(r.verified),
+                a: r.a,
+                b: r.b,
+            }))
+    }
+
+    /// The pair's overlap row and the defect matches its verified keypoint matches vote for.
+    fn result(&self, fa: &Features, c: &Candidate, fb: Features, t: Tried) -> PairResult {
+        let cfg = self.cfg;
+        let image_id = self.image_id;
+        let fa = t.a.as_ref().unwrap_or(fa);
+        let fb = t.b.unwrap_or(fb);
+        let verified = t.verified;
         let mut result = PairResult {
             overlap: NewOverlap {
                 image_a: image_id,
@@ -249,7 +503,7 @@ fn pair_all(
                 s_sift: c.scores.s_sift,
                 s_cnn: c.scores.s_cnn,
                 s: c.scores.s,
-                tentative: tentative.len() as i64,
+                tentative: t.tentative.len() as i64,
                 inliers: verified.as_ref().map_or(0, |v| v.inliers.len() as i64),
                 model: verified
                     .as_ref()
@@ -262,64 +516,60 @@ fn pair_all(
                 homography: None,
                 points: verified
                     .as_ref()
-                    .map(|v| point_pairs(&fa, &fb, &v.inliers, DRAWN_INLIERS))
+                    .map(|v| point_pairs(fa, &fb, &v.inliers, DRAWN_INLIERS))
                     .unwrap_or_default(),
             },
             defects: vec![],
         };
-        if let Some(v) = verified {
-            // Stored with the pair oriented image_a < image_b.
-            let h_ab = v.homography;
-            if let (Some(p), Some(h)) = (placement.as_mut(), &h_ab) {
-                p.add(image_id, c.scores.image_id, h);
+        let Some(v) = verified else {
+            return result;
+        };
+        // Stored with the pair oriented image_a < image_b.
+        let h_ab = v.homography;
+        let stored = if image_id < c.scores.image_id {
+            h_ab
+        } else {
+            h_ab.as_ref().and_then(inverse)
+        };
+        result.overlap.homography = stored.map(|h| serde_json::to_string(&h).unwrap_or_default());
+        let ra = &self.own_regions;
+        let rb = regions(&c.photo.defects, cfg.vote_dilate_px);
+        for ((da, db), voters) in votes(fa, &fb, &v.inliers, ra, &rb) {
+            let n = voters.len();
+            if n < cfg.min_votes {
+                continue;
             }
-            let stored = if image_id < c.scores.image_id {
-                h_ab
-            } else {
-                h_ab.as_ref().and_then(inverse)
-            };
-            result.overlap.homography =
-                stored.map(|h| serde_json::to_string(&h).unwrap_or_default());
-            let rb = regions(&c.defects, cfg.vote_dilate_px);
-            for ((da, db), voters) in votes(&fa, &fb, &v.inliers, &ra, &rb) {
-                let n = voters.len();
-                if n < cfg.min_votes {
-                    continue;
-                }
-                let (a, b) = (
-                    ra.iter().find(|r| r.id == da),
-                    rb.iter().find(|r| r.id == db),
-                );
-                let (Some(a), Some(b)) = (a, b) else { continue };
-                // Where a homography holds, the masks must land on each other too: repetitive
-                // formwork joints give confident homographies between unrelated photos.
-                let agree = match &h_ab {
-                    Some(h) => {
-                        let forward = agreement(h, a, b, fb.width, fb.height);
-                        let back =
-                            inverse(h).and_then(|hi| agreement(&hi, b, a, fa.width, fa.height));
-                        match (forward, back) {
-                            (None, None) => None,
-                            (f, b) => Some(f.unwrap_or(0.0).max(b.unwrap_or(0.0))),
-                        }
+            let (a, b) = (
+                ra.iter().find(|r| r.id == da),
+                rb.iter().find(|r| r.id == db),
+            );
+            let (Some(a), Some(b)) = (a, b) else { continue };
+            // Where a homography holds, the masks must land on each other too: repetitive
+            // formwork joints give confident homographies between unrelated photos.
+            let agree = match &h_ab {
+                Some(h) => {
+                    let forward = agreement(h, a, b, fb.width, fb.height);
+                    let back = inverse(h).and_then(|hi| agreement(&hi, b, a, fa.width, fa.height));
+                    match (forward, back) {
+                        (None, None) => None,
+                        (f, b) => Some(f.unwrap_or(0.0).max(b.unwrap_or(0.0))),
                     }
-                    None => None,
-                };
-                if agree.is_some_and(|g| g < cfg.min_agreement) {
-                    continue;
                 }
-                result.defects.push((
-                    (da, image_id),
-                    (db, c.scores.image_id),
-                    n as i64,
-                    agree,
-                    point_pairs(&fa, &fb, &voters, usize::MAX),
-                ));
+                None => None,
+            };
+            if agree.is_some_and(|g| g < cfg.min_agreement) {
+                continue;
             }
+            result.defects.push((
+                (da, image_id),
+                (db, c.scores.image_id),
+                n as i64,
+                agree,
+                point_pairs(fa, &fb, &voters, usize::MAX),
+            ));
         }
-        out.push(result);
+        result
     }
-    Ok(out)
 }
 
 /// Which photos a match task pairs its photo with.
@@ -381,13 +631,13 @@ async fn match_photo(ctx: &TaskContext, task: &Task, partners: Partners) -> Resu
     let own = read(image_id)
         .await
         .map_err(|e| TaskError::Transient(format!("reading features: {e}")))?;
-    let own_defects = defects_of(detections::for_image(&queue.pool, image_id).await?);
+    let own = PairedPhoto::load(queue, &image, own).await?;
+    let m = &queue.config.matching;
     // Where the verified photos place each other: retrieval's candidates are checked against
     // it (the closure's pairs were chosen that way already), and pairs it predicts to overlap
     // are matched again under the prediction when plain matching fails. Retrieval re-matches
     // the photo, so its old pairs place nothing; the closure's pairs add to them.
     let retrieved = matches!(partners, Partners::Retrieved);
-    let m = &queue.config.matching;
     let skip = retrieved && m.skip_placed_apart && m.verify;
     let placement = if skip || (m.guided && m.verify) {
         let mut edges = verified_edges(&queue.pool, image.asset_id).await?;
@@ -446,28 +696,17 @@ async fn match_photo(ctx: &TaskContext, task: &Task, partners: Partners) -> Resu
         let Ok(features) = read(scores.image_id).await else {
             continue;
         };
-        let defects = defects_of(detections::for_image(&queue.pool, scores.image_id).await?);
-        candidates.push(Candidate {
-            scores,
-            features,
-            defects,
-        });
+        let Some(other) = images::get(&queue.pool, scores.image_id).await? else {
+            continue;
+        };
+        let photo = PairedPhoto::load(queue, &other, features).await?;
+        candidates.push(Candidate { scores, photo });
     }
     let others: Vec<i64> = candidates.iter().map(|c| c.scores.image_id).collect();
     let cfg = queue.config.matching.clone();
     let results = queue
         .cpu
-        .run(move || {
-            pair_all(
-                image_id,
-                &own,
-                &own_defects,
-                &candidates,
-                &cfg,
-                placement,
-                skip,
-            )
-        })
+        .run(move || pair_all(image_id, &own, &candidates, &cfg, placement, skip))
         .await
         .map_err(|e| TaskError::Transient(format!("match worker: {e}")))?
         .map_err(TaskError::Input)?;
@@ -486,4 +725,150 @@ async fn match_photo(ctx: &TaskContext, task: &Task, partners: Partners) -> Resu
     chains.asset_id = Some(image.asset_id);
     tasks::enqueue_once(&mut tx, &chains).await?;
     ctx.succeed(tx, task).await
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::index::closure::Edge;
+    use crate::simulate::camera::{Camera, View};
+    use crate::simulate::render::{self, Effects};
+    use crate::simulate::surface::Scene;
+    use crate::vision::features::{extract, Settings};
+    use crate::vision::geometry::{mul, Mat3};
+    use rand::SeedableRng;
+
+    fn photo(wall: &image::RgbImage, dir: &std::path::Path, id: i64, cam: &Camera) -> PairedPhoto {
+        let fx = Effects {
+            gain: 1.0,
+            white_balance: [1.0; 3],
+            noise_sigma: 2.0,
+            blur: 0,
+            shadow: None,
+            jpeg_quality: 92,
+        };
+        let img = render::photo(wall, cam, &fx, &mut rand::rngs::StdRng::seed_from_u64(1));
+        let path = dir.join(format!("{id}.jpg"));
+        std::fs::write(&path, render::encode_jpeg(&img, 92)).unwrap();
+        let features = extract(&path, Settings::default(), |_, _| true).unwrap();
+        PairedPhoto {
+            features: features.encode(),
+            defects: vec![],
+            path,
+            utilities: vec![],
+        }
+    }
+
+    fn candidate(id: i64, photo: PairedPhoto) -> Candidate {
+        Candidate {
+            scores: Scores {
+                image_id: id,
+                s_sift: None,
+                s_cnn: None,
+                s: None,
+            },
+            photo,
+        }
+    }
+
+    /// Photo 1 from 45 degrees on one side, 2 head on, 3 from 45 degrees on the other side
+    /// (at `far` from the spot): 1 and 3 are 90 degrees apart, beyond SIFT's descriptors.
+    fn three_views(
+        dir: &std::path::Path,
+        far: f64,
+    ) -> (PairedPhoto, Candidate, Candidate, [Mat3; 2]) {
+        let wall = Scene::generate(3000, 2000, 4, 1, 5).render(0);
+        let view = |tilt: f64, azimuth: f64, distance: f64| {
+            let v = View {
+                target: (1500.0, 1000.0),
+                distance,
+                tilt: tilt.to_radians(),
+                azimuth,
+                roll: 0.0,
+            };
+            Camera::look_at(800, 600, 1000.0, v)
+        };
+        let cams = [
+            view(45.0, 0.0, 900.0),
+            view(0.0, 0.0, 1000.0),
+            view(45.0, std::f64::consts::PI, far),
+        ];
+        let h = |a: usize, b: usize| mul(&cams[b].surface_to_photo(), &cams[a].photo_to_surface());
+        (
+            photo(&wall, dir, 1, &cams[0]),
+            candidate(2, photo(&wall, dir, 2, &cams[1])),
+            candidate(3, photo(&wall, dir, 3, &cams[2])),
+            [h(0, 1), h(1, 2)],
+        )
+    }
+
+    fn placed(edges: &[(i64, i64, Mat3)]) -> Option<Placement> {
+        let edges: Vec<Edge> = edges
+            .iter()
+            .map(|&(a, b, h)| Edge { a, b, h: Some(h) })
+            .collect();
+        Some(Placement::new(&edges))
+    }
+
+    /// (verified, inliers) of the pair with photo `id`.
+    fn verdict(out: &[PairResult], id: i64) -> (bool, i64) {
+        out.iter()
+            .find(|r| r.overlap.image_b == id)
+            .map(|r| (r.overlap.verified, r.overlap.inliers))
+            .unwrap()
+    }
+
+    #[test]
+    fn a_pair_that_failed_before_anything_placed_it_is_matched_again_once_placed() {
+        // 2 and 3 are known to overlap; nothing places 1 until its pair with 2 verifies.
+        let dir = tempfile::tempdir().unwrap();
+        let (own, near, steep, [_, h23]) = three_views(dir.path(), 900.0);
+        let cfg = MatchingConfig::default();
+        let run = |candidates: &[Candidate]| {
+            pair_all(1, &own, candidates, &cfg, placed(&[(2, 3, h23)]), false).unwrap()
+        };
+        // Alone, the steep pair fails: nothing predicts it.
+        let alone = run(std::slice::from_ref(&steep));
+        assert!(!verdict(&alone, 3).0, "the steep pair verifies plainly");
+        // Tried first, it fails too; then the pair with 2 places 1, and it is tried again.
+        let both = run(&[steep, near]);
+        assert!(verdict(&both, 2).0, "the head-on pair verifies plainly");
+        assert!(
+            verdict(&both, 3).0,
+            "the steep pair is not matched again once placed"
+        );
+    }
+
+    #[test]
+    fn a_steep_pair_the_placement_predicts_is_described_from_the_other_view() {
+        // Everything is placed: 1~2 and 2~3 are known. Guided by the prediction, the steep
+        // pair's own descriptors still do not match (measured: no inliers); described from
+        // the other photo's view they do (26).
+        let dir = tempfile::tempdir().unwrap();
+        let (own, _, steep, [h12, h23]) = three_views(dir.path(), 1200.0);
+        let run = |rectify: bool| {
+            let cfg = MatchingConfig {
+                rectify,
+                ..MatchingConfig::default()
+            };
+            let placement = placed(&[(1, 2, h12), (2, 3, h23)]);
+            let out = pair_all(
+                1,
+                &own,
+                std::slice::from_ref(&steep),
+                &cfg,
+                placement,
+                false,
+            );
+            verdict(&out.unwrap(), 3)
+        };
+        let (guided, _) = run(false);
+        assert!(!guided, "guided alone, the steep pair verifies");
+        let (rectified, inliers) = run(true);
+        assert!(
+            rectified,
+            "described from the other view, the steep pair does not verify"
+        );
+        assert!(inliers >= 15);
+    }
 }

@@ -72,6 +72,19 @@ pub async fn list(
     Ok((rows, total))
 }
 
+/// Each survey of the asset and its source (`uav` or `manual`).
+pub async fn sources(
+    db: impl SqliteExecutor<'_>,
+    asset_id: i64,
+) -> Result<std::collections::HashMap<i64, String>, sqlx::Error> {
+    let rows: Vec<(i64, String)> =
+        sqlx::query_as("SELECT id, source FROM surveys WHERE asset_id = ?")
+            .bind(asset_id)
+            .fetch_all(db)
+            .await?;
+    Ok(rows.into_iter().collect())
+}
+
 /// Deletes the survey and its images; returns the content hashes they held.
 pub async fn delete(tx: &mut Tx, id: i64) -> Result<Option<Vec<String>>, sqlx::Error> {
     let hashes: Vec<String> =

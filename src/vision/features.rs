@@ -7,6 +7,8 @@ use opencv::core::{KeyPoint, Mat, Size, Vector};
 use opencv::prelude::*;
 use opencv::{features2d, imgcodecs, imgproc};
 
+use super::geometry::{apply, inverse, mul, seen_in, Mat3};
+
 /// One keypoint, in pixels of the full-resolution oriented photo.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Keypoint {
@@ -61,47 +63,220 @@ pub fn extract(
     settings: Settings,
     keep: impl Fn(f32, f32) -> bool,
 ) -> Result<Features, FeatureError> {
-    let path = path.to_str().ok_or(FeatureError::Unreadable)?;
-    let full = imgcodecs::imread(path, imgcodecs::IMREAD_GRAYSCALE)?;
-    if full.empty() {
-        return Err(FeatureError::Unreadable);
+    Working::load(path, settings.max_side)?.features(settings.max_features, keep)
+}
+
+/// A photo in grey at its working resolution, the image SIFT runs on.
+pub struct Working {
+    image: Mat,
+    /// Working pixels per photo pixel.
+    scale: f64,
+    width: u32,
+    height: u32,
+}
+
+/// SIFT's contrast threshold (OpenCV's default).
+const CONTRAST: f64 = 0.04;
+/// A rectified view must show at least this many working pixels of the other photo.
+const MIN_VIEW_PX: i32 = 64;
+/// Keypoints this close to the edge of a rectified view describe the black border too.
+const VIEW_BORDER_PX: i32 = 6;
+
+impl Working {
+    pub fn load(path: &Path, max_side: u32) -> Result<Self, FeatureError> {
+        let path = path.to_str().ok_or(FeatureError::Unreadable)?;
+        let full = imgcodecs::imread(path, imgcodecs::IMREAD_GRAYSCALE)?;
+        if full.empty() {
+            return Err(FeatureError::Unreadable);
+        }
+        let (w, h) = (full.cols(), full.rows());
+        let scale = working_scale(w.max(h) as u32, max_side);
+        let image = if scale < 1.0 {
+            let mut small = Mat::default();
+            let size = Size::new(
+                (f64::from(w) * scale).round() as i32,
+                (f64::from(h) * scale).round() as i32,
+            );
+            imgproc::resize(&full, &mut small, size, 0.0, 0.0, imgproc::INTER_AREA)?;
+            small
+        } else {
+            full
+        };
+        Ok(Self {
+            image,
+            scale,
+            width: w as u32,
+            height: h as u32,
+        })
     }
-    let (w, h) = (full.cols(), full.rows());
-    let scale = working_scale(w.max(h) as u32, settings.max_side) as f32;
-    let work = if scale < 1.0 {
-        let mut small = Mat::default();
-        let size = Size::new(
-            (w as f32 * scale).round() as i32,
-            (h as f32 * scale).round() as i32,
+
+    /// The photo's features (see `extract`).
+    pub fn features(
+        &self,
+        max_features: i32,
+        keep: impl Fn(f32, f32) -> bool,
+    ) -> Result<Features, FeatureError> {
+        let s = self.scale as f32;
+        let found = sift(
+            &self.image,
+            &opencv::core::no_array(),
+            max_features,
+            CONTRAST,
+            |x, y| Some((x / s, y / s)),
+        )?;
+        Ok(self.keeping(found, 1.0 / s, keep))
+    }
+
+    /// The photo's features as a camera at photo b would see them: the photo is warped by
+    /// `h_ab` (its pixels to b's) into b's frame at b's working resolution, SIFT runs on the
+    /// part of b's frame it covers, and the keypoints are mapped back into this photo's pixels.
+    /// Descriptors computed from b's viewpoint match b's own under a strong change of
+    /// viewpoint or scale, where the photo's own descriptors no longer do. None when `h_ab`
+    /// shows less than a sliver of the photo in b's frame.
+    pub fn features_seen_from(
+        &self,
+        h_ab: &Mat3,
+        (b_width, b_height): (u32, u32),
+        max_side: u32,
+        max_features: i32,
+        keep: impl Fn(f32, f32) -> bool,
+    ) -> Result<Option<Features>, FeatureError> {
+        let Some(h_ba) = inverse(h_ab) else {
+            return Ok(None);
+        };
+        let sb = working_scale(b_width.max(b_height), max_side);
+        let (wa, ha) = (f64::from(self.width), f64::from(self.height));
+        let (wb, hb) = (f64::from(b_width), f64::from(b_height));
+        let seen = seen_in(h_ab, (wa, ha), (wb, hb));
+        if seen.len() < 3 {
+            return Ok(None);
+        }
+        let bound = |f: fn(f64, f64) -> f64, start: f64, pick: fn(&(f64, f64)) -> f64| {
+            seen.iter().map(pick).fold(start, f) * sb
+        };
+        let x0 = bound(f64::min, f64::INFINITY, |p| p.0).floor().max(0.0);
+        let y0 = bound(f64::min, f64::INFINITY, |p| p.1).floor().max(0.0);
+        let x1 = bound(f64::max, f64::NEG_INFINITY, |p| p.0)
+            .ceil()
+            .min(wb * sb);
+        let y1 = bound(f64::max, f64::NEG_INFINITY, |p| p.1)
+            .ceil()
+            .min(hb * sb);
+        let size = Size::new((x1 - x0) as i32, (y1 - y0) as i32);
+        if size.width < MIN_VIEW_PX || size.height < MIN_VIEW_PX {
+            return Ok(None);
+        }
+        // Working pixels of this photo -> working pixels of the view (b's, shifted by x0, y0).
+        let sa = self.scale;
+        let to_view = mul(
+            &[[sb, 0.0, -x0], [0.0, sb, -y0], [0.0, 0.0, 1.0]],
+            &mul(
+                h_ab,
+                &[[1.0 / sa, 0.0, 0.0], [0.0, 1.0 / sa, 0.0], [0.0, 0.0, 1.0]],
+            ),
         );
-        imgproc::resize(&full, &mut small, size, 0.0, 0.0, imgproc::INTER_AREA)?;
-        small
-    } else {
-        full
-    };
-    let mut sift = features2d::SIFT::create(settings.max_features, 3, 0.04, 10.0, 1.6)?;
+        let m = Mat::from_slice_2d(&to_view)?;
+        let mut view = Mat::default();
+        imgproc::warp_perspective(
+            &self.image,
+            &mut view,
+            &m,
+            size,
+            imgproc::INTER_LINEAR,
+            opencv::core::BORDER_CONSTANT,
+            opencv::core::Scalar::all(0.0),
+        )?;
+        let white = Mat::new_rows_cols_with_default(
+            self.image.rows(),
+            self.image.cols(),
+            opencv::core::CV_8UC1,
+            opencv::core::Scalar::all(255.0),
+        )?;
+        let mut covered = Mat::default();
+        imgproc::warp_perspective(
+            &white,
+            &mut covered,
+            &m,
+            size,
+            imgproc::INTER_NEAREST,
+            opencv::core::BORDER_CONSTANT,
+            opencv::core::Scalar::all(0.0),
+        )?;
+        let mut mask = Mat::default();
+        let kernel = imgproc::get_structuring_element(
+            imgproc::MORPH_RECT,
+            Size::new(2 * VIEW_BORDER_PX + 1, 2 * VIEW_BORDER_PX + 1),
+            opencv::core::Point::new(-1, -1),
+        )?;
+        imgproc::erode(
+            &covered,
+            &mut mask,
+            &kernel,
+            opencv::core::Point::new(-1, -1),
+            1,
+            opencv::core::BORDER_CONSTANT,
+            opencv::core::Scalar::all(0.0),
+        )?;
+        let found = sift(&view, &mask, max_features, CONTRAST, |u, v| {
+            let (xb, yb) = ((f64::from(u) + x0) / sb, (f64::from(v) + y0) / sb);
+            let (x, y) = apply(&h_ba, xb, yb)?;
+            (x >= 0.0 && y >= 0.0 && x < wa && y < ha).then_some((x as f32, y as f32))
+        })?;
+        // Sizes stay in b's pixels: that is the scale they were described at.
+        Ok(Some(self.keeping(found, 1.0 / sb as f32, keep)))
+    }
+
+    fn keeping(
+        &self,
+        found: Vec<(Keypoint, [u8; 128])>,
+        size_scale: f32,
+        keep: impl Fn(f32, f32) -> bool,
+    ) -> Features {
+        let mut out = Features {
+            width: self.width,
+            height: self.height,
+            keypoints: Vec::new(),
+            descriptors: Vec::new(),
+        };
+        for (mut k, d) in found {
+            if keep(k.x, k.y) {
+                k.size *= size_scale;
+                out.keypoints.push(k);
+                out.descriptors.push(d);
+            }
+        }
+        out
+    }
+}
+
+/// SIFT on `image` (where `mask` allows) with the given contrast threshold, each keypoint moved
+/// by `to_photo` (None drops it); sizes are left in `image`'s pixels.
+fn sift(
+    image: &Mat,
+    mask: &impl opencv::core::ToInputArray,
+    max_features: i32,
+    contrast: f64,
+    to_photo: impl Fn(f32, f32) -> Option<(f32, f32)>,
+) -> Result<Vec<(Keypoint, [u8; 128])>, FeatureError> {
+    let mut sift = features2d::SIFT::create(max_features, 3, contrast, 10.0, 1.6)?;
     let mut kps = Vector::<KeyPoint>::new();
     let mut desc = Mat::default();
-    sift.detect_and_compute(&work, &opencv::core::no_array(), &mut kps, &mut desc, false)?;
-    let mut out = Features {
-        width: w as u32,
-        height: h as u32,
-        keypoints: Vec::new(),
-        descriptors: Vec::new(),
-    };
+    sift.detect_and_compute(image, mask, &mut kps, &mut desc, false)?;
+    let mut out = Vec::with_capacity(kps.len());
     for (i, kp) in kps.iter().enumerate() {
-        let (x, y) = (kp.pt().x / scale, kp.pt().y / scale);
-        if !keep(x, y) {
+        let Some((x, y)) = to_photo(kp.pt().x, kp.pt().y) else {
             continue;
-        }
+        };
         let row = desc.at_row::<f32>(i as i32)?;
-        out.keypoints.push(Keypoint {
-            x,
-            y,
-            size: kp.size() / scale,
-            angle: kp.angle(),
-        });
-        out.descriptors.push(root_sift(row));
+        out.push((
+            Keypoint {
+                x,
+                y,
+                size: kp.size(),
+                angle: kp.angle(),
+            },
+            root_sift(row),
+        ));
     }
     Ok(out)
 }

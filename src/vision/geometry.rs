@@ -74,6 +74,30 @@ pub fn polygon_area(p: &[(f64, f64)]) -> f64 {
         / 2.0
 }
 
+/// The part of b's frame (in b's pixels) where `h_ab` puts photo a: a's frame mapped and
+/// clipped to b's. When a corner of a goes behind b's camera, all of b's frame.
+pub fn seen_in(h_ab: &Mat3, (wa, ha): (f64, f64), (wb, hb): (f64, f64)) -> Vec<(f64, f64)> {
+    let frame = |w: f64, h: f64| vec![(0.0, 0.0), (w, 0.0), (w, h), (0.0, h)];
+    let corners: Option<Vec<_>> = frame(wa, ha)
+        .into_iter()
+        .map(|(x, y)| apply(h_ab, x, y))
+        .collect();
+    match corners {
+        Some(c) => clip_convex(&c, &frame(wb, hb)),
+        None => frame(wb, hb),
+    }
+}
+
+/// How much larger, in area, the overlap of a and b is in b's pixels than in a's: above 1, b
+/// sees it closer (finer) than a. None when `h_ab` puts nothing of a in b's frame.
+pub fn overlap_scale(h_ab: &Mat3, a: (f64, f64), b: (f64, f64)) -> Option<f64> {
+    let in_b = seen_in(h_ab, a, b);
+    let h_ba = inverse(h_ab)?;
+    let in_a: Option<Vec<_>> = in_b.iter().map(|&(x, y)| apply(&h_ba, x, y)).collect();
+    let (area_b, area_a) = (polygon_area(&in_b), polygon_area(&in_a?));
+    (in_b.len() >= 3 && area_a > 0.0 && area_b > 0.0).then(|| area_b / area_a)
+}
+
 /// Intersection of two convex polygons (Sutherland–Hodgman).
 pub fn clip_convex(subject: &[(f64, f64)], clip: &[(f64, f64)]) -> Vec<(f64, f64)> {
     let orientation = {
@@ -145,5 +169,21 @@ mod tests {
         assert!((polygon_area(&clip_convex(&a, &b)) - 25.0).abs() < 1e-9);
         let far = [(50.0, 50.0), (60.0, 50.0), (60.0, 60.0)];
         assert_eq!(polygon_area(&clip_convex(&a, &far)), 0.0);
+    }
+
+    #[test]
+    fn overlap_scale_is_the_area_ratio_where_the_photos_overlap() {
+        let (a, b) = ((100.0, 100.0), (100.0, 100.0));
+        // b sees a twice as close, shifted: a's quarter near the origin fills b's frame.
+        let zoom = [[2.0, 0.0, -10.0], [0.0, 2.0, -10.0], [0.0, 0.0, 1.0]];
+        assert!((overlap_scale(&zoom, a, b).unwrap() - 4.0).abs() < 1e-9);
+        let inv = inverse(&zoom).unwrap();
+        assert!((overlap_scale(&inv, b, a).unwrap() - 0.25).abs() < 1e-9);
+        // Where it lands in b's frame: the part of a, clipped.
+        let seen = seen_in(&zoom, a, b);
+        assert!((polygon_area(&seen) - 100.0 * 100.0).abs() < 1e-6);
+        // Nothing of a in b: no scale.
+        let away = [[1.0, 0.0, 500.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+        assert_eq!(overlap_scale(&away, a, b), None);
     }
 }

@@ -347,7 +347,7 @@ mod tests {
     use crate::simulate::camera::{Camera, View};
     use crate::simulate::render::{self, Effects};
     use crate::simulate::surface::Scene;
-    use crate::vision::features::{extract, Settings};
+    use crate::vision::features::{extract, Settings, Working};
     use crate::vision::geometry::{apply, mul};
     use rand::SeedableRng;
 
@@ -515,5 +515,96 @@ mod tests {
                 m.len()
             );
         }
+    }
+
+    #[test]
+    fn described_from_the_other_view_a_steep_pair_verifies() {
+        // Two views of the same spot from opposite sides, each tilted 45 degrees: 90 degrees
+        // between the viewing directions, beyond what SIFT's descriptors survive.
+        let dir = tempfile::tempdir().unwrap();
+        let scene = Scene::generate(3000, 2000, 4, 1, 5);
+        let wall = scene.render(0);
+        let view = |azimuth: f64, distance: f64| View {
+            target: (1500.0, 1000.0),
+            distance,
+            tilt: 45f64.to_radians(),
+            azimuth,
+            roll: 0.0,
+        };
+        let a = Camera::look_at(800, 600, 1000.0, view(0.0, 900.0));
+        let b = Camera::look_at(800, 600, 1000.0, view(std::f64::consts::PI, 1200.0));
+        let (pa, pb) = (
+            shoot(&wall, &a, dir.path(), "a.jpg"),
+            shoot(&wall, &b, dir.path(), "b.jpg"),
+        );
+        let s = Settings::default();
+        let (fa, fb) = (
+            extract(&pa, s, |_, _| true).unwrap(),
+            extract(&pb, s, |_, _| true).unwrap(),
+        );
+        let settings = MatchSettings::default();
+        let truth = mul(&b.surface_to_photo(), &a.photo_to_surface());
+        let plain = mutual_matches(
+            &fa,
+            &mut Index::new(&fa, 32).unwrap(),
+            &fb,
+            &mut Index::new(&fb, 32).unwrap(),
+            settings.ratio,
+        )
+        .unwrap();
+        let plain = verify(&fa, &fb, &plain, &settings).unwrap();
+        let guided = guided_matches(&fa, &fb, &truth, 50.0, settings.ratio);
+        let guided = verify(&fa, &fb, &guided, &settings).unwrap();
+
+        let photo = Working::load(&pa, s.max_side).unwrap();
+        let seen = |h: &Mat3| {
+            photo
+                .features_seen_from(
+                    h,
+                    (fb.width, fb.height),
+                    s.max_side,
+                    s.max_features,
+                    |_, _| true,
+                )
+                .unwrap()
+                .expect("the prediction shows the photo in b's frame")
+        };
+        let fr = seen(&truth);
+        // Keypoints come back in a's pixels, inside a's frame.
+        assert!(fr
+            .keypoints
+            .iter()
+            .all(|k| k.x >= 0.0 && k.y >= 0.0 && k.x < 800.0 && k.y < 600.0));
+        let m = guided_matches(&fr, &fb, &truth, 50.0, settings.ratio);
+        let rectified = verify(&fr, &fb, &m, &settings)
+            .unwrap()
+            .expect("described from b's view under the true homography, the pair verifies");
+        let inliers = |v: &Option<Verified>| v.as_ref().map_or(0, |v| v.inliers.len());
+        assert!(
+            rectified.inliers.len() > inliers(&plain).max(inliers(&guided)),
+            "rectified {} inliers, plain {}, guided {}",
+            rectified.inliers.len(),
+            inliers(&plain),
+            inliers(&guided)
+        );
+        // The inliers agree with the truth in a's pixels.
+        let h = rectified
+            .homography
+            .expect("a plane: the homography is kept");
+        let (ex, ey) = apply(&truth, 400.0, 300.0).unwrap();
+        let (gx, gy) = apply(&h, 400.0, 300.0).unwrap();
+        assert!(((ex - gx).powi(2) + (ey - gy).powi(2)).sqrt() < 5.0);
+        // A wrong prediction (the view 300 px off) verifies nothing.
+        let shifted = mul(
+            &[[1.0, 0.0, 300.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+            &truth,
+        );
+        let fr = seen(&shifted);
+        let m = guided_matches(&fr, &fb, &shifted, 50.0, settings.ratio);
+        assert!(
+            verify(&fr, &fb, &m, &settings).unwrap().is_none(),
+            "rectified under a wrong prediction, {} matches verified",
+            m.len()
+        );
     }
 }

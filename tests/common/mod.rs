@@ -648,6 +648,21 @@ pub async fn simulated_flight(photos: usize, seed: u64) -> tempfile::TempDir {
 }
 
 pub fn simulate_uav(dir: &Path, photos: usize, seed: u64) {
+    simulate_uav_listing(dir, photos, seed, 0.15);
+}
+
+/// Every pair of the flight `simulated_flight(photos, seed)` whose footprints overlap at all.
+pub async fn flight_overlaps(photos: usize, seed: u64) -> trestle::eval::OverlapTruth {
+    let sim = tempfile::tempdir().unwrap();
+    let dir = sim.path().to_path_buf();
+    tokio::task::spawn_blocking(move || simulate_uav_listing(&dir, photos, seed, 1e-6))
+        .await
+        .unwrap();
+    serde_json::from_slice(&std::fs::read(sim.path().join("overlaps.json")).unwrap()).unwrap()
+}
+
+/// A flight listing the pairs that share at least `min_overlap` of the smaller footprint.
+fn simulate_uav_listing(dir: &Path, photos: usize, seed: u64, min_overlap: f64) {
     let options = trestle::simulate::Options {
         mode: trestle::simulate::Mode::Uav,
         out: dir.to_path_buf(),
@@ -658,7 +673,7 @@ pub fn simulate_uav(dir: &Path, photos: usize, seed: u64) {
         forward_overlap: 0.7,
         side_overlap: 0.6,
         years: 1,
-        min_overlap: 0.15,
+        min_overlap,
         source: vec![],
         source_mm_per_px: 1.0,
     };
