@@ -68,8 +68,8 @@ pub struct MatchingConfig {
     /// … or with a smaller predicted overlap that carries a defect of one photo onto a defect
     /// of the same class in the other (where defect matches come from).
     pub transitive_defects: bool,
-    /// The closure stops once the asset has matched this many pairs per drone photo (k·N, with
-    /// k = `top_k` by default) …
+    /// The closure stops once the asset has matched this many pairs per drone photo (a little
+    /// over `top_k`: at exactly k·N the closure waits for the last photos and loses recall) …
     pub max_pairs_per_photo: usize,
     /// … and per hand-held photo (these cluster on the defects, many views of one crack, and
     /// need more pairs); the likeliest pairs (most verified partners in common) come first.
@@ -126,7 +126,7 @@ impl Default for MatchingConfig {
             min_inliers: 15,
             verify: true,
             transitive: true,
-            max_pairs_per_photo: 10,
+            max_pairs_per_photo: 12,
             max_pairs_per_hand_held_photo: 20,
             transitive_min_overlap: 0.15,
             transitive_common: 3,

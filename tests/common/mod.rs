@@ -684,21 +684,19 @@ fn simulate_uav_listing(dir: &Path, photos: usize, seed: u64, min_overlap: f64) 
 /// leaves minutes of queued work, and the overlap-graph closure adds work as it goes: neither is
 /// a hang).
 pub async fn wait_all_finished(remote: &Remote) -> Value {
-    let count = |status: &'static str| async move {
-        remote
-            .get_json(&format!("/v1/tasks?status={status}&limit=1"))
-            .await["total"]
-            .as_i64()
-            .unwrap()
-    };
+    // One listing per look: counting each status in its own request could miss a task that a
+    // finishing task enqueued between two of them.
     let mut finished = -1;
     let mut progress_at = Instant::now();
     loop {
-        let pending = count("enqueued").await + count("processing").await;
+        let tasks = remote.get_json("/v1/tasks?limit=1000").await;
+        let items = tasks["items"].as_array().cloned().unwrap_or_default();
+        let is = |s: &str| items.iter().filter(|t| t["status"] == s).count();
+        let pending = is("enqueued") + is("processing");
         if pending == 0 {
-            return remote.get_json("/v1/tasks?limit=1000").await;
+            return tasks;
         }
-        let done = count("succeeded").await + count("failed").await + count("canceled").await;
+        let done = (is("succeeded") + is("failed") + is("canceled")) as i64;
         if done != finished {
             finished = done;
             progress_at = Instant::now();
