@@ -256,7 +256,7 @@ impl Ends<'_> {
         // Above 1, b's working pixels are finer than a's over the overlap: b is warped.
         let b_finer = scale * (working_px(fb) / working_px(fa)).powi(2) > 1.0;
         let failed = |e: FeatureError| e.to_string();
-        if b_finer {
+        let described = if b_finer {
             let Some(h_ba) = inverse(h_ab) else {
                 return Ok(None);
             };
@@ -264,49 +264,46 @@ impl Ends<'_> {
                 return Ok(None);
             };
             let keep = |x: f32, y: f32| !pb.on_utility(x, y);
-            let seen = photo
-                .features_seen_from(
-                    &h_ba,
-                    (fa.width, fa.height),
-                    cfg.max_side,
-                    cfg.max_features,
-                    keep,
-                )
-                .map_err(failed)?;
-            let Some(fr) = seen else { return Ok(None) };
-            let m = guided_matches(fa, &fr, h_ab, radius, settings.ratio);
-            Ok(verify(fa, &fr, &m, settings)
-                .map_err(failed)?
-                .map(|verified| Rectified {
-                    a: None,
-                    b: Some(fr),
-                    tentative: m,
-                    verified,
-                }))
+            photo.features_seen_from(
+                &h_ba,
+                (fa.width, fa.height),
+                cfg.max_side,
+                cfg.max_features,
+                keep,
+            )
         } else {
-            let photo = working.get_or_insert_with(|| pa.working(cfg.max_side));
-            let Some(photo) = photo else { return Ok(None) };
+            let Some(photo) = working.get_or_insert_with(|| pa.working(cfg.max_side)) else {
+                return Ok(None);
+            };
             let keep = |x: f32, y: f32| !pa.on_utility(x, y);
-            let seen = photo
-                .features_seen_from(
-                    h_ab,
-                    (fb.width, fb.height),
-                    cfg.max_side,
-                    cfg.max_features,
-                    keep,
-                )
-                .map_err(failed)?;
-            let Some(fr) = seen else { return Ok(None) };
-            let m = guided_matches(&fr, fb, h_ab, radius, settings.ratio);
-            Ok(verify(&fr, fb, &m, settings)
-                .map_err(failed)?
-                .map(|verified| Rectified {
-                    a: Some(fr),
-                    b: None,
-                    tentative: m,
-                    verified,
-                }))
+            photo.features_seen_from(
+                h_ab,
+                (fb.width, fb.height),
+                cfg.max_side,
+                cfg.max_features,
+                keep,
+            )
         }
+        .map_err(failed)?;
+        let Some(fr) = described else {
+            return Ok(None);
+        };
+        let (a, b) = if b_finer { (fa, &fr) } else { (&fr, fb) };
+        let tentative = guided_matches(a, b, h_ab, radius, settings.ratio);
+        let Some(verified) = verify(a, b, &tentative, settings).map_err(failed)? else {
+            return Ok(None);
+        };
+        let (a, b) = if b_finer {
+            (None, Some(fr))
+        } else {
+            (Some(fr), None)
+        };
+        Ok(Some(Rectified {
+            a,
+            b,
+            tentative,
+            verified,
+        }))
     }
 }
 
@@ -732,24 +729,14 @@ mod tests {
     use super::*;
     use crate::index::closure::Edge;
     use crate::simulate::camera::{Camera, View};
-    use crate::simulate::render::{self, Effects};
+    use crate::simulate::render;
     use crate::simulate::surface::Scene;
     use crate::vision::features::{extract, Settings};
     use crate::vision::geometry::{mul, Mat3};
-    use rand::SeedableRng;
 
     fn photo(wall: &image::RgbImage, dir: &std::path::Path, id: i64, cam: &Camera) -> PairedPhoto {
-        let fx = Effects {
-            gain: 1.0,
-            white_balance: [1.0; 3],
-            noise_sigma: 2.0,
-            blur: 0,
-            shadow: None,
-            jpeg_quality: 92,
-        };
-        let img = render::photo(wall, cam, &fx, &mut rand::rngs::StdRng::seed_from_u64(1));
         let path = dir.join(format!("{id}.jpg"));
-        std::fs::write(&path, render::encode_jpeg(&img, 92)).unwrap();
+        render::shoot(wall, cam, &path);
         let features = extract(&path, Settings::default(), |_, _| true).unwrap();
         PairedPhoto {
             features: features.encode(),
@@ -870,5 +857,19 @@ mod tests {
             "described from the other view, the steep pair does not verify"
         );
         assert!(inliers >= 15);
+        // From photo 3's side the candidate (1, nearer the spot) is the finer end: it is the
+        // one described from the other's view, with the same outcome.
+        let (photo_1, _, mut candidate_1, _) = three_views(dir.path(), 1200.0);
+        let photo_3 = std::mem::replace(&mut candidate_1.photo, photo_1);
+        candidate_1.scores.image_id = 1;
+        let placement = placed(&[(1, 2, h12), (2, 3, h23)]);
+        let cfg = MatchingConfig::default();
+        let out = pair_all(3, &photo_3, &[candidate_1], &cfg, placement, false);
+        let (verified, from_3) = verdict(&out.unwrap(), 1);
+        assert!(
+            verified,
+            "described from photo 3's view, photo 1 does not verify"
+        );
+        assert!(from_3 >= 15);
     }
 }

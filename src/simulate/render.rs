@@ -185,6 +185,23 @@ pub fn polygon_mask(corners: &[(f64, f64)], to_photo: &Mat3, w: u32, h: u32) -> 
     Mask::from_polygons(w, h, &[flat?]).ok()
 }
 
+/// A photo of `surface` from `camera` with light noise and no other effect, written as a JPEG
+/// to `path`: the test photo of the vision and pairing tests.
+#[cfg(test)]
+pub fn shoot(surface: &RgbImage, camera: &Camera, path: &std::path::Path) {
+    use rand::SeedableRng;
+    let fx = Effects {
+        gain: 1.0,
+        white_balance: [1.0; 3],
+        noise_sigma: 2.0,
+        blur: 0,
+        shadow: None,
+        jpeg_quality: 92,
+    };
+    let img = photo(surface, camera, &fx, &mut StdRng::seed_from_u64(1));
+    std::fs::write(path, encode_jpeg(&img, 92)).expect("the test photo is written");
+}
+
 pub fn encode_jpeg(img: &RgbImage, quality: u8) -> Vec<u8> {
     let mut out = std::io::Cursor::new(Vec::new());
     image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, quality)

@@ -176,32 +176,27 @@ impl Working {
             ),
         );
         let m = Mat::from_slice_2d(&to_view)?;
-        let mut view = Mat::default();
-        imgproc::warp_perspective(
-            &self.image,
-            &mut view,
-            &m,
-            size,
-            imgproc::INTER_LINEAR,
-            opencv::core::BORDER_CONSTANT,
-            opencv::core::Scalar::all(0.0),
-        )?;
+        let warp = |from: &Mat, interpolation: i32| -> Result<Mat, FeatureError> {
+            let mut out = Mat::default();
+            imgproc::warp_perspective(
+                from,
+                &mut out,
+                &m,
+                size,
+                interpolation,
+                opencv::core::BORDER_CONSTANT,
+                opencv::core::Scalar::all(0.0),
+            )?;
+            Ok(out)
+        };
+        let view = warp(&self.image, imgproc::INTER_LINEAR)?;
         let white = Mat::new_rows_cols_with_default(
             self.image.rows(),
             self.image.cols(),
             opencv::core::CV_8UC1,
             opencv::core::Scalar::all(255.0),
         )?;
-        let mut covered = Mat::default();
-        imgproc::warp_perspective(
-            &white,
-            &mut covered,
-            &m,
-            size,
-            imgproc::INTER_NEAREST,
-            opencv::core::BORDER_CONSTANT,
-            opencv::core::Scalar::all(0.0),
-        )?;
+        let covered = warp(&white, imgproc::INTER_NEAREST)?;
         let mut mask = Mat::default();
         let kernel = imgproc::get_structuring_element(
             imgproc::MORPH_RECT,

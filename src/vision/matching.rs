@@ -345,34 +345,20 @@ pub fn verify(
 mod tests {
     use super::*;
     use crate::simulate::camera::{Camera, View};
-    use crate::simulate::render::{self, Effects};
+    use crate::simulate::render;
     use crate::simulate::surface::Scene;
     use crate::vision::features::{extract, Settings, Working};
     use crate::vision::geometry::{apply, mul};
     use rand::SeedableRng;
 
     fn shoot(
-        scene_img: &image::RgbImage,
+        wall: &image::RgbImage,
         cam: &Camera,
         dir: &std::path::Path,
         name: &str,
     ) -> std::path::PathBuf {
-        let fx = Effects {
-            gain: 1.0,
-            white_balance: [1.0; 3],
-            noise_sigma: 2.0,
-            blur: 0,
-            shadow: None,
-            jpeg_quality: 92,
-        };
-        let img = render::photo(
-            scene_img,
-            cam,
-            &fx,
-            &mut rand::rngs::StdRng::seed_from_u64(1),
-        );
         let path = dir.join(name);
-        std::fs::write(&path, render::encode_jpeg(&img, 92)).unwrap();
+        render::shoot(wall, cam, &path);
         path
     }
 
