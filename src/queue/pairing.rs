@@ -645,7 +645,8 @@ async fn match_photo(ctx: &TaskContext, task: &Task, partners: Partners) -> Resu
     } else {
         None
     };
-    let chosen = match partners {
+    // The chosen photos, and the rows they were chosen from (for their files and detections).
+    let (chosen, rows): (Vec<Scores>, Vec<images::Image>) = match partners {
         Partners::Retrieved => {
             let older = images::changed_before(&queue.pool, &image).await?;
             let mut chosen = choose(queue, &image, &older).await?;
@@ -661,7 +662,7 @@ async fn match_photo(ctx: &TaskContext, task: &Task, partners: Partners) -> Resu
                     });
                 }
             }
-            chosen
+            (chosen, older)
         }
         Partners::Given(ids) => {
             let mut photos = Vec::new();
@@ -676,7 +677,7 @@ async fn match_photo(ctx: &TaskContext, task: &Task, partners: Partners) -> Resu
                 }
             }
             let alpha = queue.config.matching.alpha;
-            scored(queue, &image, &photos)
+            let chosen = scored(queue, &image, &photos)
                 .await?
                 .into_iter()
                 .map(|p| Scores {
@@ -685,18 +686,20 @@ async fn match_photo(ctx: &TaskContext, task: &Task, partners: Partners) -> Resu
                     s_cnn: p.s_cnn,
                     s: fused(p.s_sift, p.s_cnn, alpha),
                 })
-                .collect()
+                .collect();
+            (chosen, photos)
         }
     };
+    let rows: HashMap<i64, images::Image> = rows.into_iter().map(|i| (i.id, i)).collect();
     let mut candidates = Vec::new();
     for scores in chosen {
         let Ok(features) = read(scores.image_id).await else {
             continue;
         };
-        let Some(other) = images::get(&queue.pool, scores.image_id).await? else {
+        let Some(other) = rows.get(&scores.image_id) else {
             continue;
         };
-        let photo = PairedPhoto::load(queue, &other, features).await?;
+        let photo = PairedPhoto::load(queue, other, features).await?;
         candidates.push(Candidate { scores, photo });
     }
     let others: Vec<i64> = candidates.iter().map(|c| c.scores.image_id).collect();
