@@ -99,6 +99,19 @@ async fn a_later_survey_extends_existing_chains() {
     );
 }
 
+/// The pairs the closure still asks the asset to match, under `matching`.
+async fn pending(
+    app: &TestApp,
+    asset: i64,
+    matching: &trestle::config::MatchingConfig,
+) -> Vec<(i64, i64)> {
+    let pool = &app.service.state.queue.pool;
+    let mut tx = trestle::store::begin_write(pool).await.unwrap();
+    trestle::queue::chaining::pending_pairs(&mut tx, asset, matching)
+        .await
+        .unwrap()
+}
+
 /// Matched pairs (a, b) of the asset and which were verified.
 async fn pairs(app: &TestApp, asset: i64) -> Vec<(i64, i64, bool)> {
     let o = app
@@ -144,17 +157,7 @@ async fn closing_the_overlap_graph_finds_the_pairs_retrieval_skipped() {
         "no verified pair beyond the sequence neighbours: {with:?}"
     );
     // The closure is complete: no two photos with a verified partner in common are unmatched.
-    let mut tx = trestle::store::begin_write(&closed.service.state.queue.pool)
-        .await
-        .unwrap();
-    let left = trestle::queue::chaining::pending_pairs(
-        &mut tx,
-        asset,
-        &closed.service.state.queue.config.matching,
-    )
-    .await
-    .unwrap();
-    drop(tx);
+    let left = pending(&closed, asset, &closed.service.state.queue.config.matching).await;
     assert!(left.is_empty(), "{left:?}");
     // Every consecutive pair is still there, with the same verdict.
     for p in &without {
@@ -340,20 +343,8 @@ async fn the_closure_stops_at_the_pair_budget() {
     // It stopped for the budget: unbounded, the closure would still ask for pairs.
     let mut uncapped = capped.service.state.queue.config.matching.clone();
     uncapped.max_pairs_per_photo = 1000;
-    let mut tx = trestle::store::begin_write(&capped.service.state.queue.pool)
-        .await
-        .unwrap();
-    let left = trestle::queue::chaining::pending_pairs(&mut tx, asset, &uncapped)
-        .await
-        .unwrap();
-    let none_left = trestle::queue::chaining::pending_pairs(
-        &mut tx,
-        asset,
-        &capped.service.state.queue.config.matching,
-    )
-    .await
-    .unwrap();
-    drop(tx);
+    let left = pending(&capped, asset, &uncapped).await;
+    let none_left = pending(&capped, asset, &capped.service.state.queue.config.matching).await;
     assert!(
         !left.is_empty() && none_left.is_empty(),
         "left {left:?}, within budget {none_left:?}"

@@ -3,7 +3,7 @@
 
 use async_trait::async_trait;
 
-use super::{regions, TaskContext, TaskError, TaskHandler, INDEX, MASKED_OUT, MATCH};
+use super::{covered, regions, TaskContext, TaskError, TaskHandler, INDEX, MASKED_OUT, MATCH};
 use crate::index::bow::Bag;
 use crate::index::vocabulary::Vocabulary;
 use crate::store::images::{self, Stage};
@@ -59,11 +59,7 @@ impl TaskHandler for Index {
                     max_side: cfg.max_side,
                     max_features: cfg.max_features,
                 };
-                let on_ruler = |x: f32, y: f32| {
-                    masked
-                        .iter()
-                        .any(|r| r.dilated.contains(f64::from(x), f64::from(y)))
-                };
+                let on_ruler = |x: f32, y: f32| covered(&masked, x, y);
                 let failed = |e: FeatureError| format!("features: {e}");
                 let features = extract(&path, settings, |x, y| !on_ruler(x, y)).map_err(failed)?;
                 let bag = if cfg.vocabulary.exists() {

@@ -55,6 +55,14 @@ pub fn regions(
         .collect()
 }
 
+/// Whether (x, y) lies in one of the dilated `regions`: the keypoints the index and the
+/// matching leave out under rulers.
+pub fn covered(regions: &[crate::vision::votes::Region], x: f32, y: f32) -> bool {
+    regions
+        .iter()
+        .any(|r| r.dilated.contains(f64::from(x), f64::from(y)))
+}
+
 /// Why an attempt failed, which decides what happens next.
 #[derive(Debug, thiserror::Error)]
 pub enum TaskError {

@@ -7,7 +7,7 @@ use async_trait::async_trait;
 
 use super::chaining::{closure_rule, verified_edges};
 use super::{
-    regions, TaskContext, TaskError, TaskHandler, CHAINS, MASKED_OUT, MATCH, MATCH_PAIRS,
+    covered, regions, TaskContext, TaskError, TaskHandler, CHAINS, MASKED_OUT, MATCH, MATCH_PAIRS,
     NOT_DEFECTS,
 };
 use crate::config::MatchingConfig;
@@ -35,7 +35,8 @@ struct PairedPhoto {
     features: Vec<u8>,
     defects: Vec<Detection>,
     path: std::path::PathBuf,
-    utilities: Vec<crate::vision::votes::Region>,
+    /// Rulers and gauges, turned into masks only when the photo is described again.
+    utilities: Vec<Detection>,
 }
 
 impl PairedPhoto {
@@ -44,24 +45,17 @@ impl PairedPhoto {
         image: &images::Image,
         features: Vec<u8>,
     ) -> Result<Self, TaskError> {
-        let all = detections::for_image(&queue.pool, image.id).await?;
-        let utilities: Vec<Detection> = all
-            .iter()
-            .filter(|d| MASKED_OUT.contains(&d.class.as_str()))
-            .cloned()
-            .collect();
+        let (utilities, all): (Vec<Detection>, Vec<Detection>) =
+            detections::for_image(&queue.pool, image.id)
+                .await?
+                .into_iter()
+                .partition(|d| MASKED_OUT.contains(&d.class.as_str()));
         Ok(Self {
             features,
             defects: defects_of(all),
             path: queue.blobs.path(&image.sha256),
-            utilities: regions(&utilities, queue.config.matching.utility_dilate_px),
+            utilities,
         })
-    }
-
-    fn on_utility(&self, x: f32, y: f32) -> bool {
-        self.utilities
-            .iter()
-            .any(|r| r.dilated.contains(f64::from(x), f64::from(y)))
     }
 
     /// None (and a warning) when the photo cannot be read: the third try is then skipped.
@@ -69,6 +63,20 @@ impl PairedPhoto {
         Working::load(&self.path, max_side)
             .map_err(|e| tracing::warn!(path = %self.path.display(), "photo not read for rectified matching: {e}"))
             .ok()
+    }
+
+    /// The photo's features as seen from the other end's view (`h` from this photo to the
+    /// other, of `size`), rulers left out as at index time.
+    fn seen_from(
+        &self,
+        photo: &Working,
+        h: &Mat3,
+        size: (u32, u32),
+        cfg: &MatchingConfig,
+    ) -> Result<Option<Features>, FeatureError> {
+        let masked = regions(&self.utilities, cfg.utility_dilate_px);
+        let keep = |x: f32, y: f32| !covered(&masked, x, y);
+        photo.features_seen_from(h, size, cfg.max_side, cfg.max_features, keep)
     }
 }
 
@@ -219,92 +227,6 @@ fn boxes(dets: &[Detection]) -> Vec<Region> {
             (d.class.clone(), b.map(|v| v as f64))
         })
         .collect()
-}
-
-/// A pair under a third try: each end's stored features and inputs.
-struct Ends<'a> {
-    a: (&'a Features, &'a PairedPhoto),
-    b: (&'a Features, &'a PairedPhoto),
-}
-
-/// A pair verified with one end described from the other's view (that end's new features).
-struct Rectified {
-    a: Option<Features>,
-    b: Option<Features>,
-    tentative: Vec<(usize, usize)>,
-    verified: Verified,
-}
-
-impl Ends<'_> {
-    /// The third try of a predicted pair: the end that sees the overlap finer is warped by the
-    /// prediction into the other's view and described there (so the warp shrinks, never
-    /// enlarges), then matched guided and verified as usual. `working` caches a's pixels.
-    fn rectified(
-        &self,
-        h_ab: &Mat3,
-        working: &mut Option<Option<Working>>,
-        cfg: &MatchingConfig,
-        settings: &MatchSettings,
-        radius: f64,
-    ) -> Result<Option<Rectified>, String> {
-        let ((fa, pa), (fb, pb)) = (self.a, self.b);
-        let size = |f: &Features| (f64::from(f.width), f64::from(f.height));
-        let working_px = |f: &Features| working_scale(f.width.max(f.height), cfg.max_side);
-        let Some(scale) = overlap_scale(h_ab, size(fa), size(fb)) else {
-            return Ok(None);
-        };
-        // Above 1, b's working pixels are finer than a's over the overlap: b is warped.
-        let b_finer = scale * (working_px(fb) / working_px(fa)).powi(2) > 1.0;
-        let failed = |e: FeatureError| e.to_string();
-        let described = if b_finer {
-            let Some(h_ba) = inverse(h_ab) else {
-                return Ok(None);
-            };
-            let Some(photo) = pb.working(cfg.max_side) else {
-                return Ok(None);
-            };
-            let keep = |x: f32, y: f32| !pb.on_utility(x, y);
-            photo.features_seen_from(
-                &h_ba,
-                (fa.width, fa.height),
-                cfg.max_side,
-                cfg.max_features,
-                keep,
-            )
-        } else {
-            let Some(photo) = working.get_or_insert_with(|| pa.working(cfg.max_side)) else {
-                return Ok(None);
-            };
-            let keep = |x: f32, y: f32| !pa.on_utility(x, y);
-            photo.features_seen_from(
-                h_ab,
-                (fb.width, fb.height),
-                cfg.max_side,
-                cfg.max_features,
-                keep,
-            )
-        }
-        .map_err(failed)?;
-        let Some(fr) = described else {
-            return Ok(None);
-        };
-        let (a, b) = if b_finer { (fa, &fr) } else { (&fr, fb) };
-        let tentative = guided_matches(a, b, h_ab, radius, settings.ratio);
-        let Some(verified) = verify(a, b, &tentative, settings).map_err(failed)? else {
-            return Ok(None);
-        };
-        let (a, b) = if b_finer {
-            (None, Some(fr))
-        } else {
-            (Some(fr), None)
-        };
-        Ok(Some(Rectified {
-            a,
-            b,
-            tentative,
-            verified,
-        }))
-    }
 }
 
 /// The whole pairing of one photo, on the CPU pool. A `placement` (the asset's verified photos
@@ -472,18 +394,64 @@ impl Pairing<'_> {
         if !cfg.rectify {
             return Ok(None);
         }
-        let ends = Ends {
-            a: (fa, self.own),
-            b: (fb, &c.photo),
+        self.described(fa, fb, c, h, radius)
+            .map_err(|e| e.to_string())
+    }
+
+    /// The third try: the end that sees the overlap finer is warped by the prediction `h_ab`
+    /// into the other's view and described there (so the warp shrinks, never enlarges), then
+    /// matched guided and verified as usual. The photo's own pixels are read once per task.
+    fn described(
+        &mut self,
+        fa: &Features,
+        fb: &Features,
+        c: &Candidate,
+        h_ab: &Mat3,
+        radius: f64,
+    ) -> Result<Option<Tried>, FeatureError> {
+        let cfg = self.cfg;
+        let size = |f: &Features| (f64::from(f.width), f64::from(f.height));
+        let working_px = |f: &Features| working_scale(f.width.max(f.height), cfg.max_side);
+        let Some(scale) = overlap_scale(h_ab, size(fa), size(fb)) else {
+            return Ok(None);
         };
-        Ok(ends
-            .rectified(h, &mut self.working, cfg, &self.settings, radius)?
-            .map(|r| Tried {
-                tentative: r.tentative,
-                verified: Some(r.verified),
-                a: r.a,
-                b: r.b,
-            }))
+        // Above 1, b's working pixels are finer than a's over the overlap: b is warped.
+        let b_finer = scale * (working_px(fb) / working_px(fa)).powi(2) > 1.0;
+        let described = if b_finer {
+            let (Some(h_ba), Some(photo)) = (inverse(h_ab), c.photo.working(cfg.max_side)) else {
+                return Ok(None);
+            };
+            c.photo
+                .seen_from(&photo, &h_ba, (fa.width, fa.height), cfg)?
+        } else {
+            let own = self.own;
+            let Some(photo) = self
+                .working
+                .get_or_insert_with(|| own.working(cfg.max_side))
+            else {
+                return Ok(None);
+            };
+            own.seen_from(photo, h_ab, (fb.width, fb.height), cfg)?
+        };
+        let Some(fr) = described else {
+            return Ok(None);
+        };
+        let (a, b) = if b_finer { (fa, &fr) } else { (&fr, fb) };
+        let tentative = guided_matches(a, b, h_ab, radius, cfg.ratio);
+        let Some(verified) = verify(a, b, &tentative, &self.settings)? else {
+            return Ok(None);
+        };
+        let (a, b) = if b_finer {
+            (None, Some(fr))
+        } else {
+            (Some(fr), None)
+        };
+        Ok(Some(Tried {
+            tentative,
+            verified: Some(verified),
+            a,
+            b,
+        }))
     }
 
     /// The pair's overlap row and the defect matches its verified keypoint matches vote for.
