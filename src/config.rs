@@ -51,6 +51,9 @@ pub struct MatchingConfig {
     /// Photos are shrunk to this long side before SIFT.
     pub max_side: u32,
     pub max_features: i32,
+    /// SIFT's contrast threshold (OpenCV's default is 0.04): the lower 0.02 keeps the keypoints
+    /// of dim, washed-out or low-texture photos. Applies to photos indexed after a change.
+    pub contrast_threshold: f64,
     /// Lowe's ratio test.
     pub ratio: f32,
     /// FLANN's search effort: k-d tree leaves examined per descriptor (OpenCV's default is 32).
@@ -113,11 +116,23 @@ pub struct MatchingConfig {
     pub gps_nearest: usize,
 }
 
+impl MatchingConfig {
+    /// How the photos' SIFT features are computed.
+    pub fn features(&self) -> crate::vision::features::Settings {
+        crate::vision::features::Settings {
+            max_side: self.max_side,
+            max_features: self.max_features,
+            contrast: self.contrast_threshold,
+        }
+    }
+}
+
 impl Default for MatchingConfig {
     fn default() -> Self {
         Self {
             max_side: 2000,
             max_features: 6000,
+            contrast_threshold: 0.02,
             ratio: 0.8,
             flann_checks: 32,
             guided: true,

@@ -5,10 +5,12 @@ epochs with a checkpoint after each; run again with the same --work to resume.
         --epochs 40
 
 Each epoch is --steps batches of --batch random 256×256 crops, drawn uavcrack 40 %, uav75
-35 %, cfd 25 % (training splits of crack_data.py), with flips, quarter turns, a random scale
-(0.75-1.33) and colour jitter. Loss: class-weighted cross-entropy (background 1, crack 3,
+45 %, cfd 15 % (training splits of crack_data.py; the two drone sets are the targets), with
+flips, quarter turns, a random scale (0.75-1.33) and colour jitter. Loss: class-weighted cross-entropy (background 1, crack 3,
 planking 1) plus the soft Dice loss of the crack class, so that 1-3 px cracks count.
-AdamW, lr 1e-3 (encoder 3e-4), cosine over all epochs after a 1-epoch warm-up.
+AdamW, lr 1e-3 (encoder 3e-4), cosine over all epochs after a 1-epoch warm-up. The forward
+pass runs in bfloat16 (CPU autocast, channels-last; --no-bf16 for float32): about 1.7× faster
+per step on a CPU with AMX or AVX-512 BF16; the loss, the weights and validation stay float32.
 The best epoch by validation crack IoU is kept as best.pt.
 """
 
@@ -32,7 +34,7 @@ from crack_eval import evaluate
 
 CROP = 256
 WEIGHTS = torch.tensor([1.0, 3.0, 1.0])
-MIX = [("uavcrack", 0.40), ("uav75", 0.35), ("cfd", 0.25)]
+MIX = [("uavcrack", 0.40), ("uav75", 0.45), ("cfd", 0.15)]
 
 
 def augment(sample: crack_data.Sample, rng: random.Random, classes: int = 3):
@@ -85,6 +87,7 @@ def main():
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-bf16", dest="bf16", action="store_false")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     os.makedirs(args.work, exist_ok=True)
@@ -94,7 +97,7 @@ def main():
     }
     print({k: len(v) for k, v in train.items()}, {k: len(v) for k, v in val.items()}, flush=True)
 
-    model = CrackNet()
+    model = CrackNet().to(memory_format=torch.channels_last)
     opt, base = fit.optimiser(model)
     log_path = os.path.join(args.work, "log.jsonl")
     start, best = fit.resume(args.work, model, opt)
@@ -109,9 +112,11 @@ def main():
             for _ in range(args.batch):
                 name = rng.choices([m[0] for m in MIX], [m[1] for m in MIX])[0]
                 batch.append(augment(rng.choice(train[name]), rng))
-            x = torch.stack([b[0] for b in batch])
+            x = torch.stack([b[0] for b in batch]).contiguous(memory_format=torch.channels_last)
             y = torch.stack([b[1] for b in batch])
-            loss = loss_fn(model(x), y)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
+                logits = model(x)
+            loss = loss_fn(logits.float(), y)
             opt.zero_grad()
             loss.backward()
             opt.step()

@@ -79,6 +79,8 @@ impl Vocabulary {
         let settings = crate::vision::features::Settings {
             max_side: 1600,
             max_features: (per_image * 4) as i32,
+            // OpenCV's default, as models/vocabulary.bin was made.
+            contrast: 0.04,
         };
         let mut samples = Vec::new();
         for path in photos {

@@ -9,7 +9,7 @@ use crate::index::vocabulary::Vocabulary;
 use crate::store::images::{self, Stage};
 use crate::store::tasks::{self, Task};
 use crate::store::{detections, matches};
-use crate::vision::features::{extract, FeatureError, Settings};
+use crate::vision::features::{extract, FeatureError};
 
 pub struct Index;
 
@@ -55,10 +55,7 @@ impl TaskHandler for Index {
             .cpu
             .run(move || -> Result<_, String> {
                 let masked = regions(&utilities, cfg.utility_dilate_px);
-                let settings = Settings {
-                    max_side: cfg.max_side,
-                    max_features: cfg.max_features,
-                };
+                let settings = cfg.features();
                 let on_ruler = |x: f32, y: f32| covered(&masked, x, y);
                 let failed = |e: FeatureError| format!("features: {e}");
                 let features = extract(&path, settings, |x, y| !on_ruler(x, y)).map_err(failed)?;

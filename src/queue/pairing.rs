@@ -76,7 +76,7 @@ impl PairedPhoto {
     ) -> Result<Option<Features>, FeatureError> {
         let masked = regions(&self.utilities, cfg.utility_dilate_px);
         let keep = |x: f32, y: f32| !covered(&masked, x, y);
-        photo.features_seen_from(h, size, cfg.max_side, cfg.max_features, keep)
+        photo.features_seen_from(h, size, cfg.features(), keep)
     }
 }
 

@@ -45,6 +45,9 @@ pub struct Settings {
     /// The photo is shrunk so its long side is at most this before detection.
     pub max_side: u32,
     pub max_features: i32,
+    /// SIFT's contrast threshold: keypoints of weaker contrast are dropped. OpenCV's default
+    /// is 0.04; the lower 0.02 keeps the keypoints of dim, washed-out or low-texture photos.
+    pub contrast: f64,
 }
 
 impl Default for Settings {
@@ -52,6 +55,7 @@ impl Default for Settings {
         Self {
             max_side: 2000,
             max_features: 6000,
+            contrast: 0.02,
         }
     }
 }
@@ -63,7 +67,7 @@ pub fn extract(
     settings: Settings,
     keep: impl Fn(f32, f32) -> bool,
 ) -> Result<Features, FeatureError> {
-    Working::load(path, settings.max_side)?.features(settings.max_features, keep)
+    Working::load(path, settings.max_side)?.features(settings, keep)
 }
 
 /// A photo in grey at its working resolution, the image SIFT runs on.
@@ -75,8 +79,6 @@ pub struct Working {
     height: u32,
 }
 
-/// SIFT's contrast threshold (OpenCV's default).
-const CONTRAST: f64 = 0.04;
 /// A rectified view must show at least this many working pixels of the other photo.
 const MIN_VIEW_PX: i32 = 64;
 /// Keypoints this close to the edge of a rectified view describe the black border too.
@@ -113,17 +115,13 @@ impl Working {
     /// The photo's features (see `extract`).
     pub fn features(
         &self,
-        max_features: i32,
+        settings: Settings,
         keep: impl Fn(f32, f32) -> bool,
     ) -> Result<Features, FeatureError> {
         let s = self.scale as f32;
-        let found = sift(
-            &self.image,
-            &opencv::core::no_array(),
-            max_features,
-            CONTRAST,
-            |x, y| Some((x / s, y / s)),
-        )?;
+        let found = sift(&self.image, &opencv::core::no_array(), settings, |x, y| {
+            Some((x / s, y / s))
+        })?;
         Ok(self.keeping(found, 1.0 / s, keep))
     }
 
@@ -137,14 +135,13 @@ impl Working {
         &self,
         h_ab: &Mat3,
         (b_width, b_height): (u32, u32),
-        max_side: u32,
-        max_features: i32,
+        settings: Settings,
         keep: impl Fn(f32, f32) -> bool,
     ) -> Result<Option<Features>, FeatureError> {
         let Some(h_ba) = inverse(h_ab) else {
             return Ok(None);
         };
-        let sb = working_scale(b_width.max(b_height), max_side);
+        let sb = working_scale(b_width.max(b_height), settings.max_side);
         let (wa, ha) = (f64::from(self.width), f64::from(self.height));
         let (wb, hb) = (f64::from(b_width), f64::from(b_height));
         let seen = seen_in(h_ab, (wa, ha), (wb, hb));
@@ -212,7 +209,7 @@ impl Working {
             opencv::core::BORDER_CONSTANT,
             opencv::core::Scalar::all(0.0),
         )?;
-        let found = sift(&view, &mask, max_features, CONTRAST, |u, v| {
+        let found = sift(&view, &mask, settings, |u, v| {
             let (xb, yb) = ((f64::from(u) + x0) / sb, (f64::from(v) + y0) / sb);
             let (x, y) = apply(&h_ba, xb, yb)?;
             (x >= 0.0 && y >= 0.0 && x < wa && y < ha).then_some((x as f32, y as f32))
@@ -249,11 +246,10 @@ impl Working {
 fn sift(
     image: &Mat,
     mask: &impl opencv::core::ToInputArray,
-    max_features: i32,
-    contrast: f64,
+    settings: Settings,
     to_photo: impl Fn(f32, f32) -> Option<(f32, f32)>,
 ) -> Result<Vec<(Keypoint, [u8; 128])>, FeatureError> {
-    let mut sift = features2d::SIFT::create(max_features, 3, contrast, 10.0, 1.6)?;
+    let mut sift = features2d::SIFT::create(settings.max_features, 3, settings.contrast, 10.0, 1.6)?;
     let mut kps = Vector::<KeyPoint>::new();
     let mut desc = Mat::default();
     sift.detect_and_compute(image, mask, &mut kps, &mut desc, false)?;
@@ -386,6 +382,36 @@ mod tests {
         let mut cut = f.encode();
         cut.pop();
         assert!(Features::decode(&cut).is_err());
+    }
+
+    #[test]
+    fn a_lower_contrast_threshold_keeps_a_dim_photos_keypoints() {
+        use rand::{Rng, SeedableRng};
+        // A dim, flat photo: blobs of texture only 30 grey levels deep.
+        let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+        let coarse: Vec<u8> = (0..40 * 30).map(|_| rng.gen_range(0..30)).collect();
+        let photo = image::GrayImage::from_fn(640, 480, |x, y| {
+            image::Luma([100 + coarse[(y / 16 * 40 + x / 16) as usize]])
+        });
+        let photo = image::imageops::blur(&photo, 2.0);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("dim.png");
+        photo.save(&path).unwrap();
+        let count = |contrast: f64| {
+            let settings = Settings {
+                contrast,
+                ..Settings::default()
+            };
+            extract(&path, settings, |_, _| true)
+                .unwrap()
+                .keypoints
+                .len()
+        };
+        let (opencv, ours) = (count(0.04), count(Settings::default().contrast));
+        assert!(
+            ours >= 2 * opencv.max(10),
+            "the default contrast threshold kept {ours} keypoints, OpenCV's 0.04 kept {opencv}"
+        );
     }
 
     #[test]

@@ -548,8 +548,7 @@ mod tests {
                 .features_seen_from(
                     h,
                     (fb.width, fb.height),
-                    s.max_side,
-                    s.max_features,
+                    s,
                     |_, _| true,
                 )
                 .unwrap()
