@@ -114,6 +114,10 @@ pub struct MatchingConfig {
     pub gps_radius_m: f64,
     /// … plus this many photos taken nearest (EXIF GPS).
     pub gps_nearest: usize,
+    /// A photo that verified no pair at all is matched, once no photo waits for retrieval, with
+    /// its best this many by S among every photo of the asset (retrieval ranked only those
+    /// indexed before it, and nothing places it for the closure). 0 turns it off.
+    pub isolated_top_k: usize,
 }
 
 impl MatchingConfig {
@@ -158,6 +162,7 @@ impl Default for MatchingConfig {
             sequence_neighbours: 2,
             gps_radius_m: 0.0,
             gps_nearest: 0,
+            isolated_top_k: 30,
         }
     }
 }

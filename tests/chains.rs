@@ -308,6 +308,45 @@ async fn pairs_the_placement_predicts_are_matched_again_under_the_prediction() {
 }
 
 #[tokio::test]
+async fn retrieval_reaches_further_for_photos_that_verified_nothing() {
+    // Retrieval proposes nothing (no top-k, no sequence neighbours), so every photo verifies
+    // nothing when it is matched and nothing places it for the closure.
+    let blind = |isolated_top_k: usize| {
+        move |c: &mut trestle::config::Config| {
+            c.matching.top_k = 0;
+            c.matching.sequence_neighbours = 0;
+            c.matching.isolated_top_k = isolated_top_k;
+        }
+    };
+    let off = TestApp::start_with(blind(0)).await;
+    let (asset, _, _sim) = simulated_asset(&off, 6, 5).await;
+    assert!(pairs(&off, asset).await.is_empty());
+
+    let on = TestApp::start_with(blind(2)).await;
+    let (asset, _, _sim) = simulated_asset(&on, 6, 5).await;
+    let matched = pairs(&on, asset).await;
+    let verified: Vec<_> = matched.iter().filter(|p| p.2).collect();
+    assert!(
+        verified.len() >= 4,
+        "photos that verified nothing reached for their best by S: {matched:?}"
+    );
+    // The first photo had no earlier photo to retrieve; it is reached among the later ones.
+    let first = matched.iter().map(|p| p.0.min(p.1)).min().unwrap();
+    assert!(
+        verified.iter().any(|p| p.0 == first || p.1 == first),
+        "{matched:?}"
+    );
+    // Once every photo is placed, nothing more is asked: the reach does not repeat.
+    let cfg = &on.service.state.queue.config.matching;
+    let placed: std::collections::HashSet<i64> = verified.iter().flat_map(|p| [p.0, p.1]).collect();
+    let left = pending(&on, asset, cfg).await;
+    assert!(
+        left.iter().all(|(_, photo)| !placed.contains(photo)),
+        "placed photos still reach: {left:?}"
+    );
+}
+
+#[tokio::test]
 async fn the_closure_stops_at_the_pair_budget() {
     // Retrieval: the previous photo only (11 pairs); the closure does the rest.
     let narrow = |c: &mut trestle::config::Config| {

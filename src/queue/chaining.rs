@@ -1,7 +1,8 @@
 //! `chains`: joins an asset's defect matches into chains (one physical defect each), keeping
 //! chain ids stable. Runs one at a time per asset. It also closes the overlap graph: pairs whose
 //! photos share a verified partner, were never matched, and are predicted to overlap are queued
-//! for matching (`match_pairs`), whose results bring the asset back here, until none is left.
+//! for matching (`match_pairs`), whose results bring the asset back here, until none is left;
+//! and it has retrieval reach further for the photos that verified no pair at all.
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 
@@ -13,6 +14,8 @@ use crate::config::MatchingConfig;
 use crate::index::closure::{self, Closure, Edge};
 use crate::store::tasks::{self, Task};
 use crate::store::{chains, detections, images, matches, surveys, Tx};
+
+use super::retrieval::{further, Scorer};
 
 pub struct Chains;
 
@@ -54,19 +57,17 @@ impl TaskHandler for Chains {
             .collect();
         chains::replace_all(&mut tx, asset_id, &rows).await?;
         let cfg = &ctx.queue.config.matching;
-        if cfg.transitive {
-            let mut by_photo: BTreeMap<i64, Vec<i64>> = BTreeMap::new();
-            for (a, c) in pending_pairs(&mut tx, asset_id, cfg).await? {
-                by_photo.entry(c).or_default().push(a);
-            }
-            for (image, others) in by_photo {
-                let mut next = ctx.queue.new_task(MATCH_PAIRS);
-                next.priority = 4;
-                next.asset_id = Some(asset_id);
-                next.image_id = Some(image);
-                next.payload = serde_json::json!({ "pairs": others });
-                tasks::enqueue_once(&mut tx, &next).await?;
-            }
+        let mut by_photo: BTreeMap<i64, Vec<i64>> = BTreeMap::new();
+        for (a, c) in pending_pairs(&mut tx, asset_id, cfg).await? {
+            by_photo.entry(c).or_default().push(a);
+        }
+        for (image, others) in by_photo {
+            let mut next = ctx.queue.new_task(MATCH_PAIRS);
+            next.priority = 4;
+            next.asset_id = Some(asset_id);
+            next.image_id = Some(image);
+            next.payload = serde_json::json!({ "pairs": others });
+            tasks::enqueue_once(&mut tx, &next).await?;
         }
         ctx.succeed(tx, task).await
     }
@@ -97,8 +98,9 @@ pub async fn verified_edges(
         .collect())
 }
 
-/// The pairs the closure of the overlap graph still asks to match (see `index::closure`),
-/// within the asset's budget of matched pairs.
+/// The pairs still to match, within the asset's budget of matched pairs: those of the photos
+/// that verified nothing (see `isolated_pairs`), then those the closure of the overlap graph
+/// asks for (see `index::closure`; with `matching.transitive`).
 pub async fn pending_pairs(
     tx: &mut Tx,
     asset_id: i64,
@@ -123,7 +125,7 @@ pub async fn pending_pairs(
         })
         .fold(0, usize::saturating_add);
     let mut defects: HashMap<i64, Vec<closure::Region>> = HashMap::new();
-    if cfg.transitive_defects {
+    if cfg.transitive && cfg.transitive_defects {
         for (image, class, bbox) in detections::boxes_for_asset(&mut **tx, asset_id).await? {
             if !NOT_DEFECTS.contains(&class.as_str()) {
                 defects
@@ -133,11 +135,26 @@ pub async fn pending_pairs(
             }
         }
     }
-    let mut pairs = closure::candidates(&edges, &matched, &sizes, &defects, closure_rule(cfg));
+    let waiting = photos.iter().filter(|i| i.matched_at.is_none()).count();
+    // Photos that verified nothing come first: retrieval reaches further for them, once every
+    // photo has had its retrieval (until then a later photo may still find them).
+    let mut pairs = if waiting == 0 {
+        isolated_pairs(tx, asset_id, &photos, &edges, &matched, cfg).await?
+    } else {
+        Vec::new()
+    };
+    if cfg.transitive {
+        pairs.extend(closure::candidates(
+            &edges,
+            &matched,
+            &sizes,
+            &defects,
+            closure_rule(cfg),
+        ));
+    }
     // The closure tops the asset's matched pairs up to its budget (k per photo) and no
     // further, likeliest pairs first, leaving room for the candidates of each photo retrieval
     // has still to match (retrieval is not capped: a new photo always gets its candidates).
-    let waiting = photos.iter().filter(|i| i.matched_at.is_none()).count();
     let per_photo = cfg
         .top_k
         .saturating_add(cfg.sequence_neighbours.saturating_mul(2))
@@ -147,4 +164,35 @@ pub async fn pending_pairs(
         .saturating_sub(waiting.saturating_mul(per_photo));
     pairs.truncate(left);
     Ok(pairs)
+}
+
+/// For each matched photo with no verified pair, its `isolated_top_k` best by S among all the
+/// asset's photos that it was never matched with, as (other, photo) pairs.
+async fn isolated_pairs(
+    tx: &mut Tx,
+    asset_id: i64,
+    photos: &[images::Image],
+    edges: &[Edge],
+    matched: &HashSet<(i64, i64)>,
+    cfg: &MatchingConfig,
+) -> Result<Vec<(i64, i64)>, sqlx::Error> {
+    let placed: HashSet<i64> = edges.iter().flat_map(|e| [e.a, e.b]).collect();
+    let isolated: Vec<&images::Image> = photos
+        .iter()
+        .filter(|i| i.indexed_at.is_some() && !placed.contains(&i.id))
+        .collect();
+    if cfg.isolated_top_k == 0 || isolated.is_empty() {
+        return Ok(Vec::new());
+    }
+    let scorer = Scorer::load(tx, asset_id).await?;
+    let mut out = Vec::new();
+    for photo in isolated {
+        for other in further(&scorer, photo, photos, cfg) {
+            let key = (photo.id.min(other), photo.id.max(other));
+            if !matched.contains(&key) {
+                out.push((other, photo.id));
+            }
+        }
+    }
+    Ok(out)
 }

@@ -9,6 +9,7 @@ pub mod ingest;
 pub mod intake;
 pub mod pairing;
 pub mod purge;
+pub mod retrieval;
 mod worker;
 
 use std::sync::Arc;

@@ -6,20 +6,19 @@ use std::collections::HashMap;
 use async_trait::async_trait;
 
 use super::chaining::{closure_rule, verified_edges};
+use super::retrieval::{self, place, Scorer, Scores};
 use super::{
     covered, regions, TaskContext, TaskError, TaskHandler, CHAINS, MASKED_OUT, MATCH, MATCH_PAIRS,
     NOT_DEFECTS,
 };
 use crate::config::MatchingConfig;
-use crate::index::bow::{cosine, Bag, Weights};
 use crate::index::closure::{worth_matching, Region};
 use crate::index::placement::Placement;
-use crate::index::{candidates, fused, Photo, Ranking};
+use crate::index::Photo;
 use crate::store::detections::{self, Detection};
 use crate::store::images::{self, Stage};
 use crate::store::matches::{self, NewOverlap, PointPair};
 use crate::store::tasks::{self, Task};
-use crate::vision::descriptor;
 use crate::vision::features::{working_scale, FeatureError, Features, Working};
 use crate::vision::geometry::{inverse, overlap_scale, Mat3};
 use crate::vision::matching::{
@@ -85,94 +84,22 @@ struct Candidate {
     photo: PairedPhoto,
 }
 
-/// A chosen photo and its retrieval scores.
-struct Scores {
-    image_id: i64,
-    s_sift: Option<f64>,
-    s_cnn: Option<f64>,
-    s: Option<f64>,
-}
-
-fn place(i: &images::Image) -> Photo {
-    Photo {
-        id: i.id,
-        survey_id: i.survey_id,
-        order: (i.captured_at.clone(), i.id),
-        gps: i.gps_lat.zip(i.gps_lon),
-        s_sift: None,
-        s_cnn: None,
-    }
-}
-
-/// `others` as retrieval sees them from `image`: S_SIFT (bags of words) and S_CNN.
-async fn scored(
-    queue: &crate::queue::Queue,
-    image: &images::Image,
-    others: &[images::Image],
-) -> Result<Vec<Photo>, TaskError> {
-    let bags: HashMap<i64, Bag> = matches::words(&queue.pool, image.asset_id)
-        .await?
-        .into_iter()
-        .filter_map(|(id, bytes)| Bag::decode(&bytes).map(|b| (id, b)))
-        .collect();
-    let weights = Weights::new(bags.values());
-    let mine = bags.get(&image.id).map(|b| weights.vector(b));
-    let cnn: HashMap<i64, Vec<f32>> = matches::descriptors(&queue.pool, image.asset_id)
-        .await?
-        .into_iter()
-        .map(|(id, bytes)| (id, descriptor::decode(&bytes)))
-        .collect();
-    let my_cnn = cnn.get(&image.id);
-    Ok(others
-        .iter()
-        .map(|i| Photo {
-            s_sift: mine
-                .as_ref()
-                .zip(bags.get(&i.id))
-                .map(|(m, b)| cosine(m, &weights.vector(b))),
-            s_cnn: my_cnn
-                .zip(cnn.get(&i.id))
-                .and_then(|(m, o)| descriptor::similarity(m, o)),
-            ..place(i)
-        })
-        .collect())
-}
-
 /// Retrieval: the earlier-indexed photos worth matching with `image`, with their scores.
 async fn choose(
     queue: &crate::queue::Queue,
     image: &images::Image,
     earlier: &[images::Image],
 ) -> Result<Vec<Scores>, TaskError> {
-    let cfg = &queue.config.matching;
+    let mut db = queue.pool.acquire().await?;
+    let scorer = Scorer::load(&mut db, image.asset_id).await?;
     // Scores only for the photos that can be chosen; the survey gives the capture sequence.
-    let others = scored(queue, image, earlier).await?;
-    let survey: Vec<Photo> = images::for_survey(&queue.pool, image.survey_id)
+    let survey: Vec<Photo> = images::for_survey(&mut *db, image.survey_id)
         .await?
         .iter()
         .map(place)
         .collect();
-    let ranking = Ranking {
-        top_k: cfg.top_k,
-        alpha: cfg.alpha,
-        min_score: cfg.min_score,
-        sequence_neighbours: cfg.sequence_neighbours,
-        gps_radius_m: cfg.gps_radius_m,
-        gps_nearest: cfg.gps_nearest,
-    };
-    let keep = candidates(&place(image), &others, &survey, &ranking);
-    let by_id: HashMap<i64, &Photo> = others.iter().map(|o| (o.id, o)).collect();
-    // In retrieval's order: the likeliest to verify first (they place the photo).
-    Ok(keep
-        .iter()
-        .filter_map(|id| by_id.get(id))
-        .map(|o| Scores {
-            image_id: o.id,
-            s_sift: o.s_sift,
-            s_cnn: o.s_cnn,
-            s: fused(o.s_sift, o.s_cnn, cfg.alpha),
-        })
-        .collect())
+    let ranking = retrieval::ranking(&queue.config.matching);
+    Ok(scorer.choose(image, earlier, &survey, &ranking))
 }
 
 /// A defect match found in a pair: (detection, image) at each end, votes, mask agreement and
@@ -622,12 +549,7 @@ async fn match_photo(ctx: &TaskContext, task: &Task, partners: Partners) -> Resu
                 if older.iter().any(|o| o.id == other)
                     && !chosen.iter().any(|c| c.image_id == other)
                 {
-                    chosen.push(Scores {
-                        image_id: other,
-                        s_sift: None,
-                        s_cnn: None,
-                        s: None,
-                    });
+                    chosen.push(Scores::unscored(other));
                 }
             }
             (chosen, older)
@@ -644,17 +566,9 @@ async fn match_photo(ctx: &TaskContext, task: &Task, partners: Partners) -> Resu
                     }
                 }
             }
-            let alpha = queue.config.matching.alpha;
-            let chosen = scored(queue, &image, &photos)
-                .await?
-                .into_iter()
-                .map(|p| Scores {
-                    image_id: p.id,
-                    s_sift: p.s_sift,
-                    s_cnn: p.s_cnn,
-                    s: fused(p.s_sift, p.s_cnn, alpha),
-                })
-                .collect();
+            let mut db = queue.pool.acquire().await?;
+            let scorer = Scorer::load(&mut db, image.asset_id).await?;
+            let chosen = scorer.scores(&image, &photos, queue.config.matching.alpha);
             (chosen, photos)
         }
     };

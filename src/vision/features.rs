@@ -249,7 +249,8 @@ fn sift(
     settings: Settings,
     to_photo: impl Fn(f32, f32) -> Option<(f32, f32)>,
 ) -> Result<Vec<(Keypoint, [u8; 128])>, FeatureError> {
-    let mut sift = features2d::SIFT::create(settings.max_features, 3, settings.contrast, 10.0, 1.6)?;
+    let mut sift =
+        features2d::SIFT::create(settings.max_features, 3, settings.contrast, 10.0, 1.6)?;
     let mut kps = Vector::<KeyPoint>::new();
     let mut desc = Mat::default();
     sift.detect_and_compute(image, mask, &mut kps, &mut desc, false)?;

@@ -545,12 +545,7 @@ mod tests {
         let photo = Working::load(&pa, s.max_side).unwrap();
         let seen = |h: &Mat3| {
             photo
-                .features_seen_from(
-                    h,
-                    (fb.width, fb.height),
-                    s,
-                    |_, _| true,
-                )
+                .features_seen_from(h, (fb.width, fb.height), s, |_, _| true)
                 .unwrap()
                 .expect("the prediction shows the photo in b's frame")
         };

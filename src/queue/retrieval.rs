@@ -1,0 +1,169 @@
+//! Retrieval: which of the asset's photos a photo is matched with. Each photo is scored against
+//! the others from the index (S_SIFT from the bags of words, S_CNN from the descriptors) and
+//! the ranking of `index::candidates` picks the ones worth matching.
+
+use std::collections::HashMap;
+
+use sqlx::SqliteConnection;
+
+use crate::config::MatchingConfig;
+use crate::index::bow::{cosine, Bag, Weights};
+use crate::index::{candidates, fused, Photo, Ranking};
+use crate::store::{images, matches};
+use crate::vision::descriptor;
+
+/// A chosen photo and its retrieval scores.
+pub struct Scores {
+    pub image_id: i64,
+    pub s_sift: Option<f64>,
+    pub s_cnn: Option<f64>,
+    pub s: Option<f64>,
+}
+
+impl Scores {
+    fn of(photo: &Photo, alpha: f64) -> Self {
+        Self {
+            image_id: photo.id,
+            s_sift: photo.s_sift,
+            s_cnn: photo.s_cnn,
+            s: fused(photo.s_sift, photo.s_cnn, alpha),
+        }
+    }
+
+    /// A photo matched again without being retrieved (no scores).
+    pub fn unscored(image_id: i64) -> Self {
+        Self {
+            image_id,
+            s_sift: None,
+            s_cnn: None,
+            s: None,
+        }
+    }
+}
+
+/// What the ranking knows of a photo before it is scored.
+pub fn place(i: &images::Image) -> Photo {
+    Photo {
+        id: i.id,
+        survey_id: i.survey_id,
+        order: (i.captured_at.clone(), i.id),
+        gps: i.gps_lat.zip(i.gps_lon),
+        s_sift: None,
+        s_cnn: None,
+    }
+}
+
+/// The asset's index as retrieval reads it: every photo's bag of words (with the asset's
+/// TF-IDF weights) and CNN descriptor. Loaded once, it scores any photo against the others.
+pub struct Scorer {
+    bags: HashMap<i64, Bag>,
+    weights: Weights,
+    cnn: HashMap<i64, Vec<f32>>,
+}
+
+impl Scorer {
+    pub async fn load(db: &mut SqliteConnection, asset_id: i64) -> Result<Self, sqlx::Error> {
+        let bags: HashMap<i64, Bag> = matches::words(&mut *db, asset_id)
+            .await?
+            .into_iter()
+            .filter_map(|(id, bytes)| Bag::decode(&bytes).map(|b| (id, b)))
+            .collect();
+        let weights = Weights::new(bags.values());
+        let cnn = matches::descriptors(&mut *db, asset_id)
+            .await?
+            .into_iter()
+            .map(|(id, bytes)| (id, descriptor::decode(&bytes)))
+            .collect();
+        Ok(Self { bags, weights, cnn })
+    }
+
+    /// `others` as retrieval sees them from `image`: S_SIFT and S_CNN.
+    pub fn score(&self, image: &images::Image, others: &[images::Image]) -> Vec<Photo> {
+        let mine = self.bags.get(&image.id).map(|b| self.weights.vector(b));
+        let my_cnn = self.cnn.get(&image.id);
+        others
+            .iter()
+            .map(|i| Photo {
+                s_sift: mine
+                    .as_ref()
+                    .zip(self.bags.get(&i.id))
+                    .map(|(m, b)| cosine(m, &self.weights.vector(b))),
+                s_cnn: my_cnn
+                    .zip(self.cnn.get(&i.id))
+                    .and_then(|(m, o)| descriptor::similarity(m, o)),
+                ..place(i)
+            })
+            .collect()
+    }
+
+    /// The scores of `others` from `image`, S fused with `alpha`, in their order.
+    pub fn scores(
+        &self,
+        image: &images::Image,
+        others: &[images::Image],
+        alpha: f64,
+    ) -> Vec<Scores> {
+        self.score(image, others)
+            .iter()
+            .map(|o| Scores::of(o, alpha))
+            .collect()
+    }
+
+    /// The photos of `others` chosen for `image` by `ranking`, in retrieval's order (the
+    /// likeliest to verify first), with their scores.
+    pub fn choose(
+        &self,
+        image: &images::Image,
+        others: &[images::Image],
+        survey: &[Photo],
+        ranking: &Ranking,
+    ) -> Vec<Scores> {
+        let scored = self.score(image, others);
+        let keep = candidates(&place(image), &scored, survey, ranking);
+        let by_id: HashMap<i64, &Photo> = scored.iter().map(|o| (o.id, o)).collect();
+        keep.iter()
+            .filter_map(|id| by_id.get(id))
+            .map(|o| Scores::of(o, ranking.alpha))
+            .collect()
+    }
+}
+
+/// Retrieval's ranking, from the matching config.
+pub fn ranking(cfg: &MatchingConfig) -> Ranking {
+    Ranking {
+        top_k: cfg.top_k,
+        alpha: cfg.alpha,
+        min_score: cfg.min_score,
+        sequence_neighbours: cfg.sequence_neighbours,
+        gps_radius_m: cfg.gps_radius_m,
+        gps_nearest: cfg.gps_nearest,
+    }
+}
+
+/// Retrieval reaching further for a photo that verified no pair: nothing places it, so the
+/// closure never proposes a pair of it, and retrieval only ranked the photos indexed before it.
+/// Its best `isolated_top_k` by S among every other photo of the asset, earlier or later.
+pub fn further(
+    scorer: &Scorer,
+    image: &images::Image,
+    photos: &[images::Image],
+    cfg: &MatchingConfig,
+) -> Vec<i64> {
+    let others: Vec<images::Image> = photos
+        .iter()
+        .filter(|p| p.id != image.id && p.indexed_at.is_some())
+        .cloned()
+        .collect();
+    let ranking = Ranking {
+        top_k: cfg.isolated_top_k,
+        sequence_neighbours: 0,
+        gps_radius_m: 0.0,
+        gps_nearest: 0,
+        ..ranking(cfg)
+    };
+    scorer
+        .choose(image, &others, &[], &ranking)
+        .into_iter()
+        .map(|s| s.image_id)
+        .collect()
+}
