@@ -616,13 +616,23 @@ mod tests {
     use crate::simulate::camera::{Camera, View};
     use crate::simulate::render;
     use crate::simulate::surface::Scene;
-    use crate::vision::features::{extract, Settings};
+    use crate::vision::features::extract;
     use crate::vision::geometry::{mul, Mat3};
+
+    /// These photos are described at OpenCV's contrast threshold: at the service's lower
+    /// default the 90-degree pair has enough keypoints to verify plainly, and the tries after
+    /// the first would show nothing.
+    fn cfg() -> MatchingConfig {
+        MatchingConfig {
+            contrast_threshold: 0.04,
+            ..MatchingConfig::default()
+        }
+    }
 
     fn photo(wall: &image::RgbImage, dir: &std::path::Path, id: i64, cam: &Camera) -> PairedPhoto {
         let path = dir.join(format!("{id}.jpg"));
         render::shoot(wall, cam, &path);
-        let features = extract(&path, Settings::default(), |_, _| true).unwrap();
+        let features = extract(&path, cfg().features(), |_, _| true).unwrap();
         PairedPhoto {
             features: features.encode(),
             defects: vec![],
@@ -633,12 +643,7 @@ mod tests {
 
     fn candidate(id: i64, photo: PairedPhoto) -> Candidate {
         Candidate {
-            scores: Scores {
-                image_id: id,
-                s_sift: None,
-                s_cnn: None,
-                s: None,
-            },
+            scores: Scores::unscored(id),
             photo,
         }
     }
@@ -695,7 +700,7 @@ mod tests {
         // 2 and 3 are known to overlap; nothing places 1 until its pair with 2 verifies.
         let dir = tempfile::tempdir().unwrap();
         let (own, near, steep, [_, h23]) = three_views(dir.path(), 900.0);
-        let cfg = MatchingConfig::default();
+        let cfg = cfg();
         let run = |candidates: &[Candidate]| {
             pair_all(1, &own, candidates, &cfg, placed(&[(2, 3, h23)]), false).unwrap()
         };
@@ -719,10 +724,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let (own, _, steep, [h12, h23]) = three_views(dir.path(), 1200.0);
         let run = |rectify: bool| {
-            let cfg = MatchingConfig {
-                rectify,
-                ..MatchingConfig::default()
-            };
+            let cfg = MatchingConfig { rectify, ..cfg() };
             let placement = placed(&[(1, 2, h12), (2, 3, h23)]);
             let out = pair_all(
                 1,
@@ -748,7 +750,7 @@ mod tests {
         let photo_3 = std::mem::replace(&mut candidate_1.photo, photo_1);
         candidate_1.scores.image_id = 1;
         let placement = placed(&[(1, 2, h12), (2, 3, h23)]);
-        let cfg = MatchingConfig::default();
+        let cfg = cfg();
         let out = pair_all(3, &photo_3, &[candidate_1], &cfg, placement, false);
         let (verified, from_3) = verdict(&out.unwrap(), 1);
         assert!(
