@@ -7,6 +7,8 @@ scores it through ONNX Runtime with the service's tiling: ruler pixel IoU and in
 
 The test renders lie on the test surfaces (uav75 val, cfd test, uavcrack test photos), seed
 999: `test-NNN.jpg`, `test-NNN.png` (instance ids 1..N) and `truth.json` (px per mm of each ruler drawn).
+They do not depend on the model: `--test-set-only` writes them alone (no checkpoint needed), for
+`trestle bench-detection --rulers` after a fresh checkout.
 """
 
 from __future__ import annotations
@@ -98,6 +100,26 @@ def ap50(predictions: list[tuple[float, np.ndarray, int]], truths: dict[int, lis
     return float(ap)
 
 
+def test_set(data: str, out: str, renders: int):
+    """Renders the fixed test set into `out` and writes its truth.json; yields, per render, its
+    index, the JPEG as the service reads it and its instance ids."""
+    os.makedirs(out, exist_ok=True)
+    trng = random.Random(999)
+    test_surfaces = surfaces(data, "test")
+    truth_meta = {}
+    for i in range(renders):
+        img, mask, scales = ruler_render.render(trng.choice(test_surfaces), trng)
+        ids, n = label(mask > 0)
+        name = f"test-{i:03d}"
+        Image.fromarray(img).save(os.path.join(out, name + ".jpg"), quality=95)
+        Image.fromarray(ids.astype(np.uint8)).save(os.path.join(out, name + ".png"))
+        truth_meta[name] = {"px_per_mm": scales, "instances": n}
+        saved = np.asarray(Image.open(os.path.join(out, name + ".jpg")).convert("RGB"))
+        yield i, saved, ids, n
+    with open(os.path.join(out, "truth.json"), "w") as f:
+        json.dump(truth_meta, f, indent=1)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--checkpoint", default="/tmp/ruler-train/best.pt")
@@ -108,7 +130,14 @@ def main():
     ap.add_argument("--manifest", default=None)
     ap.add_argument("--renders", type=int, default=60)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--test-set-only", action="store_true",
+                    help="only render the test set into --test-out")
     args = ap.parse_args()
+    if args.test_set_only:
+        for _ in test_set(args.data, args.test_out, args.renders):
+            pass
+        print(f"{args.renders} test renders in {args.test_out}")
+        return
     torch.set_num_threads(args.threads)
     model = CrackNet(classes=2, pretrained=False)
     model.load_state_dict(torch.load(args.checkpoint, map_location="cpu"))
@@ -129,19 +158,9 @@ def main():
             best_t, best_iou = t, iou
     print(f"threshold {best_t} (validation IoU {best_iou:.4f})", flush=True)
 
-    os.makedirs(args.test_out, exist_ok=True)
-    trng = random.Random(999)
-    test_surfaces = surfaces(args.data, "test")
-    truth_meta, tally, predictions, truths = {}, Tally(), [], {}
-    for i in range(args.renders):
-        img, mask, scales = ruler_render.render(trng.choice(test_surfaces), trng)
-        ids, n = label(mask > 0)
-        name = f"test-{i:03d}"
-        Image.fromarray(img).save(os.path.join(args.test_out, name + ".jpg"), quality=95)
-        Image.fromarray(ids.astype(np.uint8)).save(os.path.join(args.test_out, name + ".png"))
-        truth_meta[name] = {"px_per_mm": scales, "instances": n}
-        # Scored on the JPEG as the service reads it.
-        saved = np.asarray(Image.open(os.path.join(args.test_out, name + ".jpg")).convert("RGB"))
+    tally, predictions, truths = Tally(), [], {}
+    # Scored on the JPEG as the service reads it.
+    for i, saved, ids, n in test_set(args.data, args.test_out, args.renders):
         p = tiled_probability(run, saved)
         tally.add(torch.from_numpy(p >= best_t), torch.from_numpy(ids > 0))
         truths[i] = [ids == k for k in range(1, n + 1)]
@@ -154,8 +173,6 @@ def main():
     scores["ap50"] = round(ap50(predictions, truths), 4)
     scores["images"] = args.renders
     print("test", scores, flush=True)
-    with open(os.path.join(args.test_out, "truth.json"), "w") as f:
-        json.dump(truth_meta, f, indent=1)
     digest = hashlib.sha256(open(args.out, "rb").read()).hexdigest()
     with open(args.scores, "w") as f:
         json.dump({"model": os.path.basename(args.out), "sha256": digest, "threshold": best_t,

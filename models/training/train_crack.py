@@ -5,12 +5,14 @@ epochs with a checkpoint after each; run again with the same --work to resume.
         --epochs 40
 
 Each epoch is --steps batches of --batch random 256×256 crops, drawn uavcrack 40 %, uav75
-45 %, cfd 15 % (training splits of crack_data.py; the two drone sets are the targets), with
-flips, quarter turns, a random scale (0.75-1.33) and colour jitter. Loss: class-weighted cross-entropy (background 1, crack 3,
+35 %, cfd 25 % (training splits of crack_data.py), with flips, quarter turns, a random scale
+(0.75-1.33) and colour jitter. Loss: class-weighted cross-entropy (background 1, crack 3,
 planking 1) plus the soft Dice loss of the crack class, so that 1-3 px cracks count.
-AdamW, lr 1e-3 (encoder 3e-4), cosine over all epochs after a 1-epoch warm-up. The forward
-pass runs in bfloat16 (CPU autocast, channels-last; --no-bf16 for float32): about 1.7× faster
-per step on a CPU with AMX or AVX-512 BF16; the loss, the weights and validation stay float32.
+AdamW, lr 1e-3 (encoder 3e-4), cosine over all epochs after a 1-epoch warm-up. Tensors are
+channels-last (the same numbers, 1.22 s against 1.74 s per step of 8 crops here); with --bf16
+the forward pass also runs in bfloat16 (CPU autocast; 1.05 s on this AMX / AVX-512 BF16 CPU),
+the loss, the weights and validation staying float32. The shipped model was trained in
+float32 (see MODEL_CARD.md).
 The best epoch by validation crack IoU is kept as best.pt.
 """
 
@@ -34,7 +36,7 @@ from crack_eval import evaluate
 
 CROP = 256
 WEIGHTS = torch.tensor([1.0, 3.0, 1.0])
-MIX = [("uavcrack", 0.40), ("uav75", 0.45), ("cfd", 0.15)]
+MIX = [("uavcrack", 0.40), ("uav75", 0.35), ("cfd", 0.25)]
 
 
 def augment(sample: crack_data.Sample, rng: random.Random, classes: int = 3):
@@ -87,7 +89,7 @@ def main():
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--no-bf16", dest="bf16", action="store_false")
+    ap.add_argument("--bf16", action="store_true", help="bfloat16 autocast for the forward pass")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     os.makedirs(args.work, exist_ok=True)
