@@ -136,9 +136,13 @@ pub async fn pending_pairs(
         }
     }
     let waiting = photos.iter().filter(|i| i.matched_at.is_none()).count();
-    // Photos that verified nothing come first: retrieval reaches further for them, once every
-    // photo has had its retrieval (until then a later photo may still find them).
-    let mut pairs = if waiting == 0 {
+    // Photos that verified nothing come first: retrieval reaches further for them once the
+    // asset is quiet, every photo matched and no match queued (until then a later photo or the
+    // closure may still find them; and it is ranked a few times, not after every match).
+    let quiet = waiting == 0
+        && cfg.isolated_top_k > 0
+        && tasks::unfinished_besides(&mut **tx, asset_id, CHAINS).await? == 0;
+    let mut pairs = if quiet {
         isolated_pairs(tx, asset_id, &photos, &edges, &matched, cfg).await?
     } else {
         Vec::new()
@@ -176,20 +180,22 @@ async fn isolated_pairs(
     matched: &HashSet<(i64, i64)>,
     cfg: &MatchingConfig,
 ) -> Result<Vec<(i64, i64)>, sqlx::Error> {
-    let placed: HashSet<i64> = edges.iter().flat_map(|e| [e.a, e.b]).collect();
+    let verified: HashSet<i64> = edges.iter().flat_map(|e| [e.a, e.b]).collect();
     let isolated: Vec<&images::Image> = photos
         .iter()
-        .filter(|i| i.indexed_at.is_some() && !placed.contains(&i.id))
+        .filter(|i| i.indexed_at.is_some() && !verified.contains(&i.id))
         .collect();
     if cfg.isolated_top_k == 0 || isolated.is_empty() {
         return Ok(Vec::new());
     }
     let scorer = Scorer::load(tx, asset_id).await?;
     let mut out = Vec::new();
+    let mut asked = HashSet::new();
     for photo in isolated {
         for other in further(&scorer, photo, photos, cfg) {
+            // Two isolated photos may each reach for the other: one pair, matched once.
             let key = (photo.id.min(other), photo.id.max(other));
-            if !matched.contains(&key) {
+            if !matched.contains(&key) && asked.insert(key) {
                 out.push((other, photo.id));
             }
         }

@@ -56,8 +56,8 @@ pub fn place(i: &images::Image) -> Photo {
 /// The asset's index as retrieval reads it: every photo's bag of words (with the asset's
 /// TF-IDF weights) and CNN descriptor. Loaded once, it scores any photo against the others.
 pub struct Scorer {
-    bags: HashMap<i64, Bag>,
-    weights: Weights,
+    /// Each photo's TF-IDF vector (weights from all the asset's bags).
+    vectors: HashMap<i64, HashMap<u32, f64>>,
     cnn: HashMap<i64, Vec<f32>>,
 }
 
@@ -69,25 +69,26 @@ impl Scorer {
             .filter_map(|(id, bytes)| Bag::decode(&bytes).map(|b| (id, b)))
             .collect();
         let weights = Weights::new(bags.values());
+        let vectors = bags
+            .iter()
+            .map(|(&id, bag)| (id, weights.vector(bag)))
+            .collect();
         let cnn = matches::descriptors(&mut *db, asset_id)
             .await?
             .into_iter()
             .map(|(id, bytes)| (id, descriptor::decode(&bytes)))
             .collect();
-        Ok(Self { bags, weights, cnn })
+        Ok(Self { vectors, cnn })
     }
 
     /// `others` as retrieval sees them from `image`: S_SIFT and S_CNN.
     pub fn score(&self, image: &images::Image, others: &[images::Image]) -> Vec<Photo> {
-        let mine = self.bags.get(&image.id).map(|b| self.weights.vector(b));
+        let mine = self.vectors.get(&image.id);
         let my_cnn = self.cnn.get(&image.id);
         others
             .iter()
             .map(|i| Photo {
-                s_sift: mine
-                    .as_ref()
-                    .zip(self.bags.get(&i.id))
-                    .map(|(m, b)| cosine(m, &self.weights.vector(b))),
+                s_sift: mine.zip(self.vectors.get(&i.id)).map(|(m, v)| cosine(m, v)),
                 s_cnn: my_cnn
                     .zip(self.cnn.get(&i.id))
                     .and_then(|(m, o)| descriptor::similarity(m, o)),

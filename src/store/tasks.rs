@@ -368,6 +368,21 @@ pub async fn unfinished(
     .await
 }
 
+/// The asset's unfinished tasks of any kind but `except`.
+pub async fn unfinished_besides(
+    db: impl SqliteExecutor<'_>,
+    asset_id: i64,
+    except: &str,
+) -> Result<i64, sqlx::Error> {
+    sqlx::query_scalar(
+        "SELECT COUNT(*) FROM tasks WHERE status IN ('enqueued', 'processing') AND asset_id = ? AND kind != ?",
+    )
+    .bind(asset_id)
+    .bind(except)
+    .fetch_one(db)
+    .await
+}
+
 /// Unfinished tasks by kind and status, for the queue-depth gauge.
 pub async fn depth(pool: &SqlitePool) -> Result<Vec<(String, String, i64)>, sqlx::Error> {
     sqlx::query_as(
