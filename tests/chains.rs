@@ -321,6 +321,27 @@ async fn retrieval_reaches_further_for_photos_that_verified_nothing() {
     let off = TestApp::start_with(blind(0)).await;
     let (asset, _, _sim) = simulated_asset(&off, 6, 5).await;
     assert!(pairs(&off, asset).await.is_empty());
+    // The reach waits for a quiet asset: with a match of it still queued, it asks for nothing.
+    let reaching = trestle::config::MatchingConfig {
+        isolated_top_k: 2,
+        ..off.service.state.queue.config.matching.clone()
+    };
+    assert!(!pending(&off, asset, &reaching).await.is_empty());
+    let pool = &off.service.state.queue.pool;
+    let mut tx = trestle::store::begin_write(pool).await.unwrap();
+    let mut queued = off.service.state.queue.new_task(trestle::queue::MATCH);
+    queued.asset_id = Some(asset);
+    trestle::store::tasks::enqueue(&mut tx, &queued)
+        .await
+        .unwrap();
+    let busy = trestle::queue::chaining::pending_pairs(&mut tx, asset, &reaching)
+        .await
+        .unwrap();
+    assert!(
+        busy.is_empty(),
+        "reached while a match was queued: {busy:?}"
+    );
+    drop(tx);
 
     let on = TestApp::start_with(blind(2)).await;
     let (asset, _, _sim) = simulated_asset(&on, 6, 5).await;
