@@ -185,7 +185,7 @@ async fn isolated_pairs(
         .iter()
         .filter(|i| i.indexed_at.is_some() && !verified.contains(&i.id))
         .collect();
-    if cfg.isolated_top_k == 0 || isolated.is_empty() {
+    if isolated.is_empty() {
         return Ok(Vec::new());
     }
     let scorer = Scorer::load(tx, asset_id).await?;
