@@ -410,3 +410,73 @@ async fn the_closure_stops_at_the_pair_budget() {
         "left {left:?}, within budget {none_left:?}"
     );
 }
+
+#[tokio::test]
+async fn pairs_already_queued_are_not_asked_again_and_count_against_the_budget() {
+    // Matched up to its budget of one pair per photo, the asset still has closure candidates.
+    let app = TestApp::start_with(|c| {
+        c.matching.top_k = 0;
+        c.matching.sequence_neighbours = 1;
+        c.matching.max_pairs_per_photo = 1;
+    })
+    .await;
+    let (asset, _, _sim) = simulated_asset(&app, 12, 5).await;
+    let matched = pairs(&app, asset).await;
+    assert_eq!(matched.len(), 12, "matched {matched:?}");
+    // Room for 12 more pairs, more than the closure has candidates.
+    let mut roomy = app.service.state.queue.config.matching.clone();
+    roomy.max_pairs_per_photo = 2;
+    let candidates = pending(&app, asset, &roomy).await;
+    assert!(
+        candidates.len() >= 6 && candidates.len() <= 12,
+        "candidates {candidates:?}"
+    );
+    let norm = |(a, b): (i64, i64)| (a.min(b), a.max(b));
+    let mut photos: Vec<i64> = matched.iter().flat_map(|p| [p.0, p.1]).collect();
+    photos.sort_unstable();
+    photos.dedup();
+    let known: std::collections::HashSet<(i64, i64)> = matched
+        .iter()
+        .map(|p| norm((p.0, p.1)))
+        .chain(candidates.iter().copied().map(norm))
+        .collect();
+    // Queued, not matched yet: one candidate, and four pairs the closure would never ask for.
+    let first = *photos.first().unwrap();
+    let others: Vec<i64> = photos
+        .iter()
+        .copied()
+        .filter(|&o| o != first && !known.contains(&norm((first, o))))
+        .take(4)
+        .collect();
+    assert_eq!(others.len(), 4, "photos {photos:?}");
+    let (asked_c, asked_a) = candidates[0];
+    let pool = &app.service.state.queue.pool;
+    let mut tx = trestle::store::begin_write(pool).await.unwrap();
+    for (photo, with) in [(asked_c, vec![asked_a]), (first, others)] {
+        let mut queued = app
+            .service
+            .state
+            .queue
+            .new_task(trestle::queue::MATCH_PAIRS);
+        queued.asset_id = Some(asset);
+        queued.image_id = Some(photo);
+        queued.payload = serde_json::json!({ "pairs": with });
+        trestle::store::tasks::enqueue(&mut tx, &queued)
+            .await
+            .unwrap();
+    }
+    let next = trestle::queue::chaining::pending_pairs(&mut tx, asset, &roomy)
+        .await
+        .unwrap();
+    drop(tx);
+    assert!(
+        !next.iter().any(|&p| norm(p) == norm((asked_c, asked_a))),
+        "a queued pair asked again: {next:?}"
+    );
+    // 12 matched + 5 queued of a budget of 24: room for 7.
+    assert_eq!(
+        next.len(),
+        (candidates.len() - 1).min(7),
+        "next {next:?} of candidates {candidates:?}"
+    );
+}

@@ -107,9 +107,13 @@ pub async fn pending_pairs(
     cfg: &MatchingConfig,
 ) -> Result<Vec<(i64, i64)>, sqlx::Error> {
     let edges = verified_edges(&mut **tx, asset_id).await?;
+    // Pairs already asked for (queued, not matched yet) count as matched: asked again they would
+    // be matched twice, and left out of the count the asset would go over its budget.
     let matched: HashSet<(i64, i64)> = matches::matched_pairs(&mut **tx, asset_id)
         .await?
         .into_iter()
+        .chain(tasks::queued_pairs(&mut **tx, asset_id, MATCH_PAIRS).await?)
+        .map(|(a, b)| (a.min(b), a.max(b)))
         .collect();
     let photos = images::for_asset(&mut **tx, asset_id).await?;
     let sizes: HashMap<i64, (u32, u32)> = photos

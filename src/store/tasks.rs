@@ -383,6 +383,24 @@ pub async fn unfinished_besides(
     .await
 }
 
+/// The pairs (photo, other) that the asset's unfinished tasks of `kind` were given to match
+/// (payload `{"pairs": [other, ...]}` of a photo's task): asked for, not matched yet.
+pub async fn queued_pairs(
+    db: impl SqliteExecutor<'_>,
+    asset_id: i64,
+    kind: &str,
+) -> Result<Vec<(i64, i64)>, sqlx::Error> {
+    sqlx::query_as(
+        "SELECT t.image_id, p.value FROM tasks t, json_each(CASE WHEN json_valid(t.payload) THEN t.payload ELSE '{}' END, '$.pairs') p
+         WHERE t.status IN ('enqueued', 'processing') AND t.asset_id = ? AND t.kind = ?
+           AND t.image_id IS NOT NULL AND p.type = 'integer'",
+    )
+    .bind(asset_id)
+    .bind(kind)
+    .fetch_all(db)
+    .await
+}
+
 /// Unfinished tasks by kind and status, for the queue-depth gauge.
 pub async fn depth(pool: &SqlitePool) -> Result<Vec<(String, String, i64)>, sqlx::Error> {
     sqlx::query_as(
