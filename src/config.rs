@@ -90,6 +90,10 @@ pub struct MatchingConfig {
     /// strong change of viewpoint or scale no longer changes the descriptors (then guided and
     /// verified as usual). Costs one SIFT run per such pair.
     pub rectify: bool,
+    /// A pair that failed while nothing predicted where it lies (its photos not placed yet) is
+    /// matched once more, guided and described as above, when the closure comes to predict it
+    /// worth matching (through a verified partner the two share).
+    pub retry_predicted: bool,
     /// Geometric verification (MAGSAC homography / fundamental matrix) and mask agreement.
     /// Off is the paper's rule, kept for comparison: every ratio-test match votes.
     pub verify: bool,
@@ -142,6 +146,7 @@ impl Default for MatchingConfig {
             guided: true,
             guided_radius_px: 50.0,
             rectify: true,
+            retry_predicted: true,
             min_inliers: 15,
             verify: true,
             transitive: true,

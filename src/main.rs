@@ -98,7 +98,7 @@ enum Command {
         /// exhaustive (every pair), k20 (top_k 20, pair budgets 20 and 40 per photo),
         /// gps (plus photos taken within 2.5 m), gps-nearest (plus the 8 nearest by GPS),
         /// sift (S = S_SIFT), cnn (S = S_CNN), alpha=A (S = A·S_SIFT + (1-A)·S_CNN), k=K (top_k),
-        /// inliers=N (min_inliers), checks=N (flann_checks: FLANN's search effort), features=N (max_features), contrast=C (contrast_threshold: SIFT's contrast threshold), isolated=N (isolated_top_k: how far retrieval reaches for a photo that verified no pair; 0 is off), no-guided (no second, guided try of pairs the placement predicts to overlap), guided-radius=R (guided_radius_px), budget=N (max_pairs_per_photo and max_pairs_per_hand_held_photo), no-rectify (no third try of a predicted pair, described from the other photo's view), no-skip (match every retrieval candidate, even those the
+        /// inliers=N (min_inliers), checks=N (flann_checks: FLANN's search effort), features=N (max_features), contrast=C (contrast_threshold: SIFT's contrast threshold), isolated=N (isolated_top_k: how far retrieval reaches for a photo that verified no pair; 0 is off), no-guided (no second, guided try of pairs the placement predicts to overlap), guided-radius=R (guided_radius_px), budget=N (max_pairs_per_photo and max_pairs_per_hand_held_photo), no-rectify (no third try of a predicted pair, described from the other photo's view), no-retry (no second match of a pair that failed before anything predicted it, once the closure predicts it), no-skip (match every retrieval candidate, even those the
         /// verified homographies place apart), closure=O (the overlap the closure needs predicted), closure-overlap=O (the same, without
         /// also trying pairs predicted to bring defects together),
         /// votes-only (the paper's rule: votes from ratio-test matches, no geometric check),
@@ -107,6 +107,11 @@ enum Command {
         /// read endpoints while the survey processes; needs `apt-get install wrk`).
         #[arg(long, default_value = "retrieval,exhaustive")]
         variants: String,
+        /// Run every variant this many times, in turn (A, B, A, B, ...): the order photos and
+        /// pairs finish in changes from run to run, and so do the scores; the report adds each
+        /// variant's median and range.
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=20))]
+        runs: u32,
         /// The `load` variant: how long wrk runs, and with how many connections.
         #[arg(long, default_value_t = 30)]
         load_seconds: u64,
@@ -267,6 +272,7 @@ fn main() -> anyhow::Result<()> {
             cameras,
             work,
             variants,
+            runs,
             load_seconds,
             load_connections,
             out,
@@ -336,6 +342,7 @@ fn main() -> anyhow::Result<()> {
                     "no-skip" => config.matching.skip_placed_apart = false,
                     "no-guided" => config.matching.guided = false,
                     "no-rectify" => config.matching.rectify = false,
+                    "no-retry" => config.matching.retry_predicted = false,
                     "k20" => {
                         config.matching.top_k = 20;
                         config.matching.max_pairs_per_photo = 20;
@@ -387,7 +394,7 @@ fn main() -> anyhow::Result<()> {
                                 config.matching.transitive_defects = false;
                             }
                             _ => anyhow::bail!(
-                                "unknown variant {other:?} (colmap, retrieval, exhaustive, no-skip, no-guided, no-rectify, k20, gps, gps-nearest, sift, cnn, alpha=A, k=K, inliers=N, checks=N, features=N, contrast=C, isolated=N, guided-radius=R, budget=N, closure=O, closure-overlap=O, votes-only, no-transitive, closure-any)"
+                                "unknown variant {other:?} (colmap, retrieval, exhaustive, no-skip, no-guided, no-rectify, no-retry, k20, gps, gps-nearest, sift, cnn, alpha=A, k=K, inliers=N, checks=N, features=N, contrast=C, isolated=N, guided-radius=R, budget=N, closure=O, closure-overlap=O, votes-only, no-transitive, closure-any)"
                             ),
                         }
                     }
@@ -398,6 +405,7 @@ fn main() -> anyhow::Result<()> {
                 input,
                 work,
                 variants: list,
+                runs: runs as usize,
                 colmap,
                 load: trestle::bench::load::LoadOptions {
                     seconds: load_seconds,

@@ -480,3 +480,75 @@ async fn pairs_already_queued_are_not_asked_again_and_count_against_the_budget()
         "next {next:?} of candidates {candidates:?}"
     );
 }
+
+#[tokio::test]
+async fn a_pair_that_failed_unpredicted_is_matched_again_once_the_closure_predicts_it() {
+    let app = TestApp::start().await;
+    let (asset, _, _sim) = simulated_asset(&app, 8, 5).await;
+    let pool = &app.service.state.queue.pool;
+    // A verified pair whose photos share a verified partner, homographies on both sides.
+    let placed: Vec<(i64, i64)> = sqlx::query_as(
+        "SELECT image_a, image_b FROM overlaps WHERE asset_id = ? AND verified = 1 AND homography IS NOT NULL",
+    )
+    .bind(asset)
+    .fetch_all(pool)
+    .await
+    .unwrap();
+    let has = |x: i64, y: i64| placed.contains(&(x.min(y), x.max(y)));
+    let (a, b) = *placed
+        .iter()
+        .find(|&&(a, b)| {
+            placed
+                .iter()
+                .flat_map(|&(p, q)| [p, q])
+                .any(|y| y != a && y != b && has(a, y) && has(y, b))
+        })
+        .expect("a verified triangle");
+    // Recorded as failed, as if matched before anything placed its photos.
+    let fail = |predicted: bool| async move {
+        sqlx::query(
+            "UPDATE overlaps SET verified = 0, inliers = 0, model = NULL, homography = NULL, predicted = ?
+             WHERE image_a = ? AND image_b = ?",
+        )
+        .bind(predicted)
+        .bind(a)
+        .bind(b)
+        .execute(pool)
+        .await
+        .unwrap();
+    };
+    let cfg = app.service.state.queue.config.matching.clone();
+    let off = trestle::config::MatchingConfig {
+        retry_predicted: false,
+        ..cfg.clone()
+    };
+    // Failed under a prediction already: not asked again.
+    fail(true).await;
+    assert!(!pending(&app, asset, &cfg).await.contains(&(a, b)));
+    // Failed with none: asked again, now that the closure predicts it (unless turned off).
+    fail(false).await;
+    assert!(pending(&app, asset, &cfg).await.contains(&(a, b)));
+    assert!(!pending(&app, asset, &off).await.contains(&(a, b)));
+    // The chains task asks for it; matched again it verifies, and is not asked for again.
+    let mut tx = trestle::store::begin_write(pool).await.unwrap();
+    let mut chains = app.service.state.queue.new_task(trestle::queue::CHAINS);
+    chains.asset_id = Some(asset);
+    trestle::store::tasks::enqueue(&mut tx, &chains)
+        .await
+        .unwrap();
+    tx.commit().await.unwrap();
+    app.wait_idle(asset).await;
+    let (verified, predicted): (bool, bool) = sqlx::query_as(
+        "SELECT verified, predicted FROM overlaps WHERE image_a = ? AND image_b = ?",
+    )
+    .bind(a)
+    .bind(b)
+    .fetch_one(pool)
+    .await
+    .unwrap();
+    assert!(
+        verified && predicted,
+        "verified {verified}, predicted {predicted}"
+    );
+    assert!(!pending(&app, asset, &cfg).await.contains(&(a, b)));
+}

@@ -27,6 +27,8 @@ pub struct BenchOptions {
     pub work: PathBuf,
     /// Variants to run, each on a fresh service: (label, config edit).
     pub variants: Vec<(String, Config)>,
+    /// Each variant is run this many times, in turn.
+    pub runs: usize,
     /// Also run COLMAP on the same photos, with the feature budget of this config.
     pub colmap: Option<Config>,
     /// For the variant named `load`: wrk on the read endpoints while the survey processes.
@@ -45,6 +47,8 @@ pub struct StageTiming {
 #[derive(Debug, Serialize)]
 pub struct VariantResult {
     pub label: String,
+    /// Which run of the variant (1, 2, ...).
+    pub run: usize,
     pub photos: usize,
     pub wall_s: f64,
     pub photos_per_minute: f64,
@@ -365,6 +369,7 @@ async fn run_variant(
     let n = photos as i64;
     Ok(VariantResult {
         label: label.to_string(),
+        run: 1,
         photos,
         wall_s: wall,
         photos_per_minute: photos as f64 / wall * 60.0,
@@ -392,10 +397,15 @@ pub async fn demo(input: &Path, config: Config) -> anyhow::Result<(i64, Report)>
 pub async fn run(opts: &BenchOptions) -> anyhow::Result<BenchResult> {
     std::fs::create_dir_all(&opts.work)?;
     let mut variants = Vec::new();
-    for (label, config) in &opts.variants {
-        eprintln!("bench: running {label}");
-        let load = (label == "load").then_some(opts.load);
-        variants.push(run_variant(&opts.input, &opts.work, label, config.clone(), load).await?);
+    for run in 1..=opts.runs.max(1) {
+        for (label, config) in &opts.variants {
+            eprintln!("bench: running {label} (run {run} of {})", opts.runs.max(1));
+            let load = (label == "load").then_some(opts.load);
+            let mut result =
+                run_variant(&opts.input, &opts.work, label, config.clone(), load).await?;
+            result.run = run;
+            variants.push(result);
+        }
     }
     let peak = peak_rss_mib();
     let colmap = match &opts.colmap {
@@ -423,6 +433,31 @@ pub async fn run(opts: &BenchOptions) -> anyhow::Result<BenchResult> {
     })
 }
 
+impl VariantResult {
+    /// The label, with the run where a variant ran more than once.
+    fn name(&self, runs: usize) -> String {
+        if runs > 1 {
+            format!("{} (run {})", self.label, self.run)
+        } else {
+            self.label.clone()
+        }
+    }
+}
+
+/// "median [min–max]" of some figures, with `digits` decimals.
+fn spread_of(mut values: Vec<f64>, digits: usize) -> String {
+    if values.is_empty() {
+        return "–".into();
+    }
+    values.sort_by(f64::total_cmp);
+    let median = percentile(&values, 0.5);
+    format!(
+        "{median:.digits$} [{:.digits$}–{:.digits$}]",
+        values[0],
+        values[values.len() - 1]
+    )
+}
+
 /// "P / R", or "–" where there was nothing to score (no truth and no prediction).
 fn pr(score: Option<crate::eval::Score>) -> String {
     match score {
@@ -434,19 +469,51 @@ fn pr(score: Option<crate::eval::Score>) -> String {
 }
 
 impl BenchResult {
+    /// Each variant's median and range over its runs.
+    fn spread(&self) -> String {
+        let mut out = String::from("\nMedian [min–max] over the runs of each variant:\n\n| variant | runs | wall s | pairs matched | verified | pairwise recall | chain P | chain R | retrieval precision | retrieval recall |\n|---|---|---|---|---|---|---|---|---|---|\n");
+        let mut labels: Vec<&str> = Vec::new();
+        for v in &self.variants {
+            if !labels.contains(&v.label.as_str()) {
+                labels.push(&v.label);
+            }
+        }
+        for label in labels {
+            let runs: Vec<&VariantResult> =
+                self.variants.iter().filter(|v| v.label == label).collect();
+            let of = |f: &dyn Fn(&VariantResult) -> Option<f64>, digits: usize| {
+                spread_of(runs.iter().filter_map(|v| f(v)).collect(), digits)
+            };
+            out.push_str(&format!(
+                "| {label} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+                runs.len(),
+                of(&|v| Some(v.wall_s), 1),
+                of(&|v| Some(v.pairs_matched as f64), 0),
+                of(&|v| Some(v.pairs_verified as f64), 0),
+                of(&|v| v.report.pairwise.map(|s| s.recall), 3),
+                of(&|v| Some(v.report.chains.precision), 3),
+                of(&|v| Some(v.report.chains.recall), 3),
+                of(&|v| v.report.retrieval.map(|s| s.precision), 3),
+                of(&|v| v.report.retrieval.map(|s| s.recall), 3),
+            ));
+        }
+        out
+    }
+
     pub fn markdown(&self) -> String {
         let mut out = format!(
             "# Bench: {}\n\nMachine: {}; peak RSS of the bench process {:.0} MiB.\n\n",
             self.input, self.machine, self.peak_rss_mib
         );
         out.push_str("| variant | photos | wall s | photos/min | pairs matched (of exhaustive) | verified | pairwise P/R | chain P/R | retrieval P/R |\n|---|---|---|---|---|---|---|---|---|\n");
+        let runs = self.variants.iter().map(|v| v.run).max().unwrap_or(1);
         for v in &self.variants {
             let pw = pr(v.report.pairwise);
             let rt = pr(v.report.retrieval);
             let chains = pr(Some(v.report.chains));
             out.push_str(&format!(
                 "| {} | {} | {:.1} | {:.1} | {} ({}) | {} | {} | {} | {} |\n",
-                v.label,
+                v.name(runs),
                 v.photos,
                 v.wall_s,
                 v.photos_per_minute,
@@ -457,6 +524,9 @@ impl BenchResult {
                 chains,
                 rt
             ));
+        }
+        if runs > 1 {
+            out.push_str(&self.spread());
         }
         if let Some(c) = &self.colmap {
             let rt = pr(c.retrieval);
@@ -485,7 +555,7 @@ impl BenchResult {
             out.push_str(&v.markdown());
         }
         for v in &self.variants {
-            out.push_str(&format!("\n## {}\n\n| stage | tasks | median ms | p95 ms | total s |\n|---|---|---|---|---|\n", v.label));
+            out.push_str(&format!("\n## {}\n\n| stage | tasks | median ms | p95 ms | total s |\n|---|---|---|---|---|\n", v.name(runs)));
             for s in &v.stages {
                 out.push_str(&format!(
                     "| {} | {} | {:.0} | {:.0} | {:.1} |\n",

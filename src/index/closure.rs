@@ -102,10 +102,12 @@ pub fn worth_matching(
 /// The pairs to match next: not matched yet (`matched`), sharing a verified partner, and
 /// predicted to overlap (or with `common` partners in common where nothing predicts, or
 /// predicted to bring their `defects` together). Those with the most partners in common
-/// come first.
+/// come first. A matched pair in `retry` (it failed with nothing predicting it) comes again
+/// only where a homography path predicts it worth matching.
 pub fn candidates(
     edges: &[Edge],
     matched: &HashSet<(i64, i64)>,
+    retry: &HashSet<(i64, i64)>,
     sizes: &HashMap<i64, (u32, u32)>,
     defects: &HashMap<i64, Vec<Region>>,
     rule: Closure,
@@ -127,7 +129,7 @@ pub fn candidates(
         for (i, &(x, hyx)) in list.iter().enumerate() {
             for &(z, hyz) in &list[i + 1..] {
                 let (lo, hi) = (x.min(z), x.max(z));
-                if lo == hi || matched.contains(&(lo, hi)) {
+                if lo == hi || (matched.contains(&(lo, hi)) && !retry.contains(&(lo, hi))) {
                     continue;
                 }
                 // x -> y -> z: the inverse of (y -> x), then (y -> z).
@@ -160,11 +162,11 @@ pub fn candidates(
     }
     let mut chosen: Vec<((i64, i64), usize)> = found
         .into_iter()
-        .filter(|(_, (paths, predicted, worth))| {
+        .filter(|(pair, (paths, predicted, worth))| {
             if *predicted {
                 *worth
             } else {
-                *paths >= rule.common
+                *paths >= rule.common && !retry.contains(pair)
             }
         })
         .map(|(pair, (paths, _, _))| (pair, paths))
@@ -212,7 +214,7 @@ mod tests {
         let none = HashSet::new();
         let no_defects = HashMap::new();
         assert_eq!(
-            candidates(&edges, &none, &sizes, &no_defects, rule),
+            candidates(&edges, &none, &none, &sizes, &no_defects, rule),
             vec![(1, 3), (2, 4)]
         );
         // Asking for more overlap than 20 % proposes nothing; matched pairs are not proposed.
@@ -220,7 +222,7 @@ mod tests {
             min_overlap: 0.3,
             ..rule
         };
-        assert!(candidates(&edges, &none, &sizes, &no_defects, strict).is_empty());
+        assert!(candidates(&edges, &none, &none, &sizes, &no_defects, strict).is_empty());
         // … unless the prediction brings a crack of 2 onto a crack of 4: 2's crack at x 85..95
         // lands at 5..15 in 4 (80 px left); a crack of 1 at the same place lands off 3's crack.
         let crack = |x: f64| ("crack".to_string(), [x, 40.0, 10.0, 20.0]);
@@ -232,30 +234,43 @@ mod tests {
         ]
         .into();
         assert_eq!(
-            candidates(&edges, &none, &sizes, &defects, strict),
+            candidates(&edges, &none, &none, &sizes, &defects, strict),
             vec![(2, 4)]
         );
         let blind = Closure {
             defects: false,
             ..strict
         };
-        assert!(candidates(&edges, &none, &sizes, &defects, blind).is_empty());
+        assert!(candidates(&edges, &none, &none, &sizes, &defects, blind).is_empty());
         let done: HashSet<(i64, i64)> = [(1, 3)].into();
         assert_eq!(
-            candidates(&edges, &done, &sizes, &no_defects, rule),
+            candidates(&edges, &done, &none, &sizes, &no_defects, rule),
             vec![(2, 4)]
         );
+        // A matched pair that failed with nothing predicting it comes again once predicted …
+        assert_eq!(
+            candidates(&edges, &done, &done, &sizes, &no_defects, rule),
+            vec![(1, 3), (2, 4)]
+        );
+        // … and not where the prediction says it is not worth it.
+        assert!(candidates(&edges, &done, &done, &sizes, &no_defects, strict).is_empty());
         // Without homographies, one partner in common is not enough; two are.
         let bare: Vec<Edge> = [(1, 2), (2, 3), (1, 4), (4, 3)]
             .iter()
             .map(|&(a, b)| Edge { a, b, h: None })
             .collect();
         assert_eq!(
-            candidates(&bare, &none, &sizes, &no_defects, rule),
+            candidates(&bare, &none, &none, &sizes, &no_defects, rule),
             vec![(1, 3), (2, 4)]
         );
         let one = Closure { common: 3, ..rule };
-        assert!(candidates(&bare, &none, &sizes, &no_defects, one).is_empty());
+        assert!(candidates(&bare, &none, &none, &sizes, &no_defects, one).is_empty());
+        // Partners in common predict nothing: a failed pair is not tried again on them.
+        let failed: HashSet<(i64, i64)> = [(1, 3)].into();
+        assert_eq!(
+            candidates(&bare, &failed, &failed, &sizes, &no_defects, rule),
+            vec![(2, 4)]
+        );
     }
 
     #[test]
@@ -318,6 +333,7 @@ mod tests {
         };
         let found = candidates(
             &edges,
+            &HashSet::new(),
             &HashSet::new(),
             &HashMap::new(),
             &HashMap::new(),

@@ -100,7 +100,8 @@ pub async fn verified_edges(
 
 /// The pairs still to match, within the asset's budget of matched pairs: those of the photos
 /// that verified nothing (see `isolated_pairs`), then those the closure of the overlap graph
-/// asks for (see `index::closure`; with `matching.transitive`).
+/// asks for (see `index::closure`; with `matching.transitive`); and, counted already, the
+/// failed pairs it now predicts that were matched without a prediction.
 pub async fn pending_pairs(
     tx: &mut Tx,
     asset_id: i64,
@@ -109,12 +110,29 @@ pub async fn pending_pairs(
     let edges = verified_edges(&mut **tx, asset_id).await?;
     // Pairs already asked for (queued, not matched yet) count as matched: asked again they would
     // be matched twice, and left out of the count the asset would go over its budget.
+    let queued: HashSet<(i64, i64)> = tasks::queued_pairs(&mut **tx, asset_id, MATCH_PAIRS)
+        .await?
+        .into_iter()
+        .map(|(a, b)| (a.min(b), a.max(b)))
+        .collect();
     let matched: HashSet<(i64, i64)> = matches::matched_pairs(&mut **tx, asset_id)
         .await?
         .into_iter()
-        .chain(tasks::queued_pairs(&mut **tx, asset_id, MATCH_PAIRS).await?)
-        .map(|(a, b)| (a.min(b), a.max(b)))
+        .chain(queued.iter().copied())
         .collect();
+    // Pairs that failed before anything predicted where they lie, once more where the closure
+    // predicts them now: matched again, they are tried guided and described from the other's
+    // view (each once: a pair the closure asks for is matched knowing where it lies).
+    let retry: HashSet<(i64, i64)> =
+        if cfg.retry_predicted && cfg.transitive && cfg.guided && cfg.verify {
+            matches::unpredicted_failures(&mut **tx, asset_id)
+                .await?
+                .into_iter()
+                .filter(|p| !queued.contains(p))
+                .collect()
+        } else {
+            HashSet::new()
+        };
     let photos = images::for_asset(&mut **tx, asset_id).await?;
     let sizes: HashMap<i64, (u32, u32)> = photos
         .iter()
@@ -151,18 +169,27 @@ pub async fn pending_pairs(
     } else {
         Vec::new()
     };
+    let mut again = Vec::new();
     if cfg.transitive {
-        pairs.extend(closure::candidates(
+        for pair in closure::candidates(
             &edges,
             &matched,
+            &retry,
             &sizes,
             &defects,
             closure_rule(cfg),
-        ));
+        ) {
+            if retry.contains(&pair) {
+                again.push(pair);
+            } else {
+                pairs.push(pair);
+            }
+        }
     }
     // The closure tops the asset's matched pairs up to its budget (k per photo) and no
     // further, likeliest pairs first, leaving room for the candidates of each photo retrieval
     // has still to match (retrieval is not capped: a new photo always gets its candidates).
+    // A pair matched again is counted already.
     let per_photo = cfg
         .top_k
         .saturating_add(cfg.sequence_neighbours.saturating_mul(2))
@@ -171,6 +198,7 @@ pub async fn pending_pairs(
         .saturating_sub(matched.len())
         .saturating_sub(waiting.saturating_mul(per_photo));
     pairs.truncate(left);
+    pairs.extend(again);
     Ok(pairs)
 }
 

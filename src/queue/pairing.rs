@@ -163,7 +163,9 @@ fn boxes(dets: &[Detection]) -> Vec<Region> {
 /// see `index::candidates`). A pair predicted to overlap that fails plain matching is matched
 /// again under the prediction (`matching.guided`, `matching.rectify`), and so, after the
 /// others, is a pair that failed before anything predicted it, once the pairs verified after
-/// it place it.
+/// it place it. Each result says whether its pair was matched knowing where it lies (predicted
+/// here, or `asked` for by the closure, which predicted it): one that failed without is tried
+/// again when the closure comes to predict it.
 fn pair_all(
     image_id: i64,
     own: &PairedPhoto,
@@ -171,6 +173,7 @@ fn pair_all(
     cfg: &MatchingConfig,
     mut placement: Option<Placement>,
     skip: bool,
+    asked: bool,
 ) -> Result<Vec<PairResult>, String> {
     let fa = Features::decode(&own.features).map_err(|e| e.to_string())?;
     let mut pairing = Pairing {
@@ -225,7 +228,11 @@ fn pair_all(
         if t.verified.is_some() || *was_predicted {
             continue;
         }
-        if let Some((h, true)) = pairing.predict(placement.as_ref(), &fa, c, fb) {
+        let Some((h, worth)) = pairing.predict(placement.as_ref(), &fa, c, fb) else {
+            continue;
+        };
+        *was_predicted = true;
+        if worth {
             if let Some(again) = pairing.again(&fa, fb, c, &h)? {
                 *t = again;
                 t.place(placement.as_mut(), image_id, c.scores.image_id);
@@ -234,7 +241,7 @@ fn pair_all(
     }
     Ok(tried
         .into_iter()
-        .map(|(c, fb, t, _)| pairing.result(&fa, c, fb, t))
+        .map(|(c, fb, t, predicted)| pairing.result(&fa, c, fb, t, asked || predicted))
         .collect())
 }
 
@@ -382,7 +389,14 @@ impl Pairing<'_> {
     }
 
     /// The pair's overlap row and the defect matches its verified keypoint matches vote for.
-    fn result(&self, fa: &Features, c: &Candidate, fb: Features, t: Tried) -> PairResult {
+    fn result(
+        &self,
+        fa: &Features,
+        c: &Candidate,
+        fb: Features,
+        t: Tried,
+        predicted: bool,
+    ) -> PairResult {
         let cfg = self.cfg;
         let image_id = self.image_id;
         let fa = t.a.as_ref().unwrap_or(fa);
@@ -410,6 +424,7 @@ impl Pairing<'_> {
                     .as_ref()
                     .map(|v| point_pairs(fa, &fb, &v.inliers, DRAWN_INLIERS))
                     .unwrap_or_default(),
+                predicted,
             },
             defects: vec![],
         };
@@ -588,7 +603,17 @@ async fn match_photo(ctx: &TaskContext, task: &Task, partners: Partners) -> Resu
     let cfg = queue.config.matching.clone();
     let results = queue
         .cpu
-        .run(move || pair_all(image_id, &own, &candidates, &cfg, placement, skip))
+        .run(move || {
+            pair_all(
+                image_id,
+                &own,
+                &candidates,
+                &cfg,
+                placement,
+                skip,
+                !retrieved,
+            )
+        })
         .await
         .map_err(|e| TaskError::Transient(format!("match worker: {e}")))?
         .map_err(TaskError::Input)?;
@@ -701,19 +726,38 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let (own, near, steep, [_, h23]) = three_views(dir.path(), 900.0);
         let cfg = cfg();
-        let run = |candidates: &[Candidate]| {
-            pair_all(1, &own, candidates, &cfg, placed(&[(2, 3, h23)]), false).unwrap()
+        let run = |candidates: &[Candidate], asked: bool| {
+            pair_all(
+                1,
+                &own,
+                candidates,
+                &cfg,
+                placed(&[(2, 3, h23)]),
+                false,
+                asked,
+            )
+            .unwrap()
         };
-        // Alone, the steep pair fails: nothing predicts it.
-        let alone = run(std::slice::from_ref(&steep));
+        let predicted = |out: &[PairResult], id: i64| {
+            out.iter()
+                .find(|r| r.overlap.image_b == id)
+                .map(|r| r.overlap.predicted)
+        };
+        // Alone, the steep pair fails: nothing predicts it, and its row says so (the closure
+        // tries it again once it predicts it) unless the closure asked for it.
+        let alone = run(std::slice::from_ref(&steep), false);
         assert!(!verdict(&alone, 3).0, "the steep pair verifies plainly");
+        assert_eq!(predicted(&alone, 3), Some(false));
+        let asked = run(std::slice::from_ref(&steep), true);
+        assert_eq!(predicted(&asked, 3), Some(true));
         // Tried first, it fails too; then the pair with 2 places 1, and it is tried again.
-        let both = run(&[steep, near]);
+        let both = run(&[steep, near], false);
         assert!(verdict(&both, 2).0, "the head-on pair verifies plainly");
         assert!(
             verdict(&both, 3).0,
             "the steep pair is not matched again once placed"
         );
+        assert_eq!(predicted(&both, 3), Some(true));
     }
 
     #[test]
@@ -733,6 +777,7 @@ mod tests {
                 &cfg,
                 placement,
                 false,
+                false,
             );
             verdict(&out.unwrap(), 3)
         };
@@ -751,7 +796,7 @@ mod tests {
         candidate_1.scores.image_id = 1;
         let placement = placed(&[(1, 2, h12), (2, 3, h23)]);
         let cfg = cfg();
-        let out = pair_all(3, &photo_3, &[candidate_1], &cfg, placement, false);
+        let out = pair_all(3, &photo_3, &[candidate_1], &cfg, placement, false, false);
         let (verified, from_3) = verdict(&out.unwrap(), 1);
         assert!(
             verified,

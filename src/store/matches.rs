@@ -153,6 +153,20 @@ pub async fn matched_pairs(
         .await
 }
 
+/// The asset's pairs that failed to verify without knowing where they lie (no prediction when
+/// they were matched), as (image_a, image_b): worth one more try once something predicts them.
+pub async fn unpredicted_failures(
+    db: impl SqliteExecutor<'_>,
+    asset_id: i64,
+) -> Result<Vec<(i64, i64)>, sqlx::Error> {
+    sqlx::query_as(
+        "SELECT image_a, image_b FROM overlaps WHERE asset_id = ? AND verified = 0 AND predicted = 0",
+    )
+    .bind(asset_id)
+    .fetch_all(db)
+    .await
+}
+
 /// The photos `image` was matched with before.
 pub async fn paired_with(db: impl SqliteExecutor<'_>, image: i64) -> Result<Vec<i64>, sqlx::Error> {
     sqlx::query_scalar("SELECT CASE WHEN image_a = ?1 THEN image_b ELSE image_a END FROM overlaps WHERE image_a = ?1 OR image_b = ?1")
@@ -196,12 +210,14 @@ pub struct NewOverlap {
     pub homography: Option<String>,
     /// Inlier keypoints, image_a -> image_b as given here (at most a few hundred).
     pub points: Vec<PointPair>,
+    /// Matched knowing where the pair lies (the placement's prediction, or the closure's).
+    pub predicted: bool,
 }
 
 pub async fn insert_overlap(tx: &mut Tx, asset_id: i64, o: &NewOverlap) -> Result<(), sqlx::Error> {
     sqlx::query(
-        "INSERT OR REPLACE INTO overlaps (image_a, image_b, asset_id, s_sift, s_cnn, s, tentative, inliers, model, verified, homography, created_at, points)
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+        "INSERT OR REPLACE INTO overlaps (image_a, image_b, asset_id, s_sift, s_cnn, s, tentative, inliers, model, verified, homography, created_at, points, predicted)
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
     )
     .bind(o.image_a.min(o.image_b))
     .bind(o.image_a.max(o.image_b))
@@ -220,6 +236,7 @@ pub async fn insert_overlap(tx: &mut Tx, asset_id: i64, o: &NewOverlap) -> Resul
     } else {
         swap_points(&o.points)
     }))
+    .bind(o.predicted)
     .execute(&mut **tx)
     .await?;
     Ok(())
