@@ -94,6 +94,10 @@ pub struct MatchingConfig {
     /// matched once more, guided and described as above, when the closure comes to predict it
     /// worth matching (through a verified partner the two share).
     pub retry_predicted: bool,
+    /// Once the asset is quiet and the closure asks for nothing more, a pair that failed under
+    /// a prediction is matched a last time where the closure predicts it from everything
+    /// verified by then (needs `retry_predicted`).
+    pub last_tries: bool,
     /// Geometric verification (MAGSAC homography / fundamental matrix) and mask agreement.
     /// Off is the paper's rule, kept for comparison: every ratio-test match votes.
     pub verify: bool,
@@ -147,6 +151,7 @@ impl Default for MatchingConfig {
             guided_radius_px: 50.0,
             rectify: true,
             retry_predicted: true,
+            last_tries: true,
             min_inliers: 15,
             verify: true,
             transitive: true,

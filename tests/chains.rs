@@ -482,7 +482,7 @@ async fn pairs_already_queued_are_not_asked_again_and_count_against_the_budget()
 }
 
 #[tokio::test]
-async fn a_pair_that_failed_unpredicted_is_matched_again_once_the_closure_predicts_it() {
+async fn a_failed_pair_is_matched_again_once_predicted_and_a_last_time_on_the_quiet_asset() {
     let app = TestApp::start().await;
     let (asset, _, _sim) = simulated_asset(&app, 8, 5).await;
     let pool = &app.service.state.queue.pool;
@@ -505,7 +505,7 @@ async fn a_pair_that_failed_unpredicted_is_matched_again_once_the_closure_predic
         })
         .expect("a verified triangle");
     // Recorded as failed, as if matched before anything placed its photos.
-    let fail = |predicted: bool| async move {
+    let fail = |predicted: i64| async move {
         sqlx::query(
             "UPDATE overlaps SET verified = 0, inliers = 0, model = NULL, homography = NULL, predicted = ?
              WHERE image_a = ? AND image_b = ?",
@@ -522,11 +522,30 @@ async fn a_pair_that_failed_unpredicted_is_matched_again_once_the_closure_predic
         retry_predicted: false,
         ..cfg.clone()
     };
-    // Failed under a prediction already: not asked again.
-    fail(true).await;
+    // Failed under a prediction already: not asked again, until the asset is quiet and nothing
+    // else is pending; then it has a last try (and after that, none).
+    let last = |app: &TestApp, matching: trestle::config::MatchingConfig| {
+        let pool = app.service.state.queue.pool.clone();
+        async move {
+            let mut tx = trestle::store::begin_write(&pool).await.unwrap();
+            trestle::queue::chaining::last_tries(&mut tx, asset, &matching)
+                .await
+                .unwrap()
+        }
+    };
+    fail(1).await;
+    assert!(!pending(&app, asset, &cfg).await.contains(&(a, b)));
+    assert!(last(&app, cfg.clone()).await.contains(&(a, b)));
+    let no_last = trestle::config::MatchingConfig {
+        last_tries: false,
+        ..cfg.clone()
+    };
+    assert!(last(&app, no_last).await.is_empty());
+    fail(2).await;
+    assert!(!last(&app, cfg.clone()).await.contains(&(a, b)));
     assert!(!pending(&app, asset, &cfg).await.contains(&(a, b)));
     // Failed with none: asked again, now that the closure predicts it (unless turned off).
-    fail(false).await;
+    fail(0).await;
     assert!(pending(&app, asset, &cfg).await.contains(&(a, b)));
     assert!(!pending(&app, asset, &off).await.contains(&(a, b)));
     // The chains task asks for it; matched again it verifies, and is not asked for again.
@@ -538,7 +557,7 @@ async fn a_pair_that_failed_unpredicted_is_matched_again_once_the_closure_predic
         .unwrap();
     tx.commit().await.unwrap();
     app.wait_idle(asset).await;
-    let (verified, predicted): (bool, bool) = sqlx::query_as(
+    let (verified, predicted): (bool, i64) = sqlx::query_as(
         "SELECT verified, predicted FROM overlaps WHERE image_a = ? AND image_b = ?",
     )
     .bind(a)
@@ -547,7 +566,7 @@ async fn a_pair_that_failed_unpredicted_is_matched_again_once_the_closure_predic
     .await
     .unwrap();
     assert!(
-        verified && predicted,
+        verified && predicted == 1,
         "verified {verified}, predicted {predicted}"
     );
     assert!(!pending(&app, asset, &cfg).await.contains(&(a, b)));

@@ -2,7 +2,8 @@
 //! chain ids stable. Runs one at a time per asset. It also closes the overlap graph: pairs whose
 //! photos share a verified partner, were never matched, and are predicted to overlap are queued
 //! for matching (`match_pairs`), whose results bring the asset back here, until none is left;
-//! and it has retrieval reach further for the photos that verified no pair at all.
+//! it has retrieval reach further for the photos that verified no pair at all; and it has
+//! failed pairs matched again once predicted (see `pending_pairs` and `last_tries`).
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 
@@ -15,6 +16,7 @@ use crate::index::closure::{self, Closure, Edge};
 use crate::store::tasks::{self, Task};
 use crate::store::{chains, detections, images, matches, surveys, Tx};
 
+use super::pairing::Known;
 use super::retrieval::{further, Scorer};
 
 pub struct Chains;
@@ -57,8 +59,13 @@ impl TaskHandler for Chains {
             .collect();
         chains::replace_all(&mut tx, asset_id, &rows).await?;
         let cfg = &ctx.queue.config.matching;
+        let mut pending = pending_pairs(&mut tx, asset_id, cfg).await?;
+        let last = pending.is_empty();
+        if last {
+            pending = last_tries(&mut tx, asset_id, cfg).await?;
+        }
         let mut by_photo: BTreeMap<i64, Vec<i64>> = BTreeMap::new();
-        for (a, c) in pending_pairs(&mut tx, asset_id, cfg).await? {
+        for (a, c) in pending {
             by_photo.entry(c).or_default().push(a);
         }
         for (image, others) in by_photo {
@@ -66,7 +73,7 @@ impl TaskHandler for Chains {
             next.priority = 4;
             next.asset_id = Some(asset_id);
             next.image_id = Some(image);
-            next.payload = serde_json::json!({ "pairs": others });
+            next.payload = serde_json::json!({ "pairs": others, "last": last });
             tasks::enqueue_once(&mut tx, &next).await?;
         }
         ctx.succeed(tx, task).await
@@ -125,7 +132,7 @@ pub async fn pending_pairs(
     // view (each once: a pair the closure asks for is matched knowing where it lies).
     let retry: HashSet<(i64, i64)> =
         if cfg.retry_predicted && cfg.transitive && cfg.guided && cfg.verify {
-            matches::unpredicted_failures(&mut **tx, asset_id)
+            matches::failures(&mut **tx, asset_id, Known::Nothing as i64)
                 .await?
                 .into_iter()
                 .filter(|p| !queued.contains(p))
@@ -134,10 +141,7 @@ pub async fn pending_pairs(
             HashSet::new()
         };
     let photos = images::for_asset(&mut **tx, asset_id).await?;
-    let sizes: HashMap<i64, (u32, u32)> = photos
-        .iter()
-        .map(|i| (i.id, images::oriented_size(i)))
-        .collect();
+    let (sizes, defects) = shapes(tx, asset_id, &photos, cfg).await?;
     let sources = surveys::sources(&mut **tx, asset_id).await?;
     let budget: usize = photos
         .iter()
@@ -146,17 +150,6 @@ pub async fn pending_pairs(
             _ => cfg.max_pairs_per_photo,
         })
         .fold(0, usize::saturating_add);
-    let mut defects: HashMap<i64, Vec<closure::Region>> = HashMap::new();
-    if cfg.transitive && cfg.transitive_defects {
-        for (image, class, bbox) in detections::boxes_for_asset(&mut **tx, asset_id).await? {
-            if !NOT_DEFECTS.contains(&class.as_str()) {
-                defects
-                    .entry(image)
-                    .or_default()
-                    .push((class, bbox.map(|v| v as f64)));
-            }
-        }
-    }
     let waiting = photos.iter().filter(|i| i.matched_at.is_none()).count();
     // Photos that verified nothing come first: retrieval reaches further for them once the
     // asset is quiet, every photo matched and no match queued (until then a later photo or the
@@ -200,6 +193,78 @@ pub async fn pending_pairs(
     pairs.truncate(left);
     pairs.extend(again);
     Ok(pairs)
+}
+
+/// The photos' sizes, and their defects' boxes where the closure looks for them.
+async fn shapes(
+    tx: &mut Tx,
+    asset_id: i64,
+    photos: &[images::Image],
+    cfg: &MatchingConfig,
+) -> Result<Shapes, sqlx::Error> {
+    let sizes: HashMap<i64, (u32, u32)> = photos
+        .iter()
+        .map(|i| (i.id, images::oriented_size(i)))
+        .collect();
+    let mut defects: HashMap<i64, Vec<closure::Region>> = HashMap::new();
+    if cfg.transitive && cfg.transitive_defects {
+        for (image, class, bbox) in detections::boxes_for_asset(&mut **tx, asset_id).await? {
+            if !NOT_DEFECTS.contains(&class.as_str()) {
+                defects
+                    .entry(image)
+                    .or_default()
+                    .push((class, bbox.map(|v| v as f64)));
+            }
+        }
+    }
+    Ok((sizes, defects))
+}
+
+type Shapes = (HashMap<i64, (u32, u32)>, HashMap<i64, Vec<closure::Region>>);
+
+/// Once the asset is quiet (every photo matched, no task of it queued but chains) and nothing
+/// else is pending: the pairs that failed under a prediction, matched a last time where the
+/// closure predicts them worth it from everything verified since (the prediction they were
+/// tried under was made from fewer pairs, sometimes a wrong one). Each pair once.
+pub async fn last_tries(
+    tx: &mut Tx,
+    asset_id: i64,
+    cfg: &MatchingConfig,
+) -> Result<Vec<(i64, i64)>, sqlx::Error> {
+    if !(cfg.last_tries && cfg.retry_predicted && cfg.transitive && cfg.guided && cfg.verify) {
+        return Ok(Vec::new());
+    }
+    let photos = images::for_asset(&mut **tx, asset_id).await?;
+    if photos.iter().any(|i| i.matched_at.is_none())
+        || tasks::unfinished_besides(&mut **tx, asset_id, CHAINS).await? > 0
+    {
+        return Ok(Vec::new());
+    }
+    let failed: HashSet<(i64, i64)> =
+        matches::failures(&mut **tx, asset_id, Known::Predicted as i64)
+            .await?
+            .into_iter()
+            .collect();
+    if failed.is_empty() {
+        return Ok(Vec::new());
+    }
+    let edges = verified_edges(&mut **tx, asset_id).await?;
+    let matched: HashSet<(i64, i64)> = matches::matched_pairs(&mut **tx, asset_id)
+        .await?
+        .into_iter()
+        .collect();
+    let (sizes, defects) = shapes(tx, asset_id, &photos, cfg).await?;
+    Ok(closure::candidates(
+        &edges,
+        &matched,
+        &failed,
+        &sizes,
+        &defects,
+        closure_rule(cfg),
+    )
+    .into_iter()
+    .filter(|p| failed.contains(p))
+    .collect())
 }
 
 /// For each matched photo with no verified pair, its `isolated_top_k` best by S among all the

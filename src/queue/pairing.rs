@@ -163,9 +163,10 @@ fn boxes(dets: &[Detection]) -> Vec<Region> {
 /// see `index::candidates`). A pair predicted to overlap that fails plain matching is matched
 /// again under the prediction (`matching.guided`, `matching.rectify`), and so, after the
 /// others, is a pair that failed before anything predicted it, once the pairs verified after
-/// it place it. Each result says whether its pair was matched knowing where it lies (predicted
-/// here, or `asked` for by the closure, which predicted it): one that failed without is tried
-/// again when the closure comes to predict it.
+/// it place it. Each result says what was known of where its pair lies when it was matched, at
+/// least `known` (the closure's pairs were predicted by it): a pair that failed without a
+/// prediction is tried again when the closure comes to predict it, and once more on the quiet
+/// asset (see `queue::chaining`).
 fn pair_all(
     image_id: i64,
     own: &PairedPhoto,
@@ -173,7 +174,7 @@ fn pair_all(
     cfg: &MatchingConfig,
     mut placement: Option<Placement>,
     skip: bool,
-    asked: bool,
+    known: Known,
 ) -> Result<Vec<PairResult>, String> {
     let fa = Features::decode(&own.features).map_err(|e| e.to_string())?;
     let mut pairing = Pairing {
@@ -241,7 +242,14 @@ fn pair_all(
     }
     Ok(tried
         .into_iter()
-        .map(|(c, fb, t, predicted)| pairing.result(&fa, c, fb, t, asked || predicted))
+        .map(|(c, fb, t, predicted)| {
+            let here = if predicted {
+                Known::Predicted
+            } else {
+                Known::Nothing
+            };
+            pairing.result(&fa, c, fb, t, known.max(here))
+        })
         .collect())
 }
 
@@ -395,7 +403,7 @@ impl Pairing<'_> {
         c: &Candidate,
         fb: Features,
         t: Tried,
-        predicted: bool,
+        predicted: Known,
     ) -> PairResult {
         let cfg = self.cfg;
         let image_id = self.image_id;
@@ -424,7 +432,7 @@ impl Pairing<'_> {
                     .as_ref()
                     .map(|v| point_pairs(fa, &fb, &v.inliers, DRAWN_INLIERS))
                     .unwrap_or_default(),
-                predicted,
+                predicted: predicted as i64,
             },
             defects: vec![],
         };
@@ -479,18 +487,33 @@ impl Pairing<'_> {
     }
 }
 
+/// What was known of where a pair lies when it was matched (`overlaps.predicted`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Known {
+    /// Nothing placed its photos: plain matching only.
+    Nothing = 0,
+    /// The placement (or the closure, which asked for it) predicted it: a failed plain match
+    /// was tried again guided and described from the other's view.
+    Predicted = 1,
+    /// Matched a last time under the placement of the quiet asset.
+    Last = 2,
+}
+
 /// Which photos a match task pairs its photo with.
 enum Partners {
     /// Retrieval's candidates among the photos whose inputs changed before this one's, and
     /// any matched before (their old result is stale now).
     Retrieved,
-    /// These, and only these (the overlap graph's closure).
-    Given(Vec<i64>),
+    /// These, and only these (the overlap graph's closure), and whether this is their last try
+    /// (under the quiet asset's placement).
+    Given(Vec<i64>, bool),
 }
 
 #[derive(serde::Deserialize)]
 struct PairsPayload {
     pairs: Vec<i64>,
+    #[serde(default)]
+    last: bool,
 }
 
 #[async_trait]
@@ -515,7 +538,7 @@ impl TaskHandler for MatchPairs {
     async fn run(&self, ctx: &TaskContext, task: &Task) -> Result<(), TaskError> {
         let payload: PairsPayload = serde_json::from_str(&task.payload)
             .map_err(|e| TaskError::Input(format!("bad payload: {e}")))?;
-        match_photo(ctx, task, Partners::Given(payload.pairs)).await
+        match_photo(ctx, task, Partners::Given(payload.pairs, payload.last)).await
     }
 }
 
@@ -545,6 +568,12 @@ async fn match_photo(ctx: &TaskContext, task: &Task, partners: Partners) -> Resu
     // are matched again under the prediction when plain matching fails. Retrieval re-matches
     // the photo, so its old pairs place nothing; the closure's pairs add to them.
     let retrieved = matches!(partners, Partners::Retrieved);
+    // What each pair's row says at least of how it was matched (see `pair_all`).
+    let known = match partners {
+        Partners::Retrieved => Known::Nothing,
+        Partners::Given(_, false) => Known::Predicted,
+        Partners::Given(_, true) => Known::Last,
+    };
     let skip = retrieved && m.skip_placed_apart && m.verify;
     let placement = if skip || (m.guided && m.verify) {
         let mut edges = verified_edges(&queue.pool, image.asset_id).await?;
@@ -569,7 +598,7 @@ async fn match_photo(ctx: &TaskContext, task: &Task, partners: Partners) -> Resu
             }
             (chosen, older)
         }
-        Partners::Given(ids) => {
+        Partners::Given(ids, _) => {
             let mut photos = Vec::new();
             for id in ids {
                 if let Some(other) = images::get(&queue.pool, id).await? {
@@ -603,17 +632,7 @@ async fn match_photo(ctx: &TaskContext, task: &Task, partners: Partners) -> Resu
     let cfg = queue.config.matching.clone();
     let results = queue
         .cpu
-        .run(move || {
-            pair_all(
-                image_id,
-                &own,
-                &candidates,
-                &cfg,
-                placement,
-                skip,
-                !retrieved,
-            )
-        })
+        .run(move || pair_all(image_id, &own, &candidates, &cfg, placement, skip, known))
         .await
         .map_err(|e| TaskError::Transient(format!("match worker: {e}")))?
         .map_err(TaskError::Input)?;
@@ -726,7 +745,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let (own, near, steep, [_, h23]) = three_views(dir.path(), 900.0);
         let cfg = cfg();
-        let run = |candidates: &[Candidate], asked: bool| {
+        let run = |candidates: &[Candidate], known: Known| {
             pair_all(
                 1,
                 &own,
@@ -734,7 +753,7 @@ mod tests {
                 &cfg,
                 placed(&[(2, 3, h23)]),
                 false,
-                asked,
+                known,
             )
             .unwrap()
         };
@@ -745,19 +764,21 @@ mod tests {
         };
         // Alone, the steep pair fails: nothing predicts it, and its row says so (the closure
         // tries it again once it predicts it) unless the closure asked for it.
-        let alone = run(std::slice::from_ref(&steep), false);
+        let alone = run(std::slice::from_ref(&steep), Known::Nothing);
         assert!(!verdict(&alone, 3).0, "the steep pair verifies plainly");
-        assert_eq!(predicted(&alone, 3), Some(false));
-        let asked = run(std::slice::from_ref(&steep), true);
-        assert_eq!(predicted(&asked, 3), Some(true));
+        assert_eq!(predicted(&alone, 3), Some(0));
+        let asked = run(std::slice::from_ref(&steep), Known::Predicted);
+        assert_eq!(predicted(&asked, 3), Some(1));
+        let last = run(std::slice::from_ref(&steep), Known::Last);
+        assert_eq!(predicted(&last, 3), Some(2));
         // Tried first, it fails too; then the pair with 2 places 1, and it is tried again.
-        let both = run(&[steep, near], false);
+        let both = run(&[steep, near], Known::Nothing);
         assert!(verdict(&both, 2).0, "the head-on pair verifies plainly");
         assert!(
             verdict(&both, 3).0,
             "the steep pair is not matched again once placed"
         );
-        assert_eq!(predicted(&both, 3), Some(true));
+        assert_eq!(predicted(&both, 3), Some(1));
     }
 
     #[test]
@@ -777,7 +798,7 @@ mod tests {
                 &cfg,
                 placement,
                 false,
-                false,
+                Known::Nothing,
             );
             verdict(&out.unwrap(), 3)
         };
@@ -796,7 +817,15 @@ mod tests {
         candidate_1.scores.image_id = 1;
         let placement = placed(&[(1, 2, h12), (2, 3, h23)]);
         let cfg = cfg();
-        let out = pair_all(3, &photo_3, &[candidate_1], &cfg, placement, false, false);
+        let out = pair_all(
+            3,
+            &photo_3,
+            &[candidate_1],
+            &cfg,
+            placement,
+            false,
+            Known::Nothing,
+        );
         let (verified, from_3) = verdict(&out.unwrap(), 1);
         assert!(
             verified,

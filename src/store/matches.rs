@@ -153,16 +153,18 @@ pub async fn matched_pairs(
         .await
 }
 
-/// The asset's pairs that failed to verify without knowing where they lie (no prediction when
-/// they were matched), as (image_a, image_b): worth one more try once something predicts them.
-pub async fn unpredicted_failures(
+/// The asset's pairs that failed to verify when `predicted` was what was known of where they
+/// lie (see `NewOverlap::predicted`), as (image_a, image_b).
+pub async fn failures(
     db: impl SqliteExecutor<'_>,
     asset_id: i64,
+    predicted: i64,
 ) -> Result<Vec<(i64, i64)>, sqlx::Error> {
     sqlx::query_as(
-        "SELECT image_a, image_b FROM overlaps WHERE asset_id = ? AND verified = 0 AND predicted = 0",
+        "SELECT image_a, image_b FROM overlaps WHERE asset_id = ? AND verified = 0 AND predicted = ?",
     )
     .bind(asset_id)
+    .bind(predicted)
     .fetch_all(db)
     .await
 }
@@ -210,8 +212,9 @@ pub struct NewOverlap {
     pub homography: Option<String>,
     /// Inlier keypoints, image_a -> image_b as given here (at most a few hundred).
     pub points: Vec<PointPair>,
-    /// Matched knowing where the pair lies (the placement's prediction, or the closure's).
-    pub predicted: bool,
+    /// What was known of where the pair lies when it was matched: 0 nothing, 1 a prediction
+    /// (the placement's, or the closure's), 2 the quiet asset's placement, a last try.
+    pub predicted: i64,
 }
 
 pub async fn insert_overlap(tx: &mut Tx, asset_id: i64, o: &NewOverlap) -> Result<(), sqlx::Error> {
