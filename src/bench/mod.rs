@@ -458,13 +458,16 @@ fn spread_of(mut values: Vec<f64>, digits: usize) -> String {
     )
 }
 
-/// "P / R", or "–" where there was nothing to score (no truth and no prediction).
+/// The score, where there was something to score (some truth or some prediction).
+fn scored(score: Option<crate::eval::Score>) -> Option<crate::eval::Score> {
+    score.filter(|s| s.truth > 0 || s.predicted > 0)
+}
+
+/// "P / R", or "–" where there was nothing to score.
 fn pr(score: Option<crate::eval::Score>) -> String {
-    match score {
-        Some(s) if s.truth > 0 || s.predicted > 0 => {
-            format!("{:.3} / {:.3}", s.precision, s.recall)
-        }
-        _ => "–".to_string(),
+    match scored(score) {
+        Some(s) => format!("{:.3} / {:.3}", s.precision, s.recall),
+        None => "–".to_string(),
     }
 }
 
@@ -490,11 +493,11 @@ impl BenchResult {
                 of(&|v| Some(v.wall_s), 1),
                 of(&|v| Some(v.pairs_matched as f64), 0),
                 of(&|v| Some(v.pairs_verified as f64), 0),
-                of(&|v| v.report.pairwise.map(|s| s.recall), 3),
-                of(&|v| Some(v.report.chains.precision), 3),
-                of(&|v| Some(v.report.chains.recall), 3),
-                of(&|v| v.report.retrieval.map(|s| s.precision), 3),
-                of(&|v| v.report.retrieval.map(|s| s.recall), 3),
+                of(&|v| scored(v.report.pairwise).map(|s| s.recall), 3),
+                of(&|v| scored(Some(v.report.chains)).map(|s| s.precision), 3),
+                of(&|v| scored(Some(v.report.chains)).map(|s| s.recall), 3),
+                of(&|v| scored(v.report.retrieval).map(|s| s.precision), 3),
+                of(&|v| scored(v.report.retrieval).map(|s| s.recall), 3),
             ));
         }
         out
