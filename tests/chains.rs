@@ -486,24 +486,43 @@ async fn a_failed_pair_is_matched_again_once_predicted_and_a_last_time_on_the_qu
     let app = TestApp::start().await;
     let (asset, _, _sim) = simulated_asset(&app, 8, 5).await;
     let pool = &app.service.state.queue.pool;
-    // A verified pair whose photos share a verified partner, homographies on both sides.
-    let placed: Vec<(i64, i64)> = sqlx::query_as(
-        "SELECT image_a, image_b FROM overlaps WHERE asset_id = ? AND verified = 1 AND homography IS NOT NULL",
-    )
-    .bind(asset)
-    .fetch_all(pool)
-    .await
-    .unwrap();
-    let has = |x: i64, y: i64| placed.contains(&(x.min(y), x.max(y)));
-    let (a, b) = *placed
+    // A verified pair the closure would predict worth matching, were it not verified: through
+    // a verified partner in common, homographies on both sides.
+    let edges = trestle::queue::chaining::verified_edges(pool, asset)
+        .await
+        .unwrap();
+    let sizes: std::collections::HashMap<i64, (u32, u32)> =
+        trestle::store::images::for_asset(pool, asset)
+            .await
+            .unwrap()
+            .iter()
+            .map(|i| (i.id, trestle::store::images::oriented_size(i)))
+            .collect();
+    let rule = trestle::queue::chaining::closure_rule(&app.service.state.queue.config.matching);
+    let all: std::collections::HashSet<(i64, i64)> =
+        edges.iter().map(|e| (e.a.min(e.b), e.a.max(e.b))).collect();
+    let (a, b) = edges
         .iter()
-        .find(|&&(a, b)| {
-            placed
+        .filter(|e| e.h.is_some())
+        .map(|e| (e.a.min(e.b), e.a.max(e.b)))
+        .find(|&pair| {
+            let others: Vec<_> = edges
                 .iter()
-                .flat_map(|&(p, q)| [p, q])
-                .any(|y| y != a && y != b && has(a, y) && has(y, b))
+                .filter(|e| (e.a.min(e.b), e.a.max(e.b)) != pair)
+                .cloned()
+                .collect();
+            let retry = [pair].into();
+            trestle::index::closure::candidates(
+                &others,
+                &all,
+                &retry,
+                &sizes,
+                &std::collections::HashMap::new(),
+                rule,
+            )
+            .contains(&pair)
         })
-        .expect("a verified triangle");
+        .expect("a verified pair that its partners predict");
     // Recorded as failed, as if matched before anything placed its photos.
     let fail = |predicted: i64| async move {
         sqlx::query(

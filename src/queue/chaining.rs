@@ -154,9 +154,7 @@ pub async fn pending_pairs(
     // Photos that verified nothing come first: retrieval reaches further for them once the
     // asset is quiet, every photo matched and no match queued (until then a later photo or the
     // closure may still find them; and it is ranked a few times, not after every match).
-    let quiet = waiting == 0
-        && cfg.isolated_top_k > 0
-        && tasks::unfinished_besides(&mut **tx, asset_id, CHAINS).await? == 0;
+    let quiet = cfg.isolated_top_k > 0 && quiet(tx, asset_id, &photos).await?;
     let mut pairs = if quiet {
         isolated_pairs(tx, asset_id, &photos, &edges, &matched, cfg).await?
     } else {
@@ -193,6 +191,12 @@ pub async fn pending_pairs(
     pairs.truncate(left);
     pairs.extend(again);
     Ok(pairs)
+}
+
+/// Whether the asset is quiet: every photo matched, and no task of it queued but chains.
+async fn quiet(tx: &mut Tx, asset_id: i64, photos: &[images::Image]) -> Result<bool, sqlx::Error> {
+    Ok(photos.iter().all(|i| i.matched_at.is_some())
+        && tasks::unfinished_besides(&mut **tx, asset_id, CHAINS).await? == 0)
 }
 
 /// The photos' sizes, and their defects' boxes where the closure looks for them.
@@ -235,9 +239,7 @@ pub async fn last_tries(
         return Ok(Vec::new());
     }
     let photos = images::for_asset(&mut **tx, asset_id).await?;
-    if photos.iter().any(|i| i.matched_at.is_none())
-        || tasks::unfinished_besides(&mut **tx, asset_id, CHAINS).await? > 0
-    {
+    if !quiet(tx, asset_id, &photos).await? {
         return Ok(Vec::new());
     }
     let failed: HashSet<(i64, i64)> =
