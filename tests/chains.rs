@@ -112,6 +112,22 @@ async fn pending(
         .unwrap()
 }
 
+/// Queues a task of `kind` for the asset (and a photo, with a payload) in `tx`.
+async fn enqueue(
+    app: &TestApp,
+    tx: &mut trestle::store::Tx,
+    kind: &'static str,
+    asset: i64,
+    image: Option<i64>,
+    payload: serde_json::Value,
+) {
+    let mut task = app.service.state.queue.new_task(kind);
+    task.asset_id = Some(asset);
+    task.image_id = image;
+    task.payload = payload;
+    trestle::store::tasks::enqueue(tx, &task).await.unwrap();
+}
+
 /// Matched pairs (a, b) of the asset and which were verified.
 async fn pairs(app: &TestApp, asset: i64) -> Vec<(i64, i64, bool)> {
     let o = app
@@ -329,11 +345,15 @@ async fn retrieval_reaches_further_for_photos_that_verified_nothing() {
     assert!(!pending(&off, asset, &reaching).await.is_empty());
     let pool = &off.service.state.queue.pool;
     let mut tx = trestle::store::begin_write(pool).await.unwrap();
-    let mut queued = off.service.state.queue.new_task(trestle::queue::MATCH);
-    queued.asset_id = Some(asset);
-    trestle::store::tasks::enqueue(&mut tx, &queued)
-        .await
-        .unwrap();
+    enqueue(
+        &off,
+        &mut tx,
+        trestle::queue::MATCH,
+        asset,
+        None,
+        serde_json::json!({}),
+    )
+    .await;
     let busy = trestle::queue::chaining::pending_pairs(&mut tx, asset, &reaching)
         .await
         .unwrap();
@@ -453,17 +473,16 @@ async fn pairs_already_queued_are_not_asked_again_and_count_against_the_budget()
     let pool = &app.service.state.queue.pool;
     let mut tx = trestle::store::begin_write(pool).await.unwrap();
     for (photo, with) in [(asked_c, vec![asked_a]), (first, others)] {
-        let mut queued = app
-            .service
-            .state
-            .queue
-            .new_task(trestle::queue::MATCH_PAIRS);
-        queued.asset_id = Some(asset);
-        queued.image_id = Some(photo);
-        queued.payload = serde_json::json!({ "pairs": with });
-        trestle::store::tasks::enqueue(&mut tx, &queued)
-            .await
-            .unwrap();
+        let payload = serde_json::json!({ "pairs": with });
+        enqueue(
+            &app,
+            &mut tx,
+            trestle::queue::MATCH_PAIRS,
+            asset,
+            Some(photo),
+            payload,
+        )
+        .await;
     }
     let next = trestle::queue::chaining::pending_pairs(&mut tx, asset, &roomy)
         .await
@@ -569,11 +588,15 @@ async fn a_failed_pair_is_matched_again_once_predicted_and_a_last_time_on_the_qu
     assert!(!pending(&app, asset, &off).await.contains(&(a, b)));
     // The chains task asks for it; matched again it verifies, and is not asked for again.
     let mut tx = trestle::store::begin_write(pool).await.unwrap();
-    let mut chains = app.service.state.queue.new_task(trestle::queue::CHAINS);
-    chains.asset_id = Some(asset);
-    trestle::store::tasks::enqueue(&mut tx, &chains)
-        .await
-        .unwrap();
+    enqueue(
+        &app,
+        &mut tx,
+        trestle::queue::CHAINS,
+        asset,
+        None,
+        serde_json::json!({}),
+    )
+    .await;
     tx.commit().await.unwrap();
     app.wait_idle(asset).await;
     let (verified, predicted): (bool, i64) = sqlx::query_as(
