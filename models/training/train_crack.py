@@ -11,9 +11,14 @@ planking 1) plus the soft Dice loss of the crack class, so that 1-3 px cracks co
 AdamW, lr 1e-3 (encoder 3e-4), cosine over all epochs after a 1-epoch warm-up. Tensors are
 channels-last (the same numbers, 1.22 s against 1.74 s per step of 8 crops here); with --bf16
 the forward pass also runs in bfloat16 (CPU autocast; 1.05 s on this AMX / AVX-512 BF16 CPU),
-the loss, the weights and validation staying float32. The shipped model was trained in
+the loss, the weights and validation staying float32. On a CPU without AVX-512 BF16 or AMX
+(an AVX2-only AMD EPYC, say) bfloat16 is emulated and much slower: leave it off there. The shipped model was trained in
 float32 (see MODEL_CARD.md).
 The best epoch by validation crack IoU is kept as best.pt.
+Two options, off by default (the shipped model was trained without them; MODEL_CARD.md has a
+run with both): --keep-width keeps a rescaled crack label as wide as the crack, in place of
+marking every pixel a quarter covered, and --dice image takes each crop's own Dice, so crops
+of 1-3 px cracks weigh as much as crops of wide ones.
 """
 
 from __future__ import annotations
@@ -39,7 +44,12 @@ WEIGHTS = torch.tensor([1.0, 3.0, 1.0])
 MIX = [("uavcrack", 0.40), ("uav75", 0.35), ("cfd", 0.25)]
 
 
-def augment(sample: crack_data.Sample, rng: random.Random, classes: int = 3):
+def augment(sample: crack_data.Sample, rng: random.Random, classes: int = 3,
+            keep_width: bool = False):
+    """A random crop with flips, quarter turns, a scale and colour jitter. A rescaled pixel is
+    crack where the bilinear share of crack reaches 0.25, or with `keep_width` where it
+    reaches 1 - 0.5 / min(s, 1): a line then keeps its width in source pixels (s output px)
+    when enlarged and stays one pixel wide when shrunk, so 1-3 px labels do not thicken."""
     img = torch.from_numpy(sample.image.copy()).permute(2, 0, 1).float() / 255.0
     lab = torch.from_numpy(sample.label.copy()).long()
     s = math.exp(rng.uniform(math.log(0.75), math.log(1.33)))
@@ -51,7 +61,8 @@ def augment(sample: crack_data.Sample, rng: random.Random, classes: int = 3):
         onehot = F.one_hot(lab, classes).permute(2, 0, 1).float()[None]
         soft = F.interpolate(onehot, size=(nh, nw), mode="bilinear", align_corners=False)[0]
         lab = soft.argmax(0)
-        lab[soft[crack_data.CRACK] > 0.25] = crack_data.CRACK
+        share = 1 - 0.5 / min(s, 1.0) if keep_width else 0.25
+        lab[soft[crack_data.CRACK] > share] = crack_data.CRACK
     h, w = lab.shape
     y, x = rng.randint(0, h - CROP), rng.randint(0, w - CROP)
     img, lab = img[:, y : y + CROP, x : x + CROP], lab[y : y + CROP, x : x + CROP]
@@ -70,14 +81,17 @@ def augment(sample: crack_data.Sample, rng: random.Random, classes: int = 3):
     return img.clamp(0, 1), lab
 
 
-def loss_fn(logits, labels, weights=WEIGHTS):
-    """Class-weighted cross-entropy plus the soft Dice loss of class 1 (crack, or ruler)."""
+def loss_fn(logits, labels, weights=WEIGHTS, per_image: bool = False):
+    """Class-weighted cross-entropy plus the soft Dice loss of class 1 (crack, or ruler): over
+    the whole batch, or with `per_image` the mean of each crop's own Dice, so that a crop of
+    1-3 px cracks counts as much as one of a wide crack."""
     ce = F.cross_entropy(logits, labels, weight=weights)
     p = logits.softmax(1)[:, crack_data.CRACK]
     t = (labels == crack_data.CRACK).float()
-    inter = (p * t).sum()
-    dice = 1 - (2 * inter + 1) / (p.sum() + t.sum() + 1)
-    return ce + dice
+    dims = (1, 2) if per_image else (0, 1, 2)
+    inter = (p * t).sum(dims)
+    dice = 1 - (2 * inter + 1) / (p.sum(dims) + t.sum(dims) + 1)
+    return ce + dice.mean()
 
 
 def main():
@@ -90,6 +104,10 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--bf16", action="store_true", help="bfloat16 autocast for the forward pass")
+    ap.add_argument("--dice", choices=["batch", "image"], default="batch",
+                    help="soft Dice over the whole batch or per crop")
+    ap.add_argument("--keep-width", action="store_true",
+                    help="rescaled labels keep the crack width (see augment)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     os.makedirs(args.work, exist_ok=True)
@@ -113,12 +131,12 @@ def main():
             batch = []
             for _ in range(args.batch):
                 name = rng.choices([m[0] for m in MIX], [m[1] for m in MIX])[0]
-                batch.append(augment(rng.choice(train[name]), rng))
+                batch.append(augment(rng.choice(train[name]), rng, keep_width=args.keep_width))
             x = torch.stack([b[0] for b in batch]).contiguous(memory_format=torch.channels_last)
             y = torch.stack([b[1] for b in batch])
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
                 logits = model(x)
-            loss = loss_fn(logits.float(), y)
+            loss = loss_fn(logits.float(), y, per_image=args.dice == "image")
             opt.zero_grad()
             loss.backward()
             opt.step()
