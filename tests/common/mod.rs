@@ -183,9 +183,11 @@ impl TestApp {
         reply.json()["key"].as_str().unwrap().to_string()
     }
 
-    /// Waits until the asset has no unfinished task.
+    /// Waits until the asset has no unfinished task. The deadline only guards against a hang:
+    /// on a 2-core AVX2 machine, detection and indexing of the 20 real photos of
+    /// `real_inspection_photos_are_ingested` alone took over 60 s while tests ran beside it.
     pub async fn wait_idle(&self, asset_id: i64) -> Value {
-        let deadline = Instant::now() + Duration::from_secs(60);
+        let deadline = Instant::now() + Duration::from_secs(300);
         loop {
             let progress = self
                 .get(&format!("/v1/assets/{asset_id}/progress"))
