@@ -20,6 +20,7 @@ import argparse
 import numpy as np
 
 import crack_data
+import fit
 from crack_eval import tiled_probability
 
 
@@ -38,12 +39,7 @@ def main():
     ap.add_argument("--every", type=int, default=4, help="every n-th uavcrack test tile")
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
-    import onnxruntime as ort
-
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = args.threads
-    session = ort.InferenceSession(args.model, options, providers=["CPUExecutionProvider"])
-    run = lambda x: session.run(None, {"image": x})[0]
+    run = fit.onnx_runner(args.model, args.threads)
     print("| test set | images | label width (px) | predicted width (px) |")
     print("|---|---|---|---|")
     for name in ("uavcrack", "uav75", "cfd"):

@@ -49,6 +49,16 @@ def checkpoint(work: str, model, opt, epoch: int, best: float, improved: bool):
     os.replace(path + ".tmp", path)
 
 
+def onnx_runner(path: str, threads: int):
+    """ONNX Runtime on the CPU for a segmentation export: float32 [1, 3, H, W] -> logits."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    session = ort.InferenceSession(path, options, providers=["CPUExecutionProvider"])
+    return lambda x: session.run(None, {"image": x})[0]
+
+
 def export_onnx(model, path: str, sample: np.ndarray, threads: int):
     """Exports with H and W dynamic (opset 17), then checks ONNX Runtime against PyTorch on
     `sample` (H×W×3 uint8). Returns the runner (float32 [1, 3, H, W] -> logits) and the largest
@@ -59,12 +69,7 @@ def export_onnx(model, path: str, sample: np.ndarray, threads: int):
         dynamic_axes={"image": {2: "height", 3: "width"}, "logits": {2: "height", 3: "width"}},
         opset_version=17, dynamo=False,
     )
-    import onnxruntime as ort
-
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = threads
-    session = ort.InferenceSession(path, options, providers=["CPUExecutionProvider"])
-    run = lambda x: session.run(None, {"image": x})[0]
+    run = onnx_runner(path, threads)
     x = sample.astype(np.float32).transpose(2, 0, 1)[None] / 255.0
     with torch.no_grad():
         diff = float(np.abs(run(x) - model(torch.from_numpy(x)).numpy()).max())

@@ -12,8 +12,8 @@ AdamW, lr 1e-3 (encoder 3e-4), cosine over all epochs after a 1-epoch warm-up. T
 channels-last (the same numbers, 1.22 s against 1.74 s per step of 8 crops here); with --bf16
 the forward pass also runs in bfloat16 (CPU autocast; 1.05 s on this AMX / AVX-512 BF16 CPU),
 the loss, the weights and validation staying float32. On a CPU without AVX-512 BF16 or AMX
-(an AVX2-only AMD EPYC, say) bfloat16 is emulated and much slower: leave it off there. The shipped model was trained in
-float32 (see MODEL_CARD.md).
+(an AVX2-only AMD EPYC, say) bfloat16 is emulated and much slower: leave it off there. The
+shipped model was trained in float32 (see MODEL_CARD.md).
 The best epoch by validation crack IoU is kept as best.pt.
 Two options, off by default (the shipped model was trained without them; MODEL_CARD.md has a
 run with both): --keep-width keeps a rescaled crack label as wide as the crack, in place of

@@ -185,7 +185,8 @@ impl TestApp {
 
     /// Waits until the asset has no unfinished task. The deadline only guards against a hang:
     /// on a 2-core AVX2 machine, detection and indexing of the 20 real photos of
-    /// `real_inspection_photos_are_ingested` alone took over 60 s while tests ran beside it.
+    /// `real_inspection_photos_are_ingested` took over 60 s with other tests beside it (50 s
+    /// for that test alone).
     pub async fn wait_idle(&self, asset_id: i64) -> Value {
         let deadline = Instant::now() + Duration::from_secs(300);
         loop {
