@@ -319,13 +319,13 @@ async fn export(remote: &Remote, asset: i64) -> trestle::coco::CocoFile {
     serde_json::from_value(remote.get_json(&format!("/v1/assets/{asset}/export")).await).unwrap()
 }
 
-async fn import_survey(remote: &Remote, sim: &Path) -> i64 {
-    let asset = remote
+async fn import_survey(server: &Server, sim: &Path) -> i64 {
+    let asset = server
         .post_json("/v1/assets", serde_json::json!({"name": "bridge"}))
         .await["id"]
         .as_i64()
         .unwrap();
-    let survey = remote
+    let survey = server
         .post_json(
             &format!("/v1/assets/{asset}/surveys"),
             serde_json::json!({"name": "s", "captured_on": "2024-05-01", "source": "uav", "detection": "external"}),
@@ -349,15 +349,17 @@ async fn import_survey(remote: &Remote, sim: &Path) -> i64 {
         .iter()
         .map(|(n, b)| (n.as_str(), b.as_slice()))
         .collect();
-    assert!(remote
-        .upload(survey, &files)
-        .await
-        .unwrap()
-        .status()
-        .is_success());
+    let r = server.upload(survey, &files).await.unwrap();
+    let status = r.status();
+    assert!(
+        status.is_success(),
+        "the survey's photos were refused: {status} {}\n{}",
+        r.text().await.unwrap_or_default(),
+        server.log_tail()
+    );
     let r = client()
-        .post(remote.url(&format!("/v1/surveys/{survey}/detections")))
-        .bearer_auth(&remote.key)
+        .post(server.url(&format!("/v1/surveys/{survey}/detections")))
+        .bearer_auth(&server.key)
         .json(&truth)
         .send()
         .await

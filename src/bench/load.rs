@@ -2,9 +2,12 @@
 //! drives the read endpoints integrators and the viewer poll (chains, images, tasks, progress,
 //! detections) for a fixed time at a fixed number of connections. It reports requests, errors
 //! of every kind and the latency percentiles, and how much processing went on meanwhile.
+//! Beside wrk a field tablet uploads a batch of three photos every second into an asset of its
+//! own, and each upload's time to its answer is reported: what a client posting photos waits
+//! while the service is busy.
 
 use std::path::Path;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
@@ -48,6 +51,120 @@ pub struct LoadResult {
     /// Tasks of the asset not yet finished when the load started and when it ended.
     pub tasks_pending_before: i64,
     pub tasks_pending_after: i64,
+    pub uploads: Uploads,
+}
+
+/// The tablet's uploads during the load: how many, how many refused or lost, and the time
+/// from sending each to its answer.
+#[derive(Debug, Default, Serialize)]
+pub struct Uploads {
+    pub batches: usize,
+    pub photos_per_batch: usize,
+    pub failed: usize,
+    pub p50_ms: f64,
+    pub p90_ms: f64,
+    pub max_ms: f64,
+}
+
+/// Photos of the tablet's batches, unlike each other (random 8 px blocks) so that none
+/// duplicates another: 1024x768, made before the load starts.
+fn tablet_photo(seed: u64) -> anyhow::Result<Vec<u8>> {
+    use rand::{Rng, SeedableRng};
+    let (w, h) = (1024u32, 768u32);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let bw = w.div_ceil(8);
+    let blocks: Vec<[u8; 3]> = (0..bw * h.div_ceil(8)).map(|_| rng.gen()).collect();
+    let img = image::RgbImage::from_fn(w, h, |x, y| {
+        image::Rgb(blocks[((y / 8) * bw + x / 8) as usize])
+    });
+    let mut out = std::io::Cursor::new(Vec::new());
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 85).encode_image(&img)?;
+    Ok(out.into_inner())
+}
+
+const TABLET_BATCH: usize = 3;
+
+/// One batch for each second of the load.
+async fn tablet_batches(seconds: u64) -> anyhow::Result<Vec<Vec<(String, Vec<u8>)>>> {
+    let batches = seconds.max(1) as usize;
+    tokio::task::spawn_blocking(move || {
+        (0..batches)
+            .map(|b| {
+                (0..TABLET_BATCH)
+                    .map(|i| {
+                        let seed = (b * TABLET_BATCH + i) as u64;
+                        Ok((format!("tablet-{b}-{i}.jpg"), tablet_photo(seed)?))
+                    })
+                    .collect()
+            })
+            .collect()
+    })
+    .await?
+}
+
+/// Uploads one batch a second into a new asset until `stop`, timing each upload.
+async fn tablet(
+    client: &Client,
+    photos: &[Vec<(String, Vec<u8>)>],
+    stop: &tokio::sync::Notify,
+) -> anyhow::Result<Uploads> {
+    let asset = client
+        .send(
+            reqwest::Method::POST,
+            "/v1/assets",
+            Some(serde_json::json!({"name": "tablet"})),
+        )
+        .await?["id"]
+        .as_i64()
+        .unwrap_or(0);
+    let survey = client
+        .send(
+            reqwest::Method::POST,
+            &format!("/v1/assets/{asset}/surveys"),
+            Some(serde_json::json!({"name": "walk", "captured_on": "2026-01-01", "source": "manual"})),
+        )
+        .await?["id"]
+        .as_i64()
+        .unwrap_or(0);
+    let mut times = Vec::new();
+    let mut failed = 0;
+    let stopped = stop.notified();
+    tokio::pin!(stopped);
+    for files in photos {
+        let (boundary, body) = super::multipart(files);
+        let started = Instant::now();
+        let sent = client
+            .http
+            .post(format!("{}/v1/surveys/{survey}/images", client.base))
+            .bearer_auth(&client.key)
+            .header(
+                "content-type",
+                format!("multipart/form-data; boundary={boundary}"),
+            )
+            .body(body)
+            .send()
+            .await;
+        match sent {
+            Ok(r) if r.status().is_success() => {
+                times.push(started.elapsed().as_secs_f64() * 1000.0)
+            }
+            _ => failed += 1,
+        }
+        let pause = Duration::from_secs(1).saturating_sub(started.elapsed());
+        tokio::select! {
+            _ = &mut stopped => break,
+            _ = tokio::time::sleep(pause) => {}
+        }
+    }
+    times.sort_by(f64::total_cmp);
+    Ok(Uploads {
+        batches: times.len() + failed,
+        photos_per_batch: TABLET_BATCH,
+        failed,
+        p50_ms: super::percentile(&times, 0.5),
+        p90_ms: super::percentile(&times, 0.9),
+        max_ms: times.last().copied().unwrap_or(0.0),
+    })
 }
 
 /// What `done()` of the wrk script prints, one JSON line.
@@ -123,19 +240,17 @@ pub(super) async fn run(
     let script_path = work.join("load.lua");
     std::fs::write(&script_path, script(&endpoints, &client.key))?;
     let threads = crate::config::cores().clamp(1, 4) as u32;
+    let batches = tablet_batches(opts.seconds).await?;
     let before = client.tasks_pending(asset).await?;
-    let output = tokio::process::Command::new("wrk")
-        .arg(format!("-t{threads}"))
-        .arg(format!("-c{}", opts.connections.max(threads)))
-        .arg(format!("-d{}s", opts.seconds))
-        .arg("--timeout")
-        .arg("10s")
-        .arg("-s")
-        .arg(&script_path)
-        .arg(&client.base)
-        .output()
-        .await
-        .map_err(|e| anyhow::anyhow!("running wrk (apt-get install -y wrk): {e}"))?;
+    let stop = tokio::sync::Notify::new();
+    let uploads = tablet(client, &batches, &stop);
+    let wrk = async {
+        let output = wrk(threads, opts, &script_path, &client.base).await;
+        stop.notify_one();
+        output
+    };
+    let (output, uploads) = tokio::join!(wrk, uploads);
+    let (output, uploads) = (output?, uploads?);
     let after = client.tasks_pending(asset).await?;
     let stdout = String::from_utf8_lossy(&output.stdout);
     anyhow::ensure!(
@@ -169,7 +284,28 @@ pub(super) async fn run(
         max_ms: s.max / 1000.0,
         tasks_pending_before: before,
         tasks_pending_after: after,
+        uploads,
     })
+}
+
+async fn wrk(
+    threads: u32,
+    opts: LoadOptions,
+    script: &Path,
+    base: &str,
+) -> anyhow::Result<std::process::Output> {
+    tokio::process::Command::new("wrk")
+        .arg(format!("-t{threads}"))
+        .arg(format!("-c{}", opts.connections.max(threads)))
+        .arg(format!("-d{}s", opts.seconds))
+        .arg("--timeout")
+        .arg("10s")
+        .arg("-s")
+        .arg(script)
+        .arg(base)
+        .output()
+        .await
+        .map_err(|e| anyhow::anyhow!("running wrk (apt-get install -y wrk): {e}"))
 }
 
 impl LoadResult {
@@ -179,7 +315,11 @@ impl LoadResult {
              {} connections, {} wrk threads, {:.1} s; endpoints in turn: {}. The per-key rate limit is off, as in every bench variant.\n\n\
              | requests | requests/s | errors (connect / read / write / timeout / non-2xx) | p50 ms | p90 ms | p99 ms | max ms | tasks pending before → after |\n\
              |---|---|---|---|---|---|---|---|\n\
-             | {} | {:.0} | {} / {} / {} / {} / {} | {:.1} | {:.1} | {:.1} | {:.1} | {} → {} |\n",
+             | {} | {:.0} | {} / {} / {} / {} / {} | {:.1} | {:.1} | {:.1} | {:.1} | {} → {} |\n\n\
+             Meanwhile a tablet uploaded a batch of {} photos (1024x768 JPEG) every second into an asset of its own; time from sending a batch to its answer:\n\n\
+             | batches | failed | p50 ms | p90 ms | max ms |\n\
+             |---|---|---|---|---|\n\
+             | {} | {} | {:.0} | {:.0} | {:.0} |\n",
             self.connections,
             self.threads,
             self.seconds,
@@ -201,6 +341,12 @@ impl LoadResult {
             self.max_ms,
             self.tasks_pending_before,
             self.tasks_pending_after,
+            self.uploads.photos_per_batch,
+            self.uploads.batches,
+            self.uploads.failed,
+            self.uploads.p50_ms,
+            self.uploads.p90_ms,
+            self.uploads.max_ms,
         )
     }
 }

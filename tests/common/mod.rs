@@ -405,6 +405,9 @@ pub fn jpeg_with_metadata(w: u32, h: u32, seed: u32, orientation: u16) -> Vec<u8
     out
 }
 
+/// Where a `Server` writes its stderr, in its data dir.
+const SERVER_LOG: &str = "server.log";
+
 /// The real `trestle` binary serving on a free port.
 pub struct Server {
     pub child: Child,
@@ -436,7 +439,17 @@ impl Server {
             .env("TRESTLE_RATE_LIMIT__PER_SECOND", "0")
             .env("RUST_LOG", "warn")
             .stdout(Stdio::piped())
-            .stderr(Stdio::null());
+            // Warnings and errors go to <data-dir>/server.log (see `log_tail`); with
+            // TEST_SERVER_LOGS=1 beside the test's own output instead.
+            .stderr(if std::env::var_os("TEST_SERVER_LOGS").is_some() {
+                Stdio::inherit()
+            } else {
+                std::fs::OpenOptions::new()
+                    .create(true)
+                    .append(true)
+                    .open(data_dir.join(SERVER_LOG))
+                    .map_or_else(|_| Stdio::null(), Stdio::from)
+            });
         for (k, v) in env {
             command.env(k, v);
         }
@@ -462,6 +475,16 @@ impl Server {
             remote: Remote { base, key },
             data_dir: data_dir.to_path_buf(),
         }
+    }
+
+    /// The end of what the servers of this data dir logged: for a failure's message.
+    pub fn log_tail(&self) -> String {
+        let log = std::fs::read_to_string(self.data_dir.join(SERVER_LOG)).unwrap_or_default();
+        let start = log.len().saturating_sub(4000);
+        let start = (start..log.len())
+            .find(|&i| log.is_char_boundary(i))
+            .unwrap_or(log.len());
+        format!("server log (end):\n{}", &log[start..])
     }
 
     pub fn kill9(&mut self) {
