@@ -4,7 +4,7 @@
 //! of every kind and the latency percentiles, and how much processing went on meanwhile.
 //! Beside wrk a field tablet uploads a batch of three photos every second into an asset of its
 //! own, and each upload's time to its answer is reported: what a client posting photos waits
-//! while the service is busy.
+//! while the service is busy. That asset is deleted when the load ends.
 
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -156,6 +156,11 @@ async fn tablet(
             _ = tokio::time::sleep(pause) => {}
         }
     }
+    // The tablet's photos are noise that overlaps nothing: left in, their matching (reaching
+    // further for photos that verified nothing) would hold the workers long after the load.
+    client
+        .send(reqwest::Method::DELETE, &format!("/v1/assets/{asset}"), None)
+        .await?;
     times.sort_by(f64::total_cmp);
     Ok(Uploads {
         batches: times.len() + failed,
