@@ -99,7 +99,7 @@ impl Service {
             metrics: api::metrics_handle(),
             task_kinds,
             shutting_down: Arc::new(AtomicBool::new(false)),
-            pictures: CpuPool::new(crate::config::cores().div_ceil(2)),
+            requests: CpuPool::new(crate::config::cores().div_ceil(2)),
         };
         Ok(Self {
             state,

@@ -441,6 +441,42 @@ async fn png_and_tiff_are_accepted() {
     assert_eq!(app.wait_idle(asset).await["ingested"], 3);
 }
 
+/// Uploaded photos are checked on the pool of the work a client waits on: with every thread
+/// of the queue's pool held by background work (a long detection, say), an upload is still
+/// answered at once, not after it.
+#[tokio::test]
+async fn uploads_are_not_queued_behind_background_work() {
+    let app = TestApp::start_with(|c| {
+        c.queue.cpu_threads = 1;
+        c.queue.workers = 0;
+    })
+    .await;
+    let (_, survey) = app.asset_with_survey("Bridge").await;
+    let (started, running) = tokio::sync::oneshot::channel();
+    let (release, held) = std::sync::mpsc::channel::<()>();
+    let cpu = app.service.state.queue.cpu.clone();
+    let background = tokio::spawn(async move {
+        cpu.run(move || {
+            let _ = started.send(());
+            let _ = held.recv();
+        })
+        .await
+    });
+    running
+        .await
+        .expect("the background job holds the queue's only thread");
+    let photo = jpeg(640, 480, 7);
+    let answered = tokio::time::timeout(
+        std::time::Duration::from_secs(30),
+        app.upload(survey, &[("a.jpg", &photo)]),
+    )
+    .await;
+    release.send(()).unwrap();
+    background.await.unwrap().unwrap();
+    let r = answered.expect("the upload waited for the background job");
+    assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.json());
+}
+
 #[tokio::test]
 async fn real_inspection_photos_are_ingested() {
     let Some(photos) = shared_photos("uav75/train_img", 20) else {

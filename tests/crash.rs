@@ -29,15 +29,26 @@ const ENV: &[(&str, &str)] = &[
 /// cycles run (a long run's release build acknowledged 30 000 distinct photos otherwise).
 const BATCHES_PER_UPLOADER: u32 = 10;
 
-/// Keeps uploading batches until the server dies, from batch `next` of the uploader's round;
-/// returns what was acknowledged (image id -> sha256) and the batch to go on with.
+/// What one uploader got from one run of the server.
+struct Uploaded {
+    /// Image id -> sha256 of every photo acknowledged.
+    acked: HashMap<i64, String>,
+    /// The batch to go on with.
+    next: u32,
+    /// An answer that was not a success: a killed server closes the connection and answers
+    /// nothing, so any status it did send is a refusal the test reports.
+    refused: Option<String>,
+}
+
+/// Keeps uploading batches until the server dies, from batch `next` of the uploader's round.
 async fn upload_until_killed(
     remote: Remote,
     survey: i64,
     uploader: u32,
     mut next: u32,
-) -> (HashMap<i64, String>, u32) {
+) -> Uploaded {
     let mut acked = HashMap::new();
+    let mut refused = None;
     loop {
         let batch = next % BATCHES_PER_UPLOADER;
         // One detection tile each (512 px): the detect, index and match work stays small. Unlike
@@ -49,7 +60,12 @@ async fn upload_until_killed(
         let Ok(response) = remote.upload(survey, &files).await else {
             break;
         };
-        if !response.status().is_success() {
+        let status = response.status();
+        if !status.is_success() {
+            let body = response.text().await.unwrap_or_default();
+            refused = Some(format!(
+                "uploader {uploader}, batch {batch}: {status} {body}"
+            ));
             break;
         }
         let Ok(body) = response.json::<Value>().await else {
@@ -63,7 +79,11 @@ async fn upload_until_killed(
         }
         next += 1;
     }
-    (acked, next)
+    Uploaded {
+        acked,
+        next,
+        refused,
+    }
 }
 
 async fn count_processing(db: &Path) -> i64 {
@@ -144,9 +164,15 @@ fn kill_nine_while_uploading_loses_nothing_acknowledged() {
         std::thread::sleep(Duration::from_millis(rng.gen_range(1000..window_ms)));
         server.kill9();
         for (u, running) in running.into_iter().enumerate() {
-            let (got, next) = rt.block_on(running).unwrap();
-            acked.extend(got);
-            next_batch[u] = next;
+            let got = rt.block_on(running).unwrap();
+            assert!(
+                got.refused.is_none(),
+                "cycle {cycle}: an upload was refused before the kill: {}\n{}",
+                got.refused.unwrap_or_default(),
+                server.log_tail()
+            );
+            acked.extend(got.acked);
+            next_batch[u] = got.next;
         }
         interrupted += rt.block_on(count_processing(&db));
     }

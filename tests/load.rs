@@ -1,6 +1,6 @@
 //! The load harness of `trestle bench --variants load` end to end on a small simulated
-//! survey: wrk drives the read endpoints while the survey processes, and every request is
-//! answered without error. (`scripts/bootstrap --test` installs wrk.) The figures themselves
+//! survey: wrk drives the read endpoints and a tablet posts photos while the survey processes,
+//! and every request is answered without error. (`scripts/bootstrap --test` installs wrk.) The figures themselves
 //! come from the bench (README, reliability), never from a timed test.
 
 mod common;
@@ -46,5 +46,10 @@ fn wrk_drives_the_read_endpoints_while_a_survey_processes() {
         load.tasks_pending_before > 0,
         "the load ran while the survey was processing"
     );
+    // The tablet posted a batch a second beside wrk, and none was refused.
+    let uploads = &load.uploads;
+    assert!(uploads.batches >= 2, "{uploads:?}");
+    assert_eq!(uploads.failed, 0, "{uploads:?}");
+    assert!(uploads.p50_ms > 0.0 && uploads.p50_ms <= uploads.max_ms);
     assert!(result.markdown().contains("## Load: wrk"));
 }

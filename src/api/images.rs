@@ -353,7 +353,7 @@ pub async fn upload_images(
             "the form holds no `file` part",
         ));
     }
-    let accepted = intake::accept(&state.queue, &survey, incoming)
+    let accepted = intake::accept(&state.queue, &state.requests, &survey, incoming)
         .await
         .map_err(|e| intake_error(e, limits))?;
     drop(temps);

@@ -45,8 +45,10 @@ pub struct AppState {
     pub limiter: Arc<auth::RateLimiter>,
     pub task_kinds: Arc<Vec<&'static str>>,
     pub shutting_down: Arc<AtomicBool>,
-    /// Drawing pictures has its own small pool, so viewers are not queued behind matching.
-    pub pictures: crate::queue::CpuPool,
+    /// The work a client waits on (checking uploaded photos, drawing pictures) has its own
+    /// small pool, so a request is not queued behind the background tasks (detection,
+    /// indexing, matching) that hold the queue's.
+    pub requests: crate::queue::CpuPool,
 }
 
 impl AppState {

@@ -77,7 +77,7 @@ async fn picture(
     }
     let limits = &state.queue.config.limits;
     let deadline = Duration::from_secs(limits.render_timeout_secs);
-    let job = state.pictures.run(move || {
+    let job = state.requests.run(move || {
         let picture = draw()?;
         render::encode(&picture, encoding)
     });

@@ -159,7 +159,11 @@ async fn tablet(
     // The tablet's photos are noise that overlaps nothing: left in, their matching (reaching
     // further for photos that verified nothing) would hold the workers long after the load.
     client
-        .send(reqwest::Method::DELETE, &format!("/v1/assets/{asset}"), None)
+        .send(
+            reqwest::Method::DELETE,
+            &format!("/v1/assets/{asset}"),
+            None,
+        )
         .await?;
     times.sort_by(f64::total_cmp);
     Ok(Uploads {

@@ -4,7 +4,7 @@
 
 use std::path::PathBuf;
 
-use super::{Queue, INGEST};
+use super::{CpuPool, Queue, INGEST};
 use crate::store::blobs::WrittenBlob;
 use crate::store::images::{self, Image, NewImage};
 use crate::store::surveys::Survey;
@@ -101,8 +101,11 @@ fn check(
     Ok((format, image.width(), image.height()))
 }
 
+/// Checks and stores an upload's files, all or none. The checks run on `cpu`, the pool of the
+/// work a client waits on, not behind the queue's tasks.
 pub async fn accept(
     queue: &Queue,
+    cpu: &CpuPool,
     survey: &Survey,
     files: Vec<Incoming>,
 ) -> Result<Vec<Accepted>, IntakeError> {
@@ -110,8 +113,7 @@ pub async fn accept(
     let mut checked = Vec::with_capacity(files.len());
     for (index, file) in files.into_iter().enumerate() {
         let (name, blob) = (file.file_name, file.blob);
-        let (verdict, name, blob) = queue
-            .cpu
+        let (verdict, name, blob) = cpu
             .run(move || (check(&name, &blob, max_pixels), name, blob))
             .await
             .map_err(|e| StoreError::Io(std::io::Error::other(e)))?;
