@@ -131,19 +131,8 @@ async fn tablet(
     let stopped = stop.notified();
     tokio::pin!(stopped);
     for files in photos {
-        let (boundary, body) = super::multipart(files);
         let started = Instant::now();
-        let sent = client
-            .http
-            .post(format!("{}/v1/surveys/{survey}/images", client.base))
-            .bearer_auth(&client.key)
-            .header(
-                "content-type",
-                format!("multipart/form-data; boundary={boundary}"),
-            )
-            .body(body)
-            .send()
-            .await;
+        let sent = client.upload(survey, files).await;
         match sent {
             Ok(r) if r.status().is_success() => {
                 times.push(started.elapsed().as_secs_f64() * 1000.0)

@@ -132,6 +132,25 @@ impl Client {
         self.send(reqwest::Method::GET, path, None).await
     }
 
+    /// Posts the photos to the survey as one multipart upload; the caller reads the answer.
+    async fn upload(
+        &self,
+        survey: i64,
+        files: &[(String, Vec<u8>)],
+    ) -> reqwest::Result<reqwest::Response> {
+        let (boundary, body) = multipart(files);
+        self.http
+            .post(format!("{}/v1/surveys/{survey}/images", self.base))
+            .bearer_auth(&self.key)
+            .header(
+                "content-type",
+                format!("multipart/form-data; boundary={boundary}"),
+            )
+            .body(body)
+            .send()
+            .await
+    }
+
     /// The asset's tasks not finished yet.
     async fn tasks_pending(&self, asset: i64) -> anyhow::Result<i64> {
         let p = self.get(&format!("/v1/assets/{asset}/progress")).await?;
@@ -227,18 +246,7 @@ async fn process(
                 .iter()
                 .map(|n| Ok((n.clone(), std::fs::read(input.join("photos").join(n))?)))
                 .collect::<std::io::Result<_>>()?;
-            let (boundary, body) = multipart(&files);
-            let r = client
-                .http
-                .post(format!("{}/v1/surveys/{id}/images", client.base))
-                .bearer_auth(&client.key)
-                .header(
-                    "content-type",
-                    format!("multipart/form-data; boundary={boundary}"),
-                )
-                .body(body)
-                .send()
-                .await?;
+            let r = client.upload(id, &files).await?;
             anyhow::ensure!(r.status().is_success(), "upload: {}", r.status());
             photos += files.len();
         }
