@@ -23,7 +23,7 @@ import torch
 import crack_data
 import fit
 from crack_eval import Tally, tiled_probability
-from crack_model import CrackNet
+from crack_model import ENCODERS, CrackNet
 
 THRESHOLDS = [0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9]
 
@@ -35,12 +35,13 @@ def main():
     ap.add_argument("--out", default="models/crack-seg-effnetlite0.onnx")
     ap.add_argument("--scores", default="models/crack-seg.scores.json")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--encoder", choices=ENCODERS, default="lite0", help="as trained")
     ap.add_argument("--manifest", default=None,
                     help="models.toml: its crack-seg table gets the new sha256 and threshold")
     ap.add_argument("--every", type=int, default=1, help="score every n-th test image (a quick look)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    model = CrackNet(pretrained=False)
+    model = CrackNet(pretrained=False, encoder=args.encoder)
     model.load_state_dict(torch.load(args.checkpoint, map_location="cpu"))
     model.eval()
 

@@ -36,7 +36,7 @@ import torch.nn.functional as F
 
 import crack_data
 import fit
-from crack_model import CrackNet
+from crack_model import ENCODERS, CrackNet
 from crack_eval import evaluate
 
 CROP = 256
@@ -106,6 +106,8 @@ def main():
     ap.add_argument("--bf16", action="store_true", help="bfloat16 autocast for the forward pass")
     ap.add_argument("--dice", choices=["batch", "image"], default="batch",
                     help="soft Dice over the whole batch or per crop")
+    ap.add_argument("--encoder", choices=ENCODERS, default="lite0",
+                    help="the EfficientNet-Lite encoder (export with the same --encoder)")
     ap.add_argument("--keep-width", action="store_true",
                     help="rescaled labels keep the crack width (see augment)")
     args = ap.parse_args()
@@ -117,7 +119,7 @@ def main():
     }
     print({k: len(v) for k, v in train.items()}, {k: len(v) for k, v in val.items()}, flush=True)
 
-    model = CrackNet().to(memory_format=torch.channels_last)
+    model = CrackNet(encoder=args.encoder).to(memory_format=torch.channels_last)
     opt, base = fit.optimiser(model)
     log_path = os.path.join(args.work, "log.jsonl")
     start, best = fit.resume(args.work, model, opt)
