@@ -1,8 +1,8 @@
 """How wide each test set draws its cracks, and how wide a model draws them: the mean width of
 the crack masks, labelled and predicted, per test set (the model card's width table).
 
-    python models/training/crack_widths.py --model models/crack-seg-effnetlite0.onnx \
-        --data ../shared/data --threshold 0.55
+    python models/training/crack_widths.py --model models/crack-seg-effnetlite1.onnx \
+        --data ../shared/data --threshold 0.65
 
 The width of a mask is 2 · area / boundary, with the boundary counted in pixel edges between
 crack and non-crack: a strip of width w and length L has area w·L and about 2·L boundary
@@ -33,9 +33,9 @@ def area_and_boundary(mask: np.ndarray) -> tuple[int, int]:
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--model", default="models/crack-seg-effnetlite0.onnx")
+    ap.add_argument("--model", default="models/crack-seg-effnetlite1.onnx")
     ap.add_argument("--data", default="../shared/data")
-    ap.add_argument("--threshold", type=float, default=0.55)
+    ap.add_argument("--threshold", type=float, default=0.65, help="the shipped crack threshold (models.toml)")
     ap.add_argument("--every", type=int, default=4, help="every n-th uavcrack test tile")
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()

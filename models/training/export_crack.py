@@ -2,7 +2,7 @@
 on the validation sets and scores the test sets through ONNX Runtime with the service's tiling.
 
     python models/training/export_crack.py --checkpoint /tmp/crack-train/best.pt \
-        --data ../shared/data --out models/crack-seg-effnetlite0.onnx
+        --data ../shared/data --out models/crack-seg-effnetlite1.onnx
 
 Input `image`: float32 [1, 3, H, W], RGB in [0, 1], H and W multiples of 32 (the service
 uses 512×512 tiles). Output `logits`: float32 [1, 3, H, W] (background, crack, planking).
@@ -32,10 +32,10 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--checkpoint", default="/tmp/crack-train/best.pt")
     ap.add_argument("--data", default="../shared/data")
-    ap.add_argument("--out", default="models/crack-seg-effnetlite0.onnx")
+    ap.add_argument("--out", default="models/crack-seg-effnetlite1.onnx")
     ap.add_argument("--scores", default="models/crack-seg.scores.json")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--encoder", choices=ENCODERS, default="lite0", help="as trained")
+    ap.add_argument("--encoder", choices=ENCODERS, default="lite1", help="as trained")
     ap.add_argument("--manifest", default=None,
                     help="models.toml: its crack-seg table gets the new sha256 and threshold")
     ap.add_argument("--every", type=int, default=1, help="score every n-th test image (a quick look)")

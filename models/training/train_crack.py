@@ -106,8 +106,9 @@ def main():
     ap.add_argument("--bf16", action="store_true", help="bfloat16 autocast for the forward pass")
     ap.add_argument("--dice", choices=["batch", "image"], default="batch",
                     help="soft Dice over the whole batch or per crop")
-    ap.add_argument("--encoder", choices=ENCODERS, default="lite0",
-                    help="the EfficientNet-Lite encoder (export with the same --encoder)")
+    ap.add_argument("--encoder", choices=ENCODERS, default="lite1",
+                    help="the EfficientNet-Lite encoder (export with the same --encoder); "
+                         "the shipped model is lite1")
     ap.add_argument("--keep-width", action="store_true",
                     help="rescaled labels keep the crack width (see augment)")
     args = ap.parse_args()
