@@ -109,23 +109,14 @@ async fn tablet(
     stop: &tokio::sync::Notify,
 ) -> anyhow::Result<Uploads> {
     let asset = client
-        .send(
-            reqwest::Method::POST,
-            "/v1/assets",
-            Some(serde_json::json!({"name": "tablet"})),
-        )
-        .await?["id"]
-        .as_i64()
-        .unwrap_or(0);
+        .create("/v1/assets", serde_json::json!({"name": "tablet"}))
+        .await?;
     let survey = client
-        .send(
-            reqwest::Method::POST,
+        .create(
             &format!("/v1/assets/{asset}/surveys"),
-            Some(serde_json::json!({"name": "walk", "captured_on": "2026-01-01", "source": "manual"})),
+            serde_json::json!({"name": "walk", "captured_on": "2026-01-01", "source": "manual"}),
         )
-        .await?["id"]
-        .as_i64()
-        .unwrap_or(0);
+        .await?;
     let mut times = Vec::new();
     let mut failed = 0;
     let stopped = stop.notified();

@@ -132,6 +132,14 @@ impl Client {
         self.send(reqwest::Method::GET, path, None).await
     }
 
+    /// Creates a resource (an asset, a survey) and returns its id.
+    async fn create(&self, path: &str, body: Value) -> anyhow::Result<i64> {
+        let created = self.send(reqwest::Method::POST, path, Some(body)).await?;
+        created["id"]
+            .as_i64()
+            .ok_or_else(|| anyhow::anyhow!("{path}: no id in {created}"))
+    }
+
     /// Posts the photos to the survey as one multipart upload; the caller reads the answer.
     async fn upload(
         &self,
@@ -214,27 +222,13 @@ async fn process(
     truth: &CocoFile,
 ) -> anyhow::Result<(i64, usize)> {
     let plan: Value = serde_json::from_slice(&std::fs::read(input.join("surveys.json"))?)?;
-    let asset = client
-        .send(
-            reqwest::Method::POST,
-            "/v1/assets",
-            Some(json!({"name": name})),
-        )
-        .await?["id"]
-        .as_i64()
-        .unwrap_or(0);
+    let asset = client.create("/v1/assets", json!({"name": name})).await?;
     let mut photos = 0;
     for survey in plan["surveys"].as_array().into_iter().flatten() {
         let body = json!({"name": survey["name"], "captured_on": survey["captured_on"], "source": survey["source"], "detection": "external"});
         let id = client
-            .send(
-                reqwest::Method::POST,
-                &format!("/v1/assets/{asset}/surveys"),
-                Some(body),
-            )
-            .await?["id"]
-            .as_i64()
-            .unwrap_or(0);
+            .create(&format!("/v1/assets/{asset}/surveys"), body)
+            .await?;
         let names: Vec<String> = survey["photos"]
             .as_array()
             .into_iter()
