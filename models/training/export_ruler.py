@@ -139,7 +139,7 @@ def main():
         print(f"{args.renders} test renders in {args.test_out}")
         return
     torch.set_num_threads(args.threads)
-    model = CrackNet(classes=2, pretrained=False)
+    model = CrackNet(classes=2, pretrained=False, encoder="lite0")
     model.load_state_dict(torch.load(args.checkpoint, map_location="cpu"))
     model.eval()
 

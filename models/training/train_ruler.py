@@ -66,7 +66,7 @@ def main():
     vrng = random.Random(12345)
     val = [rendered(s, vrng) for s in surfaces(args.data, "val")[:40]]
     print(f"{len(train)} training surfaces, {len(val)} validation renders", flush=True)
-    model = CrackNet(classes=2)
+    model = CrackNet(classes=2, encoder="lite0")
     opt, base = fit.optimiser(model)
     start, best = fit.resume(args.work, model, opt)
     total = args.epochs * args.steps
