@@ -18,7 +18,8 @@ The best epoch by validation crack IoU is kept as best.pt.
 Two options, off by default (the shipped model was trained without them; MODEL_CARD.md has a
 run with both): --keep-width keeps a rescaled crack label as wide as the crack, in place of
 marking every pixel a quarter covered, and --dice image takes each crop's own Dice, so crops
-of 1-3 px cracks weigh as much as crops of wide ones.
+of 1-3 px cracks weigh as much as crops of wide ones. A third, --lovasz, puts the Lovász hinge
+of the crack class, a surrogate of its IoU, in place of the soft Dice.
 """
 
 from __future__ import annotations
@@ -81,11 +82,32 @@ def augment(sample: crack_data.Sample, rng: random.Random, classes: int = 3,
     return img.clamp(0, 1), lab
 
 
-def loss_fn(logits, labels, weights=WEIGHTS, per_image: bool = False):
+def lovasz_hinge(logits, labels):
+    """The Lovász hinge of class 1 over the whole batch (Berman et al., "The Lovász-Softmax
+    loss", CVPR 2018): a convex surrogate of 1 - IoU of that class. The margin of a pixel is
+    its class-1 logit against the log-sum-exp of the others, log(p / (1 - p))."""
+    crack = logits[:, crack_data.CRACK]
+    others = torch.cat([logits[:, : crack_data.CRACK], logits[:, crack_data.CRACK + 1 :]], 1)
+    margin = (crack - others.logsumexp(1)).reshape(-1)
+    truth = (labels == crack_data.CRACK).reshape(-1).float()
+    errors = 1 - margin * (2 * truth - 1)
+    errors, order = errors.sort(descending=True)
+    truth = truth[order]
+    # The gradient of the Lovász extension of the Jaccard loss at the sorted errors.
+    total = truth.sum()
+    jaccard = 1 - (total - truth.cumsum(0)) / (total + (1 - truth).cumsum(0))
+    jaccard = torch.cat([jaccard[:1], jaccard[1:] - jaccard[:-1]])
+    return torch.dot(F.relu(errors), jaccard)
+
+
+def loss_fn(logits, labels, weights=WEIGHTS, per_image: bool = False, lovasz: bool = False):
     """Class-weighted cross-entropy plus the soft Dice loss of class 1 (crack, or ruler): over
     the whole batch, or with `per_image` the mean of each crop's own Dice, so that a crop of
-    1-3 px cracks counts as much as one of a wide crack."""
+    1-3 px cracks counts as much as one of a wide crack. With `lovasz` the Lovász hinge of
+    class 1 takes the place of the Dice."""
     ce = F.cross_entropy(logits, labels, weight=weights)
+    if lovasz:
+        return ce + lovasz_hinge(logits, labels)
     p = logits.softmax(1)[:, crack_data.CRACK]
     t = (labels == crack_data.CRACK).float()
     dims = (1, 2) if per_image else (0, 1, 2)
@@ -109,6 +131,8 @@ def main():
     ap.add_argument("--encoder", choices=ENCODERS, default="lite1",
                     help="the EfficientNet-Lite encoder (export with the same --encoder); "
                          "the shipped model is lite1")
+    ap.add_argument("--lovasz", action="store_true",
+                    help="the Lovász hinge of the crack class in place of the soft Dice")
     ap.add_argument("--keep-width", action="store_true",
                     help="rescaled labels keep the crack width (see augment)")
     args = ap.parse_args()
@@ -139,7 +163,7 @@ def main():
             y = torch.stack([b[1] for b in batch])
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
                 logits = model(x)
-            loss = loss_fn(logits.float(), y, per_image=args.dice == "image")
+            loss = loss_fn(logits.float(), y, per_image=args.dice == "image", lovasz=args.lovasz)
             opt.zero_grad()
             loss.backward()
             opt.step()
