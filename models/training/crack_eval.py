@@ -53,6 +53,21 @@ class Tally:
         }
 
 
+def add_study_args(ap, model_help: str = "an exported crack model (ONNX)"):
+    """The arguments of the studies of the shipped model on the test sets (crack_widths.py,
+    label_ceiling.py): --model, --data, --threshold, --every, --threads."""
+    ap.add_argument("--model", default="models/crack-seg-effnetlite1.onnx", help=model_help)
+    ap.add_argument("--data", default="../shared/data")
+    ap.add_argument("--threshold", type=float, default=0.65, help="the shipped crack threshold (models.toml)")
+    ap.add_argument("--every", type=int, default=4, help="every n-th uavcrack test tile")
+    ap.add_argument("--threads", type=int, default=2)
+
+
+def study_samples(args, name: str) -> list:
+    """The test samples of one set for a study: every --every-th tile of uavcrack, all others."""
+    return crack_data.load(args.data, name, "test")[:: args.every if name == "uavcrack" else 1]
+
+
 @torch.no_grad()
 def crack_probability(model, image) -> torch.Tensor:
     """Probability of crack for an H×W×3 uint8 image whose sides are multiples of 32."""

@@ -21,7 +21,7 @@ import numpy as np
 
 import crack_data
 import fit
-from crack_eval import tiled_probability
+from crack_eval import add_study_args, study_samples, tiled_probability
 
 
 def area_and_boundary(mask: np.ndarray) -> tuple[int, int]:
@@ -33,17 +33,13 @@ def area_and_boundary(mask: np.ndarray) -> tuple[int, int]:
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--model", default="models/crack-seg-effnetlite1.onnx")
-    ap.add_argument("--data", default="../shared/data")
-    ap.add_argument("--threshold", type=float, default=0.65, help="the shipped crack threshold (models.toml)")
-    ap.add_argument("--every", type=int, default=4, help="every n-th uavcrack test tile")
-    ap.add_argument("--threads", type=int, default=2)
+    add_study_args(ap)
     args = ap.parse_args()
     run = fit.onnx_runner(args.model, args.threads)
     print("| test set | images | label width (px) | predicted width (px) |")
     print("|---|---|---|---|")
     for name in ("uavcrack", "uav75", "cfd"):
-        samples = crack_data.load(args.data, name, "test")[:: args.every if name == "uavcrack" else 1]
+        samples = study_samples(args, name)
         label, pred = np.zeros(2), np.zeros(2)
         for s in samples:
             label += area_and_boundary(s.label == crack_data.CRACK)

@@ -10,12 +10,12 @@ and of `trestle bench-detection`):
   directions) and grown by one pixel on every side. Such a drawing finds every labelled crack
   and follows it to within a pixel: its F1 at 2 px is 1. Its IoU shows how exactly a
   model must retrace the annotator's pixels to reach a target.
-- With --model: where the model and the labels disagree by more than the 2 px tolerance.
-  "Unlabelled" is the share of predicted crack pixels more than 2 px from any labelled one,
-  "missed" the share of labelled crack pixels more than 2 px from any predicted one. With
-  --overlays, the images with the most of each are written side by side (photo | label in
-  green | prediction, red off the label, yellow on it) to be read by eye: an "unlabelled"
-  pixel may be a crack the label leaves out.
+- Without --labels-only: where the model and the labels disagree by more than the 2 px
+  tolerance. "Unlabelled" is the share of predicted crack pixels more than 2 px from any
+  labelled one, "missed" the share of labelled crack pixels more than 2 px from any predicted
+  one. With --overlays, the images with the most of each are written side by side (photo |
+  label in green | prediction, red off the label, yellow on it) to be read by eye: an
+  "unlabelled" pixel may be a crack the label leaves out.
 
 The prediction runs through the service's tiling (crack_eval.tiled_probability).
 """
@@ -30,7 +30,7 @@ import torch
 
 import crack_data
 import fit
-from crack_eval import Tally, dilate, tiled_probability
+from crack_eval import Tally, add_study_args, dilate, study_samples, tiled_probability
 
 SHIFTS = ((0, 1), (1, 0), (0, -1), (-1, 0))
 
@@ -90,15 +90,12 @@ def write_overlays(out: str, name: str, samples, per_image, count: int):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--data", default="../shared/data")
-    ap.add_argument("--model", help="an exported crack model; without it, only the labels")
-    ap.add_argument("--threshold", type=float, default=0.65, help="the shipped crack threshold (models.toml)")
-    ap.add_argument("--every", type=int, default=4, help="every n-th uavcrack test tile")
-    ap.add_argument("--threads", type=int, default=2)
+    add_study_args(ap)
+    ap.add_argument("--labels-only", action="store_true", help="only the labels moved by one pixel")
     ap.add_argument("--overlays", help="a folder for the overlays of the worst images")
     ap.add_argument("--count", type=int, default=4, help="images per overlay")
     args = ap.parse_args()
-    run = fit.onnx_runner(args.model, args.threads) if args.model else None
+    run = None if args.labels_only else fit.onnx_runner(args.model, args.threads)
     head = "| test set | images | IoU shifted 1 px | IoU grown 1 px |"
     rule = "|---|---|---|---|"
     if run:
@@ -107,7 +104,7 @@ def main():
     print(head)
     print(rule)
     for name in ("uavcrack", "uav75", "cfd"):
-        samples = crack_data.load(args.data, name, "test")[:: args.every if name == "uavcrack" else 1]
+        samples = study_samples(args, name)
         if not samples:
             print(f"| {name} | 0 | (no data) | |")
             continue
