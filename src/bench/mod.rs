@@ -70,12 +70,15 @@ pub struct BenchResult {
     pub colmap: Option<colmap::ColmapResult>,
 }
 
-fn multipart(files: &[(String, Vec<u8>)]) -> (String, Vec<u8>) {
+/// A multipart/form-data body of `file` parts, as the upload endpoint takes them, and its
+/// boundary (random, so a photo's bytes cannot contain it by chance). The tests post with it too.
+pub fn multipart<N: AsRef<str>, B: AsRef<[u8]>>(files: &[(N, B)]) -> (String, Vec<u8>) {
     let boundary = format!("trestle-bench-{}", uuid::Uuid::new_v4().simple());
     let mut body = Vec::new();
     for (name, bytes) in files {
+        let name = name.as_ref();
         body.extend_from_slice(format!("--{boundary}\r\nContent-Disposition: form-data; name=\"file\"; filename=\"{name}\"\r\nContent-Type: application/octet-stream\r\n\r\n").as_bytes());
-        body.extend_from_slice(bytes);
+        body.extend_from_slice(bytes.as_ref());
         body.extend_from_slice(b"\r\n");
     }
     body.extend_from_slice(format!("--{boundary}--\r\n").as_bytes());

@@ -206,22 +206,7 @@ impl TestApp {
     }
 }
 
-pub fn multipart(files: &[(&str, &[u8])]) -> (String, Vec<u8>) {
-    let boundary = "trestle-test-boundary-7d1f".to_string();
-    let mut body = Vec::new();
-    for (name, bytes) in files {
-        body.extend_from_slice(
-            format!(
-                "--{boundary}\r\nContent-Disposition: form-data; name=\"file\"; filename=\"{name}\"\r\nContent-Type: application/octet-stream\r\n\r\n"
-            )
-            .as_bytes(),
-        );
-        body.extend_from_slice(bytes);
-        body.extend_from_slice(b"\r\n");
-    }
-    body.extend_from_slice(format!("--{boundary}--\r\n").as_bytes());
-    (boundary, body)
-}
+pub use trestle::bench::multipart;
 
 /// A textured RGB image, different for every seed (so uploads are not duplicates).
 pub fn picture(w: u32, h: u32, seed: u32) -> image::RgbImage {
