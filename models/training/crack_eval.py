@@ -38,6 +38,11 @@ class Tally:
         self.tol_r += int(truth.sum())
         self.tol_r_hit += int((truth & dilate(pred, 2)).sum())
 
+    def beyond_tolerance(self) -> tuple[int, int]:
+        """Predicted crack pixels more than 2 px from any true one, and true ones more than
+        2 px from any predicted one (what precision and recall at 2 px count against)."""
+        return self.tol_p - self.tol_p_hit, self.tol_r - self.tol_r_hit
+
     def scores(self) -> dict:
         iou = self.tp / max(1, self.tp + self.fp + self.fn)
         p = self.tol_p_hit / max(1, self.tol_p)
@@ -53,10 +58,10 @@ class Tally:
         }
 
 
-def add_study_args(ap, model_help: str = "an exported crack model (ONNX)"):
+def add_study_args(ap):
     """The arguments of the studies of the shipped model on the test sets (crack_widths.py,
     label_ceiling.py): --model, --data, --threshold, --every, --threads."""
-    ap.add_argument("--model", default="models/crack-seg-effnetlite1.onnx", help=model_help)
+    ap.add_argument("--model", default="models/crack-seg-effnetlite1.onnx", help="an exported crack model")
     ap.add_argument("--data", default="../shared/data")
     ap.add_argument("--threshold", type=float, default=0.65, help="the shipped crack threshold (models.toml)")
     ap.add_argument("--every", type=int, default=4, help="every n-th uavcrack test tile")

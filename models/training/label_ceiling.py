@@ -13,7 +13,7 @@ and of `trestle bench-detection`):
 - Without --labels-only: where the model and the labels disagree by more than the 2 px
   tolerance. "Unlabelled" is the share of predicted crack pixels more than 2 px from any
   labelled one, "missed" the share of labelled crack pixels more than 2 px from any predicted
-  one. With --overlays, the images with the most of each are written side by side (photo |
+  one (1 - precision and 1 - recall at 2 px). With --overlays, the images with the most of each are written side by side (photo |
   label in green | prediction, red off the label, yellow on it) to be read by eye: an
   "unlabelled" pixel may be a crack the label leaves out.
 
@@ -36,7 +36,7 @@ SHIFTS = ((0, 1), (1, 0), (0, -1), (-1, 0))
 
 
 def moved_by_one(samples) -> dict:
-    """IoU and F1 at 2 px of the labels against themselves shifted, and grown, by one pixel."""
+    """IoU of the labels against themselves shifted, and grown, by one pixel."""
     shifted, grown = Tally(), Tally()
     for s in samples:
         truth = torch.from_numpy(s.label == crack_data.CRACK)
@@ -48,22 +48,18 @@ def moved_by_one(samples) -> dict:
 
 
 def disagreement(run, samples, threshold: float):
-    """Scores of the model, the shares of unlabelled and missed crack pixels (beyond 2 px), and
-    per image (unlabelled, missed, prediction) for the overlays."""
+    """Scores of the model (its "unlabelled" share is 1 - precision at 2 px, its "missed" share
+    1 - recall at 2 px), and per image (unlabelled, missed, prediction) for the overlays."""
     tally, per_image = Tally(), []
-    far_pred = pred_px = far_truth = truth_px = 0
     for s in samples:
         pred = torch.from_numpy(tiled_probability(run, s.image) >= threshold)
-        truth = torch.from_numpy(s.label == crack_data.CRACK)
-        tally.add(pred, truth)
-        unlabelled = int((pred & ~dilate(truth, 2)).sum())
-        missed = int((truth & ~dilate(pred, 2)).sum())
-        far_pred, pred_px = far_pred + unlabelled, pred_px + int(pred.sum())
-        far_truth, truth_px = far_truth + missed, truth_px + int(truth.sum())
+        before = tally.beyond_tolerance()
+        tally.add(pred, torch.from_numpy(s.label == crack_data.CRACK))
+        unlabelled, missed = (n - m for n, m in zip(tally.beyond_tolerance(), before))
         per_image.append((unlabelled, missed, pred.numpy()))
     scores = tally.scores()
-    scores["unlabelled"] = far_pred / max(1, pred_px)
-    scores["missed"] = far_truth / max(1, truth_px)
+    scores["unlabelled"] = 1 - scores["precision_2px"]
+    scores["missed"] = 1 - scores["recall_2px"]
     return scores, per_image
 
 
