@@ -13,9 +13,9 @@ and of `trestle bench-detection`):
 - Without --labels-only: where the model and the labels disagree by more than the 2 px
   tolerance. "Unlabelled" is the share of predicted crack pixels more than 2 px from any
   labelled one, "missed" the share of labelled crack pixels more than 2 px from any predicted
-  one (1 - precision and 1 - recall at 2 px). With --overlays, the images with the most of each are written side by side (photo |
-  label in green | prediction, red off the label, yellow on it) to be read by eye: an
-  "unlabelled" pixel may be a crack the label leaves out.
+  one (1 - precision and 1 - recall at 2 px). With --overlays, the images with the most of
+  each are written side by side (photo | label in green | prediction, red off the label,
+  yellow on it) to be read by eye: an "unlabelled" pixel may be a crack the label leaves out.
 
 The prediction runs through the service's tiling (crack_eval.tiled_probability).
 """
