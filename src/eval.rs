@@ -262,6 +262,19 @@ pub struct PixelScores {
 }
 
 impl PixelTally {
+    /// Adds another tally's counts (pooling sets).
+    pub fn merge(&mut self, o: &PixelTally) {
+        self.tp += o.tp;
+        self.fp += o.fp;
+        self.fn_ += o.fn_;
+        self.total += o.total;
+        self.correct += o.correct;
+        self.predicted += o.predicted;
+        self.predicted_near += o.predicted_near;
+        self.truth += o.truth;
+        self.truth_near += o.truth_near;
+    }
+
     /// Adds one image: `predicted` and `truth` are row-major 0/1 masks of `width`.
     pub fn add(&mut self, predicted: &[u8], truth: &[u8], width: usize) {
         let near_truth = dilate_square(truth, width, 2);
@@ -300,6 +313,116 @@ impl PixelTally {
 }
 
 /// A (2r+1)-square dilation of a row-major 0/1 mask (separable: rows, then columns).
+/// How one photo's crack detections fall on its labelled cracks. A labelled crack is a
+/// connected component of the label dilated by the 2 px tolerance (8-connected), so that an
+/// annotator's line broken by gaps of up to 4 px counts once. A detection is on a
+/// crack when one of its pixels lies within 2 px of that crack's label.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct CrackCounts {
+    pub photos: usize,
+    /// Labelled cracks.
+    pub labelled: usize,
+    pub detections: usize,
+    /// Labelled cracks that at least one detection is on.
+    pub found: usize,
+    /// Labelled cracks that two or more detections are on.
+    pub split: usize,
+    /// Detections on two or more labelled cracks.
+    pub merged: usize,
+    /// Detections on no labelled crack.
+    pub unlabelled: usize,
+    /// Σ over found cracks of the detections on them.
+    pub pieces: usize,
+}
+
+impl CrackCounts {
+    /// Adds one photo: `truth` is its 0/1 label (row-major, `width` wide); each detection is its
+    /// box `[x, y, w, h]` and the 0/1 mask inside it.
+    pub fn add(&mut self, truth: &[u8], width: usize, detections: &[([u32; 4], &[u8])]) {
+        let near = dilate_square(truth, width, 2);
+        let (component, labelled) = components(&near, width);
+        let mut on: Vec<Vec<usize>> = vec![Vec::new(); labelled];
+        for (d, ([x0, y0, w, h], crop)) in detections.iter().enumerate() {
+            let mut touched: Vec<usize> = Vec::new();
+            for y in 0..*h as usize {
+                for x in 0..*w as usize {
+                    if crop[y * *w as usize + x] == 0 {
+                        continue;
+                    }
+                    let c = component[(*y0 as usize + y) * width + *x0 as usize + x];
+                    if c > 0 && !touched.contains(&(c - 1)) {
+                        touched.push(c - 1);
+                    }
+                }
+            }
+            match touched.len() {
+                0 => self.unlabelled += 1,
+                1 => {}
+                _ => self.merged += 1,
+            }
+            for c in touched {
+                on[c].push(d);
+            }
+        }
+        self.photos += 1;
+        self.labelled += labelled;
+        self.detections += detections.len();
+        self.found += on.iter().filter(|d| !d.is_empty()).count();
+        self.split += on.iter().filter(|d| d.len() > 1).count();
+        self.pieces += on.iter().map(Vec::len).sum::<usize>();
+    }
+
+    pub fn merge(&mut self, other: &CrackCounts) {
+        self.photos += other.photos;
+        self.labelled += other.labelled;
+        self.detections += other.detections;
+        self.found += other.found;
+        self.split += other.split;
+        self.merged += other.merged;
+        self.unlabelled += other.unlabelled;
+        self.pieces += other.pieces;
+    }
+
+    /// Crack detections per labelled crack: every detection counted, over every labelled crack.
+    pub fn per_labelled(&self) -> f64 {
+        self.detections as f64 / self.labelled.max(1) as f64
+    }
+
+    /// Detections on a crack, per crack found: how many pieces a found crack comes in.
+    pub fn pieces_per_found(&self) -> f64 {
+        self.pieces as f64 / self.found.max(1) as f64
+    }
+}
+
+/// 8-connected components of a 0/1 mask: each pixel's component (1-based, 0 off) and the count.
+fn components(mask: &[u8], width: usize) -> (Vec<usize>, usize) {
+    let height = mask.len() / width.max(1);
+    let mut component = vec![0usize; mask.len()];
+    let mut count = 0;
+    let mut stack = Vec::new();
+    for start in 0..mask.len() {
+        if mask[start] == 0 || component[start] != 0 {
+            continue;
+        }
+        count += 1;
+        component[start] = count;
+        stack.push(start);
+        while let Some(at) = stack.pop() {
+            let (x, y) = (at % width, at / width);
+            for ny in y.saturating_sub(1)..(y + 2).min(height) {
+                for nx in x.saturating_sub(1)..(x + 2).min(width) {
+                    let n = ny * width + nx;
+                    if mask[n] != 0 && component[n] == 0 {
+                        component[n] = count;
+                        stack.push(n);
+                    }
+                }
+            }
+        }
+    }
+    (component, count)
+}
+
 fn dilate_square(mask: &[u8], width: usize, r: usize) -> Vec<u8> {
     let height = mask.len() / width.max(1);
     let mut rows = vec![0u8; mask.len()];
@@ -734,5 +857,68 @@ mod tests {
         let r = evaluate(&truth, &pred, None).unwrap();
         // 4x4 squares offset by 2: 8 shared of 24.
         assert!((r.detection["crack"].iou - 8.0 / 24.0).abs() < 1e-12);
+    }
+}
+
+#[cfg(test)]
+mod crack_count_tests {
+    use super::CrackCounts;
+
+    /// A 40×10 label with one crack along row 2 broken by a 3 px gap (one crack), and a second
+    /// crack along row 8 from x = 30.
+    fn label() -> Vec<u8> {
+        let mut t = vec![0u8; 400];
+        for x in (0..10).chain(13..25) {
+            t[2 * 40 + x] = 1;
+        }
+        for x in 30..40 {
+            t[8 * 40 + x] = 1;
+        }
+        t
+    }
+
+    #[test]
+    fn a_broken_label_line_is_one_crack_and_pieces_are_counted() {
+        let t = label();
+        // Two pieces on the first crack, one detection spanning both cracks, one off both.
+        let a = [1u8; 5];
+        let b = [1u8; 5];
+        let span = vec![1u8; 12 * 7];
+        let off = [1u8; 2];
+        let mut c = CrackCounts::default();
+        c.add(
+            &t,
+            40,
+            &[
+                ([0, 2, 5, 1], &a),
+                ([15, 3, 5, 1], &b),
+                ([24, 2, 12, 7], &span),
+                ([0, 9, 2, 1], &off),
+            ],
+        );
+        assert_eq!(c.labelled, 2);
+        assert_eq!(c.detections, 4);
+        assert_eq!(c.found, 2);
+        assert_eq!(c.split, 1, "the first crack came in three pieces");
+        assert_eq!(c.merged, 1);
+        assert_eq!(c.unlabelled, 1);
+        assert_eq!(c.pieces, 4);
+        assert!((c.per_labelled() - 2.0).abs() < 1e-12);
+        assert!((c.pieces_per_found() - 2.0).abs() < 1e-12);
+        // A 4 px gap is still one crack, a 5 px gap two.
+        let mut t = vec![0u8; 400];
+        for x in (0..10).chain(14..25) {
+            t[2 * 40 + x] = 1;
+        }
+        let mut c = CrackCounts::default();
+        c.add(&t, 40, &[]);
+        assert_eq!((c.labelled, c.found), (1, 0));
+        let mut t = vec![0u8; 400];
+        for x in (0..10).chain(15..25) {
+            t[2 * 40 + x] = 1;
+        }
+        let mut c = CrackCounts::default();
+        c.add(&t, 40, &[]);
+        assert_eq!((c.labelled, c.found), (2, 0));
     }
 }

@@ -8,7 +8,8 @@
 //! - `exit`: the process ends at once with status [`EXIT_CODE`]. Nothing is flushed or
 //!   dropped, as in a power cut or `kill -9`;
 //! - `panic`: the calling thread panics;
-//! - `error`: the caller gets an error and handles it as it handles a real one.
+//! - `error`: the caller gets an error and handles it as it handles a real one;
+//! - `sleepMS`: the calling thread sleeps MS milliseconds, then goes on (a slow moment).
 //!
 //! `N*action` fires on the first N hits only. For example,
 //! `FAILPOINTS='task.before_commit=1*exit'`.
@@ -24,6 +25,9 @@ pub const CPU_JOB: &str = "cpu.job";
 /// During an index save: the features file is written, the index rows are not yet.
 pub const INDEX_AFTER_FEATURES: &str = "index.after_features";
 
+/// In a chains task, after it read the asset's defect matches, while it plans the next pairs.
+pub const CHAINS_PLANNING: &str = "chains.planning";
+
 /// Every failure point, for the parser's check and the docs.
 pub const ALL: &[&str] = &[
     BLOB_AFTER_RENAME,
@@ -31,6 +35,7 @@ pub const ALL: &[&str] = &[
     TASK_RUN,
     CPU_JOB,
     INDEX_AFTER_FEATURES,
+    CHAINS_PLANNING,
 ];
 
 /// The status an `exit` action ends the process with.
@@ -63,6 +68,7 @@ enum Action {
     Exit,
     Panic,
     Error,
+    Sleep(u64),
 }
 
 #[cfg_attr(not(debug_assertions), allow(dead_code))]
@@ -100,7 +106,14 @@ fn parse(spec: &str) -> Result<Vec<(&'static str, Point)>, String> {
             "exit" => Action::Exit,
             "panic" => Action::Panic,
             "error" => Action::Error,
-            other => return Err(format!("unknown action `{other}` (exit, panic or error)")),
+            other => match other.trim().strip_prefix("sleep").map(str::parse::<u64>) {
+                Some(Ok(ms)) => Action::Sleep(ms),
+                _ => {
+                    return Err(format!(
+                        "unknown action `{other}` (exit, panic, error or sleepMS)"
+                    ))
+                }
+            },
         };
         points.push((*name, Point { action, remaining }));
     }
@@ -144,6 +157,10 @@ mod armed {
             }
             Action::Panic => panic!("failure point {name} fired"),
             Action::Error => Err(Injected(name)),
+            Action::Sleep(ms) => {
+                std::thread::sleep(std::time::Duration::from_millis(ms));
+                Ok(())
+            }
         }
     }
 }
@@ -192,6 +209,16 @@ mod tests {
             .unwrap_err()
             .contains("unknown action"));
         assert!(parse("task.run=x*exit").unwrap_err().contains("bad count"));
+        assert_eq!(
+            parse("chains.planning=1*sleep250").unwrap()[0].1,
+            Point {
+                action: Action::Sleep(250),
+                remaining: Some(1)
+            }
+        );
+        assert!(parse("task.run=sleepy")
+            .unwrap_err()
+            .contains("unknown action"));
         assert!(parse("task.run").unwrap_err().contains("name=action"));
     }
 

@@ -141,6 +141,10 @@ enum Command {
         rulers: Option<PathBuf>,
         #[arg(long, default_value = "models/ruler-seg.scores.json")]
         ruler_scores: PathBuf,
+        /// Instead of the test bench: sweep the crack class's continue threshold and join gap on
+        /// these labelled files (validation only: `models/crack-seg.validation.json`).
+        #[arg(long)]
+        sweep: Option<PathBuf>,
         /// Markdown report; a .json beside it holds the figures.
         #[arg(long)]
         out: Option<PathBuf>,
@@ -438,6 +442,7 @@ fn main() -> anyhow::Result<()> {
             work,
             rulers,
             ruler_scores,
+            sweep,
             out,
         } => {
             let config = Config::load(cli.config.as_deref(), serde_json::json!({}))?;
@@ -466,6 +471,10 @@ fn main() -> anyhow::Result<()> {
                 rulers,
                 ruler_scores,
             };
+            if let Some(files) = sweep {
+                let result = trestle::bench::detection::sweep(&options, &files)?;
+                return write_report(&result.markdown(), &result, out.as_deref());
+            }
             let result = trestle::bench::detection::run(&options)?;
             write_report(&result.markdown(), &result, out.as_deref())
         }

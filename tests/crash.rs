@@ -107,6 +107,7 @@ fn env_count(name: &str, default: u32) -> u32 {
 
 #[test]
 fn kill_nine_while_uploading_loses_nothing_acknowledged() {
+    let _suite = one_at_a_time();
     let dir = tempfile::tempdir().unwrap();
     let db = dir.path().join("trestle.db");
     let rt = tokio::runtime::Runtime::new().unwrap();
@@ -281,6 +282,7 @@ fn kill_nine_while_uploading_loses_nothing_acknowledged() {
 
 #[test]
 fn sigterm_drains_then_restart_finishes_the_work() {
+    let _suite = one_at_a_time();
     let dir = tempfile::tempdir().unwrap();
     let rt = tokio::runtime::Runtime::new().unwrap();
     let mut server = Server::start(
@@ -299,7 +301,7 @@ fn sigterm_drains_then_restart_finishes_the_work() {
     let exit = server.terminate();
     assert!(exit.success(), "SIGTERM exits cleanly: {exit:?}");
     assert!(
-        started.elapsed() < Duration::from_secs(15),
+        started.elapsed() < scaled(Duration::from_secs(15)),
         "shutdown took {:?}",
         started.elapsed()
     );
@@ -345,57 +347,9 @@ async fn export(remote: &Remote, asset: i64) -> trestle::coco::CocoFile {
     serde_json::from_value(remote.get_json(&format!("/v1/assets/{asset}/export")).await).unwrap()
 }
 
-async fn import_survey(server: &Server, sim: &Path) -> i64 {
-    let asset = server
-        .post_json("/v1/assets", serde_json::json!({"name": "bridge"}))
-        .await["id"]
-        .as_i64()
-        .unwrap();
-    let survey = server
-        .post_json(
-            &format!("/v1/assets/{asset}/surveys"),
-            serde_json::json!({"name": "s", "captured_on": "2024-05-01", "source": "uav", "detection": "external"}),
-        )
-        .await["id"]
-        .as_i64()
-        .unwrap();
-    let truth: trestle::coco::CocoFile =
-        serde_json::from_slice(&std::fs::read(sim.join("truth.json")).unwrap()).unwrap();
-    let photos: Vec<(String, Vec<u8>)> = truth
-        .images
-        .iter()
-        .map(|i| {
-            (
-                i.file_name.clone(),
-                std::fs::read(sim.join("photos").join(&i.file_name)).unwrap(),
-            )
-        })
-        .collect();
-    let files: Vec<(&str, &[u8])> = photos
-        .iter()
-        .map(|(n, b)| (n.as_str(), b.as_slice()))
-        .collect();
-    let r = server.upload(survey, &files).await.unwrap();
-    let status = r.status();
-    assert!(
-        status.is_success(),
-        "the survey's photos were refused: {status} {}\n{}",
-        r.text().await.unwrap_or_default(),
-        server.log_tail()
-    );
-    let r = client()
-        .post(server.url(&format!("/v1/surveys/{survey}/detections")))
-        .bearer_auth(&server.key)
-        .json(&truth)
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status().as_u16(), 202);
-    asset
-}
-
 #[test]
 fn a_restart_in_the_middle_changes_no_result() {
+    let _suite = one_at_a_time();
     let sim = tempfile::tempdir().unwrap();
     simulate_uav(sim.path(), 8, 9);
     let rt = tokio::runtime::Runtime::new().unwrap();

@@ -244,3 +244,58 @@ fn a_crash_during_an_index_save_is_redone_on_restart() {
     assert_eq!(progress["indexed"], 1, "{progress}");
     assert_eq!(rt.block_on(integrity(&db)), "ok");
 }
+
+/// A chains task that plans for longer than SQLite's busy timeout (10 s) holds no write lock
+/// meanwhile: an upload is answered at once, and the task's own heartbeat and the others' claims
+/// go through. Planning under the write lock made every writer wait and, past the busy timeout,
+/// fail with "database is locked" (issue 24: the crash test's stalls and its refused import).
+#[test]
+fn a_slow_chains_plan_blocks_no_writer() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("trestle.db");
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let sim = tempfile::tempdir().unwrap();
+    simulate_uav(sim.path(), 4, 3);
+    let server = Server::start(dir.path(), &with("chains.planning=1*sleep12000"));
+    rt.block_on(import_survey(&server, sim.path()));
+    let planning = "SELECT COUNT(*) FROM tasks WHERE kind = 'chains' AND status = 'processing'";
+    let started = std::time::Instant::now();
+    while rt.block_on(scalar(&db, planning)) == 0 {
+        assert!(
+            started.elapsed() < scaled(Duration::from_secs(120)),
+            "no chains task started"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    // The chains task is asleep in its plan now (its first hit sleeps 12 s).
+    let survey = rt.block_on(server.new_survey());
+    let photo = jpeg(640, 480, 77);
+    let asked = std::time::Instant::now();
+    let answer = rt
+        .block_on(server.upload(survey, &[("tablet.jpg", &photo)]))
+        .unwrap();
+    let waited = asked.elapsed();
+    assert_eq!(answer.status().as_u16(), 201, "{}", server.log_tail());
+    assert!(
+        waited < Duration::from_secs(6),
+        "the upload waited {waited:?} behind the chains task's plan"
+    );
+    assert!(
+        rt.block_on(scalar(&db, planning)) == 1,
+        "the plan was still running when the upload was answered"
+    );
+    let tasks = rt.block_on(wait_all_finished(&server));
+    assert!(
+        tasks["items"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|t| t["status"] == "succeeded"),
+        "{tasks}"
+    );
+    assert!(
+        !server.log_tail().contains("database is locked"),
+        "{}",
+        server.log_tail()
+    );
+}

@@ -44,7 +44,9 @@ async fn overlay_draws_detections_where_they_are_and_leaves_the_rest() {
     assert_eq!(r.status, StatusCode::OK);
     assert_eq!(r.headers[header::CONTENT_TYPE], "image/png");
     let overlay = decode(&r.body);
-    assert_eq!(overlay.dimensions(), original.dimensions());
+    // The photo, then a legend strip below it.
+    assert_eq!(overlay.width(), original.width());
+    assert!(overlay.height() > original.height());
 
     // Every detection of the photo, dilated by the outline's width and the labels' reach.
     let dets = app
@@ -67,13 +69,14 @@ async fn overlay_draws_detections_where_they_are_and_leaves_the_rest() {
         .collect();
     let near_any = |x: i64, y: i64| {
         boxes.iter().any(|b| {
-            x >= b[0] - 6 && x <= b[0] + b[2] + 6 && y >= b[1] - 40 && y <= b[1] + b[3] + 6
+            // A detection's number lies beside one of its ends.
+            x >= b[0] - 40 && x <= b[0] + b[2] + 40 && y >= b[1] - 40 && y <= b[1] + b[3] + 40
         })
     };
     let (mut changed_inside, mut inside) = (0, 0);
     let (mut changed_outside, mut outside) = (0, 0);
-    for y in (0..overlay.height()).step_by(3) {
-        for x in (0..overlay.width()).step_by(3) {
+    for y in (0..original.height()).step_by(3) {
+        for x in (0..original.width()).step_by(3) {
             let differs = overlay.get_pixel(x, y) != original.get_pixel(x, y);
             if mask.get(x, y) {
                 inside += 1;
@@ -113,7 +116,10 @@ async fn overlay_draws_detections_where_they_are_and_leaves_the_rest() {
     let small = decode(&r.body);
     assert_eq!(small.width(), 300);
     let expect_h = (f64::from(original.height()) * 300.0 / f64::from(original.width())).round();
-    assert!((f64::from(small.height()) - expect_h).abs() <= 1.0);
+    assert!(
+        f64::from(small.height()) > expect_h,
+        "the photo and its legend strip"
+    );
 }
 
 #[tokio::test]

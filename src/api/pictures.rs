@@ -168,7 +168,7 @@ async fn overlay(
 
 #[utoipa::path(get, path = "/v1/images/{image_id}/overlay.png", tag = "pictures",
     params(("image_id" = i64, Path, description = "Image id"), PictureQuery),
-    responses((status = 200, description = "The photo with its detections drawn: per-class colours, outlines, translucent fills and labels (class, score, crack length)", content_type = "image/png", body = Vec<u8>)),
+    responses((status = 200, description = "The photo with its detections drawn: per-class colours, outlines and translucent fills, each detection numbered beside one of its ends where no detection lies; below the photo, a legend strip lists each number with its class, score and crack length (the photo keeps its coordinates: the strip only adds rows at the bottom)", content_type = "image/png", body = Vec<u8>)),
     security(("api_key" = ["assets.read"])))]
 pub async fn image_overlay_png(
     State(state): State<AppState>,

@@ -190,6 +190,17 @@ fn twelve_megapixels(data: &Path, out: &Path) -> anyhow::Result<PathBuf> {
     Ok(path)
 }
 
+/// The crack model's hysteresis and joining swept on `files` ([`super::joining`]).
+pub fn sweep(opts: &DetectionBenchOptions, files: &Path) -> anyhow::Result<super::joining::Sweep> {
+    let runtime = crate::vision::runtime::load(&opts.models, &opts.onnxruntime, 1);
+    let segmenter = runtime
+        .segmenters
+        .iter()
+        .find(|s| s.reported.iter().any(|r| r.class == "crack"))
+        .ok_or_else(|| anyhow::anyhow!("models.toml lists no crack model"))?;
+    super::joining::run(segmenter, &opts.data, files, opts.tiling)
+}
+
 pub fn run(opts: &DetectionBenchOptions) -> anyhow::Result<DetectionBench> {
     let export: ExportScores = serde_json::from_slice(&std::fs::read(&opts.scores)?)?;
     let runtime = crate::vision::runtime::load(&opts.models, &opts.onnxruntime, 1);

@@ -6,6 +6,7 @@
 pub mod cameras;
 pub mod colmap;
 pub mod detection;
+pub mod joining;
 pub mod load;
 
 use std::path::{Path, PathBuf};

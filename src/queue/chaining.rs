@@ -31,19 +31,26 @@ impl TaskHandler for Chains {
         let asset_id = task
             .asset_id
             .ok_or_else(|| TaskError::Input("chains task without an asset".into()))?;
-        let mut tx = ctx.begin().await?;
-        let edges: Vec<(i64, i64)> = matches::defect_matches(&mut *tx, asset_id)
+        // Reading and planning run in a read transaction: one snapshot of the asset, without
+        // SQLite's write lock. Planning is CPU work (retrieval scores, shapes, the closure):
+        // holding the write lock through it made every other writer wait, and on a loaded
+        // machine past the busy timeout, so heartbeats, claims and uploads failed with
+        // "database is locked" (issue 24). Only this task writes chains, and it runs one at a
+        // time per asset; a match that commits meanwhile enqueues the next chains task, which
+        // sees it.
+        let mut read = ctx.queue.pool.begin().await?;
+        let edges: Vec<(i64, i64)> = matches::defect_matches(&mut *read, asset_id)
             .await?
             .into_iter()
             .map(|m| (m.detection_a, m.detection_b))
             .collect();
-        let class: HashMap<i64, String> = detections::for_asset(&mut *tx, asset_id)
+        let class: HashMap<i64, String> = detections::for_asset(&mut *read, asset_id)
             .await?
             .into_iter()
             .map(|d| (d.id, d.class))
             .collect();
         let groups = components(&edges);
-        let previous = chains::memberships(&mut *tx, asset_id).await?;
+        let previous = chains::memberships(&mut *read, asset_id).await?;
         let ids = keep_ids(&groups, &previous);
         let rows: Vec<(Option<i64>, String, Vec<i64>)> = groups
             .into_iter()
@@ -57,17 +64,21 @@ impl TaskHandler for Chains {
                 (id, c, members)
             })
             .collect();
-        chains::replace_all(&mut tx, asset_id, &rows).await?;
+        crate::failpoint::hit(crate::failpoint::CHAINS_PLANNING)
+            .map_err(|e| TaskError::Transient(e.to_string()))?;
         let cfg = &ctx.queue.config.matching;
-        let mut pending = pending_pairs(&mut tx, asset_id, cfg).await?;
+        let mut pending = pending_pairs(&mut read, asset_id, cfg).await?;
         let last = pending.is_empty();
         if last {
-            pending = last_tries(&mut tx, asset_id, cfg).await?;
+            pending = last_tries(&mut read, asset_id, cfg).await?;
         }
+        read.rollback().await?;
         let mut by_photo: BTreeMap<i64, Vec<i64>> = BTreeMap::new();
         for (a, c) in pending {
             by_photo.entry(c).or_default().push(a);
         }
+        let mut tx = ctx.begin().await?;
+        chains::replace_all(&mut tx, asset_id, &rows).await?;
         for (image, others) in by_photo {
             let mut next = ctx.queue.new_task(MATCH_PAIRS);
             next.priority = 4;

@@ -13,6 +13,7 @@ use opencv::{imgcodecs, imgproc};
 use ort::session::Session;
 use ort::value::Tensor;
 
+use super::joining;
 use super::runtime::{ModelEntry, Sessions};
 use crate::coco;
 
@@ -47,11 +48,15 @@ pub enum Activation {
 }
 
 /// A class the model reports as detections, with its threshold.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Reported {
     pub index: usize,
     pub class: String,
     pub threshold: f32,
+    /// Hysteresis: regions grow from `threshold` through pixels at or above this.
+    pub continue_threshold: Option<f32>,
+    /// Fragments whose ends lie within this many pixels and point at each other are joined.
+    pub join_gap: Option<f64>,
 }
 
 /// A loaded segmentation model: one session per CPU worker, and what the manifest says.
@@ -156,10 +161,24 @@ impl Segmenter {
             if !(0.0..=1.0).contains(&threshold) {
                 return Err(bad(format!("threshold of {class:?} is not in [0, 1]")));
             }
+            let continue_threshold = entry.continue_thresholds.get(&class).copied();
+            if continue_threshold.is_some_and(|low| !(0.0..=threshold).contains(&low)) {
+                return Err(bad(format!(
+                    "continue threshold of {class:?} is not in [0, its threshold {threshold}]"
+                )));
+            }
+            let join_gap = entry.join_gaps.get(&class).copied();
+            if join_gap.is_some_and(|g| !(g.is_finite() && (0.0..=10_000.0).contains(&g))) {
+                return Err(bad(format!(
+                    "join gap of {class:?} is not in [0, 10000] px"
+                )));
+            }
             reported.push(Reported {
                 index,
                 class,
                 threshold,
+                continue_threshold,
+                join_gap,
             });
         }
         let activation = match entry.activation.as_deref().unwrap_or("softmax") {
@@ -413,25 +432,106 @@ impl Segmenter {
         })
     }
 
-    /// Connected regions above each class's threshold, small ones dropped.
+    /// Connected regions above each class's threshold (grown through its continue threshold
+    /// where it has one), small ones dropped, and fragments that continue each other joined
+    /// where the class has a join gap (see [`super::joining`]).
     pub fn instances(&self, probabilities: &Probabilities) -> Result<Vec<Found>, DetectError> {
-        let mut found = Vec::new();
-        for (map, reported) in probabilities.maps.iter().zip(&self.reported) {
-            let binary: Vec<u8> = map
+        found_in(probabilities, &self.reported, self.min_area)
+    }
+}
+
+/// [`Segmenter::instances`] with the classes' thresholds and join gaps given: what the detection
+/// bench sweeps.
+pub fn found_in(
+    probabilities: &Probabilities,
+    reported: &[Reported],
+    min_area: u64,
+) -> Result<Vec<Found>, DetectError> {
+    let mut found = Vec::new();
+    let (width, height) = (probabilities.width, probabilities.height);
+    for (map, reported) in probabilities.maps.iter().zip(reported) {
+        let binary: Vec<u8> = match reported.continue_threshold {
+            Some(low) => joining::hysteresis(map, width, height, reported.threshold, low),
+            None => map
                 .iter()
                 .map(|&p| u8::from(p >= reported.threshold))
-                .collect();
-            found.extend(regions(
-                &binary,
-                probabilities.width,
-                probabilities.height,
-                map,
-                &reported.class,
-                self.min_area,
-            )?);
-        }
-        Ok(found)
+                .collect(),
+        };
+        let regions = regions(&binary, width, height, map, &reported.class, min_area)?;
+        found.extend(match reported.join_gap {
+            Some(gap) => join(regions, gap, (width, height))?,
+            None => regions,
+        });
     }
+    Ok(found)
+}
+
+/// Fragments that continue each other ([`joining::groups`]) merged into one detection each:
+/// the union of their masks, measured anew, scored by the area-weighted mean.
+pub fn join(fragments: Vec<Found>, gap: f64, size: (u32, u32)) -> Result<Vec<Found>, DetectError> {
+    if fragments.len() < 2 {
+        return Ok(fragments);
+    }
+    let ends: Vec<Vec<joining::End>> = fragments
+        .iter()
+        .map(|f| {
+            let [x0, y0, w, h] = f.bbox;
+            let (skeleton, pw, ph) = skeleton(&f.crop, w, h);
+            // The padded skeleton starts one pixel up and left of the box.
+            let origin = (f64::from(x0) - 1.0, f64::from(y0) - 1.0);
+            joining::ends(&skeleton, pw, ph, origin)
+        })
+        .collect();
+    let group = joining::groups(&ends, gap);
+    let count = group.iter().max().map_or(0, |g| g + 1);
+    let mut members: Vec<Vec<Found>> = (0..count).map(|_| Vec::new()).collect();
+    for (f, g) in fragments.into_iter().zip(group) {
+        members[g].push(f);
+    }
+    let mut out = Vec::with_capacity(count);
+    for mut parts in members {
+        if parts.len() == 1 {
+            out.extend(parts.pop());
+            continue;
+        }
+        let x0 = parts.iter().map(|f| f.bbox[0]).min().unwrap_or(0);
+        let y0 = parts.iter().map(|f| f.bbox[1]).min().unwrap_or(0);
+        let x1 = parts
+            .iter()
+            .map(|f| f.bbox[0] + f.bbox[2])
+            .max()
+            .unwrap_or(0);
+        let y1 = parts
+            .iter()
+            .map(|f| f.bbox[1] + f.bbox[3])
+            .max()
+            .unwrap_or(0);
+        let (cw, ch) = (x1 - x0, y1 - y0);
+        let mut crop = vec![0u8; (cw * ch) as usize];
+        let (mut area, mut weighted) = (0u64, 0f64);
+        for f in &parts {
+            let [fx, fy, fw, fh] = f.bbox;
+            for y in 0..fh {
+                for x in 0..fw {
+                    if f.crop[(y * fw + x) as usize] != 0 {
+                        crop[((fy - y0 + y) * cw + fx - x0 + x) as usize] = 1;
+                    }
+                }
+            }
+            area += f.area;
+            weighted += f.score * f.area as f64;
+        }
+        let class = parts[0].class.clone();
+        out.push(measure(
+            &crop,
+            [x0, y0, cw, ch],
+            size,
+            &class,
+            weighted / area.max(1) as f64,
+            area,
+        )?);
+    }
+    Ok(out)
 }
 
 /// The photo as 8-bit BGR, EXIF orientation applied (as every mask of the service is drawn).
@@ -626,14 +726,8 @@ fn outline(crop: &[u8], w: u32, h: u32, x0: u32, y0: u32) -> Result<Vec<Vec<f64>
 
 /// Skeleton length (8-connected steps, diagonals √2) and widest point of a crop mask.
 pub fn skeleton_measure(crop: &[u8], w: u32, h: u32) -> Result<(f64, f64), DetectError> {
-    // Pad by one so the region never touches the border.
+    let padded = padded(crop, w, h);
     let (pw, ph) = (w as usize + 2, h as usize + 2);
-    let mut padded = vec![0u8; pw * ph];
-    for y in 0..h as usize {
-        for x in 0..w as usize {
-            padded[(y + 1) * pw + x + 1] = crop[y * w as usize + x];
-        }
-    }
     let mat = mask_mat(&padded, pw, ph)?;
     let mut dist = Mat::default();
     imgproc::distance_transform(
@@ -668,6 +762,24 @@ pub fn skeleton_measure(crop: &[u8], w: u32, h: u32) -> Result<(f64, f64), Detec
     // A lone pixel (or a 2×2 blob thinned to one) still has the length of one pixel.
     let length = length.max(f64::from(u8::from(skeleton.iter().any(|&v| v != 0))));
     Ok((length, (2.0 * f64::from(widest) - 1.0).max(1.0)))
+}
+
+/// A crop mask padded by one pixel all round, so that the region never touches the border.
+fn padded(crop: &[u8], w: u32, h: u32) -> Vec<u8> {
+    let (pw, ph) = (w as usize + 2, h as usize + 2);
+    let mut padded = vec![0u8; pw * ph];
+    for y in 0..h as usize {
+        for x in 0..w as usize {
+            padded[(y + 1) * pw + x + 1] = crop[y * w as usize + x];
+        }
+    }
+    padded
+}
+
+/// The skeleton of a crop mask, padded by one pixel all round, with its width and height.
+fn skeleton(crop: &[u8], w: u32, h: u32) -> (Vec<u8>, usize, usize) {
+    let (pw, ph) = (w as usize + 2, h as usize + 2);
+    (thin(padded(crop, w, h), pw, ph), pw, ph)
 }
 
 /// Zhang-Suen thinning of a 0/1 image whose border is 0.

@@ -6,6 +6,7 @@ pub mod detect;
 pub mod exif;
 pub mod features;
 pub mod geometry;
+pub mod joining;
 pub mod matching;
 pub mod runtime;
 pub mod scale;

@@ -27,6 +27,14 @@ pub struct ModelEntry {
     /// Per-class probability thresholds (default 0.5).
     #[serde(default)]
     pub thresholds: std::collections::HashMap<String, f32>,
+    /// `semantic`: per-class hysteresis. A region is seeded at the class's threshold and grows
+    /// through the pixels at or above this lower one (default: no growth).
+    #[serde(default)]
+    pub continue_thresholds: std::collections::HashMap<String, f32>,
+    /// `semantic`: per class, fragments whose skeleton ends lie within this many pixels and
+    /// point at each other are one detection (default: no joining). See `vision::joining`.
+    #[serde(default)]
+    pub join_gaps: std::collections::HashMap<String, f64>,
     /// Input normalisation of RGB in [0, 1]: (x - mean) / std, per channel.
     #[serde(default)]
     pub mean: Option<[f32; 3]>,

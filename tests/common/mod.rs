@@ -188,7 +188,7 @@ impl TestApp {
     /// `real_inspection_photos_are_ingested` took over 60 s with other tests beside it (50 s
     /// for that test alone).
     pub async fn wait_idle(&self, asset_id: i64) -> Value {
-        let deadline = Instant::now() + Duration::from_secs(300);
+        let deadline = Instant::now() + scaled(Duration::from_secs(300));
         loop {
             let progress = self
                 .get(&format!("/v1/assets/{asset_id}/progress"))
@@ -397,7 +397,6 @@ const SERVER_LOG: &str = "server.log";
 pub struct Server {
     pub child: Child,
     pub remote: Remote,
-    pub data_dir: PathBuf,
 }
 
 /// Where a server answers, and the admin key: what a client needs.
@@ -405,6 +404,9 @@ pub struct Server {
 pub struct Remote {
     pub base: String,
     pub key: String,
+    pub data_dir: PathBuf,
+    /// The server's task lease (`TRESTLE_QUEUE__LEASE_SECS`, default 60 s).
+    pub lease: Duration,
 }
 
 impl std::ops::Deref for Server {
@@ -435,8 +437,12 @@ impl Server {
                     .open(data_dir.join(SERVER_LOG))
                     .map_or_else(|_| Stdio::null(), Stdio::from)
             });
+        let mut lease_secs = trestle::config::Config::default().queue.lease_secs;
         for (k, v) in env {
             command.env(k, v);
+            if *k == "TRESTLE_QUEUE__LEASE_SECS" {
+                lease_secs = v.parse().unwrap();
+            }
         }
         let mut child = command.spawn().expect("start trestle");
         let stdout = child.stdout.take().unwrap();
@@ -457,19 +463,13 @@ impl Server {
             .to_string();
         Self {
             child,
-            remote: Remote { base, key },
-            data_dir: data_dir.to_path_buf(),
+            remote: Remote {
+                base,
+                key,
+                data_dir: data_dir.to_path_buf(),
+                lease: Duration::from_secs(lease_secs),
+            },
         }
-    }
-
-    /// The end of what the servers of this data dir logged: for a failure's message.
-    pub fn log_tail(&self) -> String {
-        let log = std::fs::read_to_string(self.data_dir.join(SERVER_LOG)).unwrap_or_default();
-        let start = log.len().saturating_sub(4000);
-        let start = (start..log.len())
-            .find(|&i| log.is_char_boundary(i))
-            .unwrap_or(log.len());
-        format!("server log (end):\n{}", &log[start..])
     }
 
     pub fn kill9(&mut self) {
@@ -484,6 +484,16 @@ impl Server {
 }
 
 impl Remote {
+    /// The end of what the servers of this data dir logged: for a failure's message.
+    pub fn log_tail(&self) -> String {
+        let log = std::fs::read_to_string(self.data_dir.join(SERVER_LOG)).unwrap_or_default();
+        let start = log.len().saturating_sub(4000);
+        let start = (start..log.len())
+            .find(|&i| log.is_char_boundary(i))
+            .unwrap_or(log.len());
+        format!("server log (end):\n{}", &log[start..])
+    }
+
     pub fn url(&self, path: &str) -> String {
         format!("{}{path}", self.base)
     }
@@ -691,31 +701,267 @@ fn simulate_uav_listing(dir: &Path, photos: usize, seed: u64, min_overlap: f64) 
     trestle::simulate::run(&options).unwrap();
 }
 
-/// Waits until no task is left; fails only when no task finishes for a minute (a long run
-/// leaves minutes of queued work, and the overlap-graph closure adds work as it goes: neither is
-/// a hang).
-pub async fn wait_all_finished(remote: &Remote) -> Value {
-    // One listing per look: counting each status in its own request could miss a task that a
-    // finishing task enqueued between two of them.
-    let mut finished = -1;
-    let mut progress_at = Instant::now();
-    loop {
-        let tasks = remote.get_json("/v1/tasks?limit=1000").await;
-        let items = tasks["items"].as_array().cloned().unwrap_or_default();
-        let is = |s: &str| items.iter().filter(|t| t["status"] == s).count();
-        let pending = is("enqueued") + is("processing");
-        if pending == 0 {
-            return tasks;
-        }
-        let done = (is("succeeded") + is("failed") + is("canceled")) as i64;
-        if done != finished {
-            finished = done;
-            progress_at = Instant::now();
-        }
-        assert!(
-            progress_at.elapsed() < Duration::from_secs(60),
-            "no task finished for a minute: {pending} left"
+/// A new asset with a survey of the simulated photos in `sim`, their truth detections imported
+/// (`detection: external`); returns the asset id.
+pub async fn import_survey(server: &Server, sim: &Path) -> i64 {
+    let asset = server
+        .post_json("/v1/assets", serde_json::json!({"name": "bridge"}))
+        .await["id"]
+        .as_i64()
+        .unwrap();
+    let survey = server
+        .post_json(
+            &format!("/v1/assets/{asset}/surveys"),
+            serde_json::json!({"name": "s", "captured_on": "2024-05-01", "source": "uav", "detection": "external"}),
+        )
+        .await["id"]
+        .as_i64()
+        .unwrap();
+    let truth: trestle::coco::CocoFile =
+        serde_json::from_slice(&std::fs::read(sim.join("truth.json")).unwrap()).unwrap();
+    let photos: Vec<(String, Vec<u8>)> = truth
+        .images
+        .iter()
+        .map(|i| {
+            (
+                i.file_name.clone(),
+                std::fs::read(sim.join("photos").join(&i.file_name)).unwrap(),
+            )
+        })
+        .collect();
+    let files: Vec<(&str, &[u8])> = photos
+        .iter()
+        .map(|(n, b)| (n.as_str(), b.as_slice()))
+        .collect();
+    let r = server.upload(survey, &files).await.unwrap();
+    let status = r.status();
+    assert!(
+        status.is_success(),
+        "the survey's photos were refused: {status} {}\n{}",
+        r.text().await.unwrap_or_default(),
+        server.log_tail()
+    );
+    let r = client()
+        .post(server.url(&format!("/v1/surveys/{survey}/detections")))
+        .bearer_auth(&server.key)
+        .json(&truth)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 202);
+    asset
+}
+
+/// How many times slower this machine runs now than the one the tests' time limits were set
+/// on (a quiet 2-core AMD EPYC), never below 1: a fixed CPU workload timed
+/// once per test binary, the median of three. A machine that is slower, or shares its cores
+/// with other tests or a CPU hog, gets limits that much longer.
+pub fn speed_factor() -> f64 {
+    const WORKLOAD_STEPS: u64 = 20_000_000;
+    static FACTOR: std::sync::OnceLock<f64> = std::sync::OnceLock::new();
+    *FACTOR.get_or_init(|| {
+        // An integer loop in this (unoptimised) test crate, like the service's own code in a
+        // debug build; REFERENCE_SECS is its median on a quiet 2-core AMD EPYC of the
+        // project's kind.
+        const REFERENCE_SECS: f64 = 0.25;
+        let mut times: Vec<f64> = (0..3)
+            .map(|_| {
+                let started = Instant::now();
+                let mut x = std::hint::black_box(0x9e37_79b9_7f4a_7c15u64);
+                let mut sum = 0u64;
+                for _ in 0..WORKLOAD_STEPS {
+                    x ^= x << 13;
+                    x ^= x >> 7;
+                    x ^= x << 17;
+                    sum = sum.wrapping_add(x);
+                }
+                std::hint::black_box(sum);
+                started.elapsed().as_secs_f64()
+            })
+            .collect();
+        times.sort_by(f64::total_cmp);
+        let factor = (times[1] / REFERENCE_SECS).max(1.0);
+        eprintln!(
+            "speed factor of this machine now: {factor:.2} ({:.3} s for the workload)",
+            times[1]
         );
+        factor
+    })
+}
+
+/// `limit` scaled by [`speed_factor`].
+pub fn scaled(limit: Duration) -> Duration {
+    limit.mul_f64(speed_factor())
+}
+
+/// One look at a server's queue, read from its database (WAL: readers never block it).
+struct QueueLook {
+    /// Unfinished tasks: enqueued or processing.
+    pending: Vec<trestle::store::tasks::Task>,
+    /// Tasks that ended (succeeded, failed or canceled), over the whole table.
+    finished: i64,
+    now_ms: i64,
+}
+
+async fn look_at_queue(pool: &sqlx::SqlitePool) -> QueueLook {
+    let pending = sqlx::query_as(
+        "SELECT * FROM tasks WHERE status IN ('enqueued', 'processing') ORDER BY id",
+    )
+    .fetch_all(pool)
+    .await
+    .unwrap();
+    let finished = sqlx::query_scalar(
+        "SELECT COUNT(*) FROM tasks WHERE status IN ('succeeded', 'failed', 'canceled')",
+    )
+    .fetch_one(pool)
+    .await
+    .unwrap();
+    QueueLook {
+        pending,
+        finished,
+        now_ms: chrono::Utc::now().timestamp_millis(),
+    }
+}
+
+/// What a stuck wait prints: every unfinished task with its lease, then the server's log.
+fn queue_report(remote: &Remote, look: &QueueLook) -> String {
+    queue_summary(look, remote.lease) + &remote.log_tail()
+}
+
+/// Every unfinished task (the first 40) with its attempts, lease and last heartbeat.
+fn queue_summary(look: &QueueLook, lease: Duration) -> String {
+    let lease_ms = lease.as_millis() as i64;
+    let ago = |t: i64| format!("{:+.1} s", (t - look.now_ms) as f64 / 1000.0);
+    let mut out = format!(
+        "{} unfinished tasks, {} finished (times relative to now; lease {} s):\n",
+        look.pending.len(),
+        look.finished,
+        lease_ms / 1000
+    );
+    for t in look.pending.iter().take(40) {
+        out += &format!(
+            "  task {} {} {} attempts {}/{} run_after {} lease_owner {} lease_until {} last heartbeat {} started {} error {:?}\n",
+            t.id,
+            t.kind,
+            t.status,
+            t.attempts,
+            t.max_attempts,
+            ago(t.run_after),
+            t.lease_owner.as_deref().unwrap_or("-"),
+            t.lease_until.map_or("-".into(), ago),
+            t.lease_until.map_or("-".into(), |u| ago(u - lease_ms)),
+            t.started_at.map_or("-".into(), ago),
+            t.error,
+        );
+    }
+    out
+}
+
+/// What counts as movement: the finished count, and each unfinished task with its lease (a claim
+/// sets it, a heartbeat moves it).
+type QueueState = (i64, Vec<(i64, Option<i64>)>);
+
+/// Since when a due task has waited while nothing ran, and since when nothing moved.
+#[derive(Default)]
+struct Watch {
+    seen: Option<QueueState>,
+    progress_at: Option<Instant>,
+    idle_since: Option<Instant>,
+    finished: i64,
+    finished_at: Option<Instant>,
+    /// Whether a minute without a finished task was reported (the old guard failed there).
+    told_slow: bool,
+}
+
+impl Watch {
+    /// Takes in one look; why the queue is stuck, if it is.
+    fn judge(&mut self, look: &QueueLook, lease: Duration) -> Option<String> {
+        let now = Instant::now();
+        let state = (
+            look.finished,
+            look.pending.iter().map(|t| (t.id, t.lease_until)).collect(),
+        );
+        if self.seen.as_ref() != Some(&state) {
+            self.seen = Some(state);
+            self.progress_at = Some(now);
+        }
+        if self.finished_at.is_none() || look.finished != self.finished {
+            self.finished = look.finished;
+            self.finished_at = Some(now);
+            self.told_slow = false;
+        }
+        // Where the old guard (no task finished for a minute) failed: said, not failed, so
+        // that a log shows whether the work was slow (tasks running and heartbeating) or stuck.
+        if !self.told_slow && now - self.finished_at.unwrap_or(now) > Duration::from_secs(60) {
+            self.told_slow = true;
+            eprintln!("no task finished for a minute (slow, not stuck, while they heartbeat):");
+            eprintln!("{}", queue_summary(look, lease));
+        }
+        let lease = scaled(lease);
+        let processing: Vec<_> = look
+            .pending
+            .iter()
+            .filter(|t| t.status == "processing")
+            .collect();
+        // A running task heartbeats every third of its lease; one whose lease ran out a whole
+        // lease ago was neither renewed nor reaped.
+        let lease_ms = lease.as_millis() as i64;
+        if let Some(t) = processing
+            .iter()
+            .find(|t| t.lease_until.is_some_and(|u| u + lease_ms < look.now_ms))
+        {
+            return Some(format!(
+                "task {} ({}) kept its expired lease for over a lease period: no heartbeat, no reaper",
+                t.id, t.kind
+            ));
+        }
+        // Idle workers claim due work within their poll interval; due work that nobody claims
+        // for a whole lease period while nothing runs is a stall (a lost wake-up, or a task
+        // that recovery left unclaimable).
+        let due = look
+            .pending
+            .iter()
+            .find(|t| t.status == "enqueued" && t.run_after <= look.now_ms);
+        match due {
+            Some(t) if processing.is_empty() => {
+                let since = *self.idle_since.get_or_insert(now);
+                if now - since > lease {
+                    return Some(format!(
+                        "task {} ({}) has been due for {:?} and nothing runs",
+                        t.id,
+                        t.kind,
+                        now - since
+                    ));
+                }
+            }
+            _ => self.idle_since = None,
+        }
+        // The backstop: no task finished, was claimed or heartbeat for this long.
+        let still = now - self.progress_at.unwrap_or(now);
+        (still > scaled(Duration::from_secs(180))).then(|| {
+            format!("no progress for {still:?}: no task finished, was claimed or heartbeat")
+        })
+    }
+}
+
+/// Waits until no task is left, judging progress rather than wall time: a task finishing, a
+/// task claimed or a running task's heartbeat is progress (a long run leaves minutes of queued
+/// work, and the overlap-graph closure adds work as it goes: neither is a hang). It fails on a
+/// stall ([`stuck`]), with every unfinished task and the end of the server's log.
+pub async fn wait_all_finished(remote: &Remote) -> Value {
+    let pool = trestle::store::open(&remote.data_dir.join("trestle.db"))
+        .await
+        .unwrap();
+    let mut watch = Watch::default();
+    loop {
+        let look = look_at_queue(&pool).await;
+        if look.pending.is_empty() {
+            pool.close().await;
+            return remote.get_json("/v1/tasks?limit=1000").await;
+        }
+        if let Some(why) = watch.judge(&look, remote.lease) {
+            panic!("the queue is stuck: {why}\n{}", queue_report(remote, &look));
+        }
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
 }
@@ -747,4 +993,15 @@ impl Server {
         }
         None
     }
+}
+
+/// Held by each test of a slow suite (crash, load) for its whole run, so that the suite's tests
+/// run one at a time, whatever `--test-threads` says: side by side on two cores, each one's
+/// servers starve the others' (issue 24).
+pub fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
+    static SUITE: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    // A test that failed while holding it poisons it; the next one still runs.
+    SUITE
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
 }
