@@ -107,6 +107,11 @@ enum Command {
         /// read endpoints while the survey processes; needs `apt-get install wrk`).
         #[arg(long, default_value = "retrieval,exhaustive")]
         variants: String,
+        /// Where the detections come from: `truth` (imported from the survey's truth, so
+        /// matching is measured alone) or `model` (the bundled detection models run on every
+        /// photo, as for an inspector's survey; the truth only scores them).
+        #[arg(long, value_enum, default_value = "truth")]
+        detection: trestle::bench::Detections,
         /// Run every variant this many times, in turn (A, B, A, B, ...): the order photos and
         /// pairs finish in changes from run to run, and so do the scores; the report adds each
         /// variant's median and range.
@@ -276,6 +281,7 @@ fn main() -> anyhow::Result<()> {
             cameras,
             work,
             variants,
+            detection,
             runs,
             load_seconds,
             load_connections,
@@ -410,6 +416,7 @@ fn main() -> anyhow::Result<()> {
                 input,
                 work,
                 variants: list,
+                detection,
                 runs: runs as usize,
                 colmap,
                 load: trestle::bench::load::LoadOptions {

@@ -9,7 +9,7 @@ use std::path::PathBuf;
 use axum::http::StatusCode;
 use common::*;
 use trestle::bench::detection::{read_label, score_set, ExportScores};
-use trestle::eval::PixelTally;
+use trestle::eval::{CrackCounts, PixelTally};
 use trestle::vision::detect::Tiling;
 
 fn data() -> Option<PathBuf> {
@@ -48,7 +48,7 @@ fn the_rust_path_reproduces_the_model_card_on_uav75() {
         tile: 0,
         overlap: 64,
     };
-    let rust = score_set(&segmenter, &data, files, "crack", tiling).unwrap();
+    let (rust, _, _) = score_set(&segmenter, &data, files, "crack", tiling).unwrap();
     // Same tiles, same blending, same threshold: only float rounding may differ.
     assert!(
         (rust.iou - python.iou).abs() < 0.005,
@@ -129,6 +129,124 @@ async fn a_photo_of_a_cracked_bridge_gets_crack_detections_on_its_cracks() {
     tally.add(&predicted, &truth, w as usize);
     let s = tally.scores();
     assert!(s.precision_2px > 0.5 && s.recall_2px > 0.5, "{s:?}");
+}
+
+/// uav75's DSC00551 (a validation photo, never trained on): one long crack across the photo
+/// with a branch, that the model's probability map breaks into pieces. Uploaded, it comes back
+/// as one detection on that crack; with the manifest's joining and hysteresis turned off, the
+/// same map gives several.
+#[tokio::test]
+async fn one_long_crack_on_a_real_photo_is_one_detection() {
+    let Some(data) = data() else { return };
+    let image = data.join("uav75/val_img/DSC00551.jpg");
+    let label = data.join("uav75/val_lab/DSC00551.png");
+    let (w, h, truth) = read_label(&label, "red==255").unwrap();
+    let on_the_crack = |boxes: &[([u32; 4], &[u8])]| {
+        let mut c = CrackCounts::default();
+        c.add(&truth, w as usize, boxes);
+        c
+    };
+
+    // The pieces the model's map falls into at one threshold, without joining.
+    let segmenter = segmenter();
+    let bgr = trestle::vision::detect::read_upright(&image).unwrap();
+    let p = segmenter
+        .probabilities(
+            &bgr,
+            Tiling {
+                tile: 0,
+                overlap: 64,
+            },
+        )
+        .unwrap();
+    let mut plain = segmenter.reported.clone();
+    for r in &mut plain {
+        r.continue_threshold = None;
+        r.join_gap = None;
+    }
+    let pieces = trestle::vision::detect::found_in(&p, &plain, segmenter.min_area).unwrap();
+    let boxes: Vec<([u32; 4], &[u8])> =
+        pieces.iter().map(|f| (f.bbox, f.crop.as_slice())).collect();
+    let before = on_the_crack(&boxes);
+    assert_eq!(before.labelled, 1, "{before:?}");
+    assert!(before.pieces >= 3, "the map alone is in pieces: {before:?}");
+
+    // Through the service, with the manifest's settings.
+    let app = TestApp::start().await;
+    let (asset, survey) = app.asset_with_survey("Bridge").await;
+    let photo = std::fs::read(&image).unwrap();
+    let r = app.upload(survey, &[("DSC00551.jpg", &photo)]).await;
+    assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.json());
+    let image_id = r.json()["files"][0]["image_id"].as_i64().unwrap();
+    app.wait_idle(asset).await;
+    let list = app
+        .get(&format!("/v1/images/{image_id}/detections"))
+        .await
+        .json();
+    let masks: Vec<trestle::coco::Mask> = list["items"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|d| d["class"] == "crack")
+        .map(|d| {
+            trestle::coco::Mask::from_rle([h, w], d["segmentation"]["counts"].as_str().unwrap())
+                .unwrap()
+        })
+        .collect();
+    // What a person sees: the overlay, kept for reading by eye.
+    let overlay = app.get(&format!("/v1/images/{image_id}/overlay.png")).await;
+    assert_eq!(overlay.status, StatusCode::OK);
+    let artifacts = repo().join("target/test-artifacts");
+    std::fs::create_dir_all(&artifacts).unwrap();
+    std::fs::write(artifacts.join("DSC00551-overlay.png"), &overlay.body).unwrap();
+    // The same detections drawn without the photo (whose licence keeps it out of the repo):
+    // the label in grey, the overlay's numbers and legend on top. docs/pictures holds a copy.
+    let blank = image::RgbImage::from_fn(w, h, |x, y| {
+        if truth[(y * w + x) as usize] != 0 {
+            image::Rgb([170, 170, 170])
+        } else {
+            image::Rgb([255, 255, 255])
+        }
+    });
+    let blank_path = artifacts.join("DSC00551-label.png");
+    blank.save(&blank_path).unwrap();
+    let drawn: Vec<trestle::render::Drawn> = list["items"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|d| d["class"] == "crack")
+        .zip(&masks)
+        .map(|(d, m)| trestle::render::Drawn {
+            class: "crack".into(),
+            mask: m.clone(),
+            label: format!("crack {:.2}", d["score"].as_f64().unwrap_or(0.0)),
+        })
+        .collect();
+    let canvas = trestle::render::photo(&blank_path, None, u64::MAX).unwrap();
+    let picture = trestle::render::overlay(&canvas, &drawn, None).unwrap();
+    std::fs::write(
+        artifacts.join("DSC00551-detections.png"),
+        trestle::render::encode(&picture, trestle::render::Encoding::Png).unwrap(),
+    )
+    .unwrap();
+    let whole: Vec<([u32; 4], &[u8])> = masks
+        .iter()
+        .map(|m| ([0, 0, w, h], m.data.as_slice()))
+        .collect();
+    let after = on_the_crack(&whole);
+    let pieces_after = after.pieces;
+    std::fs::write(
+        artifacts.join("DSC00551-pieces.txt"),
+        format!("{before:?}\n{after:?}\n"),
+    )
+    .unwrap();
+    assert_eq!(
+        (after.found, pieces_after),
+        (1, 1),
+        "the long crack is one detection (before joining: {} pieces): {after:?}",
+        before.pieces
+    );
+    assert_eq!(after.merged, 0, "{after:?}");
 }
 
 /// A photo with a red bar, 1200×900 (larger than the instance model's 800 px, so it is scaled).

@@ -29,6 +29,7 @@ fn wrk_drives_the_read_endpoints_while_a_survey_processes() {
         input: sim.path().to_path_buf(),
         work: work.path().to_path_buf(),
         variants: vec![("load".into(), test_config(work.path()))],
+        detection: trestle::bench::Detections::Truth,
         runs: 1,
         colmap: None,
         load: LoadOptions {

@@ -9,7 +9,7 @@ use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
-use crate::eval::{PixelScores, PixelTally};
+use crate::eval::{CrackCounts, PixelScores, PixelTally};
 use crate::vision::detect::{read_upright, Segmenter, Tiling};
 
 pub struct DetectionBenchOptions {
@@ -73,6 +73,11 @@ pub struct SetResult {
     pub name: String,
     pub images: usize,
     pub rust: PixelScores,
+    /// The detections the service makes (manifest settings: hysteresis, joining, small regions
+    /// dropped) against the labelled cracks.
+    pub counts: CrackCounts,
+    /// Pixel scores of those detections' masks (what the service stores).
+    pub detections: PixelScores,
     pub python: Option<PixelScores>,
     pub seconds: f64,
 }
@@ -83,6 +88,8 @@ pub struct DetectionBench {
     pub version: String,
     pub machine: String,
     pub threshold: f32,
+    /// The crack class's threshold, continue threshold and join gap, as models.toml sets them.
+    pub crack_settings: String,
     pub tile: u32,
     pub overlap: u32,
     pub tile_ms_median: f64,
@@ -122,14 +129,15 @@ pub fn read_label(path: &Path, rule: &str) -> anyhow::Result<(u32, u32, Vec<u8>)
     Ok((w, h, mask))
 }
 
-/// Scores one test set through the Rust path.
+/// Scores one test set through the Rust path: the probability map at the threshold (the
+/// model card's figures), and the detections the service makes from it.
 pub fn score_set(
     segmenter: &Segmenter,
     data: &Path,
     files: &TestFiles,
     class: &str,
     tiling: Tiling,
-) -> anyhow::Result<PixelScores> {
+) -> anyhow::Result<(PixelScores, PixelScores, CrackCounts)> {
     let index = segmenter
         .reported
         .iter()
@@ -137,6 +145,8 @@ pub fn score_set(
         .ok_or_else(|| anyhow::anyhow!("{} does not report {class:?}", segmenter.name))?;
     let threshold = segmenter.reported[index].threshold;
     let mut tally = PixelTally::default();
+    let mut stored = PixelTally::default();
+    let mut counts = CrackCounts::default();
     for [image, label] in &files.pairs {
         let bgr = read_upright(&data.join(image))?;
         let p = segmenter.probabilities(&bgr, tiling)?;
@@ -152,8 +162,33 @@ pub fn score_set(
             .map(|&v| u8::from(v >= threshold))
             .collect();
         tally.add(&predicted, &truth, w as usize);
+        let found: Vec<_> = segmenter
+            .instances(&p)?
+            .into_iter()
+            .filter(|f| f.class == class)
+            .collect();
+        stored.add(&union_of(&found, w, h), &truth, w as usize);
+        let boxes: Vec<([u32; 4], &[u8])> =
+            found.iter().map(|f| (f.bbox, f.crop.as_slice())).collect();
+        counts.add(&truth, w as usize, &boxes);
     }
-    Ok(tally.scores())
+    Ok((tally.scores(), stored.scores(), counts))
+}
+
+/// The union of detections' masks over a `w`×`h` photo, 0/1.
+pub fn union_of(found: &[crate::vision::detect::Found], w: u32, h: u32) -> Vec<u8> {
+    let mut out = vec![0u8; (w * h) as usize];
+    for f in found {
+        let [x0, y0, fw, fh] = f.bbox;
+        for y in 0..fh {
+            for x in 0..fw {
+                if f.crop[(y * fw + x) as usize] != 0 {
+                    out[((y0 + y) * w + x0 + x) as usize] = 1;
+                }
+            }
+        }
+    }
+    out
 }
 
 /// A 12 MP photo of real surfaces: uav75's photos side by side (8 × 6 of 512 px).
@@ -244,12 +279,15 @@ pub fn run(opts: &DetectionBenchOptions) -> anyhow::Result<DetectionBench> {
     let mut sets = Vec::new();
     for (name, files) in &export.test_files {
         let started = Instant::now();
-        let rust = score_set(&segmenter, &opts.data, files, "crack", opts.tiling)?;
-        eprintln!("bench-detection: {name}: {rust:?}");
+        let (rust, detections, counts) =
+            score_set(&segmenter, &opts.data, files, "crack", opts.tiling)?;
+        eprintln!("bench-detection: {name}: {rust:?} {counts:?}");
         sets.push(SetResult {
             name: name.clone(),
             images: files.pairs.len(),
             rust,
+            detections,
+            counts,
             python: export.test.get(name).cloned(),
             seconds: started.elapsed().as_secs_f64(),
         });
@@ -280,6 +318,21 @@ pub fn run(opts: &DetectionBenchOptions) -> anyhow::Result<DetectionBench> {
             crate::config::cores()
         ),
         threshold: export.threshold,
+        crack_settings: segmenter
+            .reported
+            .iter()
+            .find(|r| r.class == "crack")
+            .map(|r| {
+                format!(
+                    "threshold {}, continue threshold {}, join gap {}, branch gap {}",
+                    r.threshold,
+                    r.continue_threshold
+                        .map_or("none".into(), |v| format!("{v:.2}")),
+                    r.join_gap.map_or("none".into(), |v| format!("{v} px")),
+                    r.branch_gap.map_or("none".into(), |v| format!("{v} px"))
+                )
+            })
+            .unwrap_or_default(),
         tile,
         overlap: opts.tiling.overlap,
         tile_ms_median: median(tile_ms),
@@ -482,6 +535,28 @@ impl DetectionBench {
                 py(|p| p.iou),
                 py(|p| p.f1_2px),
                 set.seconds
+            );
+        }
+        s += &format!(
+            "\nThe detections the service stores (models.toml's settings: {}), against the labelled cracks (a component of the label dilated by 2 px; a detection is on it within 2 px):\n\n\
+             | test set | IoU | precision @ 2 px | recall @ 2 px | labelled cracks | detections | per labelled crack | pieces per found crack | split | merged | on no labelled crack |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
+            self.crack_settings
+        );
+        for set in &self.sets {
+            let (d, c) = (&set.detections, &set.counts);
+            s += &format!(
+                "| {} | {:.3} | {:.3} | {:.3} | {} | {} | {:.2} | {:.2} | {} | {} | {} |\n",
+                set.name,
+                d.iou,
+                d.precision_2px,
+                d.recall_2px,
+                c.labelled,
+                c.detections,
+                c.per_labelled(),
+                c.pieces_per_found(),
+                c.split,
+                c.merged,
+                c.unlabelled
             );
         }
         if let Some(r) = &self.ruler {

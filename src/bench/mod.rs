@@ -1,5 +1,6 @@
 //! `trestle bench`: the real service end to end on a simulated survey. It uploads the photos,
-//! imports the truth detections (so matching is measured alone), waits for every task,
+//! imports the truth detections (so matching is measured alone) or lets the bundled detection
+//! models find them (`--detection model`, as an inspector's survey would), waits for every task,
 //! exports and evaluates; it reports per-stage task timings, throughput, pairs matched, peak
 //! memory and the scores, as markdown and JSON.
 
@@ -20,6 +21,16 @@ use crate::config::Config;
 use crate::eval::{evaluate, OverlapTruth, Report};
 use crate::Service;
 
+/// Where a bench survey's detections come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Detections {
+    /// Imported from the truth: matching and chaining are measured alone.
+    Truth,
+    /// The bundled detection models, run on every photo (surveys with `detection: model`).
+    Model,
+}
+
 #[derive(Debug, Clone)]
 pub struct BenchOptions {
     /// A folder written by `trestle simulate`.
@@ -28,6 +39,8 @@ pub struct BenchOptions {
     pub work: PathBuf,
     /// Variants to run, each on a fresh service: (label, config edit).
     pub variants: Vec<(String, Config)>,
+    /// Truth imported, or the models' own detections.
+    pub detection: Detections,
     /// Each variant is run this many times, in turn.
     pub runs: usize,
     /// Also run COLMAP on the same photos, with the feature budget of this config.
@@ -65,6 +78,7 @@ pub struct VariantResult {
 #[derive(Debug, Serialize)]
 pub struct BenchResult {
     pub input: String,
+    pub detection: Detections,
     pub machine: String,
     pub peak_rss_mib: f64,
     pub variants: Vec<VariantResult>,
@@ -218,18 +232,24 @@ impl Running {
 }
 
 /// Uploads a simulated survey (each of its surveys) into a new asset named `name`, imports the
-/// truth detections and waits for every task: the asset id and the photos uploaded.
+/// truth detections (or, with [`Detections::Model`], lets the models detect) and waits for
+/// every task: the asset id and the photos uploaded.
 async fn process(
     client: &Client,
     input: &Path,
     name: &str,
     truth: &CocoFile,
+    detection: Detections,
 ) -> anyhow::Result<(i64, usize)> {
     let plan: Value = serde_json::from_slice(&std::fs::read(input.join("surveys.json"))?)?;
     let asset = client.create("/v1/assets", json!({"name": name})).await?;
     let mut photos = 0;
     for survey in plan["surveys"].as_array().into_iter().flatten() {
-        let body = json!({"name": survey["name"], "captured_on": survey["captured_on"], "source": survey["source"], "detection": "external"});
+        let source = match detection {
+            Detections::Truth => "external",
+            Detections::Model => "model",
+        };
+        let body = json!({"name": survey["name"], "captured_on": survey["captured_on"], "source": survey["source"], "detection": source});
         let id = client
             .create(&format!("/v1/assets/{asset}/surveys"), body)
             .await?;
@@ -247,6 +267,9 @@ async fn process(
             let r = client.upload(id, &files).await?;
             anyhow::ensure!(r.status().is_success(), "upload: {}", r.status());
             photos += files.len();
+        }
+        if detection == Detections::Model {
+            continue;
         }
         // This survey's share of the truth, as an import.
         let mine: std::collections::HashSet<&str> = names.iter().map(String::as_str).collect();
@@ -313,6 +336,7 @@ async fn run_variant(
     label: &str,
     mut config: Config,
     load: Option<load::LoadOptions>,
+    detection: Detections,
 ) -> anyhow::Result<VariantResult> {
     let data = work.join(label);
     if data.exists() {
@@ -324,7 +348,7 @@ async fn run_variant(
     let truth: CocoFile = serde_json::from_slice(&std::fs::read(input.join("truth.json"))?)?;
     let started = Instant::now();
     let name = format!("bench {label}");
-    let processing = process(&running.client, input, &name, &truth);
+    let processing = process(&running.client, input, &name, &truth, detection);
     let (asset, photos, load) = match load {
         Some(opts) => {
             let (processed, loaded) =
@@ -346,7 +370,14 @@ async fn run_variant(
         .fetch_all(pool)
         .await?;
     let mut stages = Vec::new();
-    for kind in ["ingest", "index", "match", "match_pairs", "chains"] {
+    for kind in [
+        "ingest",
+        "detect",
+        "index",
+        "match",
+        "match_pairs",
+        "chains",
+    ] {
         let mut ms: Vec<f64> = rows
             .iter()
             .filter(|(k, _)| k == kind)
@@ -394,7 +425,7 @@ pub async fn demo(input: &Path, config: Config) -> anyhow::Result<(i64, Report)>
     let running = serve(config).await?;
     let truth: CocoFile = serde_json::from_slice(&std::fs::read(input.join("truth.json"))?)?;
     let name = format!("demo {}", chrono::Utc::now().format("%Y-%m-%d %H:%M"));
-    let (asset, _) = process(&running.client, input, &name, &truth).await?;
+    let (asset, _) = process(&running.client, input, &name, &truth, Detections::Truth).await?;
     let report = score(&running.client, asset, input, &truth).await?;
     running.stop().await;
     Ok((asset, report))
@@ -407,8 +438,15 @@ pub async fn run(opts: &BenchOptions) -> anyhow::Result<BenchResult> {
         for (label, config) in &opts.variants {
             eprintln!("bench: running {label} (run {run} of {})", opts.runs.max(1));
             let load = (label == "load").then_some(opts.load);
-            let mut result =
-                run_variant(&opts.input, &opts.work, label, config.clone(), load).await?;
+            let mut result = run_variant(
+                &opts.input,
+                &opts.work,
+                label,
+                config.clone(),
+                load,
+                opts.detection,
+            )
+            .await?;
             result.run = run;
             variants.push(result);
         }
@@ -432,6 +470,7 @@ pub async fn run(opts: &BenchOptions) -> anyhow::Result<BenchResult> {
     };
     Ok(BenchResult {
         input: opts.input.display().to_string(),
+        detection: opts.detection,
         machine: format!("{} cores", crate::config::cores()),
         peak_rss_mib: peak,
         variants,
@@ -511,8 +550,14 @@ impl BenchResult {
 
     pub fn markdown(&self) -> String {
         let mut out = format!(
-            "# Bench: {}\n\nMachine: {}; peak RSS of the bench process {:.0} MiB.\n\n",
-            self.input, self.machine, self.peak_rss_mib
+            "# Bench: {}\n\nMachine: {}; peak RSS of the bench process {:.0} MiB. Detections: {}.\n\n",
+            self.input,
+            self.machine,
+            self.peak_rss_mib,
+            match self.detection {
+                Detections::Truth => "the truth's, imported",
+                Detections::Model => "the bundled models' own (the truth only scores them)",
+            }
         );
         out.push_str("| variant | photos | wall s | photos/min | pairs matched (of exhaustive) | verified | pairwise P/R | chain P/R | retrieval P/R |\n|---|---|---|---|---|---|---|---|---|\n");
         let runs = self.variants.iter().map(|v| v.run).max().unwrap_or(1);
@@ -536,6 +581,22 @@ impl BenchResult {
         }
         if runs > 1 {
             out.push_str(&self.spread());
+        }
+        // What the detections scored against the truth, per class (with the truth imported
+        // these are 1.000 by construction, so only the models' are shown).
+        if self.detection == Detections::Model {
+            out.push_str("\n## Detections against the truth\n\n| variant | class | pixel IoU | instances P/R | F1 |\n|---|---|---|---|---|\n");
+            for v in &self.variants {
+                for (class, c) in &v.report.detection {
+                    out.push_str(&format!(
+                        "| {} | {class} | {:.3} | {} | {:.3} |\n",
+                        v.name(runs),
+                        c.iou,
+                        pr(Some(c.instances)),
+                        c.f1
+                    ));
+                }
+            }
         }
         if let Some(c) = &self.colmap {
             let rt = pr(c.retrieval);

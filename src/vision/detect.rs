@@ -57,6 +57,8 @@ pub struct Reported {
     pub continue_threshold: Option<f32>,
     /// Fragments whose ends lie within this many pixels and point at each other are joined.
     pub join_gap: Option<f64>,
+    /// A fragment whose end points at another's skeleton within this many pixels joins it.
+    pub branch_gap: Option<f64>,
 }
 
 /// A loaded segmentation model: one session per CPU worker, and what the manifest says.
@@ -167,10 +169,20 @@ impl Segmenter {
                     "continue threshold of {class:?} is not in [0, its threshold {threshold}]"
                 )));
             }
-            let join_gap = entry.join_gaps.get(&class).copied();
-            if join_gap.is_some_and(|g| !(g.is_finite() && (0.0..=10_000.0).contains(&g))) {
+            let gap = |gaps: &std::collections::HashMap<String, f64>, what: &str| {
+                let g = gaps.get(&class).copied();
+                match g {
+                    Some(g) if !(g.is_finite() && (0.0..=10_000.0).contains(&g)) => {
+                        Err(bad(format!("{what} of {class:?} is not in [0, 10000] px")))
+                    }
+                    _ => Ok(g),
+                }
+            };
+            let join_gap = gap(&entry.join_gaps, "join gap")?;
+            let branch_gap = gap(&entry.branch_gaps, "branch gap")?;
+            if branch_gap.is_some() && join_gap.is_none() {
                 return Err(bad(format!(
-                    "join gap of {class:?} is not in [0, 10000] px"
+                    "branch gap of {class:?} without a join gap: joining is off for it"
                 )));
             }
             reported.push(Reported {
@@ -179,6 +191,7 @@ impl Segmenter {
                 threshold,
                 continue_threshold,
                 join_gap,
+                branch_gap,
             });
         }
         let activation = match entry.activation.as_deref().unwrap_or("softmax") {
@@ -459,30 +472,41 @@ pub fn found_in(
         };
         let regions = regions(&binary, width, height, map, &reported.class, min_area)?;
         found.extend(match reported.join_gap {
-            Some(gap) => join(regions, gap, (width, height))?,
+            Some(gap) => join(regions, gap, reported.branch_gap, (width, height))?,
             None => regions,
         });
     }
     Ok(found)
 }
 
-/// Fragments that continue each other ([`joining::groups`]) merged into one detection each:
-/// the union of their masks, measured anew, scored by the area-weighted mean.
-pub fn join(fragments: Vec<Found>, gap: f64, size: (u32, u32)) -> Result<Vec<Found>, DetectError> {
+/// Fragments that continue or run into each other ([`joining::groups`]) merged into one
+/// detection each: the union of their masks, measured anew, scored by the area-weighted mean.
+pub fn join(
+    fragments: Vec<Found>,
+    gap: f64,
+    branch_gap: Option<f64>,
+    size: (u32, u32),
+) -> Result<Vec<Found>, DetectError> {
     if fragments.len() < 2 {
         return Ok(fragments);
     }
-    let ends: Vec<Vec<joining::End>> = fragments
+    let seen: Vec<joining::Fragment> = fragments
         .iter()
         .map(|f| {
             let [x0, y0, w, h] = f.bbox;
             let (skeleton, pw, ph) = skeleton(&f.crop, w, h);
             // The padded skeleton starts one pixel up and left of the box.
             let origin = (f64::from(x0) - 1.0, f64::from(y0) - 1.0);
-            joining::ends(&skeleton, pw, ph, origin)
+            let pixels = skeleton
+                .iter()
+                .enumerate()
+                .filter(|(_, &v)| v != 0)
+                .map(|(i, _)| (origin.0 + (i % pw) as f64, origin.1 + (i / pw) as f64))
+                .collect();
+            joining::Fragment::new(joining::ends(&skeleton, pw, ph, origin), pixels)
         })
         .collect();
-    let group = joining::groups(&ends, gap);
+    let group = joining::groups(&seen, gap, branch_gap);
     let count = group.iter().max().map_or(0, |g| g + 1);
     let mut members: Vec<Vec<Found>> = (0..count).map(|_| Vec::new()).collect();
     for (f, g) in fragments.into_iter().zip(group) {

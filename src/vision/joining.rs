@@ -6,7 +6,11 @@
 //!   followed through its faint stretches without letting faint texture start a detection;
 //! - **joining**: fragments whose skeleton ends lie within the class's `join_gap` of each other
 //!   and point at each other (each end's direction within [`MAX_TURN_DEG`] of the line to the
-//!   other end) are one crack. Ends closer than [`TOUCHING_PX`] join whatever their direction.
+//!   other end, widened by the angle that [`TOUCHING_PX`] subtends there) are one crack. Ends
+//!   closer than [`TOUCHING_PX`] join whatever their direction;
+//! - **branches**: a fragment's end that points at another fragment's skeleton within the
+//!   class's `branch_gap` joins it (a branch running into its crack, a T), though the other
+//!   fragment has no end there.
 
 /// The largest angle between an end's direction and the line to the other end, degrees.
 pub const MAX_TURN_DEG: f64 = 35.0;
@@ -116,26 +120,78 @@ pub fn ends(skeleton: &[u8], w: usize, h: usize, origin: (f64, f64)) -> Vec<End>
     out
 }
 
+/// Whether end `e` points at the point `(x, y)`, `d` pixels away: its direction within
+/// [`MAX_TURN_DEG`] of the line to it, plus the angle under which a disc of [`TOUCHING_PX`]
+/// around the point is seen (so that near points are not judged on a pixel's rounding).
+fn points_at(e: &End, (x, y): (f64, f64), d: f64) -> bool {
+    let Some((dx, dy)) = e.direction else {
+        return false;
+    };
+    let allowed = MAX_TURN_DEG.to_radians() + (TOUCHING_PX / d).min(1.0).asin();
+    let cos = (dx * (x - e.x) + dy * (y - e.y)) / d;
+    cos >= allowed.min(std::f64::consts::FRAC_PI_2).cos()
+}
+
 /// Whether two ends of different fragments continue each other across at most `gap` pixels.
 pub fn continues(a: &End, b: &End, gap: f64) -> bool {
-    let (vx, vy) = (b.x - a.x, b.y - a.y);
-    let d = vx.hypot(vy);
+    let d = (b.x - a.x).hypot(b.y - a.y);
     if d <= TOUCHING_PX {
         return true;
     }
-    if d > gap {
-        return false;
-    }
-    let cos = MAX_TURN_DEG.to_radians().cos();
-    let towards = |e: &End, (ux, uy): (f64, f64)| {
-        e.direction.is_some_and(|(dx, dy)| dx * ux + dy * uy >= cos)
-    };
-    towards(a, (vx / d, vy / d)) && towards(b, (-vx / d, -vy / d))
+    d <= gap && points_at(a, (b.x, b.y), d) && points_at(b, (a.x, a.y), d)
 }
 
-/// Groups fragments (each given by its ends) that continue each other, directly or through
-/// others: the group index of every fragment, groups numbered from 0 in order of first member.
-pub fn groups(fragments: &[Vec<End>], gap: f64) -> Vec<usize> {
+/// Whether end `e` runs into a fragment whose skeleton pixels are `skeleton`: some pixel
+/// within `gap` that the end points at.
+pub fn runs_into(e: &End, skeleton: &[(f64, f64)], gap: f64) -> bool {
+    skeleton.iter().any(|&(x, y)| {
+        let d = (x - e.x).hypot(y - e.y);
+        d <= TOUCHING_PX || (d <= gap && points_at(e, (x, y), d))
+    })
+}
+
+/// One fragment as joining sees it: its skeleton's ends, its skeleton pixels and their
+/// bounding box `[x0, y0, x1, y1]` (photo pixels).
+#[derive(Debug, Clone, Default)]
+pub struct Fragment {
+    pub ends: Vec<End>,
+    pub skeleton: Vec<(f64, f64)>,
+    pub bounds: [f64; 4],
+}
+
+impl Fragment {
+    pub fn new(ends: Vec<End>, skeleton: Vec<(f64, f64)>) -> Fragment {
+        let mut bounds = [f64::MAX, f64::MAX, f64::MIN, f64::MIN];
+        let points = skeleton
+            .iter()
+            .copied()
+            .chain(ends.iter().map(|e| (e.x, e.y)));
+        for (x, y) in points {
+            bounds = [
+                bounds[0].min(x),
+                bounds[1].min(y),
+                bounds[2].max(x),
+                bounds[3].max(y),
+            ];
+        }
+        Fragment {
+            ends,
+            skeleton,
+            bounds,
+        }
+    }
+
+    /// Whether the point lies within `gap` of the bounding box.
+    fn near(&self, (x, y): (f64, f64), gap: f64) -> bool {
+        let [x0, y0, x1, y1] = self.bounds;
+        x >= x0 - gap && x <= x1 + gap && y >= y0 - gap && y <= y1 + gap
+    }
+}
+
+/// Groups fragments that continue each other (end to end within `gap`) or run into each other
+/// (an end into a skeleton within `branch_gap`, where given), directly or through others: the
+/// group index of every fragment, groups numbered from 0 in order of first member.
+pub fn groups(fragments: &[Fragment], gap: f64, branch_gap: Option<f64>) -> Vec<usize> {
     let mut parent: Vec<usize> = (0..fragments.len()).collect();
     fn root(parent: &mut [usize], mut i: usize) -> usize {
         while parent[i] != i {
@@ -144,16 +200,32 @@ pub fn groups(fragments: &[Vec<End>], gap: f64) -> Vec<usize> {
         }
         i
     }
+    fn unite(parent: &mut [usize], i: usize, j: usize) {
+        let (ri, rj) = (root(parent, i), root(parent, j));
+        parent[ri.max(rj)] = ri.min(rj);
+    }
     let all: Vec<(usize, &End)> = fragments
         .iter()
         .enumerate()
-        .flat_map(|(i, ends)| ends.iter().map(move |e| (i, e)))
+        .flat_map(|(i, f)| f.ends.iter().map(move |e| (i, e)))
         .collect();
     for (k, &(i, a)) in all.iter().enumerate() {
         for &(j, b) in &all[k + 1..] {
             if i != j && continues(a, b, gap) {
-                let (ri, rj) = (root(&mut parent, i), root(&mut parent, j));
-                parent[ri.max(rj)] = ri.min(rj);
+                unite(&mut parent, i, j);
+            }
+        }
+    }
+    if let Some(branch_gap) = branch_gap {
+        for &(i, e) in &all {
+            for (j, f) in fragments.iter().enumerate() {
+                if i != j
+                    && f.near((e.x, e.y), branch_gap)
+                    && root(&mut parent, i) != root(&mut parent, j)
+                    && runs_into(e, &f.skeleton, branch_gap)
+                {
+                    unite(&mut parent, i, j);
+                }
             }
         }
     }
@@ -254,7 +326,10 @@ mod tests {
     fn groups_chain_through_fragments() {
         let r = Some((1.0, 0.0));
         let l = Some((-1.0, 0.0));
-        let piece = |x0: f64, x1: f64| vec![end(x0, 0.0, l), end(x1, 0.0, r)];
+        let piece = |x0: f64, x1: f64| {
+            let skeleton = (x0 as i64..=x1 as i64).map(|x| (x as f64, 0.0)).collect();
+            Fragment::new(vec![end(x0, 0.0, l), end(x1, 0.0, r)], skeleton)
+        };
         // Three collinear pieces with 15 px gaps, and one far away.
         let fragments = vec![
             piece(0.0, 50.0),
@@ -262,8 +337,54 @@ mod tests {
             piece(65.0, 120.0),
             piece(135.0, 185.0),
         ];
-        assert_eq!(groups(&fragments, 20.0), vec![0, 0, 0, 0]);
-        assert_eq!(groups(&fragments, 10.0), vec![0, 1, 2, 3]);
-        assert!(groups(&[], 20.0).is_empty());
+        assert_eq!(groups(&fragments, 20.0, None), vec![0, 0, 0, 0]);
+        assert_eq!(groups(&fragments, 10.0, None), vec![0, 1, 2, 3]);
+        assert!(groups(&[], 20.0, None).is_empty());
+    }
+
+    #[test]
+    fn a_branch_joins_the_crack_it_runs_into() {
+        // A crack along y = 0 from x = 0 to 200, and a branch from (100, 60) up to (100, 25),
+        // its upper end pointing at the crack 25 px away, where the crack has no end.
+        let crack = Fragment::new(
+            vec![
+                end(0.0, 0.0, Some((-1.0, 0.0))),
+                end(200.0, 0.0, Some((1.0, 0.0))),
+            ],
+            (0..=200).map(|x| (f64::from(x), 0.0)).collect(),
+        );
+        let branch = |top: f64, up: (f64, f64)| {
+            Fragment::new(
+                vec![
+                    end(100.0, top, Some(up)),
+                    end(100.0, 60.0, Some((0.0, 1.0))),
+                ],
+                (top as i64..=60).map(|y| (100.0, y as f64)).collect(),
+            )
+        };
+        let pointing = [crack.clone(), branch(25.0, (0.0, -1.0))];
+        // End to end they never join: the crack's ends are far off.
+        assert_eq!(groups(&pointing, 120.0, None), vec![0, 1]);
+        assert_eq!(groups(&pointing, 120.0, Some(30.0)), vec![0, 0]);
+        assert_eq!(
+            groups(&pointing, 120.0, Some(20.0)),
+            vec![0, 1],
+            "beyond the branch gap"
+        );
+        // A piece beside the crack pointing along it, not at it, stays apart.
+        let beside = [crack, branch(25.0, (1.0, 0.0))];
+        assert_eq!(groups(&beside, 120.0, Some(30.0)), vec![0, 1]);
+    }
+
+    #[test]
+    fn near_ends_are_judged_with_a_pixel_of_slack() {
+        // 8 px apart and 3 px off the line: the line to the other end turns 22° from
+        // horizontal, and each end points straight on. Within the cone plus slack.
+        let a = end(0.0, 0.0, Some((1.0, 0.0)));
+        let b = end(8.0, 3.0, Some((-1.0, 0.0)));
+        assert!(continues(&a, &b, 120.0));
+        // 104 px apart and 40° off the line: beyond 35° and the 2° of slack there.
+        let c = end(80.0, 67.0, Some((-1.0, 0.0)));
+        assert!(!continues(&a, &c, 120.0));
     }
 }

@@ -35,6 +35,10 @@ pub struct ModelEntry {
     /// point at each other are one detection (default: no joining). See `vision::joining`.
     #[serde(default)]
     pub join_gaps: std::collections::HashMap<String, f64>,
+    /// `semantic`: per class, a fragment whose skeleton end points at another fragment's
+    /// skeleton within this many pixels joins it (a branch; needs a join gap; default none).
+    #[serde(default)]
+    pub branch_gaps: std::collections::HashMap<String, f64>,
     /// Input normalisation of RGB in [0, 1]: (x - mean) / std, per channel.
     #[serde(default)]
     pub mean: Option<[f32; 3]>,

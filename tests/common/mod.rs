@@ -753,7 +753,7 @@ pub async fn import_survey(server: &Server, sim: &Path) -> i64 {
 }
 
 /// How many times slower this machine runs now than the one the tests' time limits were set
-/// on (a quiet 2-core AMD EPYC), never below 1: a fixed CPU workload timed
+/// on (a quiet 2-core Intel Xeon), never below 1: a fixed CPU workload timed
 /// once per test binary, the median of three. A machine that is slower, or shares its cores
 /// with other tests or a CPU hog, gets limits that much longer.
 pub fn speed_factor() -> f64 {
@@ -761,9 +761,9 @@ pub fn speed_factor() -> f64 {
     static FACTOR: std::sync::OnceLock<f64> = std::sync::OnceLock::new();
     *FACTOR.get_or_init(|| {
         // An integer loop in this (unoptimised) test crate, like the service's own code in a
-        // debug build; REFERENCE_SECS is its median on a quiet 2-core AMD EPYC of the
+        // debug build; REFERENCE_SECS is its median on a quiet 2-core Intel Xeon of the
         // project's kind.
-        const REFERENCE_SECS: f64 = 0.25;
+        const REFERENCE_SECS: f64 = 0.075;
         let mut times: Vec<f64> = (0..3)
             .map(|_| {
                 let started = Instant::now();
