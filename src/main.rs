@@ -64,9 +64,14 @@ enum Command {
         #[arg(long, default_value_t = 0.15)]
         min_overlap: f64,
         /// Compose the wall from real photos with crack masks found under this folder (repeat
-        /// for several), e.g. ../shared/data/uav75; without it the wall is procedural.
+        /// for several), e.g. ../shared/data/uav75, or listed in this .json file (per set,
+        /// `pairs` of photo and mask, as models/training/list_files.py writes them, e.g.
+        /// models/crack-seg.test-sources.json); without it the wall is procedural.
         #[arg(long)]
         source: Vec<PathBuf>,
+        /// What the paths of a .json --source list are relative to.
+        #[arg(long, default_value = "../shared/data")]
+        source_root: PathBuf,
         /// The source photos' own resolution, mm per pixel.
         #[arg(long, default_value_t = 1.0)]
         source_mm_per_px: f64,
@@ -82,9 +87,13 @@ enum Command {
         photos: usize,
         #[arg(long, default_value_t = 1)]
         seed: u64,
-        /// Simulate from real photos with crack masks under this folder (see `simulate --source`).
+        /// Simulate from real photos with crack masks under this folder or in this .json list
+        /// (see `simulate --source`).
         #[arg(long)]
         source: Vec<PathBuf>,
+        /// What the paths of a .json --source list are relative to.
+        #[arg(long, default_value = "../shared/data")]
+        source_root: PathBuf,
         /// Instead of a simulated survey, real photos with known cameras (scene folders of
         /// `images/` and `gt_dense_cameras/`, e.g. ../shared/data/strecha): true overlaps come
         /// from the cameras, so retrieval is scored on real photos.
@@ -245,6 +254,7 @@ fn main() -> anyhow::Result<()> {
             years,
             min_overlap,
             source,
+            source_root,
             source_mm_per_px,
         } => {
             let started = std::time::Instant::now();
@@ -260,6 +270,7 @@ fn main() -> anyhow::Result<()> {
                 years,
                 min_overlap,
                 source,
+                source_root,
                 source_mm_per_px,
             };
             let summary = trestle::simulate::run(&options)?;
@@ -278,6 +289,7 @@ fn main() -> anyhow::Result<()> {
             photos,
             seed,
             source,
+            source_root,
             cameras,
             work,
             variants,
@@ -325,6 +337,7 @@ fn main() -> anyhow::Result<()> {
                             years: 3,
                             min_overlap: 0.15,
                             source: source.clone(),
+                            source_root: source_root.clone(),
                             source_mm_per_px: 1.0,
                         };
                         trestle::simulate::run(&options)?;
@@ -513,6 +526,7 @@ fn main() -> anyhow::Result<()> {
                     years: 1,
                     min_overlap: 0.15,
                     source: vec![],
+                    source_root: PathBuf::new(),
                     source_mm_per_px: 1.0,
                 })?;
             }

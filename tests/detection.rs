@@ -325,3 +325,60 @@ async fn an_instance_model_is_registered_in_the_manifest_without_code_changes() 
         .unwrap();
     assert!(ruler["model"].as_str().unwrap().starts_with("red-things@"));
 }
+
+/// `trestle bench --detection model` end to end on a small wall of held-out real cracks
+/// (models/crack-seg.test-sources.json, uav75's val photos and CrackForest's test photos): the
+/// bundled models detect, nothing of the truth is imported, and the report scores the models'
+/// detections against the truth. With the truth imported instead, the same survey's
+/// detections score exactly 1.
+#[test]
+fn the_bench_scores_the_models_own_detections_on_real_cracks() {
+    let Some(data) = data() else { return };
+    let sim = tempfile::tempdir().unwrap();
+    trestle::simulate::run(&trestle::simulate::Options {
+        mode: trestle::simulate::Mode::Uav,
+        out: sim.path().to_path_buf(),
+        photos: 6,
+        seed: 3,
+        width: 1024,
+        height: 768,
+        forward_overlap: 0.7,
+        side_overlap: 0.6,
+        years: 1,
+        min_overlap: 0.15,
+        source: vec![repo().join("models/crack-seg.test-sources.json")],
+        source_root: data,
+        source_mm_per_px: 1.0,
+    })
+    .unwrap();
+    let work = tempfile::tempdir().unwrap();
+    let run = |detection| {
+        let options = trestle::bench::BenchOptions {
+            input: sim.path().to_path_buf(),
+            work: work.path().to_path_buf(),
+            variants: vec![("retrieval".into(), test_config(work.path()))],
+            detection,
+            runs: 1,
+            colmap: None,
+            load: trestle::bench::load::LoadOptions {
+                seconds: 1,
+                connections: 1,
+            },
+        };
+        tokio::runtime::Runtime::new()
+            .unwrap()
+            .block_on(trestle::bench::run(&options))
+            .unwrap()
+    };
+    let model = run(trestle::bench::Detections::Model);
+    let crack = &model.variants[0].report.detection["crack"];
+    assert!(
+        crack.iou > 0.05 && crack.iou < 0.95,
+        "the models' own cracks, scored against the truth: {crack:?}"
+    );
+    assert!(crack.instances.precision > 0.3, "{crack:?}");
+    assert!(model.markdown().contains("## Detections against the truth"));
+    let truth = run(trestle::bench::Detections::Truth);
+    let crack = &truth.variants[0].report.detection["crack"];
+    assert!((crack.iou - 1.0).abs() < 1e-9, "{crack:?}");
+}

@@ -314,8 +314,9 @@ pub fn run(opts: &DetectionBenchOptions) -> anyhow::Result<DetectionBench> {
         model: export.model,
         version: segmenter.version.clone(),
         machine: format!(
-            "{} cores; one ONNX Runtime session, 1 intra-op thread",
-            crate::config::cores()
+            "{} cores of a {}; one ONNX Runtime session, 1 intra-op thread",
+            crate::config::cores(),
+            crate::config::cpu_model()
         ),
         threshold: export.threshold,
         crack_settings: segmenter

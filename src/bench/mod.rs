@@ -471,7 +471,11 @@ pub async fn run(opts: &BenchOptions) -> anyhow::Result<BenchResult> {
     Ok(BenchResult {
         input: opts.input.display().to_string(),
         detection: opts.detection,
-        machine: format!("{} cores", crate::config::cores()),
+        machine: format!(
+            "{} cores of a {}",
+            crate::config::cores(),
+            crate::config::cpu_model()
+        ),
         peak_rss_mib: peak,
         variants,
         colmap,

@@ -47,8 +47,11 @@ pub struct Options {
     pub years: usize,
     /// Pairs sharing less than this fraction of the smaller footprint are not listed as overlaps.
     pub min_overlap: f64,
-    /// Folders of real photos with crack masks to compose the wall from; empty: procedural.
+    /// Folders of real photos with crack masks to compose the wall from, or `.json` lists of
+    /// them (paths relative to `source_root`); empty: procedural.
     pub source: Vec<PathBuf>,
+    /// What the paths of a `.json` source list are relative to.
+    pub source_root: PathBuf,
     /// The source photos' resolution (their mm per pixel) before they are resized onto the wall.
     pub source_mm_per_px: f64,
 }
@@ -157,7 +160,7 @@ fn wall(
             None,
         ));
     }
-    let found = source::find(&opts.source)?;
+    let found = source::find(&opts.source, &opts.source_root)?;
     let photos = found
         .iter()
         .map(|(photo, mask)| source::load(photo, mask))
@@ -569,6 +572,7 @@ mod tests {
             years: 2,
             min_overlap: 0.15,
             source: vec![],
+            source_root: PathBuf::new(),
             source_mm_per_px: 1.0,
         }
     }

@@ -75,10 +75,36 @@ fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> std::io::Result<()> {
     Ok(())
 }
 
-/// Every photo with a mask twin under `dirs`, in path order (mask folders are not photos).
-pub fn find(dirs: &[PathBuf]) -> anyhow::Result<Vec<(PathBuf, PathBuf)>> {
+/// A list of labelled photos, as `models/training/list_files.py` writes it (and as
+/// `bench-detection` reads it): per set, `pairs` of photo and mask paths relative to `root`.
+fn listed(file: &Path, root: &Path) -> anyhow::Result<Vec<(PathBuf, PathBuf)>> {
+    #[derive(serde::Deserialize)]
+    struct Set {
+        pairs: Vec<[PathBuf; 2]>,
+    }
+    let sets: std::collections::BTreeMap<String, Set> = serde_json::from_slice(
+        &std::fs::read(file).with_context(|| format!("reading {}", file.display()))?,
+    )
+    .with_context(|| format!("{}: not a list of labelled photos", file.display()))?;
+    let mut pairs = Vec::new();
+    for [photo, mask] in sets.into_values().flat_map(|s| s.pairs) {
+        let (photo, mask) = (root.join(photo), root.join(mask));
+        anyhow::ensure!(photo.is_file(), "{}: listed but missing", photo.display());
+        anyhow::ensure!(mask.is_file(), "{}: listed but missing", mask.display());
+        pairs.push((photo, mask));
+    }
+    Ok(pairs)
+}
+
+/// Every photo with a mask twin under `dirs`, in path order (mask folders are not photos). An
+/// entry that is a `.json` file lists the photos instead ([`listed`]), relative to `root`.
+pub fn find(dirs: &[PathBuf], root: &Path) -> anyhow::Result<Vec<(PathBuf, PathBuf)>> {
     let mut pairs = Vec::new();
     for dir in dirs {
+        if dir.is_file() && dir.extension().is_some_and(|e| e == "json") {
+            pairs.extend(listed(dir, root)?);
+            continue;
+        }
         let mut files = Vec::new();
         walk(dir, &mut files).with_context(|| format!("reading {}", dir.display()))?;
         for photo in files {
@@ -418,7 +444,7 @@ mod tests {
         s.cracks
             .save(dir.path().join("set/masks_png_derived/p2.png"))
             .unwrap();
-        let found = find(&[dir.path().to_path_buf()]).unwrap();
+        let found = find(&[dir.path().to_path_buf()], Path::new("")).unwrap();
         let names: Vec<String> = found
             .iter()
             .map(|(p, _)| p.file_name().unwrap().to_string_lossy().into_owned())
@@ -431,6 +457,24 @@ mod tests {
             "the mask's crack row survives the load"
         );
         let empty = tempfile::tempdir().unwrap();
-        assert!(find(&[empty.path().to_path_buf()]).is_err());
+        assert!(find(&[empty.path().to_path_buf()], Path::new("")).is_err());
+
+        // A .json list names the same photos relative to a root, and only those.
+        let list = empty.path().join("held-out.json");
+        std::fs::write(
+            &list,
+            r#"{"b": {"crack": "red==255", "pairs": [["set/image/p2.jpg", "set/masks_png_derived/p2.png"]]}}"#,
+        )
+        .unwrap();
+        let listed = find(std::slice::from_ref(&list), dir.path()).unwrap();
+        assert_eq!(listed, vec![found[0].clone()]);
+        // A listed file that is missing is an error, not a smaller wall.
+        std::fs::write(
+            &list,
+            r#"{"b": {"pairs": [["set/image/p9.jpg", "set/masks_png_derived/p9.png"]]}}"#,
+        )
+        .unwrap();
+        let err = find(std::slice::from_ref(&list), dir.path()).unwrap_err();
+        assert!(err.to_string().contains("p9.jpg"), "{err}");
     }
 }

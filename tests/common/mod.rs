@@ -696,6 +696,7 @@ fn simulate_uav_listing(dir: &Path, photos: usize, seed: u64, min_overlap: f64) 
         years: 1,
         min_overlap,
         source: vec![],
+        source_root: std::path::PathBuf::new(),
         source_mm_per_px: 1.0,
     };
     trestle::simulate::run(&options).unwrap();
