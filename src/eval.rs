@@ -313,13 +313,17 @@ impl PixelTally {
 }
 
 /// A (2r+1)-square dilation of a row-major 0/1 mask (separable: rows, then columns).
-/// How one photo's crack detections fall on its labelled cracks. A labelled crack is a
-/// connected component of the label dilated by the 2 px tolerance (8-connected), so that an
-/// annotator's line broken by gaps of up to 4 px counts once. A detection is on a
-/// crack when one of its pixels lies within 2 px of that crack's label.
+/// How one photo's crack detections fall on its labelled cracks (ARCHITECTURE.md, detections
+/// per labelled crack). A labelled crack is a connected component (8-connected) of the label
+/// after a 7x7 dilation, so that an annotator's line broken by gaps of up to 6 px counts once,
+/// holding at least [`MIN_LABELLED_PIXELS`] labelled pixels. A detection is on a crack when one
+/// of its pixels lies in that component (within 3 px of its label).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct CrackCounts {
     pub photos: usize,
+    /// Photos with a labelled crack and no crack detection at all.
+    #[serde(default)]
+    pub photos_missed: usize,
     /// Labelled cracks.
     pub labelled: usize,
     pub detections: usize,
@@ -335,12 +339,33 @@ pub struct CrackCounts {
     pub pieces: usize,
 }
 
+/// A labelled crack holds at least this many labelled pixels (ARCHITECTURE.md).
+pub const MIN_LABELLED_PIXELS: usize = 30;
+
 impl CrackCounts {
     /// Adds one photo: `truth` is its 0/1 label (row-major, `width` wide); each detection is its
     /// box `[x, y, w, h]` and the 0/1 mask inside it.
     pub fn add(&mut self, truth: &[u8], width: usize, detections: &[([u32; 4], &[u8])]) {
-        let near = dilate_square(truth, width, 2);
-        let (component, labelled) = components(&near, width);
+        let near = dilate_square(truth, width, 3);
+        let (mut component, all) = components(&near, width);
+        // Components with too few labelled pixels are no labelled crack: renumber the rest.
+        let mut size = vec![0usize; all + 1];
+        for (c, &t) in component.iter().zip(truth) {
+            if t != 0 {
+                size[*c] += 1;
+            }
+        }
+        let mut number = vec![0usize; all + 1];
+        let mut labelled = 0;
+        for c in 1..=all {
+            if size[c] >= MIN_LABELLED_PIXELS {
+                labelled += 1;
+                number[c] = labelled;
+            }
+        }
+        for c in &mut component {
+            *c = number[*c];
+        }
         let mut on: Vec<Vec<usize>> = vec![Vec::new(); labelled];
         for (d, ([x0, y0, w, h], crop)) in detections.iter().enumerate() {
             let mut touched: Vec<usize> = Vec::new();
@@ -365,6 +390,7 @@ impl CrackCounts {
             }
         }
         self.photos += 1;
+        self.photos_missed += usize::from(labelled > 0 && detections.is_empty());
         self.labelled += labelled;
         self.detections += detections.len();
         self.found += on.iter().filter(|d| !d.is_empty()).count();
@@ -374,6 +400,7 @@ impl CrackCounts {
 
     pub fn merge(&mut self, other: &CrackCounts) {
         self.photos += other.photos;
+        self.photos_missed += other.photos_missed;
         self.labelled += other.labelled;
         self.detections += other.detections;
         self.found += other.found;
@@ -864,15 +891,15 @@ mod tests {
 mod crack_count_tests {
     use super::CrackCounts;
 
-    /// A 40×10 label with one crack along row 2 broken by a 3 px gap (one crack), and a second
-    /// crack along row 8 from x = 30.
+    /// A 60×12 label with one crack along row 2 broken by a 3 px gap (one crack, 32 labelled
+    /// pixels), and a second crack along row 10 from x = 28 (32 pixels).
     fn label() -> Vec<u8> {
-        let mut t = vec![0u8; 400];
-        for x in (0..10).chain(13..25) {
-            t[2 * 40 + x] = 1;
+        let mut t = vec![0u8; 720];
+        for x in (0..10).chain(13..35) {
+            t[2 * 60 + x] = 1;
         }
-        for x in 30..40 {
-            t[8 * 40 + x] = 1;
+        for x in 28..60 {
+            t[10 * 60 + x] = 1;
         }
         t
     }
@@ -883,17 +910,17 @@ mod crack_count_tests {
         // Two pieces on the first crack, one detection spanning both cracks, one off both.
         let a = [1u8; 5];
         let b = [1u8; 5];
-        let span = vec![1u8; 12 * 7];
+        let span = vec![1u8; 12 * 9];
         let off = [1u8; 2];
         let mut c = CrackCounts::default();
         c.add(
             &t,
-            40,
+            60,
             &[
                 ([0, 2, 5, 1], &a),
                 ([15, 3, 5, 1], &b),
-                ([24, 2, 12, 7], &span),
-                ([0, 9, 2, 1], &off),
+                ([24, 2, 12, 9], &span),
+                ([0, 11, 2, 1], &off),
             ],
         );
         assert_eq!(c.labelled, 2);
@@ -905,20 +932,29 @@ mod crack_count_tests {
         assert_eq!(c.pieces, 4);
         assert!((c.per_labelled() - 2.0).abs() < 1e-12);
         assert!((c.pieces_per_found() - 2.0).abs() < 1e-12);
-        // A 4 px gap is still one crack, a 5 px gap two.
-        let mut t = vec![0u8; 400];
-        for x in (0..10).chain(14..25) {
-            t[2 * 40 + x] = 1;
+        assert_eq!(c.photos_missed, 0);
+        // A 6 px gap is still one crack, a 7 px gap two (each side at least 30 pixels).
+        let line = |gap: usize| {
+            let mut t = vec![0u8; 720];
+            for x in (0..30).chain(30 + gap..60) {
+                t[2 * 60 + x] = 1;
+            }
+            t
+        };
+        let mut c = CrackCounts::default();
+        c.add(&line(6), 60, &[]);
+        assert_eq!((c.labelled, c.found, c.photos_missed), (1, 0, 1));
+        let mut c = CrackCounts::default();
+        c.add(&line(7), 60, &[]);
+        // 30 and 23 labelled pixels: only the first is a labelled crack.
+        assert_eq!(c.labelled, 1);
+        // Under 30 labelled pixels is no labelled crack, and a detection on it is on none.
+        let mut t = vec![0u8; 720];
+        for x in 0..29 {
+            t[2 * 60 + x] = 1;
         }
         let mut c = CrackCounts::default();
-        c.add(&t, 40, &[]);
-        assert_eq!((c.labelled, c.found), (1, 0));
-        let mut t = vec![0u8; 400];
-        for x in (0..10).chain(15..25) {
-            t[2 * 40 + x] = 1;
-        }
-        let mut c = CrackCounts::default();
-        c.add(&t, 40, &[]);
-        assert_eq!((c.labelled, c.found), (2, 0));
+        c.add(&t, 60, &[([0, 2, 5, 1], &a)]);
+        assert_eq!((c.labelled, c.unlabelled, c.photos_missed), (0, 1, 0));
     }
 }

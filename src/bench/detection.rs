@@ -314,7 +314,7 @@ pub fn run(opts: &DetectionBenchOptions) -> anyhow::Result<DetectionBench> {
         model: export.model,
         version: segmenter.version.clone(),
         machine: format!(
-            "{} cores of a {}; one ONNX Runtime session, 1 intra-op thread",
+            "{} cores, {}; one ONNX Runtime session, 1 intra-op thread",
             crate::config::cores(),
             crate::config::cpu_model()
         ),
@@ -539,14 +539,14 @@ impl DetectionBench {
             );
         }
         s += &format!(
-            "\nThe detections the service stores (models.toml's settings: {}), against the labelled cracks (a component of the label dilated by 2 px; a detection is on it within 2 px):\n\n\
-             | test set | IoU | precision @ 2 px | recall @ 2 px | labelled cracks | detections | per labelled crack | pieces per found crack | split | merged | on no labelled crack |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
+            "\nThe detections the service stores (models.toml's settings: {}), against the labelled cracks (ARCHITECTURE.md: a component of the label after a 7x7 dilation holding at least 30 labelled pixels; a detection is on it when it touches that component):\n\n\
+             | test set | IoU | precision @ 2 px | recall @ 2 px | labelled cracks | detections | per labelled crack | pieces per found crack | split | merged | on no labelled crack | photos with a labelled crack and no detection |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
             self.crack_settings
         );
         for set in &self.sets {
             let (d, c) = (&set.detections, &set.counts);
             s += &format!(
-                "| {} | {:.3} | {:.3} | {:.3} | {} | {} | {:.2} | {:.2} | {} | {} | {} |\n",
+                "| {} | {:.3} | {:.3} | {:.3} | {} | {} | {:.2} | {:.2} | {} | {} | {} | {} of {} |\n",
                 set.name,
                 d.iou,
                 d.precision_2px,
@@ -557,7 +557,9 @@ impl DetectionBench {
                 c.pieces_per_found(),
                 c.split,
                 c.merged,
-                c.unlabelled
+                c.unlabelled,
+                c.photos_missed,
+                c.photos
             );
         }
         if let Some(r) = &self.ruler {

@@ -213,8 +213,8 @@ impl Sweep {
     pub fn markdown(&self) -> String {
         let mut s = format!(
             "# Crack hysteresis and joining sweep: {} ({})\n\nFiles: `{}`. Seed threshold {}, regions under {} px dropped before joining. \
-             Scored on the union of the detection masks (what the service stores). A labelled crack is a component of the label dilated by 2 px; \
-             a detection is on it when within 2 px. *per crack*: detections / labelled cracks; *pieces*: detections on a crack per crack found; \
+             Scored on the union of the detection masks (what the service stores). A labelled crack is a component of the label after a 7x7 dilation holding at least 30 labelled pixels (ARCHITECTURE.md); \
+             a detection is on it when it touches that component. *per crack*: detections / labelled cracks; *pieces*: detections on a crack per crack found; \
              *split*: cracks found in 2 or more pieces; *merged*: detections on 2 or more cracks. \
              *branch gap*: an end that points at another fragment's skeleton this close joins it.\n",
             self.model, self.version, self.files, self.threshold, self.min_area
@@ -236,12 +236,12 @@ impl Sweep {
         };
         for (name, rows) in &self.sets {
             s += &format!(
-                "\n## {name}\n\n| continue | join gap px | branch gap px | IoU | precision @ 2 px | recall @ 2 px | F1 @ 2 px | labelled | detections | per crack | pieces | found | split | merged | unlabelled |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+                "\n## {name}\n\n| continue | join gap px | branch gap px | IoU | precision @ 2 px | recall @ 2 px | F1 @ 2 px | labelled | detections | per crack | pieces | found | split | merged | unlabelled | photos missed |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
             );
             for r in rows {
                 let c = &r.counts;
                 s += &format!(
-                    "| {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {} | {} | {:.2} | {:.2} | {} | {} | {} | {} |\n",
+                    "| {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {} | {} | {:.2} | {:.2} | {} | {} | {} | {} | {} |\n",
                     r.setting.continue_threshold.map_or("–".to_string(), |v| format!("{v:.2}")),
                     show(r.setting.join_gap),
                     show(r.setting.branch_gap),
@@ -256,7 +256,8 @@ impl Sweep {
                     c.found,
                     c.split,
                     c.merged,
-                    c.unlabelled
+                    c.unlabelled,
+                    c.photos_missed
                 );
             }
         }

@@ -472,7 +472,7 @@ pub async fn run(opts: &BenchOptions) -> anyhow::Result<BenchResult> {
         input: opts.input.display().to_string(),
         detection: opts.detection,
         machine: format!(
-            "{} cores of a {}",
+            "{} cores, {}",
             crate::config::cores(),
             crate::config::cpu_model()
         ),
