@@ -26,7 +26,14 @@ pub const GAPS: [Option<f64>; 7] = [
     Some(120.0),
     Some(160.0),
 ];
-pub const BRANCH_GAPS: [Option<f64>; 5] = [None, Some(10.0), Some(20.0), Some(40.0), Some(80.0)];
+pub const BRANCH_GAPS: [Option<f64>; 6] = [
+    None,
+    Some(10.0),
+    Some(20.0),
+    Some(40.0),
+    Some(80.0),
+    Some(120.0),
+];
 
 #[derive(Debug, Clone, Serialize)]
 pub struct Setting {
