@@ -96,8 +96,8 @@ async fn count_processing(db: &Path) -> i64 {
     n
 }
 
-/// `make test` runs a short form; `CRASH_CYCLES=50 CRASH_UPLOADERS=20` is the long one (README,
-/// reliability). Not `TRESTLE_*`: the server would read those as config and refuse them.
+/// `make test` runs a short form; `CRASH_CYCLES=50 CRASH_UPLOADERS=20` is the long one (docs/reliability.md).
+/// Not `TRESTLE_*`: the server would read those as config and refuse them.
 fn env_count(name: &str, default: u32) -> u32 {
     std::env::var(name)
         .ok()

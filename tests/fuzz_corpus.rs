@@ -1,7 +1,7 @@
 //! Replays the cargo fuzz corpus and every crasher found so far (`fuzz/corpus/<target>/`,
 //! `fuzz/regressions/<target>/`) through the fuzz targets' own checks (`fuzz/checks.rs`), so a
 //! parser bug that fuzzing once found cannot come back. Fuzzing itself is `cargo fuzz run`
-//! (README, reliability); this runs in `make test`.
+//! (docs/reliability.md); this runs in `make test`.
 
 #[path = "../fuzz/checks.rs"]
 mod checks;

@@ -1,7 +1,7 @@
 //! The load harness of `trestle bench --variants load` end to end on a small simulated
 //! survey: wrk drives the read endpoints and a tablet posts photos while the survey processes,
 //! and every request is answered without error. (`scripts/bootstrap --test` installs wrk.) The figures themselves
-//! come from the bench (README, reliability), never from a timed test.
+//! come from the bench (docs/reliability.md), never from a timed test.
 
 mod common;
 
