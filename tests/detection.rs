@@ -22,6 +22,21 @@ fn data() -> Option<PathBuf> {
     }
 }
 
+/// Uploads one photo to a new survey, waits for its tasks and returns its image id and the
+/// answer of `GET /v1/images/{id}/detections`.
+async fn detections_of(app: &TestApp, name: &str, photo: &[u8]) -> (i64, serde_json::Value) {
+    let (asset, survey) = app.asset_with_survey("Bridge").await;
+    let r = app.upload(survey, &[(name, photo)]).await;
+    assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.json());
+    let image_id = r.json()["files"][0]["image_id"].as_i64().unwrap();
+    app.wait_idle(asset).await;
+    let list = app
+        .get(&format!("/v1/images/{image_id}/detections"))
+        .await
+        .json();
+    (image_id, list)
+}
+
 fn export() -> ExportScores {
     serde_json::from_slice(&std::fs::read(repo().join("models/crack-seg.scores.json")).unwrap())
         .unwrap()
@@ -69,11 +84,7 @@ async fn a_photo_of_a_cracked_bridge_gets_crack_detections_on_its_cracks() {
     let [image, label] = &export.test_files["uav75"].pairs[0];
     let photo = std::fs::read(data.join(image)).unwrap();
     let app = TestApp::start().await;
-    let (asset, survey) = app.asset_with_survey("Bridge").await;
-    let r = app.upload(survey, &[("DSC.jpg", &photo)]).await;
-    assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.json());
-    let image_id = r.json()["files"][0]["image_id"].as_i64().unwrap();
-    app.wait_idle(asset).await;
+    let (_, list) = detections_of(&app, "DSC.jpg", &photo).await;
 
     let models = app.get("/v1/models").await.json();
     let crack = models["classes"]
@@ -95,10 +106,6 @@ async fn a_photo_of_a_cracked_bridge_gets_crack_detections_on_its_cracks() {
         .unwrap()
         .contains("no bundled model"));
 
-    let list = app
-        .get(&format!("/v1/images/{image_id}/detections"))
-        .await
-        .json();
     let items = list["items"].as_array().unwrap();
     assert!(!items.is_empty(), "no detections on a cracked photo");
     let (w, h, truth) = read_label(&data.join(label), &export.test_files["uav75"].crack).unwrap();
@@ -173,16 +180,8 @@ async fn one_long_crack_on_a_real_photo_is_one_detection() {
 
     // Through the service, with the manifest's settings.
     let app = TestApp::start().await;
-    let (asset, survey) = app.asset_with_survey("Bridge").await;
     let photo = std::fs::read(&image).unwrap();
-    let r = app.upload(survey, &[("DSC00551.jpg", &photo)]).await;
-    assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.json());
-    let image_id = r.json()["files"][0]["image_id"].as_i64().unwrap();
-    app.wait_idle(asset).await;
-    let list = app
-        .get(&format!("/v1/images/{image_id}/detections"))
-        .await
-        .json();
+    let (image_id, list) = detections_of(&app, "DSC00551.jpg", &photo).await;
     let masks: Vec<trestle::coco::Mask> = list["items"]
         .as_array()
         .unwrap()
@@ -289,15 +288,7 @@ async fn an_instance_model_is_registered_in_the_manifest_without_code_changes() 
     instance_models(models.path());
     let dir = models.path().to_path_buf();
     let app = TestApp::start_with(|c| c.models.dir = dir).await;
-    let (asset, survey) = app.asset_with_survey("Bridge").await;
-    let r = app.upload(survey, &[("bar.png", &red_bar_png())]).await;
-    assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.json());
-    let image_id = r.json()["files"][0]["image_id"].as_i64().unwrap();
-    app.wait_idle(asset).await;
-    let list = app
-        .get(&format!("/v1/images/{image_id}/detections"))
-        .await
-        .json();
+    let (_, list) = detections_of(&app, "bar.png", &red_bar_png()).await;
     let items = list["items"].as_array().unwrap();
     // Label 1 is a ruler at 0.9; label 2 (a crack at 0.2) is under its 0.5 threshold.
     assert_eq!(items.len(), 1, "{list}");

@@ -26,14 +26,8 @@ pub const GAPS: [Option<f64>; 7] = [
     Some(120.0),
     Some(160.0),
 ];
-pub const BRANCH_GAPS: [Option<f64>; 6] = [
-    None,
-    Some(10.0),
-    Some(20.0),
-    Some(40.0),
-    Some(80.0),
-    Some(120.0),
-];
+/// The branch gaps: the join gaps up to 120 px.
+pub const BRANCH_GAPS: &[Option<f64>] = GAPS.split_at(6).0;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct Setting {
@@ -167,7 +161,7 @@ pub fn run(
         .iter()
         .flat_map(|&c| GAPS.iter().map(move |&g| (c, g)))
         .flat_map(|(c, g)| {
-            let branches: &[Option<f64>] = if g.is_some() { &BRANCH_GAPS } else { &[None] };
+            let branches: &[Option<f64>] = if g.is_some() { BRANCH_GAPS } else { &[None] };
             branches.iter().map(move |&b| Setting {
                 continue_threshold: c,
                 join_gap: g,
