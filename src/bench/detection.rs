@@ -10,6 +10,7 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 
 use crate::eval::{CrackCounts, PixelScores, PixelTally};
+use crate::simulate::source::ListedSet;
 use crate::vision::detect::{read_upright, Segmenter, Tiling};
 
 pub struct DetectionBenchOptions {
@@ -57,15 +58,7 @@ pub struct ExportScores {
     pub sha256: String,
     pub threshold: f32,
     pub test: std::collections::BTreeMap<String, PixelScores>,
-    pub test_files: std::collections::BTreeMap<String, TestFiles>,
-}
-
-#[derive(Debug, Deserialize)]
-pub struct TestFiles {
-    /// `red==255` (uav75) or `luma>=128`.
-    pub crack: String,
-    /// `[image, label]`, relative to the data root.
-    pub pairs: Vec<[String; 2]>,
+    pub test_files: std::collections::BTreeMap<String, ListedSet>,
 }
 
 #[derive(Debug, Serialize)]
@@ -134,7 +127,7 @@ pub fn read_label(path: &Path, rule: &str) -> anyhow::Result<(u32, u32, Vec<u8>)
 pub fn score_set(
     segmenter: &Segmenter,
     data: &Path,
-    files: &TestFiles,
+    files: &ListedSet,
     class: &str,
     tiling: Tiling,
 ) -> anyhow::Result<(PixelScores, PixelScores, CrackCounts)> {

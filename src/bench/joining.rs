@@ -10,8 +10,9 @@ use std::path::Path;
 
 use serde::Serialize;
 
-use super::detection::{read_label, union_of, TestFiles};
+use super::detection::{read_label, union_of};
 use crate::eval::{CrackCounts, PixelScores, PixelTally};
+use crate::simulate::source::ListedSet;
 use crate::vision::detect::{found_in, read_upright, Probabilities, Reported, Segmenter, Tiling};
 
 /// The settings tried: continue thresholds (None: one threshold) × join gaps in px (None: no
@@ -105,7 +106,7 @@ fn with(reported: &[Reported], class: &str, s: &Setting) -> Vec<Reported> {
 fn sweep_set(
     segmenter: &Segmenter,
     data: &Path,
-    files: &TestFiles,
+    files: &ListedSet,
     settings: &[Setting],
     tiling: Tiling,
 ) -> anyhow::Result<Vec<Row>> {
@@ -156,7 +157,7 @@ pub fn run(
     files_path: &Path,
     tiling: Tiling,
 ) -> anyhow::Result<Sweep> {
-    let files: BTreeMap<String, TestFiles> = serde_json::from_slice(&std::fs::read(files_path)?)?;
+    let files: BTreeMap<String, ListedSet> = serde_json::from_slice(&std::fs::read(files_path)?)?;
     let settings: Vec<Setting> = CONTINUE
         .iter()
         .flat_map(|&c| GAPS.iter().map(move |&g| (c, g)))

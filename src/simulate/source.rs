@@ -75,14 +75,19 @@ fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> std::io::Result<()> {
     Ok(())
 }
 
-/// A list of labelled photos, as `models/training/list_files.py` writes it (and as
-/// `bench-detection` reads it): per set, `pairs` of photo and mask paths relative to `root`.
+/// One set of a list of labelled photos, as `models/training/list_files.py` and the export's
+/// `test_files` write it, and as `bench-detection` and [`find`] read it.
+#[derive(Debug, serde::Deserialize)]
+pub struct ListedSet {
+    /// Which label pixels are crack: `red==255` (uav75) or `luma>=128`.
+    pub crack: String,
+    /// `[image, label]`, relative to the data root.
+    pub pairs: Vec<[String; 2]>,
+}
+
+/// The photos of a list of labelled photos ([`ListedSet`] per set), relative to `root`.
 fn listed(file: &Path, root: &Path) -> anyhow::Result<Vec<(PathBuf, PathBuf)>> {
-    #[derive(serde::Deserialize)]
-    struct Set {
-        pairs: Vec<[PathBuf; 2]>,
-    }
-    let sets: std::collections::BTreeMap<String, Set> = serde_json::from_slice(
+    let sets: std::collections::BTreeMap<String, ListedSet> = serde_json::from_slice(
         &std::fs::read(file).with_context(|| format!("reading {}", file.display()))?,
     )
     .with_context(|| format!("{}: not a list of labelled photos", file.display()))?;
@@ -471,7 +476,7 @@ mod tests {
         // A listed file that is missing is an error, not a smaller wall.
         std::fs::write(
             &list,
-            r#"{"b": {"pairs": [["set/image/p9.jpg", "set/masks_png_derived/p9.png"]]}}"#,
+            r#"{"b": {"crack": "red==255", "pairs": [["set/image/p9.jpg", "set/masks_png_derived/p9.png"]]}}"#,
         )
         .unwrap();
         let err = find(std::slice::from_ref(&list), dir.path()).unwrap_err();
