@@ -346,26 +346,7 @@ impl CrackCounts {
     /// Adds one photo: `truth` is its 0/1 label (row-major, `width` wide); each detection is its
     /// box `[x, y, w, h]` and the 0/1 mask inside it.
     pub fn add(&mut self, truth: &[u8], width: usize, detections: &[([u32; 4], &[u8])]) {
-        let near = dilate_square(truth, width, 3);
-        let (mut component, all) = components(&near, width);
-        // Components with too few labelled pixels are no labelled crack: renumber the rest.
-        let mut size = vec![0usize; all + 1];
-        for (c, &t) in component.iter().zip(truth) {
-            if t != 0 {
-                size[*c] += 1;
-            }
-        }
-        let mut number = vec![0usize; all + 1];
-        let mut labelled = 0;
-        for c in 1..=all {
-            if size[c] >= MIN_LABELLED_PIXELS {
-                labelled += 1;
-                number[c] = labelled;
-            }
-        }
-        for c in &mut component {
-            *c = number[*c];
-        }
+        let (component, labelled) = labelled_cracks(truth, width);
         let mut on: Vec<Vec<usize>> = vec![Vec::new(); labelled];
         for (d, ([x0, y0, w, h], crop)) in detections.iter().enumerate() {
             let mut touched: Vec<usize> = Vec::new();
@@ -419,6 +400,32 @@ impl CrackCounts {
     pub fn pieces_per_found(&self) -> f64 {
         self.pieces as f64 / self.found.max(1) as f64
     }
+}
+
+/// The labelled cracks of a 0/1 label (row-major, `width` wide), as [`CrackCounts`] counts
+/// them: each pixel's crack (1-based; 0 none, within 3 px of no labelled crack) and how many.
+pub fn labelled_cracks(truth: &[u8], width: usize) -> (Vec<usize>, usize) {
+    let near = dilate_square(truth, width, 3);
+    let (mut component, all) = components(&near, width);
+    // Components with too few labelled pixels are no labelled crack: renumber the rest.
+    let mut size = vec![0usize; all + 1];
+    for (c, &t) in component.iter().zip(truth) {
+        if t != 0 {
+            size[*c] += 1;
+        }
+    }
+    let mut number = vec![0usize; all + 1];
+    let mut labelled = 0;
+    for c in 1..=all {
+        if size[c] >= MIN_LABELLED_PIXELS {
+            labelled += 1;
+            number[c] = labelled;
+        }
+    }
+    for c in &mut component {
+        *c = number[*c];
+    }
+    (component, labelled)
 }
 
 /// 8-connected components of a 0/1 mask: each pixel's component (1-based, 0 off) and the count.

@@ -75,6 +75,13 @@ enum Command {
         /// The source photos' own resolution, mm per pixel.
         #[arg(long, default_value_t = 1.0)]
         source_mm_per_px: f64,
+        /// How --source photos are laid: `grid` (resized to cover square cells) or `native`
+        /// (whole, at their own scale; UAV passes fly over each, and --photos is ignored).
+        #[arg(long, value_enum, default_value = "grid")]
+        layout: trestle::simulate::Layout,
+        /// UAV over a native layout: passes, one survey a year each (later ones 1.25x closer).
+        #[arg(long, default_value_t = 1)]
+        passes: usize,
     },
     /// Run the service end to end on a simulated survey and report timings and scores.
     Bench {
@@ -99,6 +106,12 @@ enum Command {
         /// from the cameras, so retrieval is scored on real photos.
         #[arg(long, conflicts_with_all = ["input", "source"])]
         cameras: Option<PathBuf>,
+        /// Instead of a simulated survey, real labelled photos whose true overlaps are listed
+        /// with their homographies (e.g. docs/bench/uav75-pairs.json, from
+        /// models/training/uav75_pairs.py; photos relative to --source-root): truth cracks are
+        /// the labels' cracks, one defect where two agree under a pair's homography.
+        #[arg(long, conflicts_with_all = ["input", "source", "cameras"])]
+        pairs: Option<PathBuf>,
         /// Scratch folder (service data dirs are wiped and rebuilt here).
         #[arg(long, default_value = "target/bench")]
         work: PathBuf,
@@ -256,6 +269,8 @@ fn main() -> anyhow::Result<()> {
             source,
             source_root,
             source_mm_per_px,
+            layout,
+            passes,
         } => {
             let started = std::time::Instant::now();
             let options = trestle::simulate::Options {
@@ -272,6 +287,8 @@ fn main() -> anyhow::Result<()> {
                 source,
                 source_root,
                 source_mm_per_px,
+                layout,
+                passes,
             };
             let summary = trestle::simulate::run(&options)?;
             println!("{}", serde_json::to_string(&summary)?);
@@ -291,6 +308,7 @@ fn main() -> anyhow::Result<()> {
             source,
             source_root,
             cameras,
+            pairs,
             work,
             variants,
             detection,
@@ -305,6 +323,21 @@ fn main() -> anyhow::Result<()> {
             });
             let input = match (input, cameras) {
                 (Some(dir), _) => dir,
+                (None, None) if pairs.is_some() => {
+                    let list = pairs.unwrap_or_default();
+                    let name = list
+                        .file_stem()
+                        .map_or("pairs".into(), |n| n.to_string_lossy().into_owned());
+                    let dir = work.join(format!("pairs-{name}"));
+                    std::fs::create_dir_all(&dir)?;
+                    let (photos, defects, overlaps) =
+                        trestle::bench::pairs::prepare(&list, &source_root, &dir)?;
+                    eprintln!(
+                        "bench: {photos} photos from {}, {defects} cracks seen twice or more, {overlaps} true overlaps",
+                        list.display()
+                    );
+                    dir
+                }
                 (None, Some(root)) => {
                     let name = root
                         .file_name()
@@ -339,6 +372,8 @@ fn main() -> anyhow::Result<()> {
                             source: source.clone(),
                             source_root: source_root.clone(),
                             source_mm_per_px: 1.0,
+                            layout: trestle::simulate::Layout::Grid,
+                            passes: 1,
                         };
                         trestle::simulate::run(&options)?;
                     }
@@ -528,6 +563,8 @@ fn main() -> anyhow::Result<()> {
                     source: vec![],
                     source_root: PathBuf::new(),
                     source_mm_per_px: 1.0,
+                    layout: trestle::simulate::Layout::Grid,
+                    passes: 1,
                 })?;
             }
             let mut config = Config::load(cli.config.as_deref(), serde_json::json!({}))?;

@@ -340,6 +340,8 @@ fn the_bench_scores_the_models_own_detections_on_real_cracks() {
         source: vec![repo().join("models/crack-seg.test-sources.json")],
         source_root: data,
         source_mm_per_px: 1.0,
+        layout: trestle::simulate::Layout::Grid,
+        passes: 1,
     })
     .unwrap();
     let work = tempfile::tempdir().unwrap();

@@ -6,7 +6,8 @@ a pair is a neighbour where the correlation peak stands out (true neighbours pea
 unrelated tiles near 0.02) and the overlapping pixels agree. Positions follow a maximum
 spanning tree of the neighbour graph from one tile; every other neighbour edge must agree with
 them to the pixel, or the script stops. Each connected group of tiles becomes one photo and its
-mask (the OR of the tile masks), written to OUT/images and OUT/masks, and OUT/sources.json lists
+mask (the OR of the tile masks), written to OUT/images (RGBA: transparent where no tile covers
+the photo's bounding box) and OUT/masks, and OUT/sources.json lists
 them in the form `trestle simulate --source` reads (paths relative to OUT's parent).
 
     python models/training/reassemble_uavcrack.py --data ../shared/data \\
@@ -140,8 +141,11 @@ def main() -> None:
                 cnt[y : y + 256, x : x + 256] += 1
                 m[y : y + 256, x : x + 256] |= mask[k]
             covered = cnt > 0
-            img = np.zeros((h, w, 3), np.uint8)
-            img[covered] = (acc[covered] / cnt[covered][:, None]).round().astype(np.uint8)
+            # RGBA: alpha 0 where no tile covers the box (`simulate --layout native` lays its
+            # plain ground there and flies no photo that is mostly over it).
+            img = np.zeros((h, w, 4), np.uint8)
+            img[covered, :3] = (acc[covered] / cnt[covered][:, None]).round().astype(np.uint8)
+            img[covered, 3] = 255
             name = f"{prefix}-{g}"
             Image.fromarray(img).save(os.path.join(args.out, "images", name + ".png"))
             Image.fromarray((m * 255).astype(np.uint8)).save(os.path.join(args.out, "masks", name + ".png"))

@@ -9,6 +9,7 @@ pub mod colmap;
 pub mod detection;
 pub mod joining;
 pub mod load;
+pub mod pairs;
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};

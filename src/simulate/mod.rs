@@ -34,6 +34,17 @@ pub enum Mode {
     Manual,
 }
 
+/// How `--source` photos are laid on the wall.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Layout {
+    /// A grid of square cells, each photo resized to cover its cell and cropped to it.
+    Grid,
+    /// Each photo whole and at its own scale, side by side on a plain ground; UAV passes fly
+    /// over each photo at one photo pixel per source pixel (the photo count follows).
+    Native,
+}
+
 #[derive(Debug, Clone)]
 pub struct Options {
     pub mode: Mode,
@@ -54,6 +65,10 @@ pub struct Options {
     pub source_root: PathBuf,
     /// The source photos' resolution (their mm per pixel) before they are resized onto the wall.
     pub source_mm_per_px: f64,
+    pub layout: Layout,
+    /// UAV over a native layout: how many passes, one survey a year each; passes after the
+    /// first fly 1.25x closer, with more roll.
+    pub passes: usize,
 }
 
 struct Shot {
@@ -165,14 +180,23 @@ fn wall(
         .iter()
         .map(|(photo, mask)| source::load(photo, mask))
         .collect::<anyhow::Result<Vec<_>>>()?;
-    let scene = Scene::compose(
-        width,
-        height,
-        photos,
-        years,
-        opts.source_mm_per_px,
-        opts.seed,
-    )?;
+    let scene = match opts.layout {
+        Layout::Grid => Scene::compose(
+            width,
+            height,
+            photos,
+            years,
+            opts.source_mm_per_px,
+            opts.seed,
+        )?,
+        Layout::Native => Scene::packed(
+            photos,
+            opts.width / 2,
+            years,
+            opts.source_mm_per_px,
+            opts.seed,
+        )?,
+    };
     let used = scene.composite.as_ref().map(|c| SourceUsed {
         folders: opts
             .source
@@ -194,6 +218,13 @@ fn wall(
 type Planned = (Scene, Option<SourceUsed>, Vec<Shot>, Vec<SurveyPlan>);
 
 fn plan_uav(opts: &Options, rng: &mut StdRng) -> anyhow::Result<Planned> {
+    if opts.layout == Layout::Native && !opts.source.is_empty() {
+        return plan_passes(opts, rng);
+    }
+    anyhow::ensure!(
+        opts.passes <= 1,
+        "several passes need real photos laid as shot (--source with --layout native)"
+    );
     let (w, h) = (opts.width, opts.height);
     let focal = 1.25 * f64::from(w);
     // 1.2 surface pixels (1.2 mm) per photo pixel, whatever the photo size.
@@ -257,7 +288,111 @@ fn plan_uav(opts: &Options, rng: &mut StdRng) -> anyhow::Result<Planned> {
     Ok((scene, used, shots, surveys))
 }
 
+/// Centres of `n` footprints `f` wide that cover `[start, start + len]` evenly, overlapping
+/// by at least `overlap` (one, centred, where the footprint covers it all).
+fn line_of_shots(start: f64, len: f64, f: f64, overlap: f64) -> Vec<f64> {
+    if len <= f {
+        return vec![start + len / 2.0];
+    }
+    let n = ((len - f) / (f * (1.0 - overlap))).ceil() as usize + 1;
+    let step = (len - f) / (n - 1) as f64;
+    (0..n).map(|i| start + f / 2.0 + i as f64 * step).collect()
+}
+
+/// A pass takes no photo that shows less of the source photos than this (the rest is ground).
+const MIN_SHOWN: f64 = 0.5;
+
+/// The share of a photo's view that falls on a source photo (a 16×12 grid of samples).
+fn shows_photo(scene: &Scene, camera: &Camera) -> f64 {
+    let Some(composite) = &scene.composite else {
+        return 1.0;
+    };
+    let to_surface = camera.photo_to_surface();
+    let (w, h) = (f64::from(camera.width), f64::from(camera.height));
+    let mut on = 0;
+    for j in 0..12 {
+        for i in 0..16 {
+            let (x, y) = ((f64::from(i) + 0.5) * w / 16.0, (f64::from(j) + 0.5) * h / 12.0);
+            on += usize::from(
+                apply(&to_surface, x, y).is_some_and(|(sx, sy)| composite.shows_photo(sx, sy)),
+            );
+        }
+    }
+    on as f64 / 192.0
+}
+
+/// UAV passes over real photos laid as shot: each pass a lawn-mower over every photo of the
+/// wall, one photo pixel per source pixel in the first pass, 1.25x closer in the later ones;
+/// views mostly over the ground (a photo's transparent parts, or past its edge) are not taken.
+fn plan_passes(opts: &Options, rng: &mut StdRng) -> anyhow::Result<Planned> {
+    let (w, h) = (opts.width, opts.height);
+    let focal = 1.25 * f64::from(w);
+    let passes = opts.passes.max(1);
+    let (scene, used) = wall(opts, 0, 0, 0, passes)?;
+    let pieces = scene
+        .composite
+        .as_ref()
+        .map(|c| c.pieces.clone())
+        .unwrap_or_default();
+    let mut shots = Vec::new();
+    let mut surveys = Vec::new();
+    for pass in 0..passes {
+        let (closer, max_roll): (f64, f64) = if pass == 0 { (1.0, 3.0) } else { (0.8, 8.0) };
+        let distance = focal * closer;
+        let (fw, fh) = (f64::from(w) * closer, f64::from(h) * closer);
+        let year = YEAR0 + pass as i32;
+        let mut names = Vec::new();
+        for &[px, py, pw, ph] in &pieces {
+            let xs = line_of_shots(f64::from(px), f64::from(pw), fw, opts.forward_overlap);
+            let ys = line_of_shots(f64::from(py), f64::from(ph), fh, opts.side_overlap);
+            let (jx, jy) = (0.05 * fw, 0.05 * fh);
+            for (r, &y) in ys.iter().enumerate() {
+                for k in 0..xs.len() {
+                    let x = if r % 2 == 0 { xs[k] } else { xs[xs.len() - 1 - k] };
+                    let view = View {
+                        target: (x + rng.gen_range(-jx..jx), y + rng.gen_range(-jy..jy)),
+                        distance: distance * rng.gen_range(0.94..1.06),
+                        tilt: rng.gen_range(0.0..3f64.to_radians()),
+                        azimuth: rng.gen_range(0.0..std::f64::consts::TAU),
+                        roll: rng.gen_range(-max_roll.to_radians()..max_roll.to_radians()),
+                    };
+                    let camera = Camera::look_at(w, h, focal, view);
+                    if shows_photo(&scene, &camera) < MIN_SHOWN {
+                        continue;
+                    }
+                    let i = names.len();
+                    let file_name = format!("pass{}_{:04}.jpg", pass + 1, i + 1);
+                    names.push(file_name.clone());
+                    shots.push(Shot {
+                        file_name,
+                        year: pass,
+                        camera,
+                        effects: effects(rng, Mode::Uav, pass),
+                        captured: format!(
+                            "{year}:05:01 {:02}:{:02}:{:02}",
+                            10 + i * 2 / 3600,
+                            (i * 2 / 60) % 60,
+                            (i * 2) % 60
+                        ),
+                    });
+                }
+            }
+        }
+        surveys.push(SurveyPlan {
+            name: format!("UAV pass {year}"),
+            captured_on: format!("{year}-05-01"),
+            source: "uav".into(),
+            photos: names,
+        });
+    }
+    Ok((scene, used, shots, surveys))
+}
+
 fn plan_manual(opts: &Options, rng: &mut StdRng) -> anyhow::Result<Planned> {
+    anyhow::ensure!(
+        opts.layout == Layout::Grid && opts.passes <= 1,
+        "hand-held surveys take a grid wall and one pass each year (--layout grid, --passes 1)"
+    );
     let (w, h) = (opts.width, opts.height);
     let focal = 1.25 * f64::from(w);
     let years = opts.years.max(1);
@@ -574,6 +709,8 @@ mod tests {
             source: vec![],
             source_root: PathBuf::new(),
             source_mm_per_px: 1.0,
+            layout: Layout::Grid,
+            passes: 1,
         }
     }
 
@@ -658,24 +795,23 @@ mod tests {
         out
     }
 
-    #[test]
-    fn a_wall_from_source_photos_keeps_their_cracks() {
-        // Source photos: grey concrete with one dark crack each, its mask beside it.
+    /// `n` source photos `w`×`h`: grey concrete with one dark crack each, its mask beside it.
+    fn source_photos(n: u32, w: u32, h: u32) -> tempfile::TempDir {
         let src = tempfile::tempdir().unwrap();
         std::fs::create_dir_all(src.path().join("img")).unwrap();
         std::fs::create_dir_all(src.path().join("masks")).unwrap();
-        for k in 0..12u32 {
-            let row = 20 + 7 * k;
-            let photo = image::RgbImage::from_fn(160, 120, |x, y| {
+        for k in 0..n {
+            let row = 20 + (7 * k) % (h - 40);
+            let photo = image::RgbImage::from_fn(w, h, |x, y| {
                 let v = 150 + ((x * 7 + y * 13 + k) % 23) as u8;
-                if y.abs_diff(row) <= 1 && (20..140).contains(&x) {
+                if y.abs_diff(row) <= 1 && (20..w - 20).contains(&x) {
                     image::Rgb([40, 40, 40])
                 } else {
                     image::Rgb([v, v, v])
                 }
             });
-            let mask = image::GrayImage::from_fn(160, 120, |x, y| {
-                image::Luma([if y.abs_diff(row) <= 1 && (20..140).contains(&x) {
+            let mask = image::GrayImage::from_fn(w, h, |x, y| {
+                image::Luma([if y.abs_diff(row) <= 1 && (20..w - 20).contains(&x) {
                     255
                 } else {
                     0
@@ -687,6 +823,12 @@ mod tests {
             mask.save(src.path().join(format!("masks/s{k}.png")))
                 .unwrap();
         }
+        src
+    }
+
+    #[test]
+    fn a_wall_from_source_photos_keeps_their_cracks() {
+        let src = source_photos(12, 160, 120);
         let dir = tempfile::tempdir().unwrap();
         let mut opts = small(Mode::Uav, dir.path());
         opts.source = vec![src.path().to_path_buf()];
@@ -706,6 +848,69 @@ mod tests {
             contrast.iter().all(|&c| c > 40.0),
             "crack masks off the cracks: {contrast:?}"
         );
+    }
+
+    #[test]
+    fn passes_over_photos_laid_as_shot_link_their_cracks_across_years() {
+        let src = source_photos(2, 500, 400);
+        let dir = tempfile::tempdir().unwrap();
+        let mut opts = small(Mode::Uav, dir.path());
+        opts.source = vec![src.path().to_path_buf()];
+        opts.layout = Layout::Native;
+        opts.passes = 2;
+        let summary = run(&opts).unwrap();
+        let plan: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.path().join("surveys.json")).unwrap())
+                .unwrap();
+        // Nothing resized: the wall keeps the sources' own scale.
+        assert_eq!(plan["source"]["scale"], 1.0);
+        assert_eq!(plan["mm_per_px"], 1.0);
+        let surveys = plan["surveys"].as_array().unwrap();
+        assert_eq!(surveys.len(), 2);
+        assert_eq!(surveys[0]["captured_on"], "2024-05-01");
+        assert_eq!(surveys[1]["captured_on"], "2025-05-01");
+        // A 500×400 photo under a 320×240 footprint: 3×3 shots at 0.7 / 0.6 overlap in pass 1;
+        // 1.25x closer (256×192) in pass 2: 5×4.
+        let counts: Vec<usize> = surveys
+            .iter()
+            .map(|s| s["photos"].as_array().unwrap().len())
+            .collect();
+        assert_eq!(counts, [2 * 9, 2 * 20], "{summary:?}");
+        let truth: CocoFile =
+            serde_json::from_slice(&std::fs::read(dir.path().join("truth.json")).unwrap())
+                .unwrap();
+        let pass_of = |image_id: i64| {
+            let name = &truth.images[image_id as usize - 1].file_name;
+            name.split('_').next().unwrap().to_string()
+        };
+        let by_id: HashMap<i64, &CocoAnnotation> =
+            truth.annotations.iter().map(|a| (a.id, a)).collect();
+        // The same crack links photos of the two passes: defect pairs across the years.
+        let across = truth
+            .defect_pairs
+            .as_ref()
+            .unwrap()
+            .iter()
+            .filter(|(a, b)| pass_of(by_id[a].image_id) != pass_of(by_id[b].image_id))
+            .count();
+        assert!(across > 0, "no defect pair across the passes: {summary:?}");
+        let cracks: BTreeSet<i64> = truth
+            .annotations
+            .iter()
+            .filter(|a| a.category_id == CRACK)
+            .filter_map(|a| a.defect_id)
+            .collect();
+        assert_eq!(cracks.len(), 2, "one crack per source photo");
+        // Every crack annotation lies on dark crack pixels of its photo.
+        let contrast = crack_contrast(dir.path());
+        assert!(contrast.iter().all(|&c| c > 40.0), "{contrast:?}");
+        // A grid wall cannot take passes, nor a hand-held survey a native wall.
+        opts.layout = Layout::Grid;
+        assert!(run(&opts).is_err());
+        opts.layout = Layout::Native;
+        opts.passes = 1;
+        opts.mode = Mode::Manual;
+        assert!(run(&opts).is_err());
     }
 
     #[test]

@@ -1,7 +1,8 @@
 //! A wall composed from real photos with crack masks (`trestle simulate --source`): the photos
 //! are laid out in a grid, each resized to cover its cell, with linearly blended seams; their
 //! crack masks become crack instances (connected components, gaps of up to 2 px bridged), each
-//! one physical defect of the wall.
+//! one physical defect of the wall. Or ([`pack`]) the photos are laid side by side at their own
+//! scale, uncropped, on a plain ground: drone passes over real photos as they were shot.
 //!
 //! A source folder is searched recursively for photos that have a mask twin: a file of the same
 //! stem in a sibling folder whose name contains `mask` or `lab` (uav75's `train_img`/`train_lab`,
@@ -20,6 +21,9 @@ pub struct SourcePhoto {
     pub name: String,
     pub image: RgbImage,
     pub cracks: GrayImage,
+    /// Where the photo has pixels (255), for a photo with transparent parts (a mosaic of
+    /// tiles, say); `None`: all of it.
+    pub covered: Option<GrayImage>,
 }
 
 /// Cracks smaller than this (composed surface pixels) are dropped: not a defect anyone reports.
@@ -136,9 +140,14 @@ pub fn find(dirs: &[PathBuf], root: &Path) -> anyhow::Result<Vec<(PathBuf, PathB
 }
 
 pub fn load(photo: &Path, mask: &Path) -> anyhow::Result<SourcePhoto> {
-    let image = image::open(photo)
-        .with_context(|| format!("decoding {}", photo.display()))?
-        .to_rgb8();
+    let decoded = image::open(photo).with_context(|| format!("decoding {}", photo.display()))?;
+    let covered = decoded.color().has_alpha().then(|| {
+        let rgba = decoded.to_rgba8();
+        GrayImage::from_fn(rgba.width(), rgba.height(), |x, y| {
+            image::Luma([if rgba.get_pixel(x, y)[3] >= 128 { 255 } else { 0 }])
+        })
+    });
+    let image = decoded.to_rgb8();
     let raw = image::open(mask)
         .with_context(|| format!("decoding {}", mask.display()))?
         .to_rgb8();
@@ -161,6 +170,7 @@ pub fn load(photo: &Path, mask: &Path) -> anyhow::Result<SourcePhoto> {
         name: photo.display().to_string(),
         image,
         cracks,
+        covered,
     })
 }
 
@@ -171,11 +181,24 @@ pub struct Composite {
     /// How much the sources were enlarged (below 1: reduced) to fill the wall.
     pub scale: f64,
     pub sources_used: usize,
+    /// Where each source photo lies on the wall (packed walls only): `[x, y, width, height]`.
+    pub pieces: Vec<[u32; 4]>,
+    /// Packed walls: which pixels show a photo (not the plain ground). Empty: every pixel.
+    pub covered: Vec<bool>,
 }
 
 impl Composite {
     pub fn label(&self, x: u32, y: u32) -> u16 {
         self.labels[(y as usize) * self.image.width() as usize + x as usize]
+    }
+
+    /// Whether the wall pixel shows a photo (false off the wall and on a packed wall's ground).
+    pub fn shows_photo(&self, x: f64, y: f64) -> bool {
+        let (w, h) = self.image.dimensions();
+        if !(x >= 0.0 && y >= 0.0 && x < f64::from(w) && y < f64::from(h)) {
+            return false;
+        }
+        self.covered.is_empty() || self.covered[y as usize * w as usize + x as usize]
     }
 }
 
@@ -284,6 +307,86 @@ pub fn compose(
         labels,
         scale: f64::from(side) / mean_short,
         sources_used: used,
+        pieces: Vec::new(),
+        covered: Vec::new(),
+    })
+}
+
+/// Lays `sources` side by side at their own scale, uncropped, in shelves (tallest first), `gap`
+/// px apart and from the edges, on a plain ground of their mean colour: nothing is resized, so
+/// a drone pass over the wall sees each photo's cracks as the photo shows them. A photo's
+/// transparent parts get the ground too.
+pub fn pack(mut sources: Vec<SourcePhoto>, gap: u32) -> anyhow::Result<Composite> {
+    anyhow::ensure!(!sources.is_empty(), "no source photos");
+    sources.sort_by(|a, b| {
+        b.image
+            .height()
+            .cmp(&a.image.height())
+            .then_with(|| a.name.cmp(&b.name))
+    });
+    let area: f64 = sources
+        .iter()
+        .map(|s| f64::from(s.image.width()) * f64::from(s.image.height()))
+        .sum();
+    let widest = sources.iter().map(|s| s.image.width()).max().unwrap_or(1);
+    // Shelves about as wide as the packed wall is tall.
+    let shelf = widest.max((area * 1.5).sqrt() as u32);
+    let mut pieces = Vec::with_capacity(sources.len());
+    let (mut x, mut y, mut row_h, mut width) = (gap, gap, 0u32, 0u32);
+    for s in &sources {
+        let (w, h) = s.image.dimensions();
+        if x > gap && x + w > gap + shelf {
+            x = gap;
+            y += row_h + gap;
+            row_h = 0;
+        }
+        pieces.push([x, y, w, h]);
+        x += w + gap;
+        width = width.max(x);
+        row_h = row_h.max(h);
+    }
+    let height = y + row_h + gap;
+    anyhow::ensure!(
+        u64::from(width) * u64::from(height) <= 400_000_000,
+        "the packed wall would be {width}×{height} px"
+    );
+    let mut sum = [0f64; 3];
+    let mut n = 0f64;
+    let shows = |s: &SourcePhoto, x: u32, y: u32| s.covered.as_ref().is_none_or(|c| c.get_pixel(x, y)[0] > 0);
+    for s in &sources {
+        for (x, y, p) in s.image.enumerate_pixels() {
+            if shows(s, x, y) {
+                for c in 0..3 {
+                    sum[c] += f64::from(p[c]);
+                }
+                n += 1.0;
+            }
+        }
+    }
+    anyhow::ensure!(n > 0.0, "the source photos are all transparent");
+    let ground = image::Rgb(sum.map(|v| (v / n).round() as u8));
+    let mut image = RgbImage::from_pixel(width, height, ground);
+    let mut crack = vec![false; width as usize * height as usize];
+    let mut covered = vec![false; width as usize * height as usize];
+    for (s, &[px, py, _, _]) in sources.iter().zip(&pieces) {
+        for (x, y, p) in s.image.enumerate_pixels() {
+            if !shows(s, x, y) {
+                continue;
+            }
+            let i = (py + y) as usize * width as usize + (px + x) as usize;
+            image.put_pixel(px + x, py + y, *p);
+            covered[i] = true;
+            crack[i] = s.cracks.get_pixel(x, y)[0] >= 128;
+        }
+    }
+    let labels = components(&crack, width, height)?;
+    Ok(Composite {
+        image,
+        labels,
+        scale: 1.0,
+        sources_used: sources.len(),
+        pieces,
+        covered,
     })
 }
 
@@ -390,6 +493,7 @@ mod tests {
             name: name.into(),
             image,
             cracks,
+            covered: None,
         }
     }
 
@@ -427,6 +531,69 @@ mod tests {
         let cells = crack_cells(&c.labels, 200);
         assert_eq!(cells.len(), 3);
         assert!(cells.iter().all(|c| c.len() >= 10));
+    }
+
+    #[test]
+    fn a_packed_wall_keeps_each_photo_whole_and_at_its_scale() {
+        let mut sources = vec![
+            source("a", 180, Some(40)),
+            source("b", 210, None),
+            source("c", 150, Some(20)),
+        ];
+        // b's left half is transparent (no pixels there): it gets the ground.
+        sources[1].covered = Some(GrayImage::from_fn(100, 80, |x, _| {
+            image::Luma([if x < 50 { 0 } else { 255 }])
+        }));
+        let c = pack(sources, 50).unwrap();
+        assert_eq!(c.sources_used, 3);
+        assert_eq!(c.pieces.len(), 3);
+        // Each piece is the 100×80 source, uncropped, inside the wall and apart from the others.
+        for (i, p) in c.pieces.iter().enumerate() {
+            assert_eq!((p[2], p[3]), (100, 80));
+            assert!(p[0] >= 50 && p[1] >= 50);
+            assert!(p[0] + p[2] + 50 <= c.image.width() && p[1] + p[3] + 50 <= c.image.height());
+            for q in &c.pieces[i + 1..] {
+                let apart = p[0] + p[2] <= q[0]
+                    || q[0] + q[2] <= p[0]
+                    || p[1] + p[3] <= q[1]
+                    || q[1] + q[3] <= p[1];
+                assert!(apart, "{p:?} overlaps {q:?}");
+            }
+        }
+        // Source pixels land unchanged: the crack row of each cracked photo is black, at its
+        // own row, and labelled; the ground between pieces carries no crack.
+        let shades: Vec<u8> = c
+            .pieces
+            .iter()
+            .map(|p| c.image.get_pixel(p[0] + 60, p[1] + 5)[0])
+            .collect();
+        let mut sorted = shades.clone();
+        sorted.sort_unstable();
+        assert_eq!(sorted, [150, 180, 210]);
+        for (p, shade) in c.pieces.iter().zip(&shades) {
+            let row = match shade {
+                180 => Some(40),
+                150 => Some(20),
+                _ => None,
+            };
+            if let Some(r) = row {
+                assert_eq!(c.image.get_pixel(p[0] + 50, p[1] + r)[0], 0);
+                assert!(c.label(p[0] + 50, p[1] + r) > 0);
+                assert_eq!(c.label(p[0] + 5, p[1] + r), 0, "the mask starts at x = 10");
+            }
+        }
+        let ids: std::collections::BTreeSet<u16> =
+            c.labels.iter().copied().filter(|&l| l > 0).collect();
+        assert_eq!(ids.len(), 2);
+        assert_eq!(c.label(10, 10), 0);
+        // The ground is the mean of the pixels shown, and b's transparent half is ground.
+        let b = c.pieces[shades.iter().position(|&s| s == 210).unwrap()];
+        let ground = c.image.get_pixel(10, 10)[0];
+        assert!((160..=185).contains(&ground), "ground {ground}");
+        assert_eq!(c.image.get_pixel(b[0] + 10, b[1] + 10)[0], ground);
+        assert!(!c.shows_photo(f64::from(b[0] + 10), f64::from(b[1] + 10)));
+        assert!(c.shows_photo(f64::from(b[0] + 60), f64::from(b[1] + 10)));
+        assert!(!c.shows_photo(10.0, 10.0) && !c.shows_photo(-1.0, 5.0));
     }
 
     #[test]

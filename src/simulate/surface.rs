@@ -131,7 +131,32 @@ impl Scene {
         seed: u64,
     ) -> anyhow::Result<Self> {
         let mut rng = StdRng::seed_from_u64(seed);
-        let mut composite = source::compose(sources, width, height, &mut rng)?;
+        let composite = source::compose(sources, width, height, &mut rng)?;
+        Ok(Self::of_composite(composite, years, source_mm_per_px, rng, seed))
+    }
+
+    /// The real photos laid side by side at their own scale ([`source::pack`]), `gap` px apart.
+    pub fn packed(
+        sources: Vec<SourcePhoto>,
+        gap: u32,
+        years: usize,
+        source_mm_per_px: f64,
+        seed: u64,
+    ) -> anyhow::Result<Self> {
+        let composite = source::pack(sources, gap)?;
+        let rng = StdRng::seed_from_u64(seed);
+        Ok(Self::of_composite(composite, years, source_mm_per_px, rng, seed))
+    }
+
+    /// The wall of a composite: its cracks, and rulers laid beside some of them.
+    fn of_composite(
+        mut composite: Composite,
+        years: usize,
+        source_mm_per_px: f64,
+        mut rng: StdRng,
+        seed: u64,
+    ) -> Self {
+        let (width, height) = composite.image.dimensions();
         let cells = source::crack_cells(&composite.labels, width);
         let mut cracks: Vec<Crack> = cells
             .into_iter()
@@ -164,7 +189,7 @@ impl Scene {
                 _ => false,
             }
         });
-        Ok(Self {
+        Self {
             width,
             height,
             mm_per_px: source_mm_per_px / composite.scale,
@@ -173,7 +198,7 @@ impl Scene {
             joint_spacing: 0,
             seed,
             composite: Some(composite),
-        })
+        }
     }
 }
 
