@@ -8,16 +8,15 @@ third says whether its labels do:
 
 1. Geometry: SIFT (the 3000 strongest, and as many again on each photo enlarged 2x so that a
    2.5x zoom still finds enough small features), mutual nearest neighbours (FLANN, 4 trees, 64
-   checks) passing Lowe's ratio 0.8, then a MAGSAC
-   homography with at least MIN_INLIERS inliers; its scale within 1/4..4 and its perspective
-   mild.
+   checks) passing Lowe's ratio 0.8, then a MAGSAC homography with at least MIN_INLIERS
+   inliers; its scale within 1/4..4 and its perspective mild.
 2. Pixels: the zero-mean normalised cross-correlation of one photo warped onto the other, over
    their overlap, at least MIN_ZNCC (unrelated planking scores near 0.1-0.3, true overlaps
    above 0.8).
 3. Labels (`labels_agree`, not a condition): where the overlap holds labelled crack in either
    photo, at least MIN_AGREE of each photo's crack pixels lie within TOL px (in the other
-   photo's pixels) of the other's. Where they disagree, one annotator left a crack out; `build`
-   links only crack components that agree, so such a pair is an overlap without defect pairs.
+   photo's pixels) of the other's. Where they disagree, one annotator left a crack out; the
+   bench links only cracks that agree, so such a pair may be an overlap without defect pairs.
 
     python3 models/training/uav75_pairs.py search --data ../shared/data \
         --out docs/bench/uav75-pairs.json
