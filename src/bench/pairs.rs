@@ -304,8 +304,7 @@ mod tests {
         let (photos, defects, overlaps) = prepare(&file, root.path(), out.path()).unwrap();
         assert_eq!((photos, defects, overlaps), (3, 1, 1));
         let truth: CocoFile =
-            serde_json::from_slice(&std::fs::read(out.path().join("truth.json")).unwrap())
-                .unwrap();
+            serde_json::from_slice(&std::fs::read(out.path().join("truth.json")).unwrap()).unwrap();
         // Four labelled cracks (planking is not one), each its labelled pixels.
         assert_eq!(truth.annotations.len(), 4);
         let row_of = |a: &CocoAnnotation| a.bbox.unwrap()[1] as u32;
@@ -323,13 +322,20 @@ mod tests {
             .iter()
             .map(|a| a.defect_id.unwrap())
             .collect();
-        assert_eq!(ids.len(), 3, "a's other crack and c's are defects of their own");
+        assert_eq!(
+            ids.len(),
+            3,
+            "a's other crack and c's are defects of their own"
+        );
         assert_eq!(truth.defect_pairs, Some(vec![(a90.id, b50.id)]));
         let overlaps: OverlapTruth =
             serde_json::from_slice(&std::fs::read(out.path().join("overlaps.json")).unwrap())
                 .unwrap();
         assert_eq!(overlaps.pairs.len(), 1);
-        assert_eq!((overlaps.pairs[0].a.as_str(), overlaps.pairs[0].b.as_str()), ("a.jpg", "b.jpg"));
+        assert_eq!(
+            (overlaps.pairs[0].a.as_str(), overlaps.pairs[0].b.as_str()),
+            ("a.jpg", "b.jpg")
+        );
         assert!(out.path().join("photos/c.jpg").exists());
 
         // Moved 10 px more, a's crack misses b's by more than the tolerance: no defect pair.

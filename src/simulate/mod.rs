@@ -180,23 +180,12 @@ fn wall(
         .iter()
         .map(|(photo, mask)| source::load(photo, mask))
         .collect::<anyhow::Result<Vec<_>>>()?;
-    let scene = match opts.layout {
-        Layout::Grid => Scene::compose(
-            width,
-            height,
-            photos,
-            years,
-            opts.source_mm_per_px,
-            opts.seed,
-        )?,
-        Layout::Native => Scene::packed(
-            photos,
-            opts.width / 2,
-            years,
-            opts.source_mm_per_px,
-            opts.seed,
-        )?,
+    let mut rng = StdRng::seed_from_u64(opts.seed);
+    let composite = match opts.layout {
+        Layout::Grid => source::compose(photos, width, height, &mut rng)?,
+        Layout::Native => source::pack(photos, opts.width / 2)?,
     };
+    let scene = Scene::of_composite(composite, years, opts.source_mm_per_px, rng, opts.seed);
     let used = scene.composite.as_ref().map(|c| SourceUsed {
         folders: opts
             .source
@@ -312,7 +301,10 @@ fn shows_photo(scene: &Scene, camera: &Camera) -> f64 {
     let mut on = 0;
     for j in 0..12 {
         for i in 0..16 {
-            let (x, y) = ((f64::from(i) + 0.5) * w / 16.0, (f64::from(j) + 0.5) * h / 12.0);
+            let (x, y) = (
+                (f64::from(i) + 0.5) * w / 16.0,
+                (f64::from(j) + 0.5) * h / 12.0,
+            );
             on += usize::from(
                 apply(&to_surface, x, y).is_some_and(|(sx, sy)| composite.shows_photo(sx, sy)),
             );
@@ -348,7 +340,11 @@ fn plan_passes(opts: &Options, rng: &mut StdRng) -> anyhow::Result<Planned> {
             let (jx, jy) = (0.05 * fw, 0.05 * fh);
             for (r, &y) in ys.iter().enumerate() {
                 for k in 0..xs.len() {
-                    let x = if r % 2 == 0 { xs[k] } else { xs[xs.len() - 1 - k] };
+                    let x = if r % 2 == 0 {
+                        xs[k]
+                    } else {
+                        xs[xs.len() - 1 - k]
+                    };
                     let view = View {
                         target: (x + rng.gen_range(-jx..jx), y + rng.gen_range(-jy..jy)),
                         distance: distance * rng.gen_range(0.94..1.06),
@@ -877,8 +873,7 @@ mod tests {
             .collect();
         assert_eq!(counts, [2 * 9, 2 * 20], "{summary:?}");
         let truth: CocoFile =
-            serde_json::from_slice(&std::fs::read(dir.path().join("truth.json")).unwrap())
-                .unwrap();
+            serde_json::from_slice(&std::fs::read(dir.path().join("truth.json")).unwrap()).unwrap();
         let pass_of = |image_id: i64| {
             let name = &truth.images[image_id as usize - 1].file_name;
             name.split('_').next().unwrap().to_string()

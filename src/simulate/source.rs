@@ -144,7 +144,11 @@ pub fn load(photo: &Path, mask: &Path) -> anyhow::Result<SourcePhoto> {
     let covered = decoded.color().has_alpha().then(|| {
         let rgba = decoded.to_rgba8();
         GrayImage::from_fn(rgba.width(), rgba.height(), |x, y| {
-            image::Luma([if rgba.get_pixel(x, y)[3] >= 128 { 255 } else { 0 }])
+            image::Luma([if rgba.get_pixel(x, y)[3] >= 128 {
+                255
+            } else {
+                0
+            }])
         })
     });
     let image = decoded.to_rgb8();
@@ -352,7 +356,9 @@ pub fn pack(mut sources: Vec<SourcePhoto>, gap: u32) -> anyhow::Result<Composite
     );
     let mut sum = [0f64; 3];
     let mut n = 0f64;
-    let shows = |s: &SourcePhoto, x: u32, y: u32| s.covered.as_ref().is_none_or(|c| c.get_pixel(x, y)[0] > 0);
+    let shows = |s: &SourcePhoto, x: u32, y: u32| {
+        s.covered.as_ref().is_none_or(|c| c.get_pixel(x, y)[0] > 0)
+    };
     for s in &sources {
         for (x, y, p) in s.image.enumerate_pixels() {
             if shows(s, x, y) {

@@ -5,7 +5,7 @@ use image::{Rgb, RgbImage};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-use super::source::{self, Composite, SourcePhoto};
+use super::source::{self, Composite};
 
 pub struct Crack {
     pub defect_id: i64,
@@ -120,36 +120,10 @@ impl Scene {
         }
     }
 
-    /// A `width`×`height` wall composed from real photos and their crack masks, at
-    /// `source_mm_per_px` divided by the scale the sources were resized by.
-    pub fn compose(
-        width: u32,
-        height: u32,
-        sources: Vec<SourcePhoto>,
-        years: usize,
-        source_mm_per_px: f64,
-        seed: u64,
-    ) -> anyhow::Result<Self> {
-        let mut rng = StdRng::seed_from_u64(seed);
-        let composite = source::compose(sources, width, height, &mut rng)?;
-        Ok(Self::of_composite(composite, years, source_mm_per_px, rng, seed))
-    }
-
-    /// The real photos laid side by side at their own scale ([`source::pack`]), `gap` px apart.
-    pub fn packed(
-        sources: Vec<SourcePhoto>,
-        gap: u32,
-        years: usize,
-        source_mm_per_px: f64,
-        seed: u64,
-    ) -> anyhow::Result<Self> {
-        let composite = source::pack(sources, gap)?;
-        let rng = StdRng::seed_from_u64(seed);
-        Ok(Self::of_composite(composite, years, source_mm_per_px, rng, seed))
-    }
-
-    /// The wall of a composite: its cracks, and rulers laid beside some of them.
-    fn of_composite(
+    /// The wall of real photos and their crack masks composed by [`source::compose`] (with
+    /// `rng`, then seeded by `seed`) or [`source::pack`]: its cracks, and rulers laid beside
+    /// some of them; at `source_mm_per_px` divided by the scale the sources were resized by.
+    pub fn of_composite(
         mut composite: Composite,
         years: usize,
         source_mm_per_px: f64,

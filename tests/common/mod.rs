@@ -698,6 +698,8 @@ fn simulate_uav_listing(dir: &Path, photos: usize, seed: u64, min_overlap: f64) 
         source: vec![],
         source_root: std::path::PathBuf::new(),
         source_mm_per_px: 1.0,
+        layout: trestle::simulate::Layout::Grid,
+        passes: 1,
     };
     trestle::simulate::run(&options).unwrap();
 }
