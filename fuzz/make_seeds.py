@@ -120,5 +120,21 @@ coco = {
     ],
 }
 write("coco_import", "rle-and-polygon", json.dumps(coco))
+# Uncompressed RLE, as CVAT writes masks (iscrowd 1, `images/` prefix): valid; runs one pixel
+# short of the photo (422 invalid_mask); a negative run (400); iscrowd 2 (400).
+cvat = json.loads(json.dumps(coco))
+cvat["images"][0]["file_name"] = "images/a.jpg"
+cvat["annotations"] = [{"id": 9, "image_id": 1, "category_id": 1, "bbox": [10, 20, 20, 3],
+                        "area": 60, "iscrowd": 1, "segmentation": {"size": [48, 64], "counts": runs}}]
+write("coco_import", "uncompressed-rle", json.dumps(cvat))
+short = json.loads(json.dumps(cvat))
+short["annotations"][0]["segmentation"]["counts"] = runs[:-1] + [runs[-1] - 1]
+write("coco_import", "uncompressed-rle-short", json.dumps(short))
+negative = json.loads(json.dumps(cvat))
+negative["annotations"][0]["segmentation"]["counts"] = [runs[0], -5] + runs[2:]
+write("coco_import", "uncompressed-rle-negative", json.dumps(negative))
+crowd = json.loads(json.dumps(cvat))
+crowd["annotations"][0]["iscrowd"] = 2
+write("coco_import", "iscrowd-two", json.dumps(crowd))
 coco["annotations"] = []
 write("coco_import", "no-annotations", json.dumps(coco))

@@ -132,9 +132,17 @@ pub struct CocoAnnotation {
     pub defect_id: Option<i64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub score: Option<f64>,
+    /// COCO's crowd flag, 0 or 1. Imports keep it and the export gives it back. It does not keep
+    /// a region out of matching: labelling tools write 1 for every mask they export as RLE
+    /// (CVAT does), whatever it holds.
+    #[serde(default)]
+    pub iscrowd: u8,
 }
 
-/// COCO compressed RLE (`size` is `[height, width]`) or polygons (`[[x1, y1, x2, y2, …], …]`).
+/// Every form pycocotools reads: COCO compressed RLE (`counts` a string; `size` is
+/// `[height, width]`), uncompressed RLE (`counts` the run lengths as integers, column-major,
+/// starting with a run of zeros, summing to height × width), or polygons
+/// (`[[x1, y1, x2, y2, …], …]`, one list per part).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq, ToSchema)]
 #[serde(untagged)]
 pub enum Segmentation {
@@ -142,6 +150,11 @@ pub enum Segmentation {
         #[schema(schema_with = tuple_schemas::size)]
         size: [u32; 2],
         counts: String,
+    },
+    UncompressedRle {
+        #[schema(schema_with = tuple_schemas::size)]
+        size: [u32; 2],
+        counts: Vec<u64>,
     },
     Polygons(Vec<Vec<f64>>),
 }
@@ -250,25 +263,36 @@ impl Mask {
     }
 
     pub fn from_rle(size: [u32; 2], counts: &str) -> Result<Self, MaskError> {
+        let counts: Vec<u64> = decode_counts(counts)?.into_iter().map(u64::from).collect();
+        Mask::from_runs(size, &counts)
+    }
+
+    /// Decodes uncompressed COCO RLE: run lengths, column-major, starting with a run of zeros;
+    /// they must cover the `[height, width]` mask exactly.
+    pub fn from_runs(size: [u32; 2], counts: &[u64]) -> Result<Self, MaskError> {
         let [h, w] = size;
         let mut mask = Mask::new(w, h)?;
-        let counts = decode_counts(counts)?;
         let total = u64::from(w) * u64::from(h);
-        let sum: u64 = counts.iter().map(|&c| u64::from(c)).sum();
-        if sum != total {
-            return Err(MaskError::BadCounts(format!(
-                "runs cover {sum} pixels, the mask has {total}"
-            )));
-        }
+        let sum = counts
+            .iter()
+            .try_fold(0u64, |a, &c| a.checked_add(c))
+            .filter(|&s| s == total)
+            .ok_or_else(|| {
+                MaskError::BadCounts(format!(
+                    "runs cover {} pixels, the mask has {total}",
+                    counts.iter().fold(0u64, |a, &c| a.saturating_add(c))
+                ))
+            })?;
+        debug_assert_eq!(sum, total);
         let mut i = 0u64;
         for (n, &c) in counts.iter().enumerate() {
             if n % 2 == 1 {
-                for k in i..i + u64::from(c) {
+                for k in i..i + c {
                     let (x, y) = ((k / u64::from(h)) as u32, (k % u64::from(h)) as u32);
                     mask.set(x, y);
                 }
             }
-            i += u64::from(c);
+            i += c;
         }
         Ok(mask)
     }
@@ -328,15 +352,16 @@ impl Mask {
         height: u32,
     ) -> Result<Self, MaskError> {
         match seg {
-            Segmentation::Rle { size, counts } => {
-                if *size != [height, width] {
-                    return Err(MaskError::SizeMismatch {
-                        rle: *size,
-                        image: [height, width],
-                    });
-                }
-                Mask::from_rle(*size, counts)
+            Segmentation::Rle { size, .. } | Segmentation::UncompressedRle { size, .. }
+                if *size != [height, width] =>
+            {
+                Err(MaskError::SizeMismatch {
+                    rle: *size,
+                    image: [height, width],
+                })
             }
+            Segmentation::Rle { size, counts } => Mask::from_rle(*size, counts),
+            Segmentation::UncompressedRle { size, counts } => Mask::from_runs(*size, counts),
             Segmentation::Polygons(polys) => Mask::from_polygons(width, height, polys),
         }
     }

@@ -709,6 +709,7 @@ mod tests {
                     },
                     defect_id: defect,
                     score: None,
+                    iscrowd: 0,
                 }
             })
             .collect();

@@ -431,6 +431,7 @@ pub async fn export_asset(
             },
             defect_id: chain_of.get(&d.id).copied(),
             score: d.score,
+            iscrowd: u8::from(d.crowd),
         })
         .collect();
     let defect_matches = matches::defect_matches(pool, asset_id)

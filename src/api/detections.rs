@@ -52,6 +52,9 @@ pub struct Detection {
     pub length_mm: Option<f64>,
     /// `max_width_px` in millimetres, where the scale is known.
     pub max_width_mm: Option<f64>,
+    /// Imported with COCO `iscrowd: 1` (CVAT writes it for every mask): kept and exported
+    /// back as such, and matched and chained like any other detection.
+    pub crowd: bool,
 }
 
 #[derive(Debug, Serialize, ToSchema)]
@@ -76,14 +79,21 @@ pub struct ImportedAnnotation {
     pub category: String,
     pub segmentation: Segmentation,
     pub score: Option<f64>,
+    /// COCO's crowd flag, 0 or 1: kept, and given back by the export.
+    #[serde(default)]
+    pub iscrowd: u8,
 }
 
 #[derive(Debug, Serialize, ToSchema)]
 pub struct ImportResult {
     pub images_updated: usize,
     pub detections: usize,
-    /// File names in the COCO file that match no photo of the survey.
+    /// File names in the COCO file that match no photo of the survey, neither exactly nor by
+    /// their base name (without folders: `images/p.jpg` matches `p.jpg`).
     pub unmatched_file_names: Vec<String>,
+    /// File names that several photos of the survey answer to (photos may share a name):
+    /// not imported, since which photo is meant is unknown.
+    pub ambiguous_file_names: Vec<String>,
     /// The re-index task of each updated photo (matching and chains follow).
     pub tasks: Vec<TaskSummary>,
 }
@@ -113,6 +123,7 @@ pub fn to_dto(d: detections::Detection, chain_id: Option<i64>) -> Detection {
         max_width_px: d.width_px,
         mm_per_px: d.mm_per_px,
         model: d.model,
+        crowd: d.crowd,
     }
 }
 
@@ -139,7 +150,14 @@ fn detection(
     seg: &Segmentation,
     score: Option<f64>,
     external_id: Option<i64>,
+    iscrowd: u8,
 ) -> ApiResult<Option<NewDetection>> {
+    if iscrowd > 1 {
+        return Err(ApiError::new(
+            ErrorCode::InvalidParameter,
+            format!("annotation {external_id:?}: `iscrowd` is 0 or 1, not {iscrowd}"),
+        ));
+    }
     let (w, h) = images::oriented_size(image);
     let mask = Mask::from_segmentation(seg, w, h).map_err(|e| {
         ApiError::new(
@@ -170,6 +188,7 @@ fn detection(
         width_px: None,
         polygons: None,
         mm_per_px: None,
+        crowd: iscrowd == 1,
     }))
 }
 
@@ -216,11 +235,12 @@ pub async fn import_survey_detections(
 ) -> ApiResult<(StatusCode, Json<ImportResult>)> {
     let survey = visible_survey(&state, &caller, survey_id).await?;
     external_only(&survey)?;
-    let photos: HashMap<String, Image> = images::for_survey(&state.queue.pool, survey_id)
-        .await?
-        .into_iter()
-        .map(|i| (i.file_name.clone(), i))
-        .collect();
+    let survey_photos = images::for_survey(&state.queue.pool, survey_id).await?;
+    // Uploaded names are base names already (`clean_file_name`); two photos may share one.
+    let mut by_name: HashMap<&str, Vec<&Image>> = HashMap::new();
+    for i in &survey_photos {
+        by_name.entry(i.file_name.as_str()).or_default().push(i);
+    }
     let categories: HashMap<i64, String> = coco
         .categories
         .iter()
@@ -228,9 +248,25 @@ pub async fn import_survey_detections(
         .collect::<ApiResult<_>>()?;
     let mut by_image: HashMap<i64, (&Image, Vec<NewDetection>)> = HashMap::new();
     let mut unmatched = Vec::new();
+    let mut ambiguous = Vec::new();
     let mut coco_image: HashMap<i64, &Image> = HashMap::new();
     for img in &coco.images {
-        match photos.get(&img.file_name) {
+        // The exact name first; failing that, its base name (tools export `images/p.jpg`).
+        let base = super::images::clean_file_name(Some(&img.file_name));
+        let in_folder = img.file_name.contains(['/', '\\']);
+        let candidates = by_name
+            .get(img.file_name.as_str())
+            .or_else(|| in_folder.then(|| by_name.get(base.as_str())).flatten())
+            .map_or(&[][..], Vec::as_slice);
+        let found = match candidates {
+            [photo] => Some(*photo),
+            [] => None,
+            _ => {
+                ambiguous.push(img.file_name.clone());
+                continue;
+            }
+        };
+        match found {
             Some(photo) => {
                 let (w, h) = images::oriented_size(photo);
                 if (img.width, img.height) != (w, h) {
@@ -261,7 +297,14 @@ pub async fn import_survey_detections(
                 ),
             )
         })?;
-        if let Some(d) = detection(photo, class, &a.segmentation, a.score, Some(a.id))? {
+        if let Some(d) = detection(
+            photo,
+            class,
+            &a.segmentation,
+            a.score,
+            Some(a.id),
+            a.iscrowd,
+        )? {
             by_image
                 .get_mut(&photo.id)
                 .expect("every mapped image has an entry")
@@ -286,6 +329,7 @@ pub async fn import_survey_detections(
             images_updated: summaries.len(),
             detections: count,
             unmatched_file_names: unmatched,
+            ambiguous_file_names: ambiguous,
             tasks: summaries,
         }),
     ))
@@ -316,6 +360,7 @@ pub async fn put_image_detections(
             &a.segmentation,
             a.score,
             a.id,
+            a.iscrowd,
         )? {
             new.push(d);
         }

@@ -170,6 +170,7 @@ pub fn prepare(list: &Path, root: &Path, out: &Path) -> anyhow::Result<(usize, u
                 },
                 defect_id: None,
                 score: None,
+                iscrowd: 0,
             });
         }
         labels.push(l);

@@ -68,6 +68,7 @@ impl TaskHandler for Detect {
                                 serde_json::to_string(&f.polygons).expect("numbers serialise"),
                             ),
                             mm_per_px,
+                            crowd: false,
                         });
                     }
                 }

@@ -614,6 +614,7 @@ fn write_truth(
                 },
                 defect_id: seen.defect_id,
                 score: None,
+                iscrowd: 0,
             });
             if let Some(d) = seen.defect_id {
                 occurrences

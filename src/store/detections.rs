@@ -31,6 +31,8 @@ pub struct Detection {
     pub polygons: Option<String>,
     /// The photo's scale where a ruler gave one.
     pub mm_per_px: Option<f64>,
+    /// Imported with COCO `iscrowd: 1`; matched like any other, given back by the export.
+    pub crowd: bool,
 }
 
 pub struct NewDetection {
@@ -48,6 +50,7 @@ pub struct NewDetection {
     pub width_px: Option<f64>,
     pub polygons: Option<String>,
     pub mm_per_px: Option<f64>,
+    pub crowd: bool,
 }
 
 /// Replaces the photo's detections from `source`; matches and chain memberships of the old
@@ -70,8 +73,8 @@ pub async fn replace(
         let id: i64 = sqlx::query_scalar(
             "INSERT INTO detections (image_id, asset_id, class, score, bbox_x, bbox_y, bbox_w, bbox_h, area, rle,
                                      mask_width, mask_height, source, external_id, created_at, length_px,
-                                     model, width_px, polygons, mm_per_px)
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+                                     model, width_px, polygons, mm_per_px, crowd)
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
         )
         .bind(image_id)
         .bind(asset_id)
@@ -93,6 +96,7 @@ pub async fn replace(
         .bind(d.width_px)
         .bind(&d.polygons)
         .bind(d.mm_per_px)
+        .bind(d.crowd)
         .fetch_one(&mut **tx)
         .await?;
         ids.push(id);
