@@ -85,6 +85,10 @@ pub struct MatchingConfig {
     /// within `guided_radius_px` of where the placement puts it (working-resolution pixels).
     pub guided: bool,
     pub guided_radius_px: f64,
+    /// Retrieval in both directions: a photo is also matched with each earlier photo that
+    /// would now rank it among its own candidates (of a zoomed pair, one photo may rank the
+    /// other first while the other ranks it far down).
+    pub retrieval_both_ways: bool,
     /// A predicted pair that guided matching does not verify either is matched a third time:
     /// the photo is warped into the other's view by the prediction and described there, so a
     /// strong change of viewpoint or scale no longer changes the descriptors (then guided and
@@ -149,6 +153,7 @@ impl Default for MatchingConfig {
             flann_checks: 32,
             guided: true,
             guided_radius_px: 50.0,
+            retrieval_both_ways: true,
             rectify: true,
             retry_predicted: true,
             last_tries: true,

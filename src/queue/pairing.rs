@@ -1,7 +1,7 @@
 //! `match`: pairs a photo with the asset's other photos, verifies each pair geometrically and
 //! turns verified keypoint matches inside same-class detections into defect matches.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 
 use async_trait::async_trait;
 
@@ -84,7 +84,12 @@ struct Candidate {
     photo: PairedPhoto,
 }
 
-/// Retrieval: the earlier-indexed photos worth matching with `image`, with their scores.
+/// Retrieval: the earlier-indexed photos worth matching with `image`, with their scores. With
+/// `matching.retrieval_both_ways`, also each earlier photo that would choose `image` among all
+/// the photos it can see now. Retrieval is not symmetric: of a zoomed pair, one photo may rank
+/// the other first while the other ranks it far down (uav75's DSC00553 ranks its 1.5× close-up
+/// DSC00560b first, DSC00560b ranks DSC00553 20th), and an earlier photo chose before `image`
+/// existed.
 async fn choose(
     queue: &crate::queue::Queue,
     image: &images::Image,
@@ -93,13 +98,35 @@ async fn choose(
     let mut db = queue.pool.acquire().await?;
     let scorer = Scorer::load(&mut db, image.asset_id).await?;
     // Scores only for the photos that can be chosen; the survey gives the capture sequence.
-    let survey: Vec<Photo> = images::for_survey(&mut *db, image.survey_id)
-        .await?
-        .iter()
-        .map(place)
-        .collect();
+    let mut surveys: HashMap<i64, Vec<Photo>> = HashMap::new();
+    for survey in earlier.iter().chain([image]).map(|i| i.survey_id) {
+        if let std::collections::hash_map::Entry::Vacant(e) = surveys.entry(survey) {
+            let photos = images::for_survey(&mut *db, survey).await?;
+            e.insert(photos.iter().map(place).collect());
+        }
+    }
     let ranking = retrieval::ranking(&queue.config.matching);
-    Ok(scorer.choose(image, earlier, &survey, &ranking))
+    let mut chosen = scorer.choose(image, earlier, &surveys[&image.survey_id], &ranking);
+    if queue.config.matching.retrieval_both_ways {
+        let mut seen: Vec<images::Image> = earlier.to_vec();
+        seen.push(image.clone());
+        let picked: HashSet<i64> = chosen.iter().map(|s| s.image_id).collect();
+        let back: Vec<&images::Image> = earlier
+            .iter()
+            .filter(|a| !picked.contains(&a.id))
+            .filter(|a| {
+                let others: Vec<images::Image> =
+                    seen.iter().filter(|o| o.id != a.id).cloned().collect();
+                scorer
+                    .choose(a, &others, &surveys[&a.survey_id], &ranking)
+                    .iter()
+                    .any(|s| s.image_id == image.id)
+            })
+            .collect();
+        let owned: Vec<images::Image> = back.into_iter().cloned().collect();
+        chosen.extend(scorer.scores(image, &owned, ranking.alpha));
+    }
+    Ok(chosen)
 }
 
 /// A defect match found in a pair: (detection, image) at each end, votes, mask agreement and

@@ -1,0 +1,88 @@
+//! Retrieval on real zoomed pairs: uav75 train + val, whose true overlaps (docs/bench/uav75-pairs.json,
+//! verified homographies) include close-ups at 1.5–3.2×. Skipped with a message where
+//! ../shared/data is absent.
+
+mod common;
+
+use common::*;
+use trestle::coco::CocoFile;
+use trestle::eval::{overlap_score, OverlapTruth};
+
+/// The survey's verified overlaps as file-name pairs, and how many true ones they recall.
+async fn verified_overlaps(both_ways: bool) -> Option<(Vec<(String, String)>, usize, usize)> {
+    let data = repo().join("../shared/data");
+    if !data.join("uav75").is_dir() {
+        eprintln!("skipping: {} is absent", data.join("uav75").display());
+        return None;
+    }
+    let sim = tempfile::tempdir().unwrap();
+    trestle::bench::pairs::prepare(
+        &repo().join("docs/bench/uav75-pairs.json"),
+        &data,
+        sim.path(),
+    )
+    .unwrap();
+    let app = TestApp::start_with(|c| c.matching.retrieval_both_ways = both_ways).await;
+    let asset = app.new_asset("uav75").await;
+    let truth: CocoFile =
+        serde_json::from_slice(&std::fs::read(sim.path().join("truth.json")).unwrap()).unwrap();
+    let names: Vec<String> = truth.images.iter().map(|i| i.file_name.clone()).collect();
+    external_survey(&app, asset, sim.path(), &names, "2019-06-01").await;
+    let export: CocoFile =
+        serde_json::from_slice(&app.get(&format!("/v1/assets/{asset}/export")).await.body).unwrap();
+    let name: std::collections::HashMap<i64, &str> = export
+        .images
+        .iter()
+        .map(|i| (i.id, i.file_name.as_str()))
+        .collect();
+    let found: Vec<(String, String)> = export
+        .overlaps
+        .unwrap_or_default()
+        .iter()
+        .map(|(a, b)| (name[a].to_string(), name[b].to_string()))
+        .collect();
+    let overlaps: OverlapTruth =
+        serde_json::from_slice(&std::fs::read(sim.path().join("overlaps.json")).unwrap()).unwrap();
+    let score = overlap_score(
+        &overlaps,
+        found.iter().map(|(a, b)| (a.as_str(), b.as_str())),
+    );
+    Some((found, score.recalled, score.truth))
+}
+
+fn has(found: &[(String, String)], a: &str, b: &str) -> bool {
+    found
+        .iter()
+        .any(|(x, y)| (x == a && y == b) || (x == b && y == a))
+}
+
+#[tokio::test]
+async fn a_close_up_is_found_from_either_photo_of_a_real_zoomed_pair() {
+    let Some((found, recalled, truth)) = verified_overlaps(true).await else {
+        return;
+    };
+    // DSC00560b shows part of DSC00553 at 1.5× and of DSC00565 at 2×; indexed after them, it
+    // ranks neither among its 12 best, while each of them ranks it within theirs (DSC00553
+    // first): only the look back from the earlier photos finds these pairs.
+    // The true pairs up to 2.5×: 1.3×, 1.5×, 2× and 2.25×.
+    for (a, b) in [
+        ("train_DSC00553.jpg", "train_DSC00565.jpg"),
+        ("train_DSC00553.jpg", "val_DSC00560b.jpg"),
+        ("train_DSC00565.jpg", "val_DSC00560b.jpg"),
+        ("train_DSC00552b.jpg", "train_DSC00578.jpg"),
+    ] {
+        assert!(has(&found, a, b), "{a} and {b} not verified: {found:?}");
+    }
+    // And two of the five beyond 2.5×: 6 of the 9.
+    assert!(recalled >= 6, "{recalled} of {truth} true pairs verified");
+
+    // Looking from the new photo only, those pairs are never tried.
+    let Some((one_way, recalled_one_way, _)) = verified_overlaps(false).await else {
+        return;
+    };
+    assert!(!has(&one_way, "train_DSC00553.jpg", "val_DSC00560b.jpg"));
+    assert!(
+        recalled_one_way < recalled,
+        "{recalled_one_way} against {recalled}"
+    );
+}
