@@ -26,8 +26,18 @@ async fn verified_overlaps(both_ways: bool) -> Option<(Vec<(String, String)>, us
     let asset = app.new_asset("uav75").await;
     let truth: CocoFile =
         serde_json::from_slice(&std::fs::read(sim.path().join("truth.json")).unwrap()).unwrap();
-    let names: Vec<String> = truth.images.iter().map(|i| i.file_name.clone()).collect();
+    // DSC00560b comes last, in a survey of its own once the others are matched: the order in
+    // which it ranks DSC00553 20th and DSC00553 ranks it first (photos indexed side by side
+    // would otherwise come in either order).
+    let last = "val_DSC00560b.jpg".to_string();
+    let names: Vec<String> = truth
+        .images
+        .iter()
+        .map(|i| i.file_name.clone())
+        .filter(|n| *n != last)
+        .collect();
     external_survey(&app, asset, sim.path(), &names, "2019-06-01").await;
+    external_survey(&app, asset, sim.path(), &[last], "2019-06-02").await;
     let export: CocoFile =
         serde_json::from_slice(&app.get(&format!("/v1/assets/{asset}/export")).await.body).unwrap();
     let name: std::collections::HashMap<i64, &str> = export
@@ -76,7 +86,8 @@ async fn a_close_up_is_found_from_either_photo_of_a_real_zoomed_pair() {
     // And two of the five beyond 2.5×: 6 of the 9.
     assert!(recalled >= 6, "{recalled} of {truth} true pairs verified");
 
-    // Looking from the new photo only, those pairs are never tried.
+    // Looking from the new photo only, DSC00560b does not choose DSC00553, and the asset's pair
+    // budget is spent, so nothing tries the pair later.
     let Some((one_way, recalled_one_way, _)) = verified_overlaps(false).await else {
         return;
     };
