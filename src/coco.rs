@@ -273,17 +273,12 @@ impl Mask {
         let [h, w] = size;
         let mut mask = Mask::new(w, h)?;
         let total = u64::from(w) * u64::from(h);
-        let sum = counts
-            .iter()
-            .try_fold(0u64, |a, &c| a.checked_add(c))
-            .filter(|&s| s == total)
-            .ok_or_else(|| {
-                MaskError::BadCounts(format!(
-                    "runs cover {} pixels, the mask has {total}",
-                    counts.iter().fold(0u64, |a, &c| a.saturating_add(c))
-                ))
-            })?;
-        debug_assert_eq!(sum, total);
+        let sum = counts.iter().fold(0u64, |a, &c| a.saturating_add(c));
+        if sum != total {
+            return Err(MaskError::BadCounts(format!(
+                "runs cover {sum} pixels, the mask has {total}"
+            )));
+        }
         let mut i = 0u64;
         for (n, &c) in counts.iter().enumerate() {
             if n % 2 == 1 {

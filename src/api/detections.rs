@@ -252,11 +252,13 @@ pub async fn import_survey_detections(
     let mut coco_image: HashMap<i64, &Image> = HashMap::new();
     for img in &coco.images {
         // The exact name first; failing that, its base name (tools export `images/p.jpg`).
-        let base = super::images::clean_file_name(Some(&img.file_name));
-        let in_folder = img.file_name.contains(['/', '\\']);
         let candidates = by_name
             .get(img.file_name.as_str())
-            .or_else(|| in_folder.then(|| by_name.get(base.as_str())).flatten())
+            .or_else(|| {
+                let in_folder = img.file_name.contains(['/', '\\']);
+                let base = super::images::clean_file_name(Some(&img.file_name));
+                in_folder.then(|| by_name.get(base.as_str())).flatten()
+            })
             .map_or(&[][..], Vec::as_slice);
         let found = match candidates {
             [photo] => Some(*photo),

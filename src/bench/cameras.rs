@@ -12,7 +12,6 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use serde_json::json;
 
 use crate::coco::{CocoFile, CocoImage};
 use crate::eval::{OverlapPair, OverlapTruth};
@@ -188,11 +187,7 @@ pub fn prepare(root: &Path, out: &Path, min_overlap: f64) -> anyhow::Result<(usi
         "no scene (images/ beside gt_dense_cameras/) under {}",
         root.display()
     );
-    let photos_dir = out.join("photos");
-    if photos_dir.exists() {
-        std::fs::remove_dir_all(&photos_dir)?;
-    }
-    std::fs::create_dir_all(&photos_dir)?;
+    let photos_dir = super::fresh_photos_dir(out)?;
     let mut truth = CocoFile {
         categories: crate::coco::truth_categories(),
         ..CocoFile::default()
@@ -250,18 +245,13 @@ pub fn prepare(root: &Path, out: &Path, min_overlap: f64) -> anyhow::Result<(usi
             }
         }
     }
-    let plan = json!({
-        "mode": "cameras",
-        "surveys": [{
-            "name": "Strecha facades",
-            "captured_on": "2008-06-01",
-            "source": "manual",
-            "photos": truth.images.iter().map(|i| i.file_name.clone()).collect::<Vec<_>>(),
-        }],
-    });
-    std::fs::write(out.join("truth.json"), serde_json::to_vec(&truth)?)?;
-    std::fs::write(out.join("overlaps.json"), serde_json::to_vec(&overlaps)?)?;
-    std::fs::write(out.join("surveys.json"), serde_json::to_vec(&plan)?)?;
+    super::write_input(
+        out,
+        &truth,
+        &overlaps,
+        "cameras",
+        ("Strecha facades", "2008-06-01", "manual"),
+    )?;
     Ok((truth.images.len(), overlaps.pairs.len()))
 }
 

@@ -22,6 +22,40 @@ use crate::config::Config;
 use crate::eval::{evaluate, OverlapTruth, Report};
 use crate::Service;
 
+/// A bench input's `photos/` folder under `out`, emptied.
+pub(crate) fn fresh_photos_dir(out: &Path) -> std::io::Result<PathBuf> {
+    let dir = out.join("photos");
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir)?;
+    }
+    std::fs::create_dir_all(&dir)?;
+    Ok(dir)
+}
+
+/// Writes a bench input of real photos as `trestle simulate` would: truth.json, overlaps.json
+/// and surveys.json with one survey holding every photo of `truth`.
+pub(crate) fn write_input(
+    out: &Path,
+    truth: &CocoFile,
+    overlaps: &OverlapTruth,
+    mode: &str,
+    (name, captured_on, source): (&str, &str, &str),
+) -> anyhow::Result<()> {
+    let plan = json!({
+        "mode": mode,
+        "surveys": [{
+            "name": name,
+            "captured_on": captured_on,
+            "source": source,
+            "photos": truth.images.iter().map(|i| i.file_name.clone()).collect::<Vec<_>>(),
+        }],
+    });
+    std::fs::write(out.join("truth.json"), serde_json::to_vec(truth)?)?;
+    std::fs::write(out.join("overlaps.json"), serde_json::to_vec(overlaps)?)?;
+    std::fs::write(out.join("surveys.json"), serde_json::to_vec(&plan)?)?;
+    Ok(())
+}
+
 /// Where a bench survey's detections come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]

@@ -15,7 +15,6 @@ use std::path::Path;
 
 use anyhow::Context;
 use serde::Deserialize;
-use serde_json::json;
 
 use crate::coco::{CocoAnnotation, CocoFile, CocoImage, Mask, Segmentation};
 use crate::eval::{labelled_cracks, OverlapPair, OverlapTruth};
@@ -127,11 +126,7 @@ pub fn prepare(list: &Path, root: &Path, out: &Path) -> anyhow::Result<(usize, u
         &std::fs::read(list).with_context(|| format!("reading {}", list.display()))?,
     )
     .with_context(|| format!("{}: not a pair list", list.display()))?;
-    let photos_dir = out.join("photos");
-    if photos_dir.exists() {
-        std::fs::remove_dir_all(&photos_dir)?;
-    }
-    std::fs::create_dir_all(&photos_dir)?;
+    let photos_dir = super::fresh_photos_dir(out)?;
     let mut truth = CocoFile {
         categories: crate::coco::truth_categories(),
         ..CocoFile::default()
@@ -243,24 +238,20 @@ pub fn prepare(list: &Path, root: &Path, out: &Path) -> anyhow::Result<(usize, u
     pairs.sort_unstable();
     pairs.dedup();
     truth.defect_pairs = Some(pairs);
-    let plan = json!({
-        "mode": "pairs",
-        "surveys": [{
-            "name": "Real photos",
-            "captured_on": "2019-06-01",
-            "source": "uav",
-            "photos": truth.images.iter().map(|i| i.file_name.clone()).collect::<Vec<_>>(),
-        }],
-    });
-    std::fs::write(out.join("truth.json"), serde_json::to_vec(&truth)?)?;
-    std::fs::write(out.join("overlaps.json"), serde_json::to_vec(&overlaps)?)?;
-    std::fs::write(out.join("surveys.json"), serde_json::to_vec(&plan)?)?;
+    super::write_input(
+        out,
+        &truth,
+        &overlaps,
+        "pairs",
+        ("Real photos", "2019-06-01", "uav"),
+    )?;
     Ok((truth.images.len(), defects, overlaps.pairs.len()))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use serde_json::json;
 
     /// A 200×150 label with a crack (red 255) along each listed row, x 20..180, and planking
     /// (red 204) along row 140.

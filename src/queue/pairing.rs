@@ -111,20 +111,18 @@ async fn choose(
         let mut seen: Vec<images::Image> = earlier.to_vec();
         seen.push(image.clone());
         let picked: HashSet<i64> = chosen.iter().map(|s| s.image_id).collect();
-        let back: Vec<&images::Image> = earlier
+        let back: Vec<images::Image> = earlier
             .iter()
             .filter(|a| !picked.contains(&a.id))
             .filter(|a| {
-                let others: Vec<images::Image> =
-                    seen.iter().filter(|o| o.id != a.id).cloned().collect();
                 scorer
-                    .choose(a, &others, &surveys[&a.survey_id], &ranking)
+                    .choose(a, &seen, &surveys[&a.survey_id], &ranking)
                     .iter()
                     .any(|s| s.image_id == image.id)
             })
+            .cloned()
             .collect();
-        let owned: Vec<images::Image> = back.into_iter().cloned().collect();
-        chosen.extend(scorer.scores(image, &owned, ranking.alpha));
+        chosen.extend(scorer.scores(image, &back, ranking.alpha));
     }
     Ok(chosen)
 }

@@ -111,7 +111,8 @@ impl Scorer {
     }
 
     /// The photos of `others` chosen for `image` by `ranking`, in retrieval's order (the
-    /// likeliest to verify first), with their scores.
+    /// likeliest to verify first), with their scores. `image` itself, if among `others`, is
+    /// passed over.
     pub fn choose(
         &self,
         image: &images::Image,
@@ -119,7 +120,8 @@ impl Scorer {
         survey: &[Photo],
         ranking: &Ranking,
     ) -> Vec<Scores> {
-        let scored = self.score(image, others);
+        let mut scored = self.score(image, others);
+        scored.retain(|o| o.id != image.id);
         let keep = candidates(&place(image), &scored, survey, ranking);
         let by_id: HashMap<i64, &Photo> = scored.iter().map(|o| (o.id, o)).collect();
         keep.iter()
