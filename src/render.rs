@@ -11,6 +11,7 @@ use opencv::{core, imgcodecs, imgproc};
 use crate::coco::Mask;
 use crate::store::matches::PointPair;
 use crate::vision::decode;
+use crate::vision::geometry::{apply, Mat3};
 
 #[derive(Debug, thiserror::Error)]
 pub enum RenderError {
@@ -491,6 +492,9 @@ pub struct Cell {
     pub mask: Mask,
     pub class: String,
     pub caption: Vec<String>,
+    /// An earlier survey's occurrence (the index of its cell) and the homography from its
+    /// photo to this one: its outline is drawn faintly here, so growth shows.
+    pub earlier: Option<(usize, Mat3)>,
 }
 
 /// A defect match between two cells, with the keypoint matches that voted.
@@ -498,15 +502,27 @@ pub struct Link {
     pub a: usize,
     pub b: usize,
     pub points: Vec<PointPair>,
+    /// How many keypoint matches voted for it (`points` may hold fewer).
+    pub votes: i64,
+}
+
+/// What the chain view drew of the links.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Drawing {
+    /// Links drawn: those of the spanning tree between neighbouring cells.
+    pub links: usize,
+    /// Match lines drawn, at most [`LINES_PER_LINK`] per drawn link.
+    pub lines: usize,
 }
 
 const CELL: i32 = 360;
 const CAPTION: i32 = 46;
 const GAP: i32 = 8;
 const HEADER: i32 = 34;
+const FOOTER: i32 = 44;
 const COLUMNS: usize = 4;
 /// Lines drawn per defect match at most.
-const LINES_PER_LINK: usize = 15;
+pub const LINES_PER_LINK: usize = 15;
 
 /// The photo-pixel window shown for an occurrence: its box with a margin, kept in the photo.
 pub fn crop_window(mask: &Mask, photo_width: i32, photo_height: i32) -> Rect {
@@ -531,14 +547,98 @@ pub fn crop_window(mask: &Mask, photo_width: i32, photo_height: i32) -> Rect {
     )
 }
 
-/// The chain's occurrences side by side, cropped around the defect (at one scale where that
-/// leaves every crop readable), outlined, joined by the keypoint matches that voted.
-pub fn chain_view(title: &str, cells: &[Cell], links: &[Link], more: usize) -> Result<Mat> {
+/// An occurrence's crop (see [`crop_window`]) scaled to fit a `side`-pixel square and centred
+/// on it, its defect outlined: the chain's picture in a table.
+pub fn thumbnail(cell: &Cell, side: u32) -> Result<Mat> {
+    let win = cell.window;
+    let scale = f64::from(side) / f64::from(win.width.max(win.height).max(1));
+    let mut small = resized(&cell.crop, scale)?;
+    let contours = outlines(&cell.mask, win)?;
+    draw_shapes(
+        &mut small,
+        &[(
+            placed(
+                &contours,
+                (f64::from(win.x), f64::from(win.y)),
+                scale,
+                (0, 0),
+            ),
+            class_colour(&cell.class),
+        )],
+    )?;
+    let side = side as i32;
+    let mut square =
+        Mat::new_rows_cols_with_default(side, side, CV_8UC3, Scalar::new(40.0, 36.0, 32.0, 0.0))?;
+    let (w, h) = (small.cols().min(side), small.rows().min(side));
+    Mat::roi(&small, Rect::new(0, 0, w, h))?.copy_to(&mut Mat::roi_mut(
+        &mut square,
+        Rect::new((side - w) / 2, (side - h) / 2, w, h),
+    )?)?;
+    Ok(square)
+}
+
+/// Whether cells `a` and `b` sit side by side in the chain view's rows, or one above the other.
+fn neighbours(a: usize, b: usize) -> bool {
+    let (lo, hi) = (a.min(b), a.max(b));
+    (hi == lo + 1 && lo / COLUMNS == hi / COLUMNS) || hi == lo + COLUMNS
+}
+
+/// The links the chain view draws: a spanning tree (a forest where the matches leave the
+/// chain's shown cells apart) that takes links between neighbouring cells first, the most
+/// votes first, and then of the tree only the links between neighbours. Indices into `links`.
+pub fn drawn_links(cells: usize, links: &[Link]) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..links.len())
+        .filter(|&k| links[k].a < cells && links[k].b < cells && links[k].a != links[k].b)
+        .collect();
+    order.sort_by_key(|&k| {
+        let l = &links[k];
+        (
+            !neighbours(l.a, l.b),
+            std::cmp::Reverse(l.votes),
+            l.a.min(l.b),
+            k,
+        )
+    });
+    let mut parent: Vec<usize> = (0..cells).collect();
+    fn root(parent: &mut [usize], mut i: usize) -> usize {
+        while parent[i] != i {
+            parent[i] = parent[parent[i]];
+            i = parent[i];
+        }
+        i
+    }
+    let mut out = Vec::new();
+    for k in order {
+        let (ra, rb) = (root(&mut parent, links[k].a), root(&mut parent, links[k].b));
+        if ra == rb {
+            continue;
+        }
+        parent[ra] = rb;
+        if neighbours(links[k].a, links[k].b) {
+            out.push(k);
+        }
+    }
+    out.sort_unstable();
+    out
+}
+
+/// The chain's occurrences in rows, in the order given (capture order), each crop centred on
+/// its defect at one common scale (unless that would leave some crop under a third of its
+/// cell) and outlined, the earlier survey's outline faint where a homography places it, and a
+/// caption under each. Match lines, at most [`LINES_PER_LINK`] per link, join neighbouring
+/// cells only, along the spanning tree of [`drawn_links`], each drawn link tagged with its
+/// votes; a footer says what the lines are.
+pub fn chain_view(
+    title: &str,
+    cells: &[Cell],
+    links: &[Link],
+    more: usize,
+) -> Result<(Mat, Drawing)> {
     let n = cells.len().max(1);
     let cols = n.min(COLUMNS) as i32;
     let rows = n.div_ceil(COLUMNS) as i32;
-    let width = cols * CELL + (cols + 1) * GAP;
-    let height = HEADER + rows * (CELL + CAPTION + GAP) + GAP;
+    let width = (cols * CELL + (cols + 1) * GAP).max(640);
+    let height = HEADER + rows * (CELL + CAPTION + GAP) + GAP + FOOTER;
     let mut canvas = Mat::new_rows_cols_with_default(
         height,
         width,
@@ -563,9 +663,29 @@ pub fn chain_view(title: &str, cells: &[Cell], links: &[Link], more: usize) -> R
         } else {
             f64::from(CELL) / f64::from(win.width.max(win.height))
         };
-        // The outline is drawn on the crop, which then goes into its cell once.
+        // The outlines are drawn on the crop, which then goes into its cell once.
         let mut small = resized(&cell.crop, scale)?;
         let origin = (f64::from(win.x), f64::from(win.y));
+        if let Some((mask, h)) = cell
+            .earlier
+            .as_ref()
+            .and_then(|(j, h)| Some((&cells.get(*j)?.mask, h)))
+        {
+            // Thin white on a dark edge: visible on light and dark surfaces, under the outline
+            // of this occurrence.
+            let carried = carried_outline(mask, h, origin, scale)?;
+            for (colour, width) in [(Scalar::all(30.0), 3), (Scalar::all(245.0), 1)] {
+                imgproc::polylines(
+                    &mut small,
+                    &carried,
+                    true,
+                    colour,
+                    width,
+                    imgproc::LINE_AA,
+                    0,
+                )?;
+            }
+        }
         let contours = outlines(&cell.mask, *win)?;
         draw_shapes(
             &mut small,
@@ -597,14 +717,19 @@ pub fn chain_view(title: &str, cells: &[Cell], links: &[Link], more: usize) -> R
         }
         placement.push((*win, scale, (cx, cy), (small.cols(), small.rows())));
     }
-    // Match lines last, over every cell.
-    for (k, link) in links.iter().enumerate() {
+    // Match lines last, over the cells they join and the gap between them.
+    let drawn = drawn_links(cells.len(), links);
+    let mut drawing = Drawing { links: 0, lines: 0 };
+    let mut tags = Vec::new();
+    for (k, &l) in drawn.iter().enumerate() {
+        let link = &links[l];
         let (Some(pa), Some(pb)) = (placement.get(link.a), placement.get(link.b)) else {
             continue;
         };
         let colour = palette(k + 3);
         let step = link.points.len().div_ceil(LINES_PER_LINK).max(1);
-        for p in link.points.iter().step_by(step) {
+        let mut ends = Vec::new();
+        for p in link.points.iter().step_by(step).take(LINES_PER_LINK) {
             let to_canvas =
                 |(win, scale, at, size): &(Rect, f64, (i32, i32), (i32, i32)), x: f32, y: f32| {
                     let u = ((f64::from(x) - f64::from(win.x)) * scale).round() as i32;
@@ -616,7 +741,30 @@ pub fn chain_view(title: &str, cells: &[Cell], links: &[Link], more: usize) -> R
                 continue;
             };
             match_line(&mut canvas, a, b, colour)?;
+            ends.push((a, b));
+            drawing.lines += 1;
         }
+        drawing.links += 1;
+        // The votes, on the gap between the two cells, level with the lines.
+        let (ca, cb) = (cell_origin(link.a), cell_origin(link.b));
+        let at = if ca.1 == cb.1 {
+            let y = if ends.is_empty() {
+                ca.1 + CELL / 2
+            } else {
+                ends.iter().map(|(a, b)| (a.y + b.y) / 2).sum::<i32>() / ends.len() as i32
+            };
+            (ca.0.max(cb.0) - GAP / 2, y)
+        } else {
+            // One above the other: at the right end of the upper cell's caption, clear of its
+            // text.
+            let (w, _) = tag_size(&link.votes.to_string(), 0.45)?;
+            (ca.0 + CELL - w / 2 - 2, ca.1.min(cb.1) + CELL + CAPTION / 2)
+        };
+        tags.push((link.votes.to_string(), at, colour));
+    }
+    for (text, (x, y), colour) in &tags {
+        let (w, h) = tag_size(text, 0.45)?;
+        tag(&mut canvas, text, (x - w / 2, y - h / 2), *colour, 0.45)?;
     }
     let heading = if more > 0 {
         format!("{title}  (+{more} more not shown)")
@@ -624,7 +772,74 @@ pub fn chain_view(title: &str, cells: &[Cell], links: &[Link], more: usize) -> R
         title.to_string()
     };
     heading_line(&mut canvas, &heading)?;
-    Ok(canvas)
+    let matched = links
+        .iter()
+        .filter(|l| l.a < cells.len() && l.b < cells.len())
+        .count();
+    let footer = [
+        format!(
+            "Lines: up to {LINES_PER_LINK} of the keypoint matches that voted, on {} of {matched} matched pairs (a spanning tree, neighbours only); the tag counts the votes.",
+            drawing.links
+        ),
+        format!(
+            "Crops at {}{}",
+            if same { "one common scale" } else { "their own scales (one common scale would hide the smallest)" },
+            if cells.iter().any(|c| c.earlier.is_some()) {
+                "; thin white outline: an earlier survey's occurrence, placed by the photos' homography."
+            } else {
+                "."
+            }
+        ),
+    ];
+    for (k, line) in footer.iter().enumerate() {
+        imgproc::put_text(
+            &mut canvas,
+            line,
+            Point::new(GAP, height - FOOTER + 14 + 18 * k as i32),
+            FONT,
+            0.42,
+            Scalar::all(210.0),
+            1,
+            imgproc::LINE_AA,
+            false,
+        )?;
+    }
+    Ok((canvas, drawing))
+}
+
+/// The top-left corner of cell `i` in the chain view.
+fn cell_origin(i: usize) -> (i32, i32) {
+    let (col, row) = ((i % COLUMNS) as i32, (i / COLUMNS) as i32);
+    (
+        GAP + col * (CELL + GAP),
+        HEADER + row * (CELL + CAPTION + GAP),
+    )
+}
+
+/// The outline of `mask` (over its own photo) carried into another photo by `h`, then onto a
+/// crop of it at `origin`, scaled by `scale`.
+fn carried_outline(
+    mask: &Mask,
+    h: &Mat3,
+    origin: (f64, f64),
+    scale: f64,
+) -> Result<Vector<Vector<Point>>> {
+    let whole = Rect::new(0, 0, mask.width as i32, mask.height as i32);
+    let contours = outlines(mask, whole)?;
+    Ok(contours
+        .iter()
+        .map(|c| {
+            c.iter()
+                .filter_map(|p| apply(h, f64::from(p.x), f64::from(p.y)))
+                .map(|(x, y)| {
+                    Point::new(
+                        ((x - origin.0) * scale).round() as i32,
+                        ((y - origin.1) * scale).round() as i32,
+                    )
+                })
+                .collect()
+        })
+        .collect())
 }
 
 /// Two photos side by side at one height, joined by their inlier matches.
@@ -803,9 +1018,8 @@ mod tests {
         assert!(edge[2] > 200 && edge[0] < 100, "{edge:?}");
     }
 
-    #[test]
-    fn chain_view_lays_out_cells_and_draws_the_match_lines() {
-        let cells: Vec<Cell> = (0..2)
+    fn cells(n: usize) -> Vec<Cell> {
+        (0..n)
             .map(|_| {
                 let photo = grey(600, 400);
                 let mask = square(600, 400, 250, 150, 100);
@@ -816,17 +1030,40 @@ mod tests {
                     mask,
                     class: "crack".into(),
                     caption: vec!["2024-05-01".into(), "a.jpg".into()],
+                    earlier: None,
                 }
             })
-            .collect();
+            .collect()
+    }
+
+    #[test]
+    fn a_thumbnail_fits_its_square_and_outlines_the_defect() {
+        let cell = cells(1).remove(0);
+        let t = thumbnail(&cell, 120).unwrap();
+        assert_eq!((t.cols(), t.rows()), (120, 120));
+        // The square's left edge (photo x 250) is outlined in the crack colour.
+        let scale = 120.0 / f64::from(cell.window.width);
+        let x = ((250 - cell.window.x) as f64 * scale).round() as i32;
+        let edge = (x - 1..=x + 1)
+            .map(|x| pixel(&t, x, 60))
+            .max_by_key(|p| p[2])
+            .unwrap();
+        assert!(edge[2] > 180 && edge[0] < 120, "{edge:?}");
+        assert_eq!(pixel(&t, 2, 2), [128, 128, 128]);
+    }
+
+    #[test]
+    fn chain_view_lays_out_cells_and_draws_the_match_lines() {
         let link = Link {
             a: 0,
             b: 1,
             points: vec![[300.0, 200.0, 300.0, 200.0]],
+            votes: 1,
         };
-        let out = chain_view("chain 1", &cells, &[link], 0).unwrap();
+        let (out, drawing) = chain_view("chain 1", &cells(2), &[link], 0).unwrap();
+        assert_eq!(drawing, Drawing { links: 1, lines: 1 });
         assert_eq!(out.cols(), 2 * CELL + 3 * GAP);
-        assert_eq!(out.rows(), HEADER + CELL + CAPTION + 2 * GAP);
+        assert_eq!(out.rows(), HEADER + CELL + CAPTION + 2 * GAP + FOOTER);
         // The line between the two crops' centres crosses the gap between the cells.
         let gap_x = GAP + CELL + GAP / 2;
         let y = HEADER + CELL / 2;
@@ -834,6 +1071,92 @@ mod tests {
         assert_ne!(px, [32, 36, 40], "no match line across the gap");
         let png = encode(&out, Encoding::Png).unwrap();
         assert_eq!(&png[..4], b"\x89PNG");
+    }
+
+    #[test]
+    fn a_chain_of_twelve_draws_a_spanning_tree_between_neighbours_only() {
+        // Every occurrence matched with every other, 60 voting matches each.
+        let n = 12;
+        let mut links = Vec::new();
+        for a in 0..n {
+            for b in a + 1..n {
+                links.push(Link {
+                    a,
+                    b,
+                    points: (0..60)
+                        .map(|k| [260.0 + k as f32, 200.0, 260.0 + k as f32, 200.0])
+                        .collect(),
+                    votes: (60 + a + b) as i64,
+                });
+            }
+        }
+        let drawn = drawn_links(n, &links);
+        // A tree over the 12 cells (3 rows of 4, connected through neighbours): 11 links, each
+        // between cells side by side or one above the other.
+        assert_eq!(drawn.len(), n - 1);
+        for &k in &drawn {
+            let (a, b) = (links[k].a, links[k].b);
+            assert!(neighbours(a, b), "{a}-{b} are not neighbours");
+        }
+        let mut parent: Vec<usize> = (0..n).collect();
+        fn root(p: &mut [usize], mut i: usize) -> usize {
+            while p[i] != i {
+                i = p[i];
+            }
+            i
+        }
+        for &k in &drawn {
+            let (ra, rb) = (root(&mut parent, links[k].a), root(&mut parent, links[k].b));
+            assert_ne!(ra, rb, "a cycle in the drawn links");
+            parent[ra] = rb;
+        }
+        let (_, drawing) = chain_view("chain 2", &cells(n), &links, 0).unwrap();
+        assert_eq!(drawing.links, n - 1);
+        assert!(
+            drawing.lines <= (n - 1) * LINES_PER_LINK,
+            "{} lines for {} links",
+            drawing.lines,
+            drawing.links
+        );
+        assert!(drawing.lines >= n - 1, "{drawing:?}");
+        // Links between cells apart are left out even when no neighbour link joins them: two
+        // cells in different rows and columns.
+        let far = [Link {
+            a: 0,
+            b: 5,
+            points: vec![[300.0, 200.0, 300.0, 200.0]],
+            votes: 9,
+        }];
+        assert!(drawn_links(6, &far).is_empty());
+    }
+
+    #[test]
+    fn the_earlier_outline_is_drawn_where_the_homography_carries_it() {
+        let mut two = cells(2);
+        // The earlier occurrence: a square at x 230 in its own photo, carried 20 px left by the
+        // homography, to x 210 in the later photo, partly beside the later square (x 250).
+        two[0].mask = square(600, 400, 230, 150, 100);
+        two[0].window = crop_window(&two[0].mask, 600, 400);
+        let shift = [[1.0, 0.0, -20.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+        let (plain, _) = chain_view("c", &two, &[], 0).unwrap();
+        two[1].earlier = Some((0, shift));
+        let (out, _) = chain_view("c", &two, &[], 0).unwrap();
+        let differs = |x0: i32, y0: i32, w: i32, h: i32| {
+            (y0..y0 + h)
+                .flat_map(|y| (x0..x0 + w).map(move |x| (x, y)))
+                .filter(|&(x, y)| pixel(&plain, x, y) != pixel(&out, x, y))
+                .count()
+        };
+        // Only the second cell changes, and there along the carried square's outline.
+        assert_eq!(differs(GAP, HEADER, CELL, CELL), 0);
+        assert!(differs(GAP + CELL + GAP, HEADER, CELL, CELL) > 100);
+        // Its left edge, at photo x 210, is drawn white on the second crop.
+        let win = two[1].window;
+        let scale = f64::from(CELL) / f64::from(win.width.max(win.height));
+        let x = GAP + CELL + GAP + ((210 - win.x) as f64 * scale).round() as i32;
+        let y = HEADER + ((200 - win.y) as f64 * scale).round() as i32;
+        let edge = (x - 1..=x + 1).map(|x| pixel(&out, x, y)).max().unwrap();
+        assert!(edge.iter().all(|&c| c > 170), "{edge:?} at ({x}, {y})");
     }
 
     #[test]

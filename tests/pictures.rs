@@ -154,6 +154,18 @@ async fn chain_and_pair_views_are_cached_and_refuse_bad_requests() {
         .get(&format!("/v1/chains/{chain}/view.png?width=200"))
         .await;
     assert_eq!(decode(&small.body).width(), 200);
+    // The chain's thumbnail: its largest occurrence in a square, 200 px unless asked otherwise.
+    let thumb = app.get(&format!("/v1/chains/{chain}/thumbnail.jpg")).await;
+    assert_eq!(thumb.status, StatusCode::OK);
+    assert_eq!(thumb.headers[header::CONTENT_TYPE], "image/jpeg");
+    let t = decode(&thumb.body);
+    assert_eq!((t.width(), t.height()), (200, 200));
+    let t = decode(
+        &app.get(&format!("/v1/chains/{chain}/thumbnail.jpg?width=96"))
+            .await
+            .body,
+    );
+    assert_eq!((t.width(), t.height()), (96, 96));
 
     // The verified pairs keep their inlier points, and the pair view draws them.
     let overlaps = app
@@ -220,6 +232,16 @@ async fn chain_and_pair_views_are_cached_and_refuse_bad_requests() {
             "chain_not_found",
         ),
         (
+            "/v1/chains/999999/thumbnail.jpg".to_string(),
+            404,
+            "chain_not_found",
+        ),
+        (
+            format!("/v1/chains/{chain}/thumbnail.jpg?width=5"),
+            400,
+            "invalid_parameter",
+        ),
+        (
             "/v1/images/999999/overlay.png".to_string(),
             404,
             "image_not_found",
@@ -256,6 +278,15 @@ async fn chain_and_pair_views_are_cached_and_refuse_bad_requests() {
         .call(
             Method::GET,
             &format!("/v1/chains/{chain}/view.png"),
+            Some(&key),
+            None,
+        )
+        .await;
+    assert_eq!(r.status, StatusCode::NOT_FOUND);
+    let r = app
+        .call(
+            Method::GET,
+            &format!("/v1/chains/{chain}/thumbnail.jpg"),
             Some(&key),
             None,
         )

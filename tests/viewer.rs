@@ -134,13 +134,33 @@ impl Driver {
     }
 
     async fn screenshot(&self, name: &str) {
+        let dir = repo().join("target/test-artifacts");
         let v = self.call(reqwest::Method::GET, "/screenshot", None).await;
         let png = base64::engine::general_purpose::STANDARD
             .decode(v.as_str().unwrap())
             .unwrap();
-        let dir = repo().join("target/test-artifacts");
         std::fs::create_dir_all(&dir).unwrap();
         std::fs::write(dir.join(name), png).unwrap();
+    }
+
+    /// Opens the viewer at `base` and gives it the key.
+    async fn sign_in(&self, base: &str, key: &str) {
+        self.post("/url", json!({"url": format!("{base}/ui/")}))
+            .await;
+        self.until(
+            "the key prompt",
+            "return document.body.dataset.view === 'nokey'",
+        )
+        .await;
+        let input = self.find("#key").await;
+        self.post(&format!("/element/{input}/value"), json!({"text": key}))
+            .await;
+        self.click("#save-key").await;
+        self.until(
+            "the asset list",
+            "return document.body.dataset.view === 'assets'",
+        )
+        .await;
     }
 }
 
@@ -201,7 +221,7 @@ async fn an_inspector_clicks_from_asset_to_chain_to_photo() {
     shown.sort_unstable();
     assert_eq!(shown, expected, "the chains table lists each chain once");
     // Sorting by a column reorders the rows.
-    d.click("#chains th:nth-child(1)").await;
+    d.click("#chains th:nth-child(2)").await;
     let first = d
         .script("return Number(document.querySelector('#chains tbody tr').dataset.id)")
         .await;
@@ -244,5 +264,240 @@ async fn an_inspector_clicks_from_asset_to_chain_to_photo() {
         "the photo links back to its chain"
     );
     d.screenshot("viewer-image.png").await;
+    d.call(reqwest::Method::DELETE, "", None).await;
+}
+
+/// Serves the app's router on a local port: the base URL.
+async fn serve(app: &TestApp) -> String {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let base = format!("http://{}", listener.local_addr().unwrap());
+    let router = app.router.clone();
+    tokio::spawn(async move { axum::serve(listener, router).await });
+    base
+}
+
+#[tokio::test]
+async fn the_asset_page_and_a_long_chain_read_at_a_glance() {
+    // A flight with much overlap: the largest chain is seen in 8 photos or more.
+    let app = TestApp::start().await;
+    let sim = tempfile::tempdir().unwrap();
+    let dir = sim.path().to_path_buf();
+    let photos = 24;
+    tokio::task::spawn_blocking(move || simulate_uav_with(&dir, photos, 3, 0.15, (0.85, 0.8)))
+        .await
+        .unwrap();
+    let asset = app.new_asset("simulated").await;
+    let names: Vec<String> = (1..=photos).map(|i| format!("uav_{i:04}.jpg")).collect();
+    let survey = external_survey(&app, asset, sim.path(), &names, "2024-05-01").await;
+    let chains = app
+        .get(&format!("/v1/assets/{asset}/chains?limit=1000"))
+        .await
+        .json();
+    let items = chains["items"].as_array().unwrap().clone();
+    let longest = items
+        .iter()
+        .max_by_key(|c| c["size"].as_u64().unwrap())
+        .unwrap()
+        .clone();
+    let long_id = longest["id"].as_i64().unwrap();
+    assert!(
+        longest["size"].as_u64().unwrap() >= 8,
+        "the longest chain has {} occurrences",
+        longest["size"]
+    );
+    let listed = app
+        .get(&format!("/v1/surveys/{survey}/images?limit=100"))
+        .await
+        .json();
+    let defects: std::collections::HashMap<i64, i64> = listed["items"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|i| (i["id"].as_i64().unwrap(), i["defects"].as_i64().unwrap()))
+        .collect();
+    assert_eq!(defects.len(), photos);
+    // The listing counts each photo's defects: its detections, rulers and gauges left out.
+    for (image, n) in &defects {
+        let dets = app
+            .get(&format!("/v1/images/{image}/detections"))
+            .await
+            .json();
+        let expected = dets["items"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|d| !["ruler", "gauge", "column"].contains(&d["class"].as_str().unwrap()))
+            .count() as i64;
+        assert_eq!(*n, expected, "photo {image}");
+    }
+    assert!(defects.values().any(|&n| n > 0));
+
+    let base = serve(&app).await;
+    let d = Driver::start().await;
+    d.sign_in(&base, &app.admin).await;
+    d.post(
+        "/url",
+        json!({"url": format!("{base}/ui/#/assets/{asset}")}),
+    )
+    .await;
+    d.until(
+        "the asset page",
+        "return document.body.dataset.view === 'asset'",
+    )
+    .await;
+    // Every chain's thumbnail, every photo's tile with its count of defects, a dot per photo.
+    d.until(
+        "the chains' thumbnails",
+        "const t = [...document.querySelectorAll('#chains img.thumb')]; return t.length > 0 && t.every(i => i.dataset.state === 'loaded' && i.naturalWidth > 0)",
+    )
+    .await;
+    let thumbs = d
+        .script("return document.querySelectorAll('#chains img.thumb').length")
+        .await;
+    assert_eq!(thumbs.as_u64(), Some(items.len() as u64));
+    let tiles = d
+        .script("return [...document.querySelectorAll('.tile')].map(t => [Number(t.getAttribute('href').split('/').pop()), Number(t.querySelector('.count').dataset.defects)])")
+        .await;
+    let tiles: Vec<(i64, i64)> = tiles
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| (v[0].as_i64().unwrap(), v[1].as_i64().unwrap()))
+        .collect();
+    assert_eq!(tiles.len(), photos);
+    for (image, n) in &tiles {
+        assert_eq!(defects.get(image), Some(n), "tile of photo {image}");
+    }
+    let dots = d
+        .script("return document.querySelectorAll('#gps-plot circle').length")
+        .await;
+    assert_eq!(
+        dots.as_u64(),
+        Some(photos as u64),
+        "a dot per photo with GPS"
+    );
+    // Filters: by class, then by survey.
+    let classes: std::collections::BTreeSet<&str> =
+        items.iter().map(|c| c["class"].as_str().unwrap()).collect();
+    for class in &classes {
+        d.script(&format!(
+            "const s = document.getElementById('filter-class'); s.value = '{class}'; s.dispatchEvent(new Event('change')); return true"
+        ))
+        .await;
+        let shown = d
+            .script("return [...document.querySelectorAll('#chains tbody tr td:nth-child(3)')].map(td => td.textContent)")
+            .await;
+        let shown = shown.as_array().unwrap();
+        let expected = items.iter().filter(|c| c["class"] == *class).count();
+        assert_eq!(shown.len(), expected, "rows of class {class}");
+        assert!(shown.iter().all(|v| v == class), "{shown:?}");
+    }
+    d.script("const s = document.getElementById('filter-class'); s.value = ''; s.dispatchEvent(new Event('change')); return true")
+        .await;
+    // Sorted by length: the first row is the longest defect.
+    d.click("#chains th:nth-child(9)").await;
+    let first = d
+        .script("return Number(document.querySelector('#chains tbody tr').dataset.id)")
+        .await;
+    let longest_px = items
+        .iter()
+        .max_by(|a, b| {
+            let l = |c: &Value| {
+                c["growth"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|g| g["length_px"].as_f64().unwrap())
+                    .fold(0.0, f64::max)
+            };
+            l(a).total_cmp(&l(b))
+        })
+        .unwrap()["id"]
+        .as_i64();
+    assert_eq!(
+        first.as_i64(),
+        longest_px,
+        "sorted by length, longest first"
+    );
+    d.script("window.scrollTo(0, 0); return true").await;
+    d.screenshot("viewer-asset-page.png").await;
+
+    // The long chain: its view within the width limit, its photos highlighted on the plot.
+    d.post(
+        "/url",
+        json!({"url": format!("{base}/ui/#/chains/{long_id}")}),
+    )
+    .await;
+    d.until(
+        "the chain view",
+        "const i = document.getElementById('chain-view'); return !!i && i.dataset.state === 'loaded' && i.naturalWidth > 0",
+    )
+    .await;
+    let width = d
+        .script("return document.getElementById('chain-view').naturalWidth")
+        .await;
+    assert!(width.as_u64().unwrap() <= 4 * 360 + 5 * 8, "{width}");
+    let on = d
+        .script("return document.querySelectorAll('#gps-plot circle.on').length")
+        .await;
+    assert_eq!(
+        on.as_u64(),
+        longest["images"].as_u64(),
+        "the chain's photos"
+    );
+    d.screenshot("viewer-long-chain.png").await;
+    let view = app.get(&format!("/v1/chains/{long_id}/view.png")).await;
+    let dir = repo().join("target/test-artifacts");
+    std::fs::write(dir.join("chain-view-long.png"), &view.body).unwrap();
+    d.call(reqwest::Method::DELETE, "", None).await;
+}
+
+#[tokio::test]
+async fn a_real_photos_overlay_reads_in_the_browser() {
+    let data = repo().join("../shared/data/uav75/val_img");
+    if !data.is_dir() {
+        eprintln!("skipping: {} is absent", data.display());
+        return;
+    }
+    // The bundled model on a real photo of one long crack (tests/detection.rs checks that it
+    // comes back as one detection); the screenshot stays in target/test-artifacts, because
+    // the photo's licence keeps it out of the repository.
+    let app = TestApp::start().await;
+    let (asset, survey) = app.asset_with_survey("Bridge").await;
+    let photo = std::fs::read(data.join("DSC00551.jpg")).unwrap();
+    let r = app.upload(survey, &[("DSC00551.jpg", &photo)]).await;
+    let image = r.json()["files"][0]["image_id"].as_i64().unwrap();
+    app.wait_idle(asset).await;
+    let dets = app
+        .get(&format!("/v1/images/{image}/detections"))
+        .await
+        .json();
+    let n = dets["items"].as_array().unwrap().len();
+    assert!(n >= 1, "{dets}");
+
+    let base = serve(&app).await;
+    let d = Driver::start().await;
+    d.sign_in(&base, &app.admin).await;
+    d.post(
+        "/url",
+        json!({"url": format!("{base}/ui/#/images/{image}")}),
+    )
+    .await;
+    d.until(
+        "the photo overlay",
+        "const i = document.getElementById('overlay'); return !!i && i.dataset.state === 'loaded' && i.naturalWidth > 0",
+    )
+    .await;
+    let rows = d
+        .script("return document.querySelectorAll('#detections tbody tr').length")
+        .await;
+    assert_eq!(rows.as_u64(), Some(n as u64));
+    // The overlay keeps the photo's width and adds its legend strip below.
+    let size = d
+        .script("const i = document.getElementById('overlay'); return [i.naturalWidth, i.naturalHeight]")
+        .await;
+    assert_eq!(size[0].as_u64(), Some(512));
+    assert!(size[1].as_u64().unwrap() > 512, "{size}");
+    d.screenshot("viewer-real-overlay.png").await;
     d.call(reqwest::Method::DELETE, "", None).await;
 }

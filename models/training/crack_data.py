@@ -10,6 +10,19 @@ Splits (fixed, by source photo, so no test pixel was seen in training):
 - cfd (CrackForest): the 118 labelled photos sorted by name; every fourth (index % 4 == 3) is
   test, every eighth of the rest validation, the others training.
 
+Folds (`fold`, for choosing the threshold, the epoch and the mix; see MODEL_CARD.md): the
+data outside the test sets is cut into FOLDS parts, each holding one uavcrack source photo,
+whole uav75 photo groups and a fifth of the cfd photos, so that a model trained on the other
+parts has never seen any of the surface it is scored on.
+- uavcrack: the five source photos that are not test, in name order, one per fold.
+- uav75: a photo group is the crops of one original photo (DSC00566b…e share DSC00566) joined
+  with the photos that show the same surface under a verified homography
+  (docs/bench/uav75-pairs.json, models/training/uav75_pairs.py). Groups go, largest first, to
+  the fold with the fewest uav75 photos so far. The three training photos that show the
+  surface of a test photo (DSC00587 shows DSC00551 at 3.1x; DSC00553 and DSC00565 show
+  DSC00560b) are in no fold and are not trained on, so the uav75 test photos are unseen.
+- cfd: the photos that are not test, in name order, the i-th in fold i mod FOLDS.
+
 Labels: 0 background, 1 crack, 2 planking (uav75's formwork joints: a learned negative; the
 other sets have none, so their non-crack pixels are background).
 """
@@ -28,6 +41,16 @@ CLASSES = ["background", "crack", "planking"]
 
 UAVCRACK_TEST = ("ckjx2mkml000l3968m2ld3z1h", "ckjx2uwnc000m3968wsrc61tv")
 UAVCRACK_VAL = ("ckjx269ru000k3968ug5opeg9",)
+
+
+FOLDS = 5
+# Training photos of uav75 showing the surface of a test photo (docs/bench/uav75-pairs.json).
+UAV75_SHOWS_TEST = ("DSC00587", "DSC00553", "DSC00565")
+# Training pairs of uav75 showing the same surface (the kept pairs of docs/bench/uav75-pairs.json
+# between training photos); their photo groups are one group.
+UAV75_SAME_SURFACE = (("DSC00552b", "DSC00566d"), ("DSC00552b", "DSC00578"),
+                      ("DSC00553", "DSC00565"), ("DSC00558b", "DSC00567"),
+                      ("DSC00558b", "DSC00578"), ("DSC00567b", "DSC00587"))
 
 
 @dataclass
@@ -96,6 +119,65 @@ def cfd(root: str, split: str) -> list[Sample]:
         label = np.where(m >= 128, CRACK, BACKGROUND).astype(np.uint8)
         out.append(Sample(f"cfd/{stem}", _rgb(img), label, img, mask))
     return out
+
+
+def _uav75_original(stem: str) -> str:
+    """The original photo a uav75 crop was cut from: DSC00566d -> DSC00566."""
+    return stem.rstrip("abcdefgh")
+
+
+def uav75_groups(stems: list[str]) -> dict[str, int]:
+    """Fold of each uav75 training photo (see the module's text); UAV75_SHOWS_TEST get none."""
+    kept = [s for s in stems if s not in UAV75_SHOWS_TEST]
+    parent = {s: s for s in kept}
+
+    def find(s):
+        while parent[s] != s:
+            parent[s] = parent[parent[s]]
+            s = parent[s]
+        return s
+
+    by_original = {}
+    for s in kept:
+        by_original.setdefault(_uav75_original(s), []).append(s)
+    links = [(v[0], x) for v in by_original.values() for x in v[1:]]
+    links += [(a, b) for a, b in UAV75_SAME_SURFACE if a in parent and b in parent]
+    for a, b in links:
+        parent[find(a)] = find(b)
+    groups = {}
+    for s in kept:
+        groups.setdefault(find(s), []).append(s)
+    fold_size = [0] * FOLDS
+    out = {}
+    for g in sorted(groups.values(), key=lambda g: (-len(g), sorted(g)[0])):
+        k = min(range(FOLDS), key=lambda i: (fold_size[i], i))
+        fold_size[k] += len(g)
+        for s in g:
+            out[s] = k
+    return out
+
+
+def fold(root: str, name: str, k: int | None, part: str) -> list[Sample]:
+    """Part `part` of the data outside the test sets: "held" is fold k, "train" every other
+    fold (k None: every fold, for the shipped model)."""
+    if name == "uavcrack":
+        samples = uavcrack(root, "train") + uavcrack(root, "val")
+        photos = sorted({s.name.split("/")[1].split("_")[0] for s in samples})
+        of = {p: i for i, p in enumerate(photos)}
+        key = lambda s: of[s.name.split("/")[1].split("_")[0]]
+    elif name == "uav75":
+        samples = uav75(root, "train")
+        groups = uav75_groups([s.name.split("/")[1] for s in samples])
+        key = lambda s: groups.get(s.name.split("/")[1])
+    else:
+        samples = cfd(root, "train") + cfd(root, "val")
+        samples.sort(key=lambda s: s.name)
+        order = {s.name: i for i, s in enumerate(samples)}
+        key = lambda s: order[s.name] % FOLDS
+    folds = [key(s) for s in samples]
+    if part == "held":
+        return [s for s, f in zip(samples, folds) if f is not None and f == k]
+    return [s for s, f in zip(samples, folds) if f is not None and f != k]
 
 
 SETS = {"uavcrack": uavcrack, "uav75": uav75, "cfd": cfd}

@@ -39,6 +39,11 @@ def main():
     ap.add_argument("--manifest", default=None,
                     help="models.toml: its crack-seg table gets the new sha256 and threshold")
     ap.add_argument("--every", type=int, default=1, help="score every n-th test image (a quick look)")
+    ap.add_argument("--folds", default=None,
+                    help="crack-seg.folds.json (crack_folds.py): take its threshold, chosen on "
+                         "the held-out folds, instead of choosing one on the validation sets")
+    ap.add_argument("--no-test", action="store_true",
+                    help="export and check only (a fold's model), no test scores")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     model = CrackNet(pretrained=False, encoder=args.encoder)
@@ -47,8 +52,12 @@ def main():
 
     # The threshold: best mean crack IoU over the uavcrack and cfd validation sets (uav75's
     # validation photos are its test photos, so they take no part in any choice).
-    val = {n: crack_data.load(args.data, n, "val") for n in ("uavcrack", "cfd")}
+    val = {} if args.folds else {n: crack_data.load(args.data, n, "val") for n in ("uavcrack", "cfd")}
     best_t, best_iou = 0.5, -1.0
+    if args.folds:
+        with open(args.folds) as f:
+            choice = json.load(f)["choice"]
+        best_t, best_iou = choice["threshold"], choice["score"]["mean"]
     with torch.no_grad():
         probs = {
             n: [(torch.from_numpy(s.label) == crack_data.CRACK,
@@ -56,7 +65,7 @@ def main():
                  .softmax(1)[0, crack_data.CRACK]) for s in samples[::2]]
             for n, samples in val.items()
         }
-    for t in THRESHOLDS:
+    for t in THRESHOLDS if val else []:
         ious = []
         for pairs in probs.values():
             tally = Tally()
@@ -65,11 +74,16 @@ def main():
             ious.append(tally.scores()["iou"])
         if np.mean(ious) > best_iou:
             best_t, best_iou = t, float(np.mean(ious))
-    print(f"threshold {best_t} (validation IoU {best_iou:.4f})", flush=True)
+    what = "mean fold score, F1 at 2 px" if args.folds else "validation IoU"
+    print(f"threshold {best_t} ({what} {best_iou:.4f})", flush=True)
 
     test = {n: crack_data.load(args.data, n, "test") for n in ("uavcrack", "uav75", "cfd")}
     # The check: ONNX against PyTorch on a real test photo.
     run, diff = fit.export_onnx(model, args.out, test["uav75"][0].image, args.threads)
+    if args.no_test:
+        digest = hashlib.sha256(open(args.out, "rb").read()).hexdigest()
+        print(f"sha256 = \"{digest}\"\nthresholds = {{ crack = {best_t} }}")
+        return
 
     scores = {}
     for name, samples in test.items():
@@ -90,7 +104,8 @@ def main():
              for n, samples in test.items()}
     with open(args.scores, "w") as f:
         json.dump({"model": args.out.split("/")[-1], "sha256": digest, "threshold": best_t,
-                   "validation_iou": round(best_iou, 4), "onnx_vs_torch_max_diff": diff,
+                   ("fold_score" if args.folds else "validation_iou"): round(best_iou, 4),
+                   "onnx_vs_torch_max_diff": diff,
                    "tile": 512, "overlap": 64, "test": scores, "test_files": files}, f, indent=1)
         f.write("\n")
     print(f"sha256 = \"{digest}\"\nthresholds = {{ crack = {best_t} }}")

@@ -15,6 +15,10 @@ the loss, the weights and validation staying float32. On a CPU without AVX-512 B
 (an AVX2-only AMD EPYC, say) bfloat16 is emulated and much slower: leave it off there. The
 shipped model was trained in float32 (see MODEL_CARD.md).
 The best epoch by validation crack IoU is kept as best.pt.
+With --fold K (0..4) it trains on the other folds of crack_data.fold and, after each epoch,
+records the held-out fold's pixel tallies at every threshold of THRESHOLDS in log.jsonl, for
+crack_folds.py to choose the epoch and threshold from; --fold all trains on every fold (the
+shipped model) and keeps each epoch's weights as epoch-E.pt. --mix sets the shares of the sets.
 Two options, off by default (the shipped model was trained without them; MODEL_CARD.md has a
 run with both): --keep-width keeps a rescaled crack label as wide as the crack, in place of
 marking every pixel a quarter covered, and --dice image takes each crop's own Dice, so crops
@@ -43,6 +47,34 @@ from crack_eval import evaluate
 CROP = 256
 WEIGHTS = torch.tensor([1.0, 3.0, 1.0])
 MIX = [("uavcrack", 0.40), ("uav75", 0.35), ("cfd", 0.25)]
+THRESHOLDS = [round(0.20 + 0.05 * i, 2) for i in range(15)]  # 0.20 .. 0.90
+
+
+def parse_mix(text: str) -> list[tuple[str, float]]:
+    """"uavcrack:0.4,uav75:0.35,cfd:0.25" -> [("uavcrack", 0.4), ...]."""
+    out = []
+    for part in text.split(","):
+        name, share = part.split(":")
+        if name not in crack_data.SETS:
+            raise SystemExit(f"unknown set {name!r} in --mix")
+        out.append((name, float(share)))
+    return out
+
+
+@torch.no_grad()
+def held_tallies(model, samples, every: int = 1) -> list[list[int]]:
+    """Pixel tallies of the crack class over `samples` at each of THRESHOLDS, as
+    [tp, fp, fn, predicted, predicted within 2 px, true, true within 2 px]."""
+    from crack_eval import Tally, crack_probability
+
+    model.eval()
+    tallies = [Tally() for _ in THRESHOLDS]
+    for sample in samples[::every]:
+        p = crack_probability(model, sample.image)
+        truth = torch.from_numpy(sample.label) == crack_data.CRACK
+        for t, tally in zip(THRESHOLDS, tallies):
+            tally.add(p >= t, truth)
+    return [[t.tp, t.fp, t.fn, t.tol_p, t.tol_p_hit, t.tol_r, t.tol_r_hit] for t in tallies]
 
 
 def augment(sample: crack_data.Sample, rng: random.Random, classes: int = 3,
@@ -135,13 +167,22 @@ def main():
                     help="the Lovász hinge of the crack class in place of the soft Dice")
     ap.add_argument("--keep-width", action="store_true",
                     help="rescaled labels keep the crack width (see augment)")
+    ap.add_argument("--fold", default=None,
+                    help="0..4: train on the other folds and score this one; all: every fold")
+    ap.add_argument("--mix", default=None, help='shares, e.g. "uavcrack:0.4,uav75:0.35,cfd:0.25"')
     args = ap.parse_args()
+    mix = parse_mix(args.mix) if args.mix else MIX
     torch.set_num_threads(args.threads)
     os.makedirs(args.work, exist_ok=True)
-    train = {name: crack_data.load(args.data, name, "train") for name, _ in MIX}
-    val = {
-        name: crack_data.load(args.data, name, "val") for name in ("uavcrack", "cfd", "uav75")
-    }
+    if args.fold is None:
+        train = {name: crack_data.load(args.data, name, "train") for name, _ in mix}
+        val = {n: crack_data.load(args.data, n, "val") for n in ("uavcrack", "cfd", "uav75")}
+    else:
+        k = None if args.fold == "all" else int(args.fold)
+        train = {name: crack_data.fold(args.data, name, k, "train") for name, _ in mix}
+        val = {} if k is None else {
+            n: crack_data.fold(args.data, n, k, "held") for n in ("uavcrack", "cfd", "uav75")
+        }
     print({k: len(v) for k, v in train.items()}, {k: len(v) for k, v in val.items()}, flush=True)
 
     model = CrackNet(encoder=args.encoder).to(memory_format=torch.channels_last)
@@ -157,7 +198,7 @@ def main():
             fit.set_rate(opt, base, epoch, epoch * args.steps + step, args.steps, total)
             batch = []
             for _ in range(args.batch):
-                name = rng.choices([m[0] for m in MIX], [m[1] for m in MIX])[0]
+                name = rng.choices([m[0] for m in mix], [m[1] for m in mix])[0]
                 batch.append(augment(rng.choice(train[name]), rng, keep_width=args.keep_width))
             x = torch.stack([b[0] for b in batch]).contiguous(memory_format=torch.channels_last)
             y = torch.stack([b[1] for b in batch])
@@ -169,6 +210,19 @@ def main():
             opt.step()
             losses.append(loss.item())
         train_s = time.time() - t0
+        if args.fold is not None:
+            record = {"epoch": epoch, "loss": float(np.mean(losses)), "train_s": round(train_s, 1),
+                      "fold": args.fold, "mix": mix, "thresholds": THRESHOLDS,
+                      "held": {n: held_tallies(model, v, every=2 if n == "uavcrack" else 1)
+                               for n, v in val.items()},
+                      "held_images": {n: len(v[:: 2 if n == "uavcrack" else 1])
+                                      for n, v in val.items()}}
+            print(json.dumps({k: v for k, v in record.items() if k != "held"}), flush=True)
+            with open(log_path, "a") as f:
+                f.write(json.dumps(record) + "\n")
+            fit.checkpoint(args.work, model, opt, epoch, 0.0, True)
+            torch.save(model.state_dict(), os.path.join(args.work, f"epoch-{epoch}.pt"))
+            continue
         scores = {name: evaluate(model, samples, threshold=0.5, every=2 if name == "uavcrack" else 1)
                   for name, samples in val.items()}
         # The choice of the kept epoch uses uavcrack and cfd validation only; uav75 val is also

@@ -35,6 +35,8 @@ pub struct SurveySize {
     /// Largest occurrence in that survey, photo pixels.
     pub area_px: i64,
     pub length_px: f64,
+    /// The longest occurrence in that survey in mm, where a ruler in its photo gave the scale.
+    pub length_mm: Option<f64>,
 }
 
 #[derive(Debug, Serialize, ToSchema)]
@@ -196,9 +198,13 @@ impl AssetResults {
                     captured_on: o.captured_on.clone(),
                     area_px: 0,
                     length_px: 0.0,
+                    length_mm: None,
                 });
             g.area_px = g.area_px.max(o.detection.area);
             g.length_px = g.length_px.max(o.detection.length_px);
+            if let Some(mm) = o.detection.length_mm {
+                g.length_mm = Some(g.length_mm.map_or(mm, |l: f64| l.max(mm)));
+            }
         }
         let mut images: Vec<i64> = occ.iter().map(|o| o.image_id).collect();
         images.dedup();

@@ -75,6 +75,9 @@ pub struct Image {
     pub created_at: DateTime<Utc>,
     pub exif: ExifInfo,
     pub pipeline: Pipeline,
+    /// Detections of defect classes on the photo (rulers and gauges not counted). Given in
+    /// survey listings (`GET /v1/surveys/{survey_id}/images`); null elsewhere.
+    pub defects: Option<i64>,
 }
 
 impl From<images::Image> for Image {
@@ -118,6 +121,7 @@ impl From<images::Image> for Image {
                 failed_at: ts_opt(i.failed_at),
                 last_error: i.last_error,
             },
+            defects: None,
         }
     }
 }
@@ -398,8 +402,17 @@ pub async fn list_images(
     let page = query.page()?;
     visible_survey(&state, &caller, survey_id).await?;
     let (rows, total) = images::list_by_survey(&state.queue.pool, survey_id, page).await?;
+    let defects = crate::store::detections::defects_per_image(&state.queue.pool, survey_id).await?;
     Ok(Json(ImageList::new(
-        rows.into_iter().map(Into::into).collect(),
+        rows.into_iter()
+            .map(|i| {
+                let n = defects.get(&i.id).copied().unwrap_or(0);
+                Image {
+                    defects: Some(n),
+                    ..i.into()
+                }
+            })
+            .collect(),
         total,
         page,
     )))

@@ -199,6 +199,7 @@ pub fn api_router() -> (Router<AppState>, OpenApiDoc) {
         .routes(routes!(pictures::image_overlay_png))
         .routes(routes!(pictures::image_overlay_jpg))
         .routes(routes!(pictures::chain_view))
+        .routes(routes!(pictures::chain_thumbnail))
         .routes(routes!(pictures::overlap_view))
         .routes(routes!(tasks::list_tasks))
         .routes(routes!(tasks::get_task))

@@ -3,6 +3,7 @@
 //! given content (the cache key hashes everything drawn), on its own bounded CPU pool, within
 //! a deadline.
 
+use std::collections::HashMap;
 use std::time::Duration;
 
 use axum::extract::State;
@@ -23,13 +24,16 @@ use crate::coco::Mask;
 use crate::error::{ApiError, ApiResult, ErrorCode};
 use crate::render::{self, Cell, Drawn, Encoding, Link};
 use crate::store::{chains, detections, images, matches};
+use crate::vision::geometry::{inverse, Mat3};
 
 /// Occurrences drawn in one chain view at most; the heading counts the rest.
 const MAX_CELLS: usize = 12;
 /// Height of each photo in a pair view before `width` applies.
 const PAIR_HEIGHT: i32 = 720;
 /// Bumped whenever the drawing changes, so cached pictures are redrawn.
-const STYLE: &str = "v1";
+const STYLE: &str = "v2";
+/// Width of a chain's thumbnail unless `width` says otherwise.
+const THUMBNAIL_WIDTH: u32 = 200;
 
 #[derive(Debug, Deserialize, IntoParams)]
 #[into_params(parameter_in = Query)]
@@ -113,6 +117,31 @@ async fn picture(
 
 fn mask_of(d: &detections::Detection) -> ApiResult<Mask> {
     Mask::from_rle([d.mask_height as u32, d.mask_width as u32], &d.rle).map_err(ApiError::internal)
+}
+
+/// A file name short enough for a chain view's caption: its end kept, where the photos of one
+/// survey usually differ.
+fn short_name(name: &str) -> String {
+    const MAX: usize = 24;
+    let chars: Vec<char> = name.chars().collect();
+    if chars.len() <= MAX {
+        name.to_string()
+    } else {
+        format!(
+            "..{}",
+            chars[chars.len() - (MAX - 2)..].iter().collect::<String>()
+        )
+    }
+}
+
+/// An occurrence's measured size for a caption: length (and widest width) in mm where a ruler
+/// gave the scale, else the length in photo pixels.
+fn measured_size(d: &super::detections::Detection) -> String {
+    match (d.length_mm, d.max_width_mm) {
+        (Some(l), Some(w)) => format!("length {l:.0} mm, widest {w:.1} mm"),
+        (Some(l), None) => format!("length {l:.0} mm"),
+        _ => format!("length {:.0} px, area {} px", d.length_px, d.area),
+    }
 }
 
 fn detection_label(d: &detections::Detection) -> String {
@@ -245,10 +274,41 @@ pub async fn chain_view(
             mask_of(d)?,
             d.class.clone(),
             vec![
-                format!("{}  image {}", o.captured_on, image.id),
-                image.file_name.chars().take(44).collect::<String>(),
+                format!("{}  {}", o.captured_on, short_name(&image.file_name)),
+                measured_size(&o.detection),
             ],
         ));
+    }
+    // Each occurrence's nearest earlier occurrence of an earlier survey whose photo a
+    // homography carries onto its own: its outline is drawn faintly on the later crop.
+    let homographies: HashMap<(i64, i64), Mat3> = matches::verified_pairs(pool, chain.asset_id)
+        .await?
+        .into_iter()
+        .filter_map(|(a, b, h)| Some(((a, b), serde_json::from_str(h.as_deref()?).ok()?)))
+        .collect();
+    let carry = |from: i64, to: i64| -> Option<Mat3> {
+        if from < to {
+            homographies.get(&(from, to)).copied()
+        } else {
+            homographies.get(&(to, from)).and_then(inverse)
+        }
+    };
+    let earlier: Vec<Option<(usize, Mat3)>> = shown
+        .iter()
+        .enumerate()
+        .map(|(i, o)| {
+            (0..i).rev().find_map(|j| {
+                let e = shown[j];
+                (e.captured_on < o.captured_on && e.survey_id != o.survey_id)
+                    .then(|| carry(e.image_id, o.image_id).map(|h| (j, h)))
+                    .flatten()
+            })
+        })
+        .collect();
+    for (i, e) in earlier.iter().enumerate() {
+        if let Some((j, h)) = e {
+            parts.push(format!("carried {j}-{i}:{h:?}"));
+        }
     }
     let position = |det: i64| shown.iter().position(|o| o.detection.id == det);
     let mut links = Vec::new();
@@ -261,6 +321,7 @@ pub async fn chain_view(
             links.push(Link {
                 a,
                 b,
+                votes: m.votes,
                 points: m
                     .points
                     .as_deref()
@@ -286,7 +347,8 @@ pub async fn chain_view(
     let max_pixels = state.queue.config.limits.max_pixels;
     picture(&state, &headers, key(&parts), Encoding::Png, move || {
         let mut cells = Vec::with_capacity(inputs.len());
-        for (path, orientation, mask, class, caption) in inputs {
+        for ((path, orientation, mask, class, caption), earlier) in inputs.into_iter().zip(earlier)
+        {
             // Only the crop is kept: a dozen full drone photos would not fit in memory.
             let photo = render::photo(&path, orientation, max_pixels)?;
             let window = render::crop_window(&mask, photo.cols(), photo.rows());
@@ -297,9 +359,71 @@ pub async fn chain_view(
                 mask,
                 class,
                 caption,
+                earlier,
             });
         }
-        render::fit_width(render::chain_view(&title, &cells, &links, more)?, w)
+        let (view, _) = render::chain_view(&title, &cells, &links, more)?;
+        render::fit_width(view, w)
+    })
+    .await
+}
+
+#[utoipa::path(get, path = "/v1/chains/{chain_id}/thumbnail.jpg", tag = "pictures",
+    params(("chain_id" = i64, Path, description = "Chain id"), PictureQuery),
+    responses((status = 200, description = "The chain's representative occurrence (its largest): its photo cropped around the defect, the defect outlined; a square 200 px wide unless `width` says otherwise", content_type = "image/jpeg", body = Vec<u8>)),
+    security(("api_key" = ["assets.read"])))]
+pub async fn chain_thumbnail(
+    State(state): State<AppState>,
+    Authorized(caller, _): Authorized<scope::AssetsRead>,
+    ApiPath(id): ApiPath<i64>,
+    ApiQuery(q): ApiQuery<PictureQuery>,
+    headers: HeaderMap,
+) -> ApiResult<Response> {
+    let side = width(&state, &q)?.unwrap_or(THUMBNAIL_WIDTH);
+    let not_found = || {
+        ApiError::new(
+            ErrorCode::ChainNotFound,
+            format!("chain {id} does not exist"),
+        )
+    };
+    let pool = &state.queue.pool;
+    let chain = chains::get(pool, id).await?.ok_or_else(not_found)?;
+    caller.check_asset(chain.asset_id, not_found())?;
+    let results = AssetResults::load(&state, chain.asset_id).await?;
+    let occurrences = results.occurrences(id);
+    let o = occurrences
+        .iter()
+        .max_by_key(|o| (o.detection.area, std::cmp::Reverse(o.detection.id)))
+        .ok_or_else(not_found)?;
+    let d = results
+        .detections
+        .get(&o.detection.id)
+        .ok_or_else(not_found)?;
+    let image = results.images.get(&o.image_id).ok_or_else(not_found)?;
+    let parts = [
+        STYLE.into(),
+        "chain-thumbnail".into(),
+        side.to_string(),
+        format!("{}:{}:{}", d.id, d.created_at, image.sha256),
+    ];
+    let path = state.queue.blobs.path(&image.sha256);
+    let orientation = image.orientation.map(|v| v as u16);
+    let mask = mask_of(d)?;
+    let class = d.class.clone();
+    let max_pixels = state.queue.config.limits.max_pixels;
+    picture(&state, &headers, key(&parts), Encoding::Jpeg, move || {
+        let photo = render::photo(&path, orientation, max_pixels)?;
+        let window = render::crop_window(&mask, photo.cols(), photo.rows());
+        let crop = opencv::core::Mat::roi(&photo, window)?.try_clone()?;
+        let cell = Cell {
+            crop,
+            window,
+            mask,
+            class,
+            caption: Vec::new(),
+            earlier: None,
+        };
+        render::thumbnail(&cell, side)
     })
     .await
 }

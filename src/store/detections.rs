@@ -131,6 +131,25 @@ pub async fn boxes_for_asset(
         .collect())
 }
 
+/// Detections of defect classes (not rulers, gauges or columns) per photo of a survey, for
+/// the photos that have any.
+pub async fn defects_per_image(
+    db: impl SqliteExecutor<'_>,
+    survey_id: i64,
+) -> Result<std::collections::HashMap<i64, i64>, sqlx::Error> {
+    let not_defects = serde_json::to_string(crate::queue::NOT_DEFECTS).unwrap_or_default();
+    let rows: Vec<(i64, i64)> = sqlx::query_as(
+        "SELECT d.image_id, COUNT(*) FROM detections d JOIN images i ON i.id = d.image_id
+          WHERE i.survey_id = ? AND d.class NOT IN (SELECT value FROM json_each(?))
+          GROUP BY d.image_id",
+    )
+    .bind(survey_id)
+    .bind(not_defects)
+    .fetch_all(db)
+    .await?;
+    Ok(rows.into_iter().collect())
+}
+
 pub async fn for_asset(
     db: impl SqliteExecutor<'_>,
     asset_id: i64,

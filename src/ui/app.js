@@ -106,10 +106,79 @@ function sortable(id, columns, rows, onRow, initial = 0) {
   return table;
 }
 
+// Size of a survey's largest occurrence: mm where a ruler gave the scale, else px.
+function sizeOf(g) { return g.length_mm != null ? { v: g.length_mm, unit: "mm" } : { v: g.length_px, unit: "px" }; }
+
+function largest(chain) {
+  const mm = chain.growth.filter(g => g.length_mm != null).map(g => g.length_mm);
+  if (mm.length) return { v: Math.max(...mm), unit: "mm" };
+  return { v: Math.max(0, ...chain.growth.map(g => g.length_px)), unit: "px" };
+}
+
+// Growth from the first survey to the last, in mm where both have a scale, else px.
 function growth(chain) {
   const g = chain.growth || [];
-  if (g.length < 2) return 0;
-  return g[g.length - 1].length_px - g[0].length_px;
+  if (g.length < 2) return { v: 0, unit: "" };
+  const [a, b] = [g[0], g[g.length - 1]];
+  if (a.length_mm != null && b.length_mm != null) return { v: b.length_mm - a.length_mm, unit: "mm" };
+  return { v: b.length_px - a.length_px, unit: "px" };
+}
+
+// Pictures fetched only once they scroll into view (a survey may hold hundreds of photos).
+const lazy = new IntersectionObserver(entries => {
+  for (const e of entries) {
+    if (!e.isIntersecting) continue;
+    lazy.unobserve(e.target);
+    picture(e.target, e.target.dataset.src);
+  }
+}, { rootMargin: "300px" });
+
+function lazyPicture(path, attrs) {
+  const img = el("img", { ...attrs, "data-src": path, "data-state": "waiting" });
+  lazy.observe(img);
+  return img;
+}
+
+// Where the photos were taken: an SVG of their GPS positions (no map tiles), the photos of
+// `highlight` (image ids) drawn larger and in the accent colour. Null when no photo has GPS.
+function gpsPlot(images, highlight = new Set()) {
+  const located = images.filter(i => i.exif && i.exif.gps);
+  if (!located.length) return null;
+  const lat = located.map(i => i.exif.gps.lat), lon = located.map(i => i.exif.gps.lon);
+  const k = Math.cos((Math.min(...lat) + Math.max(...lat)) / 2 * Math.PI / 180);
+  const xs = lon.map(v => v * k), ys = lat;
+  const [x0, x1, y0, y1] = [Math.min(...xs), Math.max(...xs), Math.min(...ys), Math.max(...ys)];
+  const W = 520, H = 360, pad = 16, band = 18;
+  const [sx, sy] = [Math.max(x1 - x0, 1e-9), Math.max(y1 - y0, 1e-9)];
+  const s = Math.min((W - 2 * pad) / sx, (H - 2 * pad - band) / sy);
+  // Centred, north up, one scale on both axes.
+  const px = x => pad + (W - 2 * pad - sx * s) / 2 + (x - x0) * s;
+  const py = y => pad + (H - 2 * pad - band - sy * s) / 2 + (y1 - y) * s;
+  const ns = "http://www.w3.org/2000/svg";
+  const svg = document.createElementNS(ns, "svg");
+  svg.setAttribute("viewBox", `0 0 ${W} ${H}`);
+  svg.setAttribute("id", "gps-plot");
+  svg.setAttribute("class", "gps");
+  const metres = Math.max(sx, sy) * 111320;
+  const note = document.createElementNS(ns, "text");
+  note.setAttribute("x", pad); note.setAttribute("y", H - 6);
+  note.textContent = `${located.length} of ${images.length} photos with GPS; north up; the plot spans ${metres < 1000 ? metres.toFixed(metres < 10 ? 1 : 0) + " m" : (metres / 1000).toFixed(1) + " km"}`;
+  svg.append(note);
+  const order = located.map((_, i) => i).sort((a, b) => highlight.has(located[a].id) - highlight.has(located[b].id));
+  for (const i of order) {
+    const c = document.createElementNS(ns, "circle");
+    const on = highlight.has(located[i].id);
+    c.setAttribute("cx", px(xs[i]).toFixed(1));
+    c.setAttribute("cy", py(ys[i]).toFixed(1));
+    c.setAttribute("r", on ? 6 : 3.5);
+    c.setAttribute("class", on ? "on" : "");
+    c.setAttribute("data-image", located[i].id);
+    const t = document.createElementNS(ns, "title");
+    t.textContent = located[i].file_name;
+    c.append(t);
+    svg.append(c);
+  }
+  return svg;
 }
 
 async function assetsPage() {
@@ -127,9 +196,24 @@ async function assetsPage() {
   document.body.dataset.view = "assets";
 }
 
+async function assetImages(id) {
+  const surveys = await all(`/v1/assets/${id}/surveys`);
+  surveys.sort((a, b) => String(a.captured_on).localeCompare(String(b.captured_on)) || a.id - b.id);
+  const photos = await Promise.all(surveys.map(s => all(`/v1/surveys/${s.id}/images`)));
+  return surveys.map((s, i) => ({ survey: s, images: photos[i] }));
+}
+
+function photoGrid(survey, images) {
+  return el("section", { class: "survey", "data-survey": survey.id },
+    el("h3", {}, `${survey.captured_on} · ${survey.name} · ${images.length} photo${images.length === 1 ? "" : "s"}`),
+    el("div", { class: "grid" }, ...images.map(i => el("a", { class: "tile", href: `#/images/${i.id}`, title: i.file_name },
+      lazyPicture(`/v1/images/${i.id}/thumbnail`, { alt: i.file_name }),
+      el("span", { class: `count${i.defects ? " some" : ""}`, "data-defects": i.defects ?? 0 }, `${i.defects ?? 0}`)))));
+}
+
 async function assetPage(id) {
-  const [asset, progress, chains] = await Promise.all([
-    api(`/v1/assets/${id}`), api(`/v1/assets/${id}/progress`), all(`/v1/assets/${id}/chains`),
+  const [asset, progress, chains, bySurvey] = await Promise.all([
+    api(`/v1/assets/${id}`), api(`/v1/assets/${id}/progress`), all(`/v1/assets/${id}/chains`), assetImages(id),
   ]);
   setCrumbs(["Assets", "#/"], [asset.name, `#/assets/${id}`]);
   const p = progress;
@@ -137,7 +221,8 @@ async function assetPage(id) {
     ...["images_total", "ingested", "indexed", "matched", "failed", "tasks_pending"].map(k =>
       el("span", {}, `${k.replace("_", " ")}: `, el("b", {}, p[k]))),
     el("span", { class: p.chains_up_to_date ? "" : "pending" }, p.chains_up_to_date ? "results up to date" : "still processing…"));
-  const table = sortable("chains", [
+  const columns = [
+    { title: "", value: c => c.id, show: c => lazyPicture(`/v1/chains/${c.id}/thumbnail.jpg?width=96`, { class: "thumb", alt: `chain ${c.id}` }) },
     { title: "chain", value: c => c.id },
     { title: "class", value: c => c.class },
     { title: "photos", value: c => c.images },
@@ -145,19 +230,42 @@ async function assetPage(id) {
     { title: "surveys", value: c => c.survey_ids.length },
     { title: "first seen", value: c => c.first_seen },
     { title: "last seen", value: c => c.last_seen },
-    { title: "length px (largest)", value: c => Math.max(0, ...c.growth.map(g => g.length_px)), show: c => Math.round(Math.max(0, ...c.growth.map(g => g.length_px))) },
-    { title: "growth px", value: growth, show: c => { const g = growth(c); return g ? el("span", { class: g > 0 ? "grow" : "" }, `${g > 0 ? "+" : ""}${Math.round(g)}`) : "–"; } },
-  ], chains, c => { location.hash = `#/chains/${c.id}`; }, 3);
+    // mm sorts above px: a measured size outranks an unmeasured one.
+    { title: "length (largest)", value: c => { const l = largest(c); return (l.unit === "mm" ? 1e9 : 0) + l.v; }, show: c => { const l = largest(c); return `${l.unit === "mm" ? l.v.toFixed(0) : Math.round(l.v)} ${l.unit}`; } },
+    { title: "growth", value: c => growth(c).v, show: c => { const g = growth(c); return g.v ? el("span", { class: g.v > 0 ? "grow" : "" }, `${g.v > 0 ? "+" : ""}${Math.round(g.v)} ${g.unit}`) : "–"; } },
+  ];
+  const classes = [...new Set(chains.map(c => c.class))].sort();
+  const classFilter = el("select", { id: "filter-class" }, el("option", { value: "" }, "every class"), ...classes.map(c => el("option", { value: c }, c)));
+  const surveyFilter = el("select", { id: "filter-survey" }, el("option", { value: "" }, "every survey"),
+    ...bySurvey.map(({ survey }) => el("option", { value: survey.id }, `${survey.captured_on} ${survey.name}`)));
+  const holder = el("div", { id: "chains-holder" });
+  const heading = el("h2", {});
+  const draw = () => {
+    const cls = classFilter.value, sv = Number(surveyFilter.value);
+    const rows = chains.filter(c => (!cls || c.class === cls) && (!sv || c.survey_ids.includes(sv)));
+    heading.textContent = `${rows.length} defect${rows.length === 1 ? "" : "s"}${rows.length < chains.length ? ` of ${chains.length}` : ""}`;
+    holder.replaceChildren(rows.length ? sortable("chains", columns, rows, c => { location.hash = `#/chains/${c.id}`; }, 4)
+      : el("p", { class: "hint" }, chains.length ? "No chain matches the filter." : "No chains yet."));
+  };
+  classFilter.onchange = draw;
+  surveyFilter.onchange = draw;
+  draw();
+  const everyImage = bySurvey.flatMap(s => s.images);
+  const plot = gpsPlot(everyImage);
   show(el("h1", {}, asset.name), status,
-    el("h2", {}, `${chains.length} defect${chains.length === 1 ? "" : "s"}`),
-    chains.length ? table : el("p", { class: "hint" }, "No chains yet."));
+    heading, el("div", { class: "filters" }, el("label", {}, "Class ", classFilter), el("label", {}, "Survey ", surveyFilter)),
+    holder,
+    ...(plot ? [el("h2", {}, "Where the photos were taken"), plot] : []),
+    el("h2", {}, "Photos by survey"),
+    el("p", { class: "hint" }, "The number on each photo counts its defects."),
+    ...bySurvey.map(({ survey, images }) => photoGrid(survey, images)));
   document.body.dataset.view = "asset";
   if (!p.chains_up_to_date) pollTimer = setTimeout(route, 3000);
 }
 
 async function chainPage(id) {
   const chain = await api(`/v1/chains/${id}`);
-  const asset = await api(`/v1/assets/${chain.asset_id}`);
+  const [asset, bySurvey] = await Promise.all([api(`/v1/assets/${chain.asset_id}`), assetImages(chain.asset_id)]);
   setCrumbs(["Assets", "#/"], [asset.name, `#/assets/${asset.id}`], [`chain ${id}`, `#/chains/${id}`]);
   const view = el("img", { id: "chain-view", class: "picture", alt: `chain ${id}` });
   const occ = chain.occurrences || [];
@@ -167,15 +275,18 @@ async function chainPage(id) {
     el("td", {}, o.detection.id),
     el("td", {}, o.detection.bbox.join(", ")),
     el("td", {}, o.detection.area),
-    el("td", {}, Math.round(o.detection.length_px))));
+    el("td", {}, Math.round(o.detection.length_px)),
+    el("td", {}, o.detection.length_mm != null ? o.detection.length_mm.toFixed(0) : "–")));
+  const plot = gpsPlot(bySurvey.flatMap(s => s.images), new Set(occ.map(o => o.image_id)));
   show(
     el("h1", {}, `Chain ${id}: ${chain.class}`),
     el("p", {}, `${chain.size} occurrences in ${chain.images} photos, ${chain.survey_ids.length} survey(s), seen ${chain.first_seen} to ${chain.last_seen}.`),
     view,
     el("h2", {}, "Occurrences"),
     el("table", { id: "occurrences" },
-      el("thead", {}, el("tr", {}, ...["survey date", "photo", "detection", "bbox", "area px", "length px"].map(t => el("th", {}, t)))),
+      el("thead", {}, el("tr", {}, ...["survey date", "photo", "detection", "bbox", "area px", "length px", "length mm"].map(t => el("th", {}, t)))),
       el("tbody", {}, ...rows)),
+    ...(plot ? [el("h2", {}, "Where its photos were taken"), plot] : []),
   );
   document.body.dataset.view = "chain";
   await picture(view, `/v1/chains/${id}/view.png`);
@@ -187,7 +298,7 @@ async function imagePage(id) {
   setCrumbs(["Assets", "#/"], [asset.name, `#/assets/${asset.id}`], [image.file_name, `#/images/${id}`]);
   const overlay = el("img", { id: "overlay", class: "picture", alt: image.file_name });
   const rows = dets.items.map(d => el("tr", {},
-    el("td", {}, d.id), el("td", {}, d.class), el("td", {}, d.score ?? "–"),
+    el("td", {}, d.id), el("td", {}, d.class), el("td", {}, d.score != null ? d.score.toFixed(2) : "–"),
     el("td", {}, d.chain_id ? el("a", { href: `#/chains/${d.chain_id}` }, `chain ${d.chain_id}`) : "–"),
     el("td", {}, d.area), el("td", {}, Math.round(d.length_px))));
   show(

@@ -684,6 +684,17 @@ pub async fn flight_overlaps(photos: usize, seed: u64) -> trestle::eval::Overlap
 
 /// A flight listing the pairs that share at least `min_overlap` of the smaller footprint.
 fn simulate_uav_listing(dir: &Path, photos: usize, seed: u64, min_overlap: f64) {
+    simulate_uav_with(dir, photos, seed, min_overlap, (0.7, 0.6));
+}
+
+/// A flight with the given forward and side overlap between neighbouring photos.
+pub fn simulate_uav_with(
+    dir: &Path,
+    photos: usize,
+    seed: u64,
+    min_overlap: f64,
+    (forward_overlap, side_overlap): (f64, f64),
+) {
     let options = trestle::simulate::Options {
         mode: trestle::simulate::Mode::Uav,
         out: dir.to_path_buf(),
@@ -691,8 +702,8 @@ fn simulate_uav_listing(dir: &Path, photos: usize, seed: u64, min_overlap: f64) 
         seed,
         width: 800,
         height: 600,
-        forward_overlap: 0.7,
-        side_overlap: 0.6,
+        forward_overlap,
+        side_overlap,
         years: 1,
         min_overlap,
         source: vec![],

@@ -1,0 +1,118 @@
+"""Chooses the crack model's kept epoch and threshold on the held-out folds of
+crack_data.fold, from the logs that `train_crack.py --fold K` writes, and reports mean and
+spread over the folds.
+
+    python models/training/crack_folds.py --runs ../folds/fold0 ... ../folds/fold4 \
+        --out models/crack-seg.folds.json
+
+A fold's score at an (epoch, threshold) is the mean over the three sets (uavcrack, uav75,
+cfd) of F1 at 2 px on that fold's held-out photos, so the 5-12 uav75 photos of a fold weigh
+as much as its 187 uavcrack tiles. The choice is the (epoch, threshold) with the best mean
+score over the folds. Also reported, at the choice: each set's IoU, precision and recall at
+2 px, per fold and pooled over the folds, and the threshold each set alone would pick.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+
+SETS = ("uavcrack", "uav75", "cfd")
+
+
+def scores(t: list[int]) -> dict:
+    tp, fp, fn, pred, pred_hit, true, true_hit = t
+    p = pred_hit / max(1, pred)
+    r = true_hit / max(1, true)
+    return {"iou": tp / max(1, tp + fp + fn), "precision_2px": p, "recall_2px": r,
+            "f1_2px": 2 * p * r / max(1e-9, p + r)}
+
+
+def add(a: list[int], b: list[int]) -> list[int]:
+    return [x + y for x, y in zip(a, b)]
+
+
+def load(run: str) -> dict[int, dict]:
+    out = {}
+    with open(os.path.join(run, "log.jsonl")) as f:
+        for line in f:
+            r = json.loads(line)
+            out[r["epoch"]] = r
+    return out
+
+
+def spread(values: list[float]) -> dict:
+    return {"mean": round(statistics.mean(values), 4),
+            "sd": round(statistics.pstdev(values), 4),
+            "min": round(min(values), 4), "max": round(max(values), 4)}
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--runs", nargs="+", required=True, help="the --work folders of the folds")
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args()
+    runs = [load(r) for r in args.runs]
+    epochs = sorted(set.intersection(*(set(r) for r in runs)))
+    thresholds = runs[0][epochs[0]]["thresholds"]
+    table = []
+    for e in epochs:
+        for i, t in enumerate(thresholds):
+            per_fold = []
+            for r in runs:
+                held = r[e]["held"]
+                per_fold.append(statistics.mean(scores(held[s][i])["f1_2px"] for s in SETS))
+            table.append({"epoch": e, "threshold": t, "score": statistics.mean(per_fold),
+                          "per_fold": per_fold})
+    best = max(table, key=lambda x: (round(x["score"], 6), x["epoch"]))
+    e, i = best["epoch"], thresholds.index(best["threshold"])
+    at_choice = {}
+    for s in SETS:
+        folds = [scores(r[e]["held"][s][i]) for r in runs]
+        pooled = [0] * 7
+        for r in runs:
+            pooled = add(pooled, r[e]["held"][s][i])
+        alone = max(range(len(thresholds)), key=lambda j: statistics.mean(
+            scores(r[e]["held"][s][j])["f1_2px"] for r in runs))
+        # The highest recall at 2 px whose pooled precision at 2 px is at least 0.85.
+        at_085 = None
+        for j, t in enumerate(thresholds):
+            tot = [0] * 7
+            for r in runs:
+                tot = add(tot, r[e]["held"][s][j])
+            sc = scores(tot)
+            if sc["precision_2px"] >= 0.85 and (at_085 is None or sc["recall_2px"] > at_085["recall_2px"]):
+                at_085 = {"threshold": t, **{k: round(v, 4) for k, v in sc.items()}}
+        at_choice[s] = {
+            "per_fold": [{k: round(v, 4) for k, v in f.items()} for f in folds],
+            "over_folds": {k: spread([f[k] for f in folds]) for k in folds[0]},
+            "pooled": {k: round(v, 4) for k, v in scores(pooled).items()},
+            "images_per_fold": [r[e]["held_images"][s] for r in runs],
+            "best_threshold_alone": thresholds[alone],
+            "best_recall_at_precision_085": at_085,
+        }
+    by_epoch = []
+    for ep in epochs:
+        rows = [x for x in table if x["epoch"] == ep]
+        top = max(rows, key=lambda x: x["score"])
+        by_epoch.append({"epoch": ep, "best_threshold": top["threshold"],
+                         "score": round(top["score"], 4)})
+    out = {
+        "recipe": "train_crack.py --fold K (K = 0..4), then crack_folds.py",
+        "mix": runs[0][e]["mix"], "epochs": len(epochs),
+        "choice": {"epoch": e, "threshold": best["threshold"],
+                   "score": spread(best["per_fold"])},
+        "by_epoch": by_epoch,
+        "at_choice": at_choice,
+    }
+    with open(args.out, "w") as f:
+        json.dump(out, f, indent=1)
+    print(json.dumps({k: out[k] for k in ("choice", "by_epoch")}, indent=1))
+    for s in SETS:
+        print(s, json.dumps({k: v for k, v in at_choice[s].items() if k != "per_fold"}))
+
+
+if __name__ == "__main__":
+    main()
