@@ -6,9 +6,11 @@ spread over the folds.
         --out models/crack-seg.folds.json
 
 A fold's score at an (epoch, threshold) is the mean over the three sets (uavcrack, uav75,
-cfd) of F1 at 2 px on that fold's held-out photos, so the 5-12 uav75 photos of a fold weigh
-as much as its 187 uavcrack tiles. The choice is the (epoch, threshold) with the best mean
-score over the folds. Also reported, at the choice: each set's IoU, precision and recall at
+cfd) of crack IoU on that fold's held-out photos, so the 5-12 uav75 photos of a fold weigh as
+much as its 187 uavcrack tiles. The choice is the (epoch, threshold) with the best mean score
+over the folds. IoU, not F1 at 2 px: within its 2 px of tolerance F1 does not see a mask
+drawn wider than the crack, so it keeps rewarding lower thresholds (fatter masks, which merge
+neighbouring cracks and overstate widths); on fold 0 it picked the lowest threshold tried. Also reported, at the choice: each set's IoU, precision and recall at
 2 px, per fold and pooled over the folds, and the threshold each set alone would pick.
 """
 
@@ -49,11 +51,37 @@ def spread(values: list[float]) -> dict:
             "min": round(min(values), 4), "max": round(max(values), 4)}
 
 
+def write_held(data: str, k: int, out: str):
+    """Fold k's held-out photos and labels, in the form `trestle bench-detection --sweep`
+    reads (models/crack-seg.validation.json): per set, its crack rule and [photo, label]
+    paths relative to the data root."""
+    import crack_data
+
+    rel = lambda p: os.path.relpath(p, data)
+    # Every other uavcrack tile, as the fold scores take them (neighbouring tiles overlap).
+    every = {"uavcrack": 2}
+    files = {n: {"crack": crack_data.CRACK_RULE[n],
+                 "pairs": [[rel(s.image_path), rel(s.label_path)]
+                           for s in crack_data.fold(data, n, k, "held")[:: every.get(n, 1)]]}
+             for n in SETS}
+    with open(out, "w") as f:
+        json.dump(files, f, indent=1)
+        f.write("\n")
+
+
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--runs", nargs="+", required=True, help="the --work folders of the folds")
+    ap.add_argument("--runs", nargs="+", help="the --work folders of the folds")
     ap.add_argument("--out", required=True)
+    ap.add_argument("--held", type=int, default=None,
+                    help="write fold K's held-out files to --out instead (for bench-detection --sweep)")
+    ap.add_argument("--data", default="../shared/data")
     args = ap.parse_args()
+    if args.held is not None:
+        write_held(args.data, args.held, args.out)
+        return
+    if not args.runs:
+        raise SystemExit("--runs is needed")
     runs = [load(r) for r in args.runs]
     epochs = sorted(set.intersection(*(set(r) for r in runs)))
     thresholds = runs[0][epochs[0]]["thresholds"]
@@ -63,7 +91,7 @@ def main():
             per_fold = []
             for r in runs:
                 held = r[e]["held"]
-                per_fold.append(statistics.mean(scores(held[s][i])["f1_2px"] for s in SETS))
+                per_fold.append(statistics.mean(scores(held[s][i])["iou"] for s in SETS))
             table.append({"epoch": e, "threshold": t, "score": statistics.mean(per_fold),
                           "per_fold": per_fold})
     best = max(table, key=lambda x: (round(x["score"], 6), x["epoch"]))
@@ -75,7 +103,7 @@ def main():
         for r in runs:
             pooled = add(pooled, r[e]["held"][s][i])
         alone = max(range(len(thresholds)), key=lambda j: statistics.mean(
-            scores(r[e]["held"][s][j])["f1_2px"] for r in runs))
+            scores(r[e]["held"][s][j])["iou"] for r in runs))
         # The highest recall at 2 px whose pooled precision at 2 px is at least 0.85.
         at_085 = None
         for j, t in enumerate(thresholds):
@@ -101,6 +129,8 @@ def main():
                          "score": round(top["score"], 4)})
     out = {
         "recipe": "train_crack.py --fold K (K = 0..4), then crack_folds.py",
+        "criterion": "mean over uavcrack, uav75 and cfd of crack IoU on the held-out fold, "
+                     "averaged over the folds",
         "mix": runs[0][e]["mix"], "epochs": len(epochs),
         "choice": {"epoch": e, "threshold": best["threshold"],
                    "score": spread(best["per_fold"])},

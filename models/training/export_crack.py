@@ -74,7 +74,7 @@ def main():
             ious.append(tally.scores()["iou"])
         if np.mean(ious) > best_iou:
             best_t, best_iou = t, float(np.mean(ious))
-    what = "mean fold score, F1 at 2 px" if args.folds else "validation IoU"
+    what = "mean fold score, crack IoU" if args.folds else "validation IoU"
     print(f"threshold {best_t} ({what} {best_iou:.4f})", flush=True)
 
     test = {n: crack_data.load(args.data, n, "test") for n in ("uavcrack", "uav75", "cfd")}
@@ -83,6 +83,8 @@ def main():
     if args.no_test:
         digest = hashlib.sha256(open(args.out, "rb").read()).hexdigest()
         print(f"sha256 = \"{digest}\"\nthresholds = {{ crack = {best_t} }}")
+        if args.manifest:
+            update_manifest(args.manifest, "crack-seg", digest, best_t)
         return
 
     scores = {}
