@@ -3,6 +3,38 @@
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 
+/// Union-find over the items 0..n: which are joined, directly or through others.
+pub struct Joined {
+    parent: Vec<usize>,
+}
+
+impl Joined {
+    pub fn new(n: usize) -> Self {
+        Self {
+            parent: (0..n).collect(),
+        }
+    }
+
+    /// The representative of `i`'s group: the same for every member, the smallest index of it.
+    pub fn root(&mut self, mut i: usize) -> usize {
+        while self.parent[i] != i {
+            self.parent[i] = self.parent[self.parent[i]];
+            i = self.parent[i];
+        }
+        i
+    }
+
+    /// Joins the groups of `i` and `j`; false where they were one group already.
+    pub fn join(&mut self, i: usize, j: usize) -> bool {
+        let (ri, rj) = (self.root(i), self.root(j));
+        if ri == rj {
+            return false;
+        }
+        self.parent[ri.max(rj)] = ri.min(rj);
+        true
+    }
+}
+
 /// Connected components of the graph with these edges; each sorted, ordered by first member.
 pub fn components(edges: &[(i64, i64)]) -> Vec<Vec<i64>> {
     let mut parent: HashMap<i64, i64> = HashMap::new();

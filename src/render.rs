@@ -8,6 +8,7 @@ use opencv::core::{Mat, Point, Rect, Scalar, Size, Vector, CV_8UC1, CV_8UC3};
 use opencv::prelude::*;
 use opencv::{core, imgcodecs, imgproc};
 
+use crate::chains::Joined;
 use crate::coco::Mask;
 use crate::store::matches::PointPair;
 use crate::vision::decode;
@@ -497,6 +498,64 @@ pub struct Cell {
     pub earlier: Option<(usize, Mat3)>,
 }
 
+impl Cell {
+    /// The occurrence whose `mask` lies on `photo`: the part of the photo around it (see
+    /// [`crop_window`]). Only the crop is kept: a dozen full drone photos would not fit in
+    /// memory.
+    pub fn of_photo(
+        photo: &Mat,
+        mask: Mask,
+        class: String,
+        caption: Vec<String>,
+        earlier: Option<(usize, Mat3)>,
+    ) -> Result<Self> {
+        let window = crop_window(&mask, photo.cols(), photo.rows());
+        Ok(Self {
+            crop: Mat::roi(photo, window)?.try_clone()?,
+            window,
+            mask,
+            class,
+            caption,
+            earlier,
+        })
+    }
+
+    /// The crop scaled by `scale` with the defect outlined (filled translucently), and first,
+    /// under it, `carried`: an earlier outline in this crop's pixels, thin white on a dark edge
+    /// so that it shows on light and dark surfaces.
+    fn drawn(&self, scale: f64, carried: Option<&Vector<Vector<Point>>>) -> Result<Mat> {
+        let mut small = resized(&self.crop, scale)?;
+        if let Some(carried) = carried {
+            for (colour, width) in [(Scalar::all(30.0), 3), (Scalar::all(245.0), 1)] {
+                imgproc::polylines(
+                    &mut small,
+                    carried,
+                    true,
+                    colour,
+                    width,
+                    imgproc::LINE_AA,
+                    0,
+                )?;
+            }
+        }
+        let win = self.window;
+        let contours = outlines(&self.mask, win)?;
+        draw_shapes(
+            &mut small,
+            &[(
+                placed(
+                    &contours,
+                    (f64::from(win.x), f64::from(win.y)),
+                    scale,
+                    (0, 0),
+                ),
+                class_colour(&self.class),
+            )],
+        )?;
+        Ok(small)
+    }
+}
+
 /// A defect match between two cells, with the keypoint matches that voted.
 pub struct Link {
     pub a: usize,
@@ -552,20 +611,7 @@ pub fn crop_window(mask: &Mask, photo_width: i32, photo_height: i32) -> Rect {
 pub fn thumbnail(cell: &Cell, side: u32) -> Result<Mat> {
     let win = cell.window;
     let scale = f64::from(side) / f64::from(win.width.max(win.height).max(1));
-    let mut small = resized(&cell.crop, scale)?;
-    let contours = outlines(&cell.mask, win)?;
-    draw_shapes(
-        &mut small,
-        &[(
-            placed(
-                &contours,
-                (f64::from(win.x), f64::from(win.y)),
-                scale,
-                (0, 0),
-            ),
-            class_colour(&cell.class),
-        )],
-    )?;
+    let small = cell.drawn(scale, None)?;
     let side = side as i32;
     let mut square =
         Mat::new_rows_cols_with_default(side, side, CV_8UC3, Scalar::new(40.0, 36.0, 32.0, 0.0))?;
@@ -599,22 +645,10 @@ pub fn drawn_links(cells: usize, links: &[Link]) -> Vec<usize> {
             k,
         )
     });
-    let mut parent: Vec<usize> = (0..cells).collect();
-    fn root(parent: &mut [usize], mut i: usize) -> usize {
-        while parent[i] != i {
-            parent[i] = parent[parent[i]];
-            i = parent[i];
-        }
-        i
-    }
+    let mut joined = Joined::new(cells);
     let mut out = Vec::new();
     for k in order {
-        let (ra, rb) = (root(&mut parent, links[k].a), root(&mut parent, links[k].b));
-        if ra == rb {
-            continue;
-        }
-        parent[ra] = rb;
-        if neighbours(links[k].a, links[k].b) {
+        if joined.join(links[k].a, links[k].b) && neighbours(links[k].a, links[k].b) {
             out.push(k);
         }
     }
@@ -664,49 +698,28 @@ pub fn chain_view(
             f64::from(CELL) / f64::from(win.width.max(win.height))
         };
         // The outlines are drawn on the crop, which then goes into its cell once.
-        let mut small = resized(&cell.crop, scale)?;
         let origin = (f64::from(win.x), f64::from(win.y));
-        if let Some((mask, h)) = cell
-            .earlier
-            .as_ref()
-            .and_then(|(j, h)| Some((&cells.get(*j)?.mask, h)))
-        {
-            // Thin white on a dark edge: visible on light and dark surfaces, under the outline
-            // of this occurrence.
-            let carried = carried_outline(mask, h, origin, scale)?;
-            for (colour, width) in [(Scalar::all(30.0), 3), (Scalar::all(245.0), 1)] {
-                imgproc::polylines(
-                    &mut small,
-                    &carried,
-                    true,
-                    colour,
-                    width,
-                    imgproc::LINE_AA,
-                    0,
-                )?;
-            }
-        }
-        let contours = outlines(&cell.mask, *win)?;
-        draw_shapes(
-            &mut small,
-            &[(
-                placed(&contours, origin, scale, (0, 0)),
-                class_colour(&cell.class),
-            )],
-        )?;
-        let (col, row) = ((i % COLUMNS) as i32, (i / COLUMNS) as i32);
-        let cx = GAP + col * (CELL + GAP) + (CELL - small.cols()) / 2;
-        let cy = HEADER + row * (CELL + CAPTION + GAP) + (CELL - small.rows()) / 2;
+        let carried = match &cell.earlier {
+            Some((j, h)) => match cells.get(*j) {
+                Some(e) => Some(carried_outline(&e.mask, h, origin, scale)?),
+                None => None,
+            },
+            None => None,
+        };
+        let small = cell.drawn(scale, carried.as_ref())?;
+        let (x0, y0) = cell_origin(i);
+        let cx = x0 + (CELL - small.cols()) / 2;
+        let cy = y0 + (CELL - small.rows()) / 2;
         small.copy_to(&mut Mat::roi_mut(
             &mut canvas,
             Rect::new(cx, cy, small.cols(), small.rows()),
         )?)?;
-        let text_y = HEADER + row * (CELL + CAPTION + GAP) + CELL + 4;
+        let text_y = y0 + CELL + 4;
         for (k, line) in cell.caption.iter().take(2).enumerate() {
             imgproc::put_text(
                 &mut canvas,
                 line,
-                Point::new(GAP + col * (CELL + GAP) + 2, text_y + 16 + 20 * k as i32),
+                Point::new(x0 + 2, text_y + 16 + 20 * k as i32),
                 FONT,
                 0.48,
                 Scalar::all(235.0),
@@ -746,6 +759,7 @@ pub fn chain_view(
         }
         drawing.links += 1;
         // The votes, on the gap between the two cells, level with the lines.
+        let votes = link.votes.to_string();
         let (ca, cb) = (cell_origin(link.a), cell_origin(link.b));
         let at = if ca.1 == cb.1 {
             let y = if ends.is_empty() {
@@ -757,10 +771,10 @@ pub fn chain_view(
         } else {
             // One above the other: at the right end of the upper cell's caption, clear of its
             // text.
-            let (w, _) = tag_size(&link.votes.to_string(), 0.45)?;
+            let (w, _) = tag_size(&votes, 0.45)?;
             (ca.0 + CELL - w / 2 - 2, ca.1.min(cb.1) + CELL + CAPTION / 2)
         };
-        tags.push((link.votes.to_string(), at, colour));
+        tags.push((votes, at, colour));
     }
     for (text, (x, y), colour) in &tags {
         let (w, h) = tag_size(text, 0.45)?;
@@ -1098,17 +1112,12 @@ mod tests {
             let (a, b) = (links[k].a, links[k].b);
             assert!(neighbours(a, b), "{a}-{b} are not neighbours");
         }
-        let mut parent: Vec<usize> = (0..n).collect();
-        fn root(p: &mut [usize], mut i: usize) -> usize {
-            while p[i] != i {
-                i = p[i];
-            }
-            i
-        }
+        let mut joined = Joined::new(n);
         for &k in &drawn {
-            let (ra, rb) = (root(&mut parent, links[k].a), root(&mut parent, links[k].b));
-            assert_ne!(ra, rb, "a cycle in the drawn links");
-            parent[ra] = rb;
+            assert!(
+                joined.join(links[k].a, links[k].b),
+                "a cycle in the drawn links"
+            );
         }
         let (_, drawing) = chain_view("chain 2", &cells(n), &links, 0).unwrap();
         assert_eq!(drawing.links, n - 1);

@@ -286,18 +286,29 @@ pub async fn get_chain(
     Authorized(caller, _): Authorized<scope::AssetsRead>,
     ApiPath(id): ApiPath<i64>,
 ) -> ApiResult<Json<Chain>> {
-    let not_found = || {
-        ApiError::new(
-            ErrorCode::ChainNotFound,
-            format!("chain {id} does not exist"),
-        )
-    };
-    let chain = chains::get(&state.queue.pool, id)
-        .await?
-        .ok_or_else(not_found)?;
-    caller.check_asset(chain.asset_id, not_found())?;
+    let chain = visible_chain(&state, &caller, id).await?;
     let results = AssetResults::load(&state, chain.asset_id).await?;
     Ok(Json(results.describe(&chain, true)))
+}
+
+pub(super) fn chain_not_found(id: i64) -> ApiError {
+    ApiError::new(
+        ErrorCode::ChainNotFound,
+        format!("chain {id} does not exist"),
+    )
+}
+
+/// The chain, if the caller's key may see its asset (else 404, as if it did not exist).
+pub(super) async fn visible_chain(
+    state: &AppState,
+    caller: &super::auth::Caller,
+    id: i64,
+) -> ApiResult<chains::Chain> {
+    let chain = chains::get(&state.queue.pool, id)
+        .await?
+        .ok_or_else(|| chain_not_found(id))?;
+    caller.check_asset(chain.asset_id, chain_not_found(id))?;
+    Ok(chain)
 }
 
 #[utoipa::path(get, path = "/v1/assets/{asset_id}/overlaps", tag = "chains",

@@ -16,7 +16,7 @@ use utoipa::IntoParams;
 
 use super::assets::visible;
 use super::auth::{scope, Authorized};
-use super::chains::AssetResults;
+use super::chains::{chain_not_found, visible_chain, AssetResults};
 use super::extract::{ApiPath, ApiQuery};
 use super::images::{send_file, visible_image};
 use super::AppState;
@@ -235,15 +235,9 @@ pub async fn chain_view(
     headers: HeaderMap,
 ) -> ApiResult<Response> {
     let w = width(&state, &q)?;
-    let not_found = || {
-        ApiError::new(
-            ErrorCode::ChainNotFound,
-            format!("chain {id} does not exist"),
-        )
-    };
+    let not_found = || chain_not_found(id);
     let pool = &state.queue.pool;
-    let chain = chains::get(pool, id).await?.ok_or_else(not_found)?;
-    caller.check_asset(chain.asset_id, not_found())?;
+    let chain = visible_chain(&state, &caller, id).await?;
     let results = AssetResults::load(&state, chain.asset_id).await?;
     let occurrences = results.occurrences(id);
     let shown: Vec<_> = occurrences.iter().take(MAX_CELLS).collect();
@@ -281,7 +275,8 @@ pub async fn chain_view(
     }
     // Each occurrence's nearest earlier occurrence of an earlier survey whose photo a
     // homography carries onto its own: its outline is drawn faintly on the later crop.
-    let homographies: HashMap<(i64, i64), Mat3> = matches::verified_pairs(pool, chain.asset_id)
+    let ids: Vec<i64> = shown.iter().map(|o| o.image_id).collect();
+    let homographies: HashMap<(i64, i64), Mat3> = matches::verified_among(pool, &ids)
         .await?
         .into_iter()
         .filter_map(|(a, b, h)| Some(((a, b), serde_json::from_str(h.as_deref()?).ok()?)))
@@ -299,7 +294,7 @@ pub async fn chain_view(
         .map(|(i, o)| {
             (0..i).rev().find_map(|j| {
                 let e = shown[j];
-                (e.captured_on < o.captured_on && e.survey_id != o.survey_id)
+                (e.captured_on < o.captured_on)
                     .then(|| carry(e.image_id, o.image_id).map(|h| (j, h)))
                     .flatten()
             })
@@ -351,16 +346,7 @@ pub async fn chain_view(
         {
             // Only the crop is kept: a dozen full drone photos would not fit in memory.
             let photo = render::photo(&path, orientation, max_pixels)?;
-            let window = render::crop_window(&mask, photo.cols(), photo.rows());
-            let crop = opencv::core::Mat::roi(&photo, window)?.try_clone()?;
-            cells.push(Cell {
-                crop,
-                window,
-                mask,
-                class,
-                caption,
-                earlier,
-            });
+            cells.push(Cell::of_photo(&photo, mask, class, caption, earlier)?);
         }
         let (view, _) = render::chain_view(&title, &cells, &links, more)?;
         render::fit_width(view, w)
@@ -380,26 +366,15 @@ pub async fn chain_thumbnail(
     headers: HeaderMap,
 ) -> ApiResult<Response> {
     let side = width(&state, &q)?.unwrap_or(THUMBNAIL_WIDTH);
-    let not_found = || {
-        ApiError::new(
-            ErrorCode::ChainNotFound,
-            format!("chain {id} does not exist"),
-        )
-    };
     let pool = &state.queue.pool;
-    let chain = chains::get(pool, id).await?.ok_or_else(not_found)?;
-    caller.check_asset(chain.asset_id, not_found())?;
-    let results = AssetResults::load(&state, chain.asset_id).await?;
-    let occurrences = results.occurrences(id);
-    let o = occurrences
-        .iter()
-        .max_by_key(|o| (o.detection.area, std::cmp::Reverse(o.detection.id)))
-        .ok_or_else(not_found)?;
-    let d = results
-        .detections
-        .get(&o.detection.id)
-        .ok_or_else(not_found)?;
-    let image = results.images.get(&o.image_id).ok_or_else(not_found)?;
+    visible_chain(&state, &caller, id).await?;
+    // The largest occurrence only: not the whole asset's results, for every row of a table.
+    let d = chains::largest_member(pool, id)
+        .await?
+        .ok_or_else(|| chain_not_found(id))?;
+    let image = images::get(pool, d.image_id)
+        .await?
+        .ok_or_else(|| chain_not_found(id))?;
     let parts = [
         STYLE.into(),
         "chain-thumbnail".into(),
@@ -408,21 +383,12 @@ pub async fn chain_thumbnail(
     ];
     let path = state.queue.blobs.path(&image.sha256);
     let orientation = image.orientation.map(|v| v as u16);
-    let mask = mask_of(d)?;
+    let mask = mask_of(&d)?;
     let class = d.class.clone();
     let max_pixels = state.queue.config.limits.max_pixels;
     picture(&state, &headers, key(&parts), Encoding::Jpeg, move || {
         let photo = render::photo(&path, orientation, max_pixels)?;
-        let window = render::crop_window(&mask, photo.cols(), photo.rows());
-        let crop = opencv::core::Mat::roi(&photo, window)?.try_clone()?;
-        let cell = Cell {
-            crop,
-            window,
-            mask,
-            class,
-            caption: Vec::new(),
-            earlier: None,
-        };
+        let cell = Cell::of_photo(&photo, mask, class, Vec::new(), None)?;
         render::thumbnail(&cell, side)
     })
     .await

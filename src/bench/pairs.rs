@@ -176,14 +176,7 @@ pub fn prepare(list: &Path, root: &Path, out: &Path) -> anyhow::Result<(usize, u
             .position(|p| p.name == name)
             .with_context(|| format!("pair names {name}, which the list does not"))
     };
-    let mut parent: Vec<usize> = (0..truth.annotations.len()).collect();
-    fn find(parent: &mut [usize], mut x: usize) -> usize {
-        while parent[x] != x {
-            parent[x] = parent[parent[x]];
-            x = parent[x];
-        }
-        x
-    }
+    let mut joined = crate::chains::Joined::new(truth.annotations.len());
     let mut pairs = Vec::new();
     let mut overlaps = OverlapTruth::default();
     for c in list.candidates.iter().filter(|c| c.kept) {
@@ -207,11 +200,7 @@ pub fn prepare(list: &Path, root: &Path, out: &Path) -> anyhow::Result<(usize, u
                 if n >= MIN_SHARED && ba[kb][ka] >= MIN_SHARED {
                     let (x, y) = (first_id[ia] + ka as i64, first_id[ib] + kb as i64);
                     pairs.push((x.min(y), x.max(y)));
-                    let (rx, ry) = (
-                        find(&mut parent, x as usize - 1),
-                        find(&mut parent, y as usize - 1),
-                    );
-                    parent[rx] = ry;
+                    joined.join(x as usize - 1, y as usize - 1);
                 }
             }
         }
@@ -223,7 +212,7 @@ pub fn prepare(list: &Path, root: &Path, out: &Path) -> anyhow::Result<(usize, u
     }
     let mut defect_of = std::collections::HashMap::new();
     for k in 0..truth.annotations.len() {
-        let root = find(&mut parent, k);
+        let root = joined.root(k);
         let next = defect_of.len() as i64 + 1;
         truth.annotations[k].defect_id = Some(*defect_of.entry(root).or_insert(next));
     }

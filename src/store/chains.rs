@@ -99,6 +99,20 @@ pub async fn get(db: impl SqliteExecutor<'_>, id: i64) -> Result<Option<Chain>, 
         .await
 }
 
+/// The chain's largest member detection (by area; the lowest id among equals).
+pub async fn largest_member(
+    db: impl SqliteExecutor<'_>,
+    chain_id: i64,
+) -> Result<Option<crate::store::detections::Detection>, sqlx::Error> {
+    sqlx::query_as(
+        "SELECT d.* FROM detections d JOIN chain_members m ON m.detection_id = d.id
+          WHERE m.chain_id = ? ORDER BY d.area DESC, d.id ASC LIMIT 1",
+    )
+    .bind(chain_id)
+    .fetch_optional(db)
+    .await
+}
+
 /// Member detection ids per chain of the asset.
 pub async fn members(
     db: impl SqliteExecutor<'_>,

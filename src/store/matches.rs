@@ -142,6 +142,23 @@ pub async fn verified_pairs(
     .await
 }
 
+/// The verified pairs between the given photos, with their homographies (image_a < image_b).
+pub async fn verified_among(
+    db: impl SqliteExecutor<'_>,
+    images: &[i64],
+) -> Result<Vec<(i64, i64, Option<String>)>, sqlx::Error> {
+    let ids = serde_json::to_string(images).unwrap_or_else(|_| "[]".into());
+    sqlx::query_as(
+        "SELECT image_a, image_b, homography FROM overlaps WHERE verified = 1
+            AND image_a IN (SELECT value FROM json_each(?1))
+            AND image_b IN (SELECT value FROM json_each(?1))
+          ORDER BY image_a, image_b",
+    )
+    .bind(ids)
+    .fetch_all(db)
+    .await
+}
+
 /// Every pair of the asset that was matched, verified or not (image_a < image_b).
 pub async fn matched_pairs(
     db: impl SqliteExecutor<'_>,

@@ -12,6 +12,8 @@
 //!   class's `branch_gap` joins it (a branch running into its crack, a T), though the other
 //!   fragment has no end there.
 
+use crate::chains::Joined;
+
 /// The largest angle between an end's direction and the line to the other end, degrees.
 pub const MAX_TURN_DEG: f64 = 35.0;
 /// Ends this close join whatever their direction (pixels).
@@ -192,18 +194,7 @@ impl Fragment {
 /// (an end into a skeleton within `branch_gap`, where given), directly or through others: the
 /// group index of every fragment, groups numbered from 0 in order of first member.
 pub fn groups(fragments: &[Fragment], gap: f64, branch_gap: Option<f64>) -> Vec<usize> {
-    let mut parent: Vec<usize> = (0..fragments.len()).collect();
-    fn root(parent: &mut [usize], mut i: usize) -> usize {
-        while parent[i] != i {
-            parent[i] = parent[parent[i]];
-            i = parent[i];
-        }
-        i
-    }
-    fn unite(parent: &mut [usize], i: usize, j: usize) {
-        let (ri, rj) = (root(parent, i), root(parent, j));
-        parent[ri.max(rj)] = ri.min(rj);
-    }
+    let mut joined = Joined::new(fragments.len());
     let all: Vec<(usize, &End)> = fragments
         .iter()
         .enumerate()
@@ -212,7 +203,7 @@ pub fn groups(fragments: &[Fragment], gap: f64, branch_gap: Option<f64>) -> Vec<
     for (k, &(i, a)) in all.iter().enumerate() {
         for &(j, b) in &all[k + 1..] {
             if i != j && continues(a, b, gap) {
-                unite(&mut parent, i, j);
+                joined.join(i, j);
             }
         }
     }
@@ -221,10 +212,10 @@ pub fn groups(fragments: &[Fragment], gap: f64, branch_gap: Option<f64>) -> Vec<
             for (j, f) in fragments.iter().enumerate() {
                 if i != j
                     && f.near((e.x, e.y), branch_gap)
-                    && root(&mut parent, i) != root(&mut parent, j)
+                    && joined.root(i) != joined.root(j)
                     && runs_into(e, &f.skeleton, branch_gap)
                 {
-                    unite(&mut parent, i, j);
+                    joined.join(i, j);
                 }
             }
         }
@@ -233,7 +224,7 @@ pub fn groups(fragments: &[Fragment], gap: f64, branch_gap: Option<f64>) -> Vec<
     let mut next = 0;
     (0..fragments.len())
         .map(|i| {
-            let r = root(&mut parent, i);
+            let r = joined.root(i);
             if number[r] == usize::MAX {
                 number[r] = next;
                 next += 1;
