@@ -24,19 +24,6 @@ fn data() -> Option<PathBuf> {
 
 /// Uploads one photo to a new survey, waits for its tasks and returns its image id and the
 /// answer of `GET /v1/images/{id}/detections`.
-async fn detections_of(app: &TestApp, name: &str, photo: &[u8]) -> (i64, serde_json::Value) {
-    let (asset, survey) = app.asset_with_survey("Bridge").await;
-    let r = app.upload(survey, &[(name, photo)]).await;
-    assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.json());
-    let image_id = r.json()["files"][0]["image_id"].as_i64().unwrap();
-    app.wait_idle(asset).await;
-    let list = app
-        .get(&format!("/v1/images/{image_id}/detections"))
-        .await
-        .json();
-    (image_id, list)
-}
-
 fn export() -> ExportScores {
     serde_json::from_slice(&std::fs::read(repo().join("models/crack-seg.scores.json")).unwrap())
         .unwrap()

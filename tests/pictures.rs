@@ -274,24 +274,11 @@ async fn chain_and_pair_views_are_cached_and_refuse_bad_requests() {
         .as_i64()
         .unwrap();
     let key = app.key_with(&["assets.read"], Some(vec![other])).await;
-    let r = app
-        .call(
-            Method::GET,
-            &format!("/v1/chains/{chain}/view.png"),
-            Some(&key),
-            None,
-        )
-        .await;
-    assert_eq!(r.status, StatusCode::NOT_FOUND);
-    let r = app
-        .call(
-            Method::GET,
-            &format!("/v1/chains/{chain}/thumbnail.jpg"),
-            Some(&key),
-            None,
-        )
-        .await;
-    assert_eq!(r.status, StatusCode::NOT_FOUND);
+    for picture in ["view.png", "thumbnail.jpg"] {
+        let uri = format!("/v1/chains/{chain}/{picture}");
+        let r = app.call(Method::GET, &uri, Some(&key), None).await;
+        assert_eq!(r.status, StatusCode::NOT_FOUND, "{uri}");
+    }
     req = axum::http::Request::builder()
         .uri(format!("/v1/assets/{asset}/overlaps/{a}/{b}/view.png"))
         .header(header::AUTHORIZATION, format!("Bearer {key}"))

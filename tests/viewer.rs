@@ -143,11 +143,16 @@ impl Driver {
         std::fs::write(dir.join(name), png).unwrap();
     }
 
+    /// Goes to `url` and waits until `script` holds (`what` names it in the failure).
+    async fn open(&self, url: &str, what: &str, script: &str) {
+        self.post("/url", json!({ "url": url })).await;
+        self.until(what, script).await;
+    }
+
     /// Opens the viewer at `base` and gives it the key.
     async fn sign_in(&self, base: &str, key: &str) {
-        self.post("/url", json!({"url": format!("{base}/ui/")}))
-            .await;
-        self.until(
+        self.open(
+            &format!("{base}/ui/"),
             "the key prompt",
             "return document.body.dataset.view === 'nokey'",
         )
@@ -168,10 +173,7 @@ impl Driver {
 async fn an_inspector_clicks_from_asset_to_chain_to_photo() {
     let app = TestApp::start().await;
     let (asset, _, _sim) = simulated_asset(&app, 6, 5).await;
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let base = format!("http://{}", listener.local_addr().unwrap());
-    let router = app.router.clone();
-    tokio::spawn(async move { axum::serve(listener, router).await });
+    let base = serve(&app).await;
     let chains = app.get(&format!("/v1/assets/{asset}/chains")).await.json();
     let mut expected: Vec<i64> = chains["items"]
         .as_array()
@@ -183,24 +185,7 @@ async fn an_inspector_clicks_from_asset_to_chain_to_photo() {
     assert!(!expected.is_empty());
 
     let d = Driver::start().await;
-    d.post("/url", json!({"url": format!("{base}/ui/")})).await;
-    d.until(
-        "the key prompt",
-        "return document.body.dataset.view === 'nokey'",
-    )
-    .await;
-    let input = d.find("#key").await;
-    d.post(
-        &format!("/element/{input}/value"),
-        json!({"text": app.admin}),
-    )
-    .await;
-    d.click("#save-key").await;
-    d.until(
-        "the asset list",
-        "return document.body.dataset.view === 'assets'",
-    )
-    .await;
+    d.sign_in(&base, &app.admin).await;
     d.click(&format!("a.asset-link[href='#/assets/{asset}']"))
         .await;
     d.until(
@@ -335,12 +320,8 @@ async fn the_asset_page_and_a_long_chain_read_at_a_glance() {
     let base = serve(&app).await;
     let d = Driver::start().await;
     d.sign_in(&base, &app.admin).await;
-    d.post(
-        "/url",
-        json!({"url": format!("{base}/ui/#/assets/{asset}")}),
-    )
-    .await;
-    d.until(
+    d.open(
+        &format!("{base}/ui/#/assets/{asset}"),
         "the asset page",
         "return document.body.dataset.view === 'asset'",
     )
@@ -423,12 +404,8 @@ async fn the_asset_page_and_a_long_chain_read_at_a_glance() {
     d.screenshot("viewer-asset-page.png").await;
 
     // The long chain: its view within the width limit, its photos highlighted on the plot.
-    d.post(
-        "/url",
-        json!({"url": format!("{base}/ui/#/chains/{long_id}")}),
-    )
-    .await;
-    d.until(
+    d.open(
+        &format!("{base}/ui/#/chains/{long_id}"),
         "the chain view",
         "const i = document.getElementById('chain-view'); return !!i && i.dataset.state === 'loaded' && i.naturalWidth > 0",
     )
@@ -463,27 +440,16 @@ async fn a_real_photos_overlay_reads_in_the_browser() {
     // comes back as one detection); the screenshot stays in target/test-artifacts, because
     // the photo's licence keeps it out of the repository.
     let app = TestApp::start().await;
-    let (asset, survey) = app.asset_with_survey("Bridge").await;
     let photo = std::fs::read(data.join("DSC00551.jpg")).unwrap();
-    let r = app.upload(survey, &[("DSC00551.jpg", &photo)]).await;
-    let image = r.json()["files"][0]["image_id"].as_i64().unwrap();
-    app.wait_idle(asset).await;
-    let dets = app
-        .get(&format!("/v1/images/{image}/detections"))
-        .await
-        .json();
+    let (image, dets) = detections_of(&app, "DSC00551.jpg", &photo).await;
     let n = dets["items"].as_array().unwrap().len();
     assert!(n >= 1, "{dets}");
 
     let base = serve(&app).await;
     let d = Driver::start().await;
     d.sign_in(&base, &app.admin).await;
-    d.post(
-        "/url",
-        json!({"url": format!("{base}/ui/#/images/{image}")}),
-    )
-    .await;
-    d.until(
+    d.open(
+        &format!("{base}/ui/#/images/{image}"),
         "the photo overlay",
         "const i = document.getElementById('overlay'); return !!i && i.dataset.state === 'loaded' && i.naturalWidth > 0",
     )

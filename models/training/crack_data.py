@@ -157,14 +157,24 @@ def uav75_groups(stems: list[str]) -> dict[str, int]:
     return out
 
 
-def fold(root: str, name: str, k: int | None, part: str) -> list[Sample]:
-    """Part `part` of the data outside the test sets: "held" is fold k, "train" every other
-    fold (k None: every fold, for the shipped model)."""
+# Scoring takes every other uavcrack tile: neighbouring tiles overlap by up to half a tile.
+SCORE_EVERY = {"uavcrack": 2}
+
+
+def _source_photo(sample: Sample) -> str:
+    """The uavcrack source photo a tile was cut from (its file-name prefix)."""
+    return sample.name.split("/")[1].split("_")[0]
+
+
+def fold(root: str, name: str, k: int | None) -> tuple[list[Sample], list[Sample]]:
+    """The data outside the test sets as (train, held): held is fold k, train every other
+    fold (k None: every fold, for a model of all the folds; held is then empty). One read of
+    the set's files serves both."""
     if name == "uavcrack":
         samples = uavcrack(root, "train") + uavcrack(root, "val")
-        photos = sorted({s.name.split("/")[1].split("_")[0] for s in samples})
+        photos = sorted({_source_photo(s) for s in samples})
         of = {p: i for i, p in enumerate(photos)}
-        key = lambda s: of[s.name.split("/")[1].split("_")[0]]
+        key = lambda s: of[_source_photo(s)]
     elif name == "uav75":
         samples = uav75(root, "train")
         groups = uav75_groups([s.name.split("/")[1] for s in samples])
@@ -175,9 +185,9 @@ def fold(root: str, name: str, k: int | None, part: str) -> list[Sample]:
         order = {s.name: i for i, s in enumerate(samples)}
         key = lambda s: order[s.name] % FOLDS
     folds = [key(s) for s in samples]
-    if part == "held":
-        return [s for s, f in zip(samples, folds) if f is not None and f == k]
-    return [s for s, f in zip(samples, folds) if f is not None and f != k]
+    train = [s for s, f in zip(samples, folds) if f is not None and f != k]
+    held = [s for s, f in zip(samples, folds) if f is not None and f == k]
+    return train, held
 
 
 SETS = {"uavcrack": uavcrack, "uav75": uav75, "cfd": cfd}

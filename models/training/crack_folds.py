@@ -58,11 +58,11 @@ def write_held(data: str, k: int, out: str):
     import crack_data
 
     rel = lambda p: os.path.relpath(p, data)
-    # Every other uavcrack tile, as the fold scores take them (neighbouring tiles overlap).
-    every = {"uavcrack": 2}
+    # The tiles the fold scores take (every other uavcrack tile).
+    every = crack_data.SCORE_EVERY
     files = {n: {"crack": crack_data.CRACK_RULE[n],
                  "pairs": [[rel(s.image_path), rel(s.label_path)]
-                           for s in crack_data.fold(data, n, k, "held")[:: every.get(n, 1)]]}
+                           for s in crack_data.fold(data, n, k)[1][:: every.get(n, 1)]]}
              for n in SETS}
     with open(out, "w") as f:
         json.dump(files, f, indent=1)

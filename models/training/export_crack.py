@@ -28,6 +28,31 @@ from crack_model import ENCODERS, CrackNet
 THRESHOLDS = [0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9]
 
 
+def threshold_on_validation(model, data: str) -> tuple[float, float]:
+    """The best of THRESHOLDS by mean crack IoU over the uavcrack and cfd validation sets
+    (uav75's validation photos are its test photos, so they take no part in any choice), and
+    that IoU."""
+    val = {n: crack_data.load(data, n, "val") for n in ("uavcrack", "cfd")}
+    with torch.no_grad():
+        probs = {
+            n: [(torch.from_numpy(s.label) == crack_data.CRACK,
+                 model(torch.from_numpy(s.image.copy()).permute(2, 0, 1).float()[None] / 255.0)
+                 .softmax(1)[0, crack_data.CRACK]) for s in samples[::2]]
+            for n, samples in val.items()
+        }
+    best_t, best_iou = 0.5, -1.0
+    for t in THRESHOLDS:
+        ious = []
+        for pairs in probs.values():
+            tally = Tally()
+            for truth, p in pairs:
+                tally.add(p >= t, truth)
+            ious.append(tally.scores()["iou"])
+        if np.mean(ious) > best_iou:
+            best_t, best_iou = t, float(np.mean(ious))
+    return best_t, best_iou
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--checkpoint", default="/tmp/crack-train/best.pt")
@@ -50,30 +75,12 @@ def main():
     model.load_state_dict(torch.load(args.checkpoint, map_location="cpu"))
     model.eval()
 
-    # The threshold: best mean crack IoU over the uavcrack and cfd validation sets (uav75's
-    # validation photos are its test photos, so they take no part in any choice).
-    val = {} if args.folds else {n: crack_data.load(args.data, n, "val") for n in ("uavcrack", "cfd")}
-    best_t, best_iou = 0.5, -1.0
     if args.folds:
         with open(args.folds) as f:
             choice = json.load(f)["choice"]
         best_t, best_iou = choice["threshold"], choice["score"]["mean"]
-    with torch.no_grad():
-        probs = {
-            n: [(torch.from_numpy(s.label) == crack_data.CRACK,
-                 model(torch.from_numpy(s.image.copy()).permute(2, 0, 1).float()[None] / 255.0)
-                 .softmax(1)[0, crack_data.CRACK]) for s in samples[::2]]
-            for n, samples in val.items()
-        }
-    for t in THRESHOLDS if val else []:
-        ious = []
-        for pairs in probs.values():
-            tally = Tally()
-            for truth, p in pairs:
-                tally.add(p >= t, truth)
-            ious.append(tally.scores()["iou"])
-        if np.mean(ious) > best_iou:
-            best_t, best_iou = t, float(np.mean(ious))
+    else:
+        best_t, best_iou = threshold_on_validation(model, args.data)
     what = "mean fold score, crack IoU" if args.folds else "validation IoU"
     print(f"threshold {best_t} ({what} {best_iou:.4f})", flush=True)
 

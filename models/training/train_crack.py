@@ -179,10 +179,9 @@ def main():
         val = {n: crack_data.load(args.data, n, "val") for n in ("uavcrack", "cfd", "uav75")}
     else:
         k = None if args.fold == "all" else int(args.fold)
-        train = {name: crack_data.fold(args.data, name, k, "train") for name, _ in mix}
-        val = {} if k is None else {
-            n: crack_data.fold(args.data, n, k, "held") for n in ("uavcrack", "cfd", "uav75")
-        }
+        parts = {n: crack_data.fold(args.data, n, k) for n in ("uavcrack", "cfd", "uav75")}
+        train = {name: parts[name][0] for name, _ in mix}
+        val = {n: held for n, (_, held) in parts.items() if held}
     print({k: len(v) for k, v in train.items()}, {k: len(v) for k, v in val.items()}, flush=True)
 
     model = CrackNet(encoder=args.encoder).to(memory_format=torch.channels_last)
@@ -213,17 +212,19 @@ def main():
         if args.fold is not None:
             record = {"epoch": epoch, "loss": float(np.mean(losses)), "train_s": round(train_s, 1),
                       "fold": args.fold, "mix": mix, "thresholds": THRESHOLDS,
-                      "held": {n: held_tallies(model, v, every=2 if n == "uavcrack" else 1)
+                      "held": {n: held_tallies(model, v, every=crack_data.SCORE_EVERY.get(n, 1))
                                for n, v in val.items()},
-                      "held_images": {n: len(v[:: 2 if n == "uavcrack" else 1])
+                      "held_images": {n: len(v[:: crack_data.SCORE_EVERY.get(n, 1)])
                                       for n, v in val.items()}}
             print(json.dumps({k: v for k, v in record.items() if k != "held"}), flush=True)
             with open(log_path, "a") as f:
                 f.write(json.dumps(record) + "\n")
-            fit.checkpoint(args.work, model, opt, epoch, 0.0, True)
+            # No best.pt: the epoch is chosen over all folds, from epoch-E.pt.
+            fit.checkpoint(args.work, model, opt, epoch, 0.0, False)
             torch.save(model.state_dict(), os.path.join(args.work, f"epoch-{epoch}.pt"))
             continue
-        scores = {name: evaluate(model, samples, threshold=0.5, every=2 if name == "uavcrack" else 1)
+        scores = {name: evaluate(model, samples, threshold=0.5,
+                                 every=crack_data.SCORE_EVERY.get(name, 1))
                   for name, samples in val.items()}
         # The choice of the kept epoch uses uavcrack and cfd validation only; uav75 val is also
         # the uav75 test set, so it is reported, never selected on.

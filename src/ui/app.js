@@ -106,9 +106,6 @@ function sortable(id, columns, rows, onRow, initial = 0) {
   return table;
 }
 
-// Size of a survey's largest occurrence: mm where a ruler gave the scale, else px.
-function sizeOf(g) { return g.length_mm != null ? { v: g.length_mm, unit: "mm" } : { v: g.length_px, unit: "px" }; }
-
 function largest(chain) {
   const mm = chain.growth.filter(g => g.length_mm != null).map(g => g.length_mm);
   if (mm.length) return { v: Math.max(...mm), unit: "mm" };

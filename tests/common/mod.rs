@@ -715,6 +715,21 @@ pub fn simulate_uav_with(
     trestle::simulate::run(&options).unwrap();
 }
 
+/// Uploads one photo to a new asset's `detection: model` survey and waits for every task: the
+/// image id and its detections.
+pub async fn detections_of(app: &TestApp, name: &str, photo: &[u8]) -> (i64, Value) {
+    let (asset, survey) = app.asset_with_survey("Bridge").await;
+    let r = app.upload(survey, &[(name, photo)]).await;
+    assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.json());
+    let image_id = r.json()["files"][0]["image_id"].as_i64().unwrap();
+    app.wait_idle(asset).await;
+    let list = app
+        .get(&format!("/v1/images/{image_id}/detections"))
+        .await
+        .json();
+    (image_id, list)
+}
+
 /// A new asset with a survey of the simulated photos in `sim`, their truth detections imported
 /// (`detection: external`); returns the asset id.
 pub async fn import_survey(server: &Server, sim: &Path) -> i64 {
