@@ -124,8 +124,14 @@ pub struct MatchingConfig {
     pub sequence_neighbours: usize,
     /// … plus photos taken within this many metres (EXIF GPS) …
     pub gps_radius_m: f64,
-    /// … plus this many photos taken nearest (EXIF GPS).
+    /// … plus this many photos taken nearest (EXIF GPS) …
     pub gps_nearest: usize,
+    /// … plus the best this many by S_zoom: S_CNN of each of four windows of one photo
+    /// (`vision::descriptor::REGIONS`) against the other whole, either way. A close-up showing
+    /// a part of another photo at 1.5–3× shares too few visual words with it, and too little of
+    /// its whole descriptor, to rank in the top k. 0 turns it off, and the windows are then not
+    /// described at index time (four more runs of the descriptor model per photo).
+    pub zoom_top_k: usize,
     /// A photo that verified no pair at all is matched, once no photo waits for retrieval, with
     /// its best this many by S among every photo of the asset (retrieval ranked only those
     /// indexed before it, and nothing places it for the closure). 0 turns it off.
@@ -177,6 +183,7 @@ impl Default for MatchingConfig {
             sequence_neighbours: 2,
             gps_radius_m: 0.0,
             gps_nearest: 0,
+            zoom_top_k: 3,
             isolated_top_k: 30,
         }
     }

@@ -11,14 +11,14 @@ use trestle::eval::{overlap_score, OverlapTruth};
 type Pairs = Vec<(String, String)>;
 
 /// The survey's verified overlaps as file-name pairs, and how many true ones they recall.
-async fn verified_overlaps(both_ways: bool) -> Option<(Pairs, usize, usize)> {
-    let (found, recalled, truth, _) = overlaps(both_ways).await?;
+async fn verified_overlaps(both_ways: bool, regions: bool) -> Option<(Pairs, usize, usize)> {
+    let (found, recalled, truth, _) = overlaps(both_ways, regions).await?;
     Some((found, recalled, truth))
 }
 
 /// The verified overlaps, how many true ones they recall, and every pair matched (tried),
 /// verified or not.
-async fn overlaps(both_ways: bool) -> Option<(Pairs, usize, usize, Pairs)> {
+async fn overlaps(both_ways: bool, regions: bool) -> Option<(Pairs, usize, usize, Pairs)> {
     let data = repo().join("../shared/data");
     if !data.join("uav75").is_dir() {
         eprintln!("skipping: {} is absent", data.join("uav75").display());
@@ -31,7 +31,13 @@ async fn overlaps(both_ways: bool) -> Option<(Pairs, usize, usize, Pairs)> {
         sim.path(),
     )
     .unwrap();
-    let app = TestApp::start_with(|c| c.matching.retrieval_both_ways = both_ways).await;
+    let app = TestApp::start_with(|c| {
+        c.matching.retrieval_both_ways = both_ways;
+        if !regions {
+            c.matching.zoom_top_k = 0;
+        }
+    })
+    .await;
     let asset = app.new_asset("uav75").await;
     let truth: CocoFile =
         serde_json::from_slice(&std::fs::read(sim.path().join("truth.json")).unwrap()).unwrap();
@@ -87,7 +93,7 @@ fn has(found: &[(String, String)], a: &str, b: &str) -> bool {
 
 #[tokio::test]
 async fn a_close_up_is_found_from_either_photo_of_a_real_zoomed_pair() {
-    let Some((found, recalled, truth, tried)) = overlaps(true).await else {
+    let Some((found, recalled, truth, tried)) = overlaps(true, true).await else {
         return;
     };
     // DSC00560b shows part of DSC00553 at 1.5× and of DSC00565 at 2×; indexed after them, it
@@ -110,14 +116,133 @@ async fn a_close_up_is_found_from_either_photo_of_a_real_zoomed_pair() {
     // And two of the five beyond 2.5×: 6 of the 9.
     assert!(recalled >= 6, "{recalled} of {truth} true pairs verified");
 
-    // Looking from the new photo only, DSC00560b does not choose DSC00553, and the asset's pair
-    // budget is spent, so nothing tries the pair later.
-    let Some((one_way, recalled_one_way, _)) = verified_overlaps(false).await else {
+    // Looking from the new photo only and comparing whole photos only, DSC00560b does not choose
+    // DSC00553, and the asset's pair budget is spent, so nothing tries the pair later.
+    let Some((one_way, recalled_one_way, _)) = verified_overlaps(false, false).await else {
         return;
     };
     assert!(!has(&one_way, "train_DSC00553.jpg", "val_DSC00560b.jpg"));
     assert!(
         recalled_one_way < recalled,
         "{recalled_one_way} against {recalled}"
+    );
+}
+
+#[tokio::test]
+async fn a_close_up_at_2_5x_of_a_real_photo_is_within_its_top_k() {
+    let data = repo().join("../shared/data");
+    if !data.join("uav75").is_dir() {
+        eprintln!("skipping: {} is absent", data.join("uav75").display());
+        return;
+    }
+    let sim = tempfile::tempdir().unwrap();
+    trestle::bench::pairs::prepare(
+        &repo().join("docs/bench/uav75-pairs.json"),
+        &data,
+        sim.path(),
+    )
+    .unwrap();
+    // A part of DSC00553 (a fifth of its area's side over 2.5) enlarged to the photo's size:
+    // the close-up an inspector takes of a crack after the overview.
+    let overview = "train_DSC00553.jpg";
+    let photo = image::open(sim.path().join("photos").join(overview))
+        .unwrap()
+        .to_rgb8();
+    let (w, h) = photo.dimensions();
+    let (cw, ch) = ((f64::from(w) / 2.5) as u32, (f64::from(h) / 2.5) as u32);
+    let part = image::imageops::crop_imm(&photo, w * 3 / 10, h * 35 / 100, cw, ch).to_image();
+    let close_up = image::imageops::resize(&part, w, h, image::imageops::FilterType::Triangle);
+    // In a survey of its own, with no detections imported (its matching waits for the import).
+    let name = "close_up_2_5x.jpg".to_string();
+    let later = tempfile::tempdir().unwrap();
+    std::fs::create_dir(later.path().join("photos")).unwrap();
+    std::fs::write(
+        later.path().join("photos").join(&name),
+        trestle::simulate::render::encode_jpeg(&close_up, 92),
+    )
+    .unwrap();
+    let none = serde_json::json!({
+        "images": [{"id": 1, "file_name": name, "width": w, "height": h}],
+        "annotations": [],
+    });
+    std::fs::write(later.path().join("truth.json"), none.to_string()).unwrap();
+
+    let app = TestApp::start().await;
+    let asset = app.new_asset("uav75").await;
+    let truth: CocoFile =
+        serde_json::from_slice(&std::fs::read(sim.path().join("truth.json")).unwrap()).unwrap();
+    let names: Vec<String> = truth.images.iter().map(|i| i.file_name.clone()).collect();
+    external_survey(&app, asset, sim.path(), &names, "2019-06-01").await;
+    external_survey(
+        &app,
+        asset,
+        later.path(),
+        std::slice::from_ref(&name),
+        "2019-06-02",
+    )
+    .await;
+
+    let pool = &app.service.state.queue.pool;
+    let photos = trestle::store::images::for_asset(pool, asset)
+        .await
+        .unwrap();
+    let of = |n: &str| photos.iter().find(|i| i.file_name == n).unwrap().clone();
+    let (overview, close_up) = (of(overview), of(&name));
+    let mut db = pool.acquire().await.unwrap();
+    let scorer = trestle::queue::retrieval::Scorer::load(&mut db, asset)
+        .await
+        .unwrap();
+    let cfg = &app.service.state.queue.config.matching;
+    let others: Vec<_> = photos
+        .iter()
+        .filter(|i| i.id != overview.id)
+        .cloned()
+        .collect();
+    // Retrieval's own ranking from the overview (standardised, fused scores; the close-up is in
+    // a survey of its own, so no capture-sequence neighbour brings it in).
+    let survey: Vec<_> = trestle::store::images::for_survey(pool, overview.survey_id)
+        .await
+        .unwrap()
+        .iter()
+        .map(trestle::queue::retrieval::place)
+        .collect();
+    let ranking = trestle::queue::retrieval::ranking(cfg);
+    let chosen: Vec<i64> = scorer
+        .choose(&overview, &others, &survey, &ranking)
+        .iter()
+        .map(|s| s.image_id)
+        .collect();
+    let mut by_s = scorer.scores(&overview, &others, cfg.alpha);
+    let rank_by = |key: &dyn Fn(&trestle::queue::retrieval::Scores) -> Option<f64>| {
+        let mine = by_s
+            .iter()
+            .find(|s| s.image_id == close_up.id)
+            .and_then(key);
+        by_s.iter().filter(|s| key(s) > mine).count() + 1
+    };
+    let (by_sift, by_cnn) = (rank_by(&|s| s.s_sift), rank_by(&|s| s.s_cnn));
+    by_s.sort_by(|a, b| b.s.unwrap_or(0.0).total_cmp(&a.s.unwrap_or(0.0)));
+    let rank = by_s.iter().position(|s| s.image_id == close_up.id).unwrap() + 1;
+    assert!(
+        chosen.contains(&close_up.id),
+        "the close-up is not among its overview's {} candidates (of {}, raw S ranks it {rank}, S_SIFT {by_sift}, S_CNN {by_cnn})",
+        chosen.len(),
+        by_s.len()
+    );
+    // And the pair is verified.
+    let row: Option<(i64, i64, i64)> = sqlx::query_as(
+        "SELECT tentative, inliers, predicted FROM overlaps WHERE image_a = ? AND image_b = ?",
+    )
+    .bind(overview.id.min(close_up.id))
+    .bind(overview.id.max(close_up.id))
+    .fetch_optional(pool)
+    .await
+    .unwrap();
+    let export: CocoFile =
+        serde_json::from_slice(&app.get(&format!("/v1/assets/{asset}/export")).await.body).unwrap();
+    let ids = (overview.id.min(close_up.id), overview.id.max(close_up.id));
+    assert!(
+        export.overlaps.unwrap_or_default().contains(&ids),
+        "the overview and its close-up are not verified: (tentative, inliers, predicted) {row:?}"
     );
 }

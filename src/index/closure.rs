@@ -17,6 +17,8 @@ pub struct Edge {
     pub a: i64,
     pub b: i64,
     pub h: Option<Mat3>,
+    /// Its verified keypoint matches: the placement trusts the strongest pairs first.
+    pub inliers: i64,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -203,6 +205,7 @@ mod tests {
                 a,
                 b,
                 h: Some(shift(-40.0, 0.0)),
+                inliers: 50,
             })
             .collect();
         let sizes: HashMap<i64, (u32, u32)> = (1..=4).map(|i| (i, (100, 100))).collect();
@@ -257,7 +260,12 @@ mod tests {
         // Without homographies, one partner in common is not enough; two are.
         let bare: Vec<Edge> = [(1, 2), (2, 3), (1, 4), (4, 3)]
             .iter()
-            .map(|&(a, b)| Edge { a, b, h: None })
+            .map(|&(a, b)| Edge {
+                a,
+                b,
+                h: None,
+                inliers: 50,
+            })
             .collect();
         assert_eq!(
             candidates(&bare, &none, &none, &sizes, &no_defects, rule),
@@ -324,7 +332,12 @@ mod tests {
         let edges: Vec<Edge> = [(1, 10), (1, 11), (1, 12), (2, 10), (2, 11), (2, 12)]
             .into_iter()
             .chain([(3, 10), (3, 11), (4, 10), (4, 11)])
-            .map(|(a, b)| Edge { a, b, h: None })
+            .map(|(a, b)| Edge {
+                a,
+                b,
+                h: None,
+                inliers: 50,
+            })
             .collect();
         let rule = Closure {
             min_overlap: 0.1,

@@ -19,6 +19,8 @@ pub struct Photo {
     pub gps: Option<(f64, f64)>,
     pub s_sift: Option<f64>,
     pub s_cnn: Option<f64>,
+    /// S_CNN of the best window of one photo against the other whole (either way).
+    pub s_zoom: Option<f64>,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -30,6 +32,8 @@ pub struct Ranking {
     pub gps_radius_m: f64,
     /// The nearest photos by GPS, whatever their distance.
     pub gps_nearest: usize,
+    /// The best photos by S_zoom, besides the top k.
+    pub zoom_top_k: usize,
 }
 
 /// Fused score S = a·S_SIFT + (1 - a)·S_CNN, using whichever exists when one is missing.
@@ -77,8 +81,9 @@ fn metres((lat1, lon1): (f64, f64), (lat2, lon2): (f64, f64)) -> f64 {
 /// The candidates of `me` among `others`, in the order worth trying: its capture-sequence
 /// neighbours in the same survey (nearest first), photos taken nearby (nearest first), then the
 /// top-k by fused score (best first; each score standardised over `others` first, and the raw
-/// fused score must reach `min_score`). Without any score (no vocabulary, no CNN) every photo
-/// is a candidate.
+/// fused score must reach `min_score`), then the best `zoom_top_k` by S_zoom: a close-up of a
+/// part of `me`, or a photo `me` shows a part of, whose bag of words and whole descriptor
+/// differ from `me`'s. Without any score (no vocabulary, no CNN) every photo is a candidate.
 pub fn candidates(me: &Photo, others: &[Photo], survey: &[Photo], r: &Ranking) -> Vec<i64> {
     if others
         .iter()
@@ -142,6 +147,14 @@ pub fn candidates(me: &Photo, others: &[Photo], survey: &[Photo], r: &Ranking) -
     for &(_, id) in scored.iter().take(r.top_k) {
         push(id, &mut out);
     }
+    let mut zoomed: Vec<(f64, i64)> = others
+        .iter()
+        .filter_map(|o| o.s_zoom.map(|s| (s, o.id)))
+        .collect();
+    zoomed.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+    for &(_, id) in zoomed.iter().take(r.zoom_top_k) {
+        push(id, &mut out);
+    }
     out
 }
 
@@ -157,6 +170,7 @@ mod tests {
             gps: None,
             s_sift: s,
             s_cnn: None,
+            s_zoom: None,
         }
     }
 
@@ -169,6 +183,7 @@ mod tests {
             sequence_neighbours: 1,
             gps_radius_m: 0.0,
             gps_nearest: 0,
+            zoom_top_k: 0,
         };
         let me = photo(5, None);
         let others = vec![
@@ -194,6 +209,7 @@ mod tests {
             sequence_neighbours: 0,
             gps_radius_m: 0.0,
             gps_nearest: 0,
+            zoom_top_k: 0,
         };
         let with = |id, sift, cnn| Photo {
             s_sift: Some(sift),
@@ -225,6 +241,7 @@ mod tests {
             sequence_neighbours: 0,
             gps_radius_m: 0.0,
             gps_nearest: 0,
+            zoom_top_k: 0,
         };
         let others = vec![photo(1, None), photo(2, None)];
         assert_eq!(
@@ -243,6 +260,7 @@ mod tests {
             sequence_neighbours: 0,
             gps_radius_m: 20.0,
             gps_nearest: 0,
+            zoom_top_k: 0,
         };
         let mut me = photo(9, Some(0.0));
         me.gps = Some((47.0, 8.0));
@@ -260,5 +278,30 @@ mod tests {
             ..r
         };
         assert_eq!(candidates(&me, &[far, near], &[], &nearest), vec![1]);
+    }
+
+    #[test]
+    fn a_close_up_comes_in_by_its_best_window() {
+        let r = Ranking {
+            top_k: 1,
+            alpha: 0.5,
+            min_score: 0.0,
+            sequence_neighbours: 0,
+            gps_radius_m: 0.0,
+            gps_nearest: 0,
+            zoom_top_k: 1,
+        };
+        let with = |id, s, zoom| Photo {
+            s_sift: Some(s),
+            s_cnn: Some(s),
+            s_zoom: Some(zoom),
+            ..photo(id, None)
+        };
+        let me = photo(9, None);
+        // 1 is best whole; 3, a close-up of a part of 9, is worst whole and best by a window.
+        let others = vec![with(1, 0.6, 0.5), with(2, 0.4, 0.45), with(3, 0.1, 0.8)];
+        assert_eq!(candidates(&me, &others, &[], &r), vec![1, 3]);
+        let off = Ranking { zoom_top_k: 0, ..r };
+        assert_eq!(candidates(&me, &others, &[], &off), vec![1]);
     }
 }

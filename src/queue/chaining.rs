@@ -108,10 +108,11 @@ pub async fn verified_edges(
     Ok(matches::verified_pairs(db, asset_id)
         .await?
         .into_iter()
-        .map(|(a, b, h)| Edge {
+        .map(|(a, b, h, inliers)| Edge {
             a,
             b,
             h: h.and_then(|h| serde_json::from_str(&h).ok()),
+            inliers,
         })
         .collect())
 }
@@ -195,7 +196,8 @@ pub async fn pending_pairs(
     let per_photo = cfg
         .top_k
         .saturating_add(cfg.sequence_neighbours.saturating_mul(2))
-        .saturating_add(cfg.gps_nearest);
+        .saturating_add(cfg.gps_nearest)
+        .saturating_add(cfg.zoom_top_k);
     let left = budget
         .saturating_sub(matched.len())
         .saturating_sub(waiting.saturating_mul(per_photo));

@@ -40,7 +40,8 @@ impl TaskHandler for Index {
             .await?
             .as_deref()
             == Some(key.as_str())
-            && (descriptor.is_none() || matches::has_descriptor(&queue.pool, image_id).await?)
+            && (descriptor.is_none()
+                || matches::has_descriptor(&queue.pool, image_id, cfg.zoom_top_k > 0).await?)
             && tokio::fs::try_exists(queue.blobs.features_path(image_id))
                 .await
                 .unwrap_or(false);
@@ -68,7 +69,7 @@ impl TaskHandler for Index {
                     None
                 };
                 let cnn = descriptor
-                    .map(|d| d.describe(&path, on_ruler))
+                    .map(|d| d.describe(&path, on_ruler, cfg.zoom_top_k > 0))
                     .transpose()
                     .map_err(|e| format!("descriptor: {e}"))?;
                 Ok((features, bag, cnn))
@@ -85,13 +86,17 @@ impl TaskHandler for Index {
             .map_err(|e| TaskError::Transient(e.to_string()))?;
         let mut tx = ctx.begin().await?;
         let words = bag.map(|b| b.encode());
-        let cnn = cnn.map(|v| crate::vision::descriptor::encode(&v));
+        let cnn = cnn.map(|d| {
+            let regions = (!d.regions.is_empty())
+                .then(|| crate::vision::descriptor::encode_regions(&d.regions));
+            (crate::vision::descriptor::encode(&d.whole), regions)
+        });
         matches::set_index(
             &mut tx,
             image_id,
             image.asset_id,
             words.as_deref(),
-            cnn.as_deref(),
+            cnn.as_ref().map(|(w, r)| (w.as_slice(), r.as_deref())),
             &key,
         )
         .await?;

@@ -290,9 +290,9 @@ struct Tried {
 impl Tried {
     /// A verified homography places the pair for the pairs after it.
     fn place(&self, placement: Option<&mut Placement>, a: i64, b: i64) {
-        let h = self.verified.as_ref().and_then(|v| v.homography.as_ref());
-        if let (Some(p), Some(h)) = (placement, h) {
-            p.add(a, b, h);
+        let Some(v) = &self.verified else { return };
+        if let (Some(p), Some(h)) = (placement, &v.homography) {
+            p.add(a, b, h, v.inliers.len() as i64);
         }
     }
 }
@@ -751,7 +751,12 @@ mod tests {
     fn placed(edges: &[(i64, i64, Mat3)]) -> Option<Placement> {
         let edges: Vec<Edge> = edges
             .iter()
-            .map(|&(a, b, h)| Edge { a, b, h: Some(h) })
+            .map(|&(a, b, h)| Edge {
+                a,
+                b,
+                h: Some(h),
+                inliers: 50,
+            })
             .collect();
         Some(Placement::new(&edges))
     }

@@ -50,6 +50,7 @@ pub fn place(i: &images::Image) -> Photo {
         gps: i.gps_lat.zip(i.gps_lon),
         s_sift: None,
         s_cnn: None,
+        s_zoom: None,
     }
 }
 
@@ -58,7 +59,7 @@ pub fn place(i: &images::Image) -> Photo {
 pub struct Scorer {
     /// Each photo's TF-IDF vector (weights from all the asset's bags).
     vectors: HashMap<i64, HashMap<u32, f64>>,
-    cnn: HashMap<i64, Vec<f32>>,
+    cnn: HashMap<i64, descriptor::Described>,
 }
 
 impl Scorer {
@@ -76,7 +77,13 @@ impl Scorer {
         let cnn = matches::descriptors(&mut *db, asset_id)
             .await?
             .into_iter()
-            .map(|(id, bytes)| (id, descriptor::decode(&bytes)))
+            .map(|(id, whole, regions)| {
+                let whole = descriptor::decode(&whole);
+                let regions = regions
+                    .map(|r| descriptor::decode_regions(&r, whole.len()))
+                    .unwrap_or_default();
+                (id, descriptor::Described { whole, regions })
+            })
             .collect();
         Ok(Self { vectors, cnn })
     }
@@ -91,7 +98,10 @@ impl Scorer {
                 s_sift: mine.zip(self.vectors.get(&i.id)).map(|(m, v)| cosine(m, v)),
                 s_cnn: my_cnn
                     .zip(self.cnn.get(&i.id))
-                    .and_then(|(m, o)| descriptor::similarity(m, o)),
+                    .and_then(|(m, o)| descriptor::similarity(&m.whole, &o.whole)),
+                s_zoom: my_cnn
+                    .zip(self.cnn.get(&i.id))
+                    .and_then(|(m, o)| descriptor::window_similarity(m, o)),
                 ..place(i)
             })
             .collect()
@@ -140,6 +150,7 @@ pub fn ranking(cfg: &MatchingConfig) -> Ranking {
         sequence_neighbours: cfg.sequence_neighbours,
         gps_radius_m: cfg.gps_radius_m,
         gps_nearest: cfg.gps_nearest,
+        zoom_top_k: cfg.zoom_top_k,
     }
 }
 

@@ -68,14 +68,15 @@ pub async fn set_index(
     image_id: i64,
     asset_id: i64,
     words: Option<&[u8]>,
-    cnn: Option<&[u8]>,
+    cnn: Option<(&[u8], Option<&[u8]>)>,
     utility_key: &str,
 ) -> Result<(), sqlx::Error> {
-    sqlx::query("INSERT OR REPLACE INTO image_index (image_id, asset_id, words, cnn, utility_key) VALUES (?, ?, ?, ?, ?)")
+    sqlx::query("INSERT OR REPLACE INTO image_index (image_id, asset_id, words, cnn, cnn_regions, utility_key) VALUES (?, ?, ?, ?, ?, ?)")
         .bind(image_id)
         .bind(asset_id)
         .bind(words)
-        .bind(cnn)
+        .bind(cnn.map(|c| c.0))
+        .bind(cnn.and_then(|c| c.1))
         .bind(utility_key)
         .execute(&mut **tx)
         .await?;
@@ -106,36 +107,42 @@ pub async fn words(
     .await
 }
 
-/// Whether the photo's CNN descriptor is in the index.
+/// Whether the photo's CNN descriptor is in the index, with its windows' where `regions`.
 pub async fn has_descriptor(
     db: impl SqliteExecutor<'_>,
     image_id: i64,
+    regions: bool,
 ) -> Result<bool, sqlx::Error> {
-    sqlx::query_scalar("SELECT cnn IS NOT NULL FROM image_index WHERE image_id = ?")
+    sqlx::query_scalar(
+        "SELECT cnn IS NOT NULL AND (cnn_regions IS NOT NULL OR NOT ?) FROM image_index WHERE image_id = ?",
+    )
+        .bind(regions)
         .bind(image_id)
         .fetch_optional(db)
         .await
         .map(|v: Option<bool>| v.unwrap_or(false))
 }
 
-/// image id -> encoded CNN descriptor, for the asset.
+/// image id -> encoded CNN descriptor and its windows' (where computed), for the asset.
 pub async fn descriptors(
     db: impl SqliteExecutor<'_>,
     asset_id: i64,
-) -> Result<Vec<(i64, Vec<u8>)>, sqlx::Error> {
-    sqlx::query_as("SELECT image_id, cnn FROM image_index WHERE asset_id = ? AND cnn IS NOT NULL")
-        .bind(asset_id)
-        .fetch_all(db)
-        .await
+) -> Result<Vec<(i64, Vec<u8>, Option<Vec<u8>>)>, sqlx::Error> {
+    sqlx::query_as(
+        "SELECT image_id, cnn, cnn_regions FROM image_index WHERE asset_id = ? AND cnn IS NOT NULL",
+    )
+    .bind(asset_id)
+    .fetch_all(db)
+    .await
 }
 
 /// The asset's verified pairs, with the homography (image_a -> image_b) where one was kept.
 pub async fn verified_pairs(
     db: impl SqliteExecutor<'_>,
     asset_id: i64,
-) -> Result<Vec<(i64, i64, Option<String>)>, sqlx::Error> {
+) -> Result<Vec<(i64, i64, Option<String>, i64)>, sqlx::Error> {
     sqlx::query_as(
-        "SELECT image_a, image_b, homography FROM overlaps WHERE asset_id = ? AND verified = 1 ORDER BY image_a, image_b",
+        "SELECT image_a, image_b, homography, inliers FROM overlaps WHERE asset_id = ? AND verified = 1 ORDER BY image_a, image_b",
     )
     .bind(asset_id)
     .fetch_all(db)
