@@ -33,6 +33,28 @@ pub struct DetectionConfig {
     pub tile: u32,
     /// Pixels that neighbouring tiles share; predictions are blended across them.
     pub overlap: u32,
+    /// Where every model runs: `cpu`, or `cuda` where the ONNX Runtime library has its CUDA
+    /// provider and a GPU answers (otherwise the CPU, with a warning at start-up; `/readyz`
+    /// says which).
+    pub execution_provider: ExecutionProvider,
+}
+
+/// `detection.execution_provider`.
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum ExecutionProvider {
+    #[default]
+    Cpu,
+    Cuda,
+}
+
+impl ExecutionProvider {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Cpu => "cpu",
+            Self::Cuda => "cuda",
+        }
+    }
 }
 
 impl Default for DetectionConfig {
@@ -40,6 +62,7 @@ impl Default for DetectionConfig {
         Self {
             tile: 0,
             overlap: 64,
+            execution_provider: ExecutionProvider::Cpu,
         }
     }
 }

@@ -48,8 +48,9 @@ impl Service {
         let runtime_dir = config.models.dir.clone();
         let library = config.models.onnxruntime.clone();
         let sessions = config.queue.cpu_threads;
+        let provider = config.detection.execution_provider;
         let runtime = tokio::task::spawn_blocking(move || {
-            vision::runtime::load(&runtime_dir, &library, sessions)
+            vision::runtime::load(&runtime_dir, &library, sessions, provider)
         })
         .await?;
         let queue = Queue {

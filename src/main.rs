@@ -527,6 +527,7 @@ fn main() -> anyhow::Result<()> {
                 work,
                 rulers,
                 ruler_scores,
+                execution_provider: config.detection.execution_provider,
             };
             if let Some(files) = sweep {
                 let result = trestle::bench::detection::sweep(&options, &files)?;

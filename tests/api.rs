@@ -509,6 +509,8 @@ async fn ops_endpoints() {
         ready.json()
     );
     assert_eq!(ready.json()["database"], "ok");
+    assert_eq!(ready.json()["execution_provider"], "cpu");
+    assert!(ready.json()["execution_provider_fallback"].is_null());
     assert!(ready.json()["onnxruntime"]
         .as_str()
         .unwrap()

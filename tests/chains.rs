@@ -153,6 +153,7 @@ async fn closing_the_overlap_graph_finds_the_pairs_retrieval_skipped() {
     // Retrieval limited to the two previous photos in the flight.
     let narrow = |c: &mut trestle::config::Config| {
         c.matching.top_k = 0;
+        c.matching.zoom_top_k = 0;
         c.matching.sequence_neighbours = 2;
     };
     let open = TestApp::start_with(|c| {
@@ -330,6 +331,7 @@ async fn retrieval_reaches_further_for_photos_that_verified_nothing() {
     let blind = |isolated_top_k: usize| {
         move |c: &mut trestle::config::Config| {
             c.matching.top_k = 0;
+            c.matching.zoom_top_k = 0;
             c.matching.sequence_neighbours = 0;
             c.matching.isolated_top_k = isolated_top_k;
         }
@@ -392,6 +394,7 @@ async fn the_closure_stops_at_the_pair_budget() {
     // Retrieval: the previous photo only (11 pairs); the closure does the rest.
     let narrow = |c: &mut trestle::config::Config| {
         c.matching.top_k = 0;
+        c.matching.zoom_top_k = 0;
         c.matching.sequence_neighbours = 1;
     };
     let open = TestApp::start_with(|c| {
@@ -436,6 +439,7 @@ async fn pairs_already_queued_are_not_asked_again_and_count_against_the_budget()
     // Matched up to its budget of one pair per photo, the asset still has closure candidates.
     let app = TestApp::start_with(|c| {
         c.matching.top_k = 0;
+        c.matching.zoom_top_k = 0;
         c.matching.sequence_neighbours = 1;
         c.matching.max_pairs_per_photo = 1;
     })

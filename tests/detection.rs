@@ -6,7 +6,7 @@ mod common;
 
 use std::path::PathBuf;
 
-use axum::http::StatusCode;
+use axum::http::{Method, StatusCode};
 use common::*;
 use trestle::bench::detection::{read_label, score_set, ExportScores};
 use trestle::eval::{CrackCounts, PixelTally};
@@ -34,6 +34,7 @@ fn segmenter() -> std::sync::Arc<trestle::vision::detect::Segmenter> {
         &repo().join("models"),
         &repo().join(".deps/onnxruntime/libonnxruntime.so.1.31.1"),
         1,
+        trestle::config::ExecutionProvider::Cpu,
     );
     assert!(runtime.ready(), "{:?}", runtime.models);
     runtime.segmenters[0].clone()
@@ -123,6 +124,33 @@ async fn a_photo_of_a_cracked_bridge_gets_crack_detections_on_its_cracks() {
     tally.add(&predicted, &truth, w as usize);
     let s = tally.scores();
     assert!(s.precision_2px > 0.5 && s.recall_2px > 0.5, "{s:?}");
+}
+
+/// `detection.execution_provider = "cuda"` where the ONNX Runtime library has no CUDA provider
+/// (the PyPI CPU wheel `scripts/bootstrap` installs): the service starts, says in `/readyz` that
+/// the CPU runs the models and why, and detects as before.
+#[tokio::test]
+async fn a_cuda_setting_without_its_provider_runs_on_the_cpu_and_says_so() {
+    let Some(data) = data() else { return };
+    let export = export();
+    let [image, _] = &export.test_files["uav75"].pairs[0];
+    let photo = std::fs::read(data.join(image)).unwrap();
+    let app = TestApp::start_with(|c| {
+        c.detection.execution_provider = trestle::config::ExecutionProvider::Cuda;
+    })
+    .await;
+    let ready = app.call(Method::GET, "/readyz", None, None).await;
+    assert_eq!(ready.status, StatusCode::OK, "{:?}", ready.json());
+    let body = ready.json();
+    if body["execution_provider"] == "cuda" {
+        eprintln!("this ONNX Runtime has a CUDA provider: nothing falls back here");
+        return;
+    }
+    assert_eq!(body["execution_provider"], "cpu", "{body}");
+    let why = body["execution_provider_fallback"].as_str().unwrap();
+    assert!(why.contains("CUDA"), "{why}");
+    let (_, list) = detections_of(&app, "DSC.jpg", &photo).await;
+    assert!(!list["items"].as_array().unwrap().is_empty());
 }
 
 /// uav75's DSC00551 (a validation photo, never trained on): one long crack across the photo

@@ -30,6 +30,11 @@ pub struct Readiness {
     pub database: String,
     /// The ONNX Runtime build, or why it is not loaded.
     pub onnxruntime: String,
+    /// Where the models run: `cpu` or `cuda` (`detection.execution_provider`; a CUDA provider
+    /// that is not there falls back to the CPU).
+    pub execution_provider: String,
+    /// Why the models run on the CPU although another provider was configured.
+    pub execution_provider_fallback: Option<String>,
     pub models: Vec<ModelReadiness>,
 }
 
@@ -63,6 +68,8 @@ pub async fn readyz(State(state): State<AppState>) -> (StatusCode, Json<Readines
             Ok(info) => info.clone(),
             Err(e) => format!("error: {e}"),
         },
+        execution_provider: runtime.execution_provider.running.name().into(),
+        execution_provider_fallback: runtime.execution_provider.fallback.clone(),
         models: runtime
             .models
             .iter()

@@ -29,6 +29,8 @@ pub struct DetectionBenchOptions {
     pub rulers: Option<PathBuf>,
     /// The ruler export's scores.
     pub ruler_scores: PathBuf,
+    /// `detection.execution_provider`.
+    pub execution_provider: crate::config::ExecutionProvider,
 }
 
 /// The ruler model on its rendered test set, through the Rust path.
@@ -220,7 +222,8 @@ fn twelve_megapixels(data: &Path, out: &Path) -> anyhow::Result<PathBuf> {
 
 /// The crack model's hysteresis and joining swept on `files` ([`super::joining`]).
 pub fn sweep(opts: &DetectionBenchOptions, files: &Path) -> anyhow::Result<super::joining::Sweep> {
-    let runtime = crate::vision::runtime::load(&opts.models, &opts.onnxruntime, 1);
+    let runtime =
+        crate::vision::runtime::load(&opts.models, &opts.onnxruntime, 1, opts.execution_provider);
     let segmenter = runtime
         .segmenters
         .iter()
@@ -231,7 +234,8 @@ pub fn sweep(opts: &DetectionBenchOptions, files: &Path) -> anyhow::Result<super
 
 pub fn run(opts: &DetectionBenchOptions) -> anyhow::Result<DetectionBench> {
     let export: ExportScores = serde_json::from_slice(&std::fs::read(&opts.scores)?)?;
-    let runtime = crate::vision::runtime::load(&opts.models, &opts.onnxruntime, 1);
+    let runtime =
+        crate::vision::runtime::load(&opts.models, &opts.onnxruntime, 1, opts.execution_provider);
     if let Some(m) = runtime.models.iter().find(|m| !m.loaded) {
         anyhow::bail!("model {} not loaded: {:?}", m.name, m.error);
     }

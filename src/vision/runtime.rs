@@ -2,6 +2,8 @@
 //! start-up, and reported by `/readyz`.
 
 use std::path::{Path, PathBuf};
+
+pub use crate::config::ExecutionProvider;
 use std::sync::OnceLock;
 
 use serde::{Deserialize, Serialize};
@@ -92,6 +94,59 @@ pub struct RuntimeStatus {
     /// The detection models (`semantic`), ready to run, in manifest order.
     #[serde(skip)]
     pub segmenters: Vec<std::sync::Arc<super::detect::Segmenter>>,
+    /// Where the models run: the provider asked for, or the CPU it fell back to, and why.
+    pub execution_provider: ProviderInUse,
+}
+
+/// The execution provider the sessions were opened with.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct ProviderInUse {
+    pub requested: ExecutionProvider,
+    /// `cpu` or `cuda`.
+    pub running: ExecutionProvider,
+    /// Why the CPU runs what another provider was asked for.
+    pub fallback: Option<String>,
+}
+
+impl ProviderInUse {
+    /// What this ONNX Runtime library can give for `requested` (needs the library loaded).
+    pub fn choose(requested: ExecutionProvider) -> Self {
+        let cpu = |why: String| {
+            tracing::warn!(
+                requested = requested.name(),
+                "detection.execution_provider: {why}; every model runs on the CPU"
+            );
+            Self {
+                requested,
+                running: ExecutionProvider::Cpu,
+                fallback: Some(why),
+            }
+        };
+        match requested {
+            ExecutionProvider::Cpu => Self {
+                requested,
+                running: ExecutionProvider::Cpu,
+                fallback: None,
+            },
+            ExecutionProvider::Cuda => {
+                use ort::ep::ExecutionProvider as _;
+                match ort::ep::CUDA::is_available() {
+                    Ok(true) => Self {
+                        requested,
+                        running: ExecutionProvider::Cuda,
+                        fallback: None,
+                    },
+                    Ok(false) => cpu(format!(
+                        "this ONNX Runtime build ({}) has no CUDA execution provider",
+                        ort::info()
+                    )),
+                    Err(e) => cpu(format!(
+                        "the CUDA execution provider could not be queried: {e}"
+                    )),
+                }
+            }
+        }
+    }
 }
 
 impl ModelStatus {
@@ -190,15 +245,34 @@ fn sha256_file(path: &Path) -> std::io::Result<String> {
 }
 
 /// A session as every model runs here: one intra-op thread, no spinning (the workers share
-/// the cores).
+/// the cores), on `provider` (a CUDA session that cannot be made is made on the CPU, with a
+/// warning).
 pub fn open_session(
     env: &ort::environment::Environment,
     path: &Path,
+    provider: ExecutionProvider,
 ) -> Result<ort::session::Session, ort::Error> {
-    ort::session::Session::builder(env)?
+    let builder = ort::session::Session::builder(env)?
         .with_intra_op_spinning(false)?
-        .with_intra_threads(1)?
-        .commit_from_file(path)
+        .with_intra_threads(1)?;
+    let mut builder = match provider {
+        ExecutionProvider::Cpu => builder,
+        ExecutionProvider::Cuda => {
+            match builder
+                .with_execution_providers([ort::ep::CUDA::default().build().error_on_failure()])
+            {
+                Ok(b) => b,
+                Err(e) => {
+                    tracing::warn!(
+                        model = %path.display(),
+                        "the CUDA execution provider failed ({e}); this model runs on the CPU"
+                    );
+                    e.recover()
+                }
+            }
+        }
+    };
+    builder.commit_from_file(path)
 }
 
 /// Checks the model's hash and that ONNX Runtime accepts it: its first session.
@@ -206,6 +280,7 @@ fn load_model(
     env: &ort::environment::Environment,
     models_dir: &Path,
     entry: &ModelEntry,
+    provider: ExecutionProvider,
 ) -> Result<ort::session::Session, String> {
     let path = models_dir.join(&entry.file);
     let digest = sha256_file(&path).map_err(|e| format!("{}: {e}", path.display()))?;
@@ -215,13 +290,28 @@ fn load_model(
             path.display()
         ));
     }
-    open_session(env, &path).map_err(|e| e.to_string())
+    open_session(env, &path, provider).map_err(|e| e.to_string())
 }
 
 /// Loads ONNX Runtime and every model of the manifest; `sessions` is how many of each model may
-/// run at once (one per CPU worker).
-pub fn load(models_dir: &Path, library: &Path, sessions: usize) -> RuntimeStatus {
+/// run at once (one per CPU worker), on the execution provider `requested` where it is there.
+pub fn load(
+    models_dir: &Path,
+    library: &Path,
+    sessions: usize,
+    requested: ExecutionProvider,
+) -> RuntimeStatus {
     let onnxruntime = init_onnxruntime(library);
+    let execution_provider = if onnxruntime.is_ok() {
+        ProviderInUse::choose(requested)
+    } else {
+        ProviderInUse {
+            requested,
+            running: ExecutionProvider::Cpu,
+            fallback: Some("ONNX Runtime is not loaded".into()),
+        }
+    };
+    let provider = execution_provider.running;
     let manifest = read_manifest(models_dir);
     let mut descriptor = None;
     let mut segmenters = Vec::new();
@@ -239,12 +329,12 @@ pub fn load(models_dir: &Path, library: &Path, sessions: usize) -> RuntimeStatus
             .iter()
             .map(|m| {
                 let result = environment(library).and_then(|env| {
-                    let first = load_model(env, models_dir, m)?;
+                    let first = load_model(env, models_dir, m, provider)?;
                     if m.task == "descriptor" {
-                        let d = load_descriptor(env, models_dir, m, first, sessions)?;
+                        let d = load_descriptor(env, models_dir, m, first, sessions, provider)?;
                         descriptor = Some(std::sync::Arc::new(d));
                     } else if m.task == "semantic" || m.task == "instance" {
-                        let all = more_sessions(env, models_dir, m, first, sessions)?;
+                        let all = more_sessions(env, models_dir, m, first, sessions, provider)?;
                         let s = super::detect::Segmenter::new(m, all).map_err(|e| e.to_string())?;
                         segmenters.push(std::sync::Arc::new(s));
                     } else {
@@ -276,6 +366,7 @@ pub fn load(models_dir: &Path, library: &Path, sessions: usize) -> RuntimeStatus
         models,
         descriptor,
         segmenters,
+        execution_provider,
     }
 }
 
@@ -286,11 +377,12 @@ fn more_sessions(
     m: &ModelEntry,
     first: ort::session::Session,
     sessions: usize,
+    provider: ExecutionProvider,
 ) -> Result<Vec<ort::session::Session>, String> {
     let path = models_dir.join(&m.file);
     let mut all = vec![first];
     for _ in 1..sessions.max(1) {
-        all.push(open_session(env, &path).map_err(|e| e.to_string())?);
+        all.push(open_session(env, &path, provider).map_err(|e| e.to_string())?);
     }
     Ok(all)
 }
@@ -301,10 +393,11 @@ fn load_descriptor(
     m: &ModelEntry,
     first: ort::session::Session,
     sessions: usize,
+    provider: ExecutionProvider,
 ) -> Result<super::descriptor::Descriptor, String> {
     let [w, h] = m
         .input_size
         .ok_or_else(|| format!("{}: a descriptor model needs input_size = [w, h]", m.name))?;
-    let all = more_sessions(env, models_dir, m, first, sessions)?;
+    let all = more_sessions(env, models_dir, m, first, sessions, provider)?;
     Ok(super::descriptor::Descriptor::new(all, &m.name, (w, h)))
 }
