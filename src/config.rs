@@ -150,7 +150,8 @@ pub struct MatchingConfig {
     /// … plus this many photos taken nearest (EXIF GPS) …
     pub gps_nearest: usize,
     /// … plus the best this many by S_zoom: S_CNN of each of four windows of one photo
-    /// (`vision::descriptor::REGIONS`) against the other whole, either way. A close-up showing
+    /// (`vision::descriptor::REGIONS`) against the other whole, either way, for pairs with a
+    /// photo of a hand-held (`manual`) survey. A close-up showing
     /// a part of another photo at 1.5–3× shares too few visual words with it, and too little of
     /// its whole descriptor, to rank in the top k. 0 turns it off, and the windows are then not
     /// described at index time (four more runs of the descriptor model per photo).

@@ -152,7 +152,8 @@ async fn a_close_up_at_2_5x_of_a_real_photo_is_within_its_top_k() {
     let (cw, ch) = ((f64::from(w) / 2.5) as u32, (f64::from(h) / 2.5) as u32);
     let part = image::imageops::crop_imm(&photo, w * 3 / 10, h * 35 / 100, cw, ch).to_image();
     let close_up = image::imageops::resize(&part, w, h, image::imageops::FilterType::Triangle);
-    // In a survey of its own, with no detections imported (its matching waits for the import).
+    // In a hand-held survey of its own, with no detections imported (its matching waits for the
+    // import).
     let name = "close_up_2_5x.jpg".to_string();
     let later = tempfile::tempdir().unwrap();
     std::fs::create_dir(later.path().join("photos")).unwrap();
@@ -173,12 +174,13 @@ async fn a_close_up_at_2_5x_of_a_real_photo_is_within_its_top_k() {
         serde_json::from_slice(&std::fs::read(sim.path().join("truth.json")).unwrap()).unwrap();
     let names: Vec<String> = truth.images.iter().map(|i| i.file_name.clone()).collect();
     external_survey(&app, asset, sim.path(), &names, "2019-06-01").await;
-    external_survey(
+    external_survey_of(
         &app,
         asset,
         later.path(),
         std::slice::from_ref(&name),
         "2019-06-02",
+        "manual",
     )
     .await;
 

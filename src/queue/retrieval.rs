@@ -60,6 +60,11 @@ pub struct Scorer {
     /// Each photo's TF-IDF vector (weights from all the asset's bags).
     vectors: HashMap<i64, HashMap<u32, f64>>,
     cnn: HashMap<i64, descriptor::Described>,
+    /// The asset's hand-held (`manual`) surveys: S_zoom is scored only for pairs with a photo
+    /// of one (a close-up beside an overview is the hand-held case; on a drone pass the
+    /// windows' candidates spend the pair budget the closure verifies more of, and cost 8
+    /// points of overlap recall on uavcrack's passes).
+    hand_held: std::collections::HashSet<i64>,
 }
 
 impl Scorer {
@@ -85,7 +90,17 @@ impl Scorer {
                 (id, descriptor::Described { whole, regions })
             })
             .collect();
-        Ok(Self { vectors, cnn })
+        let hand_held = crate::store::surveys::sources(&mut *db, asset_id)
+            .await?
+            .into_iter()
+            .filter(|(_, source)| source == "manual")
+            .map(|(id, _)| id)
+            .collect();
+        Ok(Self {
+            vectors,
+            cnn,
+            hand_held,
+        })
     }
 
     /// `others` as retrieval sees them from `image`: S_SIFT and S_CNN.
@@ -101,6 +116,10 @@ impl Scorer {
                     .and_then(|(m, o)| descriptor::similarity(&m.whole, &o.whole)),
                 s_zoom: my_cnn
                     .zip(self.cnn.get(&i.id))
+                    .filter(|_| {
+                        self.hand_held.contains(&image.survey_id)
+                            || self.hand_held.contains(&i.survey_id)
+                    })
                     .and_then(|(m, o)| descriptor::window_similarity(m, o)),
                 ..place(i)
             })

@@ -620,10 +620,22 @@ pub async fn external_survey(
     names: &[String],
     captured_on: &str,
 ) -> i64 {
+    external_survey_of(app, asset, sim, names, captured_on, "uav").await
+}
+
+/// [`external_survey`] with the survey's `source` (`uav` or `manual`).
+pub async fn external_survey_of(
+    app: &TestApp,
+    asset: i64,
+    sim: &Path,
+    names: &[String],
+    captured_on: &str,
+    source: &str,
+) -> i64 {
     let survey = app
         .post(
             &format!("/v1/assets/{asset}/surveys"),
-            json!({"name": captured_on, "captured_on": captured_on, "source": "uav", "detection": "external"}),
+            json!({"name": captured_on, "captured_on": captured_on, "source": source, "detection": "external"}),
         )
         .await
         .json()["id"]
