@@ -11,14 +11,14 @@ use trestle::eval::{overlap_score, OverlapTruth};
 type Pairs = Vec<(String, String)>;
 
 /// The survey's verified overlaps as file-name pairs, and how many true ones they recall.
-async fn verified_overlaps(both_ways: bool, regions: bool) -> Option<(Pairs, usize, usize)> {
-    let (found, recalled, truth, _) = overlaps(both_ways, regions).await?;
+async fn verified_overlaps(both_ways: bool, zoom: bool) -> Option<(Pairs, usize, usize)> {
+    let (found, recalled, truth, _) = overlaps(both_ways, zoom).await?;
     Some((found, recalled, truth))
 }
 
-/// The verified overlaps, how many true ones they recall, and every pair matched (tried),
-/// verified or not.
-async fn overlaps(both_ways: bool, regions: bool) -> Option<(Pairs, usize, usize, Pairs)> {
+/// uav75 train + val written as a survey (photos and truth.json, `bench::pairs::prepare`);
+/// None, with a message, where ../shared/data is absent.
+fn uav75_survey() -> Option<tempfile::TempDir> {
     let data = repo().join("../shared/data");
     if !data.join("uav75").is_dir() {
         eprintln!("skipping: {} is absent", data.join("uav75").display());
@@ -31,9 +31,16 @@ async fn overlaps(both_ways: bool, regions: bool) -> Option<(Pairs, usize, usize
         sim.path(),
     )
     .unwrap();
+    Some(sim)
+}
+
+/// The verified overlaps, how many true ones they recall, and every pair matched (tried),
+/// verified or not.
+async fn overlaps(both_ways: bool, zoom: bool) -> Option<(Pairs, usize, usize, Pairs)> {
+    let sim = uav75_survey()?;
     let app = TestApp::start_with(|c| {
         c.matching.retrieval_both_ways = both_ways;
-        if !regions {
+        if !zoom {
             c.matching.zoom_top_k = 0;
         }
     })
@@ -130,19 +137,8 @@ async fn a_close_up_is_found_from_either_photo_of_a_real_zoomed_pair() {
 
 #[tokio::test]
 async fn a_close_up_at_2_5x_of_a_real_photo_is_within_its_top_k() {
-    let data = repo().join("../shared/data");
-    if !data.join("uav75").is_dir() {
-        eprintln!("skipping: {} is absent", data.join("uav75").display());
-        return;
-    }
-    let sim = tempfile::tempdir().unwrap();
-    trestle::bench::pairs::prepare(
-        &repo().join("docs/bench/uav75-pairs.json"),
-        &data,
-        sim.path(),
-    )
-    .unwrap();
-    // A part of DSC00553 (a fifth of its area's side over 2.5) enlarged to the photo's size:
+    let Some(sim) = uav75_survey() else { return };
+    // A part of DSC00553 (1/2.5 of each side, a sixth of its area) enlarged to the photo's size:
     // the close-up an inspector takes of a crack after the overview.
     let overview = "train_DSC00553.jpg";
     let photo = image::open(sim.path().join("photos").join(overview))

@@ -101,7 +101,6 @@ pub struct RuntimeStatus {
 /// The execution provider the sessions were opened with.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct ProviderInUse {
-    pub requested: ExecutionProvider,
     /// `cpu` or `cuda`.
     pub running: ExecutionProvider,
     /// Why the CPU runs what another provider was asked for.
@@ -117,14 +116,12 @@ impl ProviderInUse {
                 "detection.execution_provider: {why}; every model runs on the CPU"
             );
             Self {
-                requested,
                 running: ExecutionProvider::Cpu,
                 fallback: Some(why),
             }
         };
         match requested {
             ExecutionProvider::Cpu => Self {
-                requested,
                 running: ExecutionProvider::Cpu,
                 fallback: None,
             },
@@ -132,7 +129,6 @@ impl ProviderInUse {
                 use ort::ep::ExecutionProvider as _;
                 match ort::ep::CUDA::is_available() {
                     Ok(true) => Self {
-                        requested,
                         running: ExecutionProvider::Cuda,
                         fallback: None,
                     },
@@ -306,7 +302,6 @@ pub fn load(
         ProviderInUse::choose(requested)
     } else {
         ProviderInUse {
-            requested,
             running: ExecutionProvider::Cpu,
             fallback: Some("ONNX Runtime is not loaded".into()),
         }
