@@ -37,6 +37,10 @@ pub struct DetectionConfig {
     /// provider and a GPU answers (otherwise the CPU, with a warning at start-up; `/readyz`
     /// says which).
     pub execution_provider: ExecutionProvider,
+    /// Every model on every tile at full resolution, ignoring the reduced scales `models.toml`
+    /// asks for (a ruler model's `max_side`, a crack model's coarse-to-fine gate): the
+    /// reference path, slower (bench variant `full-resolution`).
+    pub full_resolution: bool,
 }
 
 /// `detection.execution_provider`.
@@ -63,6 +67,7 @@ impl Default for DetectionConfig {
             tile: 0,
             overlap: 64,
             execution_provider: ExecutionProvider::Cpu,
+            full_resolution: false,
         }
     }
 }
@@ -156,6 +161,10 @@ pub struct MatchingConfig {
     /// its whole descriptor, to rank in the top k. 0 turns it off, and the windows are then not
     /// described at index time (four more runs of the descriptor model per photo).
     pub zoom_top_k: usize,
+    /// S_zoom for every pair, not only pairs with a photo of a hand-held survey (drone
+    /// surveys with close-ups). Off by default: a drone survey's candidates are then exactly
+    /// those without windows (docs/evaluation.md, "Chosen on validation surveys").
+    pub zoom_all_surveys: bool,
     /// A photo that verified no pair at all is matched, once no photo waits for retrieval, with
     /// its best this many by S among every photo of the asset (retrieval ranked only those
     /// indexed before it, and nothing places it for the closure). 0 turns it off.
@@ -208,6 +217,7 @@ impl Default for MatchingConfig {
             gps_radius_m: 0.0,
             gps_nearest: 0,
             zoom_top_k: 3,
+            zoom_all_surveys: false,
             isolated_top_k: 30,
         }
     }

@@ -120,7 +120,7 @@ enum Command {
         /// exhaustive (every pair), k20 (top_k 20, pair budgets 20 and 40 per photo),
         /// gps (plus photos taken within 2.5 m), gps-nearest (plus the 8 nearest by GPS),
         /// sift (S = S_SIFT), cnn (S = S_CNN), alpha=A (S = A·S_SIFT + (1-A)·S_CNN), k=K (top_k),
-        /// inliers=N (min_inliers), checks=N (flann_checks: FLANN's search effort), features=N (max_features), contrast=C (contrast_threshold: SIFT's contrast threshold), isolated=N (isolated_top_k: how far retrieval reaches for a photo that verified no pair; 0 is off), no-guided (no second, guided try of pairs the placement predicts to overlap), one-way (retrieval from the new photo only, not also from the earlier photos that would now choose it), no-zoom (no candidates by S_zoom, the photos' windows against each other whole; zoom_top_k 0), guided-radius=R (guided_radius_px), budget=N (max_pairs_per_photo and max_pairs_per_hand_held_photo), no-rectify (no third try of a predicted pair, described from the other photo's view), no-retry (no second match of a pair that failed before anything predicted it, once the closure predicts it), no-last-try (no last match, on the quiet asset, of the pairs that failed under a prediction), no-skip (match every retrieval candidate, even those the
+        /// inliers=N (min_inliers), checks=N (flann_checks: FLANN's search effort), features=N (max_features), contrast=C (contrast_threshold: SIFT's contrast threshold), isolated=N (isolated_top_k: how far retrieval reaches for a photo that verified no pair; 0 is off), no-guided (no second, guided try of pairs the placement predicts to overlap), one-way (retrieval from the new photo only, not also from the earlier photos that would now choose it), no-zoom (no candidates by S_zoom, the photos' windows against each other whole; zoom_top_k 0), zoom-all (S_zoom for every pair, not only those with a hand-held photo; zoom_all_surveys), zoom=N (zoom_top_k), full-resolution (detection.full_resolution: every model on every tile at full resolution, the reference path), guided-radius=R (guided_radius_px), budget=N (max_pairs_per_photo and max_pairs_per_hand_held_photo), no-rectify (no third try of a predicted pair, described from the other photo's view), no-retry (no second match of a pair that failed before anything predicted it, once the closure predicts it), no-last-try (no last match, on the quiet asset, of the pairs that failed under a prediction), no-skip (match every retrieval candidate, even those the
         /// verified homographies place apart), closure=O (the overlap the closure needs predicted), closure-overlap=O (the same, without
         /// also trying pairs predicted to bring defects together),
         /// votes-only (the paper's rule: votes from ratio-test matches, no geometric check),
@@ -168,10 +168,24 @@ enum Command {
         rulers: Option<PathBuf>,
         #[arg(long, default_value = "models/ruler-seg.scores.json")]
         ruler_scores: PathBuf,
+        /// Score the rulers at each of these long sides (comma-separated; 0: native scale)
+        /// instead of the manifest's own `max_side`.
+        #[arg(long, value_delimiter = ',')]
+        ruler_max_side: Vec<u32>,
         /// Instead of the test bench: sweep the crack class's continue threshold and join gap on
         /// these labelled files (validation only: `models/crack-seg.validation.json`).
         #[arg(long)]
         sweep: Option<PathBuf>,
+        /// Instead of the test bench: sweep the crack model's coarse-to-fine gate on these
+        /// labelled photos larger than a tile (a list like `--sweep`'s, relative to `--data`;
+        /// validation photos only for choosing), at each `--coarse-scale` and
+        /// `--coarse-threshold`.
+        #[arg(long)]
+        gate_sweep: Option<PathBuf>,
+        #[arg(long, value_delimiter = ',', default_value = "0.25,0.5")]
+        coarse_scale: Vec<f32>,
+        #[arg(long, value_delimiter = ',', default_value = "0.1,0.2,0.3")]
+        coarse_threshold: Vec<f32>,
         /// Markdown report; a .json beside it holds the figures.
         #[arg(long)]
         out: Option<PathBuf>,
@@ -401,6 +415,8 @@ fn main() -> anyhow::Result<()> {
                     "no-guided" => config.matching.guided = false,
                     "one-way" => config.matching.retrieval_both_ways = false,
                     "no-zoom" => config.matching.zoom_top_k = 0,
+                    "full-resolution" => config.detection.full_resolution = true,
+                    "zoom-all" => config.matching.zoom_all_surveys = true,
                     "no-rectify" => config.matching.rectify = false,
                     "no-retry" => config.matching.retry_predicted = false,
                     "no-last-try" => config.matching.last_tries = false,
@@ -441,6 +457,7 @@ fn main() -> anyhow::Result<()> {
                                 config.matching.guided_radius_px = r
                             }
                             ("isolated", Some(n)) => config.matching.isolated_top_k = n as usize,
+                            ("zoom", Some(n)) => config.matching.zoom_top_k = n as usize,
                             ("contrast", Some(c)) if c > 0.0 => {
                                 config.matching.contrast_threshold = c
                             }
@@ -455,7 +472,7 @@ fn main() -> anyhow::Result<()> {
                                 config.matching.transitive_defects = false;
                             }
                             _ => anyhow::bail!(
-                                "unknown variant {other:?} (colmap, retrieval, exhaustive, no-skip, no-guided, no-rectify, no-retry, no-last-try, k20, gps, gps-nearest, sift, cnn, alpha=A, k=K, inliers=N, checks=N, features=N, contrast=C, isolated=N, guided-radius=R, budget=N, closure=O, closure-overlap=O, votes-only, no-transitive, closure-any)"
+                                "unknown variant {other:?} (colmap, retrieval, exhaustive, no-skip, no-guided, no-rectify, no-retry, no-last-try, k20, gps, gps-nearest, sift, cnn, alpha=A, k=K, inliers=N, checks=N, features=N, contrast=C, isolated=N, zoom=N, zoom-all, full-resolution, guided-radius=R, budget=N, closure=O, closure-overlap=O, votes-only, no-transitive, closure-any)"
                             ),
                         }
                     }
@@ -499,7 +516,11 @@ fn main() -> anyhow::Result<()> {
             work,
             rulers,
             ruler_scores,
+            ruler_max_side,
             sweep,
+            gate_sweep,
+            coarse_scale,
+            coarse_threshold,
             out,
         } => {
             let config = Config::load(cli.config.as_deref(), serde_json::json!({}))?;
@@ -521,16 +542,30 @@ fn main() -> anyhow::Result<()> {
                 tiling: trestle::vision::detect::Tiling {
                     tile: config.detection.tile,
                     overlap: config.detection.overlap,
+                    full_resolution: config.detection.full_resolution,
                 },
                 tile_runs,
                 photo_runs,
                 work,
                 rulers,
                 ruler_scores,
+                ruler_max_sides: ruler_max_side
+                    .into_iter()
+                    .map(|s| (s > 0).then_some(s))
+                    .collect(),
                 execution_provider: config.detection.execution_provider,
             };
             if let Some(files) = sweep {
                 let result = trestle::bench::detection::sweep(&options, &files)?;
+                return write_report(&result.markdown(), &result, out.as_deref());
+            }
+            if let Some(survey) = gate_sweep {
+                let result = trestle::bench::detection::gate_sweep(
+                    &options,
+                    &survey,
+                    &coarse_scale,
+                    &coarse_threshold,
+                )?;
                 return write_report(&result.markdown(), &result, out.as_deref());
             }
             let result = trestle::bench::detection::run(&options)?;

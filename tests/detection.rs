@@ -50,6 +50,7 @@ fn the_rust_path_reproduces_the_model_card_on_uav75() {
     let tiling = Tiling {
         tile: 0,
         overlap: 64,
+        full_resolution: false,
     };
     let (rust, _, _) = score_set(&segmenter, &data, files, "crack", tiling).unwrap();
     // Same tiles, same blending, same threshold: only float rounding may differ.
@@ -178,6 +179,7 @@ async fn one_long_crack_on_a_real_photo_is_one_detection() {
             Tiling {
                 tile: 0,
                 overlap: 64,
+                full_resolution: false,
             },
         )
         .unwrap();
@@ -389,4 +391,176 @@ fn the_bench_scores_the_models_own_detections_on_real_cracks() {
     let truth = run(trestle::bench::Detections::Truth);
     let crack = &truth.variants[0].report.detection["crack"];
     assert!((crack.iou - 1.0).abs() < 1e-9, "{crack:?}");
+}
+
+/// A models folder holding the semantic fixture (tests/fixtures/semantic-red.onnx: red pixels
+/// are `thing`), with `max_side` where given.
+fn semantic_red(
+    dir: &std::path::Path,
+    max_side: Option<u32>,
+) -> trestle::vision::runtime::RuntimeStatus {
+    let bytes = std::fs::read(repo().join("tests/fixtures/semantic-red.onnx")).unwrap();
+    std::fs::write(dir.join("semantic-red.onnx"), &bytes).unwrap();
+    let sha = {
+        use sha2::Digest;
+        hex::encode(sha2::Sha256::digest(&bytes))
+    };
+    let side = max_side.map_or(String::new(), |s| format!("max_side = {s}\n"));
+    std::fs::write(
+        dir.join("models.toml"),
+        format!(
+            "[[model]]\nname = \"red\"\nfile = \"semantic-red.onnx\"\ntask = \"semantic\"\n\
+             sha256 = \"{sha}\"\ninput_size = [128, 128]\nclasses = [\"background\", \"thing\"]\n{side}"
+        ),
+    )
+    .unwrap();
+    let runtime = trestle::vision::runtime::load(
+        dir,
+        &repo().join(".deps/onnxruntime/libonnxruntime.so.1.31.1"),
+        1,
+        trestle::config::ExecutionProvider::Cpu,
+    );
+    assert!(runtime.ready(), "{:?}", runtime.models);
+    runtime
+}
+
+#[test]
+fn a_model_with_a_max_side_runs_on_the_photo_scaled_down_and_answers_at_full_size() {
+    // 1200×900: a red bar 400×60 and a red line 600×2. Scaled down to 300 on the long side the
+    // line is averaged into the grey around it; the bar is still red.
+    let img = image::RgbImage::from_fn(1200, 900, |x, y| {
+        let bar = (300..700).contains(&x) && (200..260).contains(&y);
+        let line = (300..900).contains(&x) && (600..602).contains(&y);
+        if bar || line {
+            image::Rgb([230, 20, 20])
+        } else {
+            let v = (90 + (x * 7 + y * 13) % 40) as u8;
+            image::Rgb([v, v, v])
+        }
+    });
+    let dir = tempfile::tempdir().unwrap();
+    let photo = dir.path().join("bar.png");
+    img.save(&photo).unwrap();
+    let bgr = trestle::vision::detect::read_upright(&photo).unwrap();
+    let tiling = Tiling {
+        tile: 0,
+        overlap: 32,
+        full_resolution: false,
+    };
+    let boxes = |max_side| {
+        let models = tempfile::tempdir().unwrap();
+        let runtime = semantic_red(models.path(), max_side);
+        let s = &runtime.segmenters[0];
+        assert_eq!(s.max_side, max_side);
+        let (size, found) = s.detect_image(&bgr, tiling).unwrap();
+        assert_eq!(size, (1200, 900));
+        let mut boxes: Vec<[u32; 4]> = found.iter().map(|f| f.bbox).collect();
+        boxes.sort_unstable();
+        boxes
+    };
+    let near = |got: [u32; 4], want: [u32; 4], px: i64| {
+        got.iter()
+            .zip(want)
+            .all(|(g, w)| (i64::from(*g) - i64::from(w)).abs() <= px)
+    };
+    let native = boxes(None);
+    assert_eq!(native.len(), 2, "{native:?}");
+    assert!(near(native[0], [300, 200, 400, 60], 1), "{native:?}");
+    assert!(near(native[1], [300, 600, 600, 2], 1), "{native:?}");
+    let reduced = boxes(Some(300));
+    assert_eq!(
+        reduced.len(),
+        1,
+        "the line should be gone at 300 px: {reduced:?}"
+    );
+    // In the photo's own pixels, within a pixel of the reduced scale (4 px).
+    assert!(near(reduced[0], [300, 200, 400, 60], 4), "{reduced:?}");
+}
+
+#[test]
+fn a_coarse_to_fine_gate_runs_full_resolution_only_where_the_coarse_pass_sees_something() {
+    // The bar of the test above is red at a quarter scale too, so its tiles run at full
+    // resolution and it comes back exact; the 2 px line (split between two rows of 4×4 blocks)
+    // is not red at a quarter scale, so no tile of it runs and it is not found. `full_resolution` runs every tile again.
+    let img = image::RgbImage::from_fn(1200, 900, |x, y| {
+        let bar = (300..700).contains(&x) && (200..260).contains(&y);
+        let line = (300..900).contains(&x) && (603..605).contains(&y);
+        if bar || line {
+            image::Rgb([230, 20, 20])
+        } else {
+            let v = (90 + (x * 7 + y * 13) % 40) as u8;
+            image::Rgb([v, v, v])
+        }
+    });
+    let dir = tempfile::tempdir().unwrap();
+    let photo = dir.path().join("bar.png");
+    img.save(&photo).unwrap();
+    let bgr = trestle::vision::detect::read_upright(&photo).unwrap();
+    let models = tempfile::tempdir().unwrap();
+    let runtime = semantic_red(models.path(), None);
+    let manifest = std::fs::read_to_string(models.path().join("models.toml")).unwrap();
+    std::fs::write(
+        models.path().join("models.toml"),
+        format!("{manifest}coarse_scale = 0.25\ncoarse_threshold = 0.5\n"),
+    )
+    .unwrap();
+    drop(runtime);
+    let runtime = trestle::vision::runtime::load(
+        models.path(),
+        &repo().join(".deps/onnxruntime/libonnxruntime.so.1.31.1"),
+        1,
+        trestle::config::ExecutionProvider::Cpu,
+    );
+    assert!(runtime.ready(), "{:?}", runtime.models);
+    let s = &runtime.segmenters[0];
+    let gate = s.gate.expect("the manifest's gate");
+    assert_eq!(gate.scale, 0.25);
+    let tiling = |full_resolution| Tiling {
+        tile: 0,
+        overlap: 32,
+        full_resolution,
+    };
+    let (_, run, all) = s.probabilities_gated(&bgr, tiling(false), gate).unwrap();
+    assert!(run > 0 && run * 3 < all, "{run} of {all} tiles run");
+    let boxes = |full_resolution| {
+        let (_, found) = s.detect_image(&bgr, tiling(full_resolution)).unwrap();
+        let mut boxes: Vec<[u32; 4]> = found.iter().map(|f| f.bbox).collect();
+        boxes.sort_unstable();
+        boxes
+    };
+    let gated = boxes(false);
+    assert_eq!(gated.len(), 1, "{gated:?}");
+    assert_eq!(gated[0], [300, 200, 400, 60]);
+    let full = boxes(true);
+    assert_eq!(full.len(), 2, "{full:?}");
+    assert_eq!(full[1], [300, 603, 600, 2]);
+}
+
+#[test]
+fn a_manifest_with_a_half_set_gate_or_two_scale_rules_is_refused() {
+    for extra in [
+        "coarse_scale = 0.25\n",
+        "coarse_threshold = 0.5\n",
+        "coarse_scale = 1.5\ncoarse_threshold = 0.5\n",
+        "coarse_scale = 0.25\ncoarse_threshold = 0.5\nmax_side = 512\n",
+        "max_side = 8\n",
+    ] {
+        let models = tempfile::tempdir().unwrap();
+        drop(semantic_red(models.path(), None));
+        let manifest = std::fs::read_to_string(models.path().join("models.toml")).unwrap();
+        std::fs::write(
+            models.path().join("models.toml"),
+            format!("{manifest}{extra}"),
+        )
+        .unwrap();
+        let runtime = trestle::vision::runtime::load(
+            models.path(),
+            &repo().join(".deps/onnxruntime/libonnxruntime.so.1.31.1"),
+            1,
+            trestle::config::ExecutionProvider::Cpu,
+        );
+        assert!(!runtime.ready(), "{extra:?} was accepted");
+        let error = runtime.models[0].error.clone().unwrap_or_default();
+        assert!(error.contains("red:"), "{extra:?}: {error}");
+    }
 }

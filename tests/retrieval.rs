@@ -187,10 +187,10 @@ async fn a_close_up_at_2_5x_of_a_real_photo_is_within_its_top_k() {
     let of = |n: &str| photos.iter().find(|i| i.file_name == n).unwrap().clone();
     let (overview, close_up) = (of(overview), of(&name));
     let mut db = pool.acquire().await.unwrap();
-    let scorer = trestle::queue::retrieval::Scorer::load(&mut db, asset)
+    let cfg = &app.service.state.queue.config.matching;
+    let scorer = trestle::queue::retrieval::Scorer::load(&mut db, asset, cfg)
         .await
         .unwrap();
-    let cfg = &app.service.state.queue.config.matching;
     let others: Vec<_> = photos
         .iter()
         .filter(|i| i.id != overview.id)
@@ -243,4 +243,29 @@ async fn a_close_up_at_2_5x_of_a_real_photo_is_within_its_top_k() {
         export.overlaps.unwrap_or_default().contains(&ids),
         "the overview and its close-up are not verified: (tentative, inliers, predicted) {row:?}"
     );
+
+    // S_zoom is scored for the pair with the hand-held close-up, and by default not for two
+    // photos of the drone survey; `matching.zoom_all_surveys` scores it for those too.
+    let drone: Vec<_> = others
+        .iter()
+        .filter(|i| i.survey_id == overview.survey_id)
+        .cloned()
+        .collect();
+    let zoom_of = |scorer: &trestle::queue::retrieval::Scorer, photos: &[_]| {
+        scorer
+            .score(&overview, photos)
+            .iter()
+            .filter(|p| p.s_zoom.is_some())
+            .count()
+    };
+    assert_eq!(zoom_of(&scorer, std::slice::from_ref(&close_up)), 1);
+    assert_eq!(zoom_of(&scorer, &drone), 0);
+    let every = trestle::config::MatchingConfig {
+        zoom_all_surveys: true,
+        ..cfg.clone()
+    };
+    let scorer = trestle::queue::retrieval::Scorer::load(&mut db, asset, &every)
+        .await
+        .unwrap();
+    assert_eq!(zoom_of(&scorer, &drone), drone.len());
 }

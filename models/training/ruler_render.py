@@ -87,13 +87,14 @@ def _perspective_coeffs(src, dst):
     return np.linalg.solve(np.array(a, dtype=np.float64), b).tolist()
 
 
-def render(surface: np.ndarray, rng: random.Random):
-    """Draws one or two rulers or gauges on `surface` (H×W×3 uint8)."""
+def render(surface: np.ndarray, rng: random.Random, px_per_mm_range=(1.5, 6.0)):
+    """Draws one or two rulers or gauges on `surface` (H×W×3 uint8), at a scale drawn from
+    `px_per_mm_range` (the training range by default)."""
     h, w = surface.shape[:2]
     base = Image.fromarray(surface).convert("RGBA")
     mask = np.zeros((h, w), np.uint8)
     placed = []
-    px_per_mm = rng.uniform(1.5, 6.0)
+    px_per_mm = rng.uniform(*px_per_mm_range)
     scales = []
     for _ in range(1 if rng.random() < 0.7 else 2):
         shrink = 1.0

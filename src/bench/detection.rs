@@ -29,6 +29,9 @@ pub struct DetectionBenchOptions {
     pub rulers: Option<PathBuf>,
     /// The ruler export's scores.
     pub ruler_scores: PathBuf,
+    /// The long sides the ruler model is scored at (None: native scale), one row each; empty:
+    /// the manifest's own `max_side`.
+    pub ruler_max_sides: Vec<Option<u32>>,
     /// `detection.execution_provider`.
     pub execution_provider: crate::config::ExecutionProvider,
 }
@@ -38,6 +41,8 @@ pub struct DetectionBenchOptions {
 pub struct RulerResult {
     pub model: String,
     pub version: String,
+    /// The long side photos were scaled down to before tiling (None: native scale).
+    pub max_side: Option<u32>,
     pub images: usize,
     pub rulers: usize,
     pub iou: f64,
@@ -50,6 +55,8 @@ pub struct RulerResult {
     pub scale_read: usize,
     pub scale_median_error: Option<f64>,
     pub scale_within_5pct: usize,
+    /// Rulers matched by a detection at IoU 0.5 or more (each truth once, best first).
+    pub recalled: usize,
     pub tile_ms_median: f64,
 }
 
@@ -96,7 +103,7 @@ pub struct DetectionBench {
     pub peak_rss_mib_before_photo: f64,
     pub peak_rss_mib: f64,
     pub sets: Vec<SetResult>,
-    pub ruler: Option<RulerResult>,
+    pub ruler: Vec<RulerResult>,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -220,6 +227,165 @@ fn twelve_megapixels(data: &Path, out: &Path) -> anyhow::Result<PathBuf> {
     Ok(path)
 }
 
+/// The crack model's coarse-to-fine gate swept on labelled photos larger than a tile (a
+/// [`ListedSet`] file, e.g. uavcrack's source photos reassembled from their tiles): each photo
+/// once through every tile at full resolution, then gated at every coarse scale and threshold,
+/// each scored against the labels and against the full pass, with the tiles run and the time.
+#[derive(Debug, Serialize)]
+pub struct GateSweep {
+    pub model: String,
+    pub version: String,
+    pub machine: String,
+    pub photos: usize,
+    pub rows: Vec<GateRow>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct GateRow {
+    /// (coarse scale, threshold); None: every tile at full resolution (the reference).
+    pub gate: Option<(f32, f32)>,
+    pub tiles_run: usize,
+    pub tiles: usize,
+    /// The crack map at its threshold against the labels (pooled pixels).
+    pub truth: PixelScores,
+    /// The share of the full pass's crack pixels (at the threshold) the gated pass keeps.
+    pub kept: f64,
+    /// Seconds for all the photos.
+    pub seconds: f64,
+}
+
+pub fn gate_sweep(
+    opts: &DetectionBenchOptions,
+    files: &Path,
+    scales: &[f32],
+    thresholds: &[f32],
+) -> anyhow::Result<GateSweep> {
+    let runtime =
+        crate::vision::runtime::load(&opts.models, &opts.onnxruntime, 1, opts.execution_provider);
+    let segmenter = runtime
+        .segmenters
+        .iter()
+        .find(|s| s.reported.iter().any(|r| r.class == "crack"))
+        .cloned()
+        .ok_or_else(|| anyhow::anyhow!("models.toml lists no crack model"))?;
+    let index = segmenter
+        .reported
+        .iter()
+        .position(|r| r.class == "crack")
+        .unwrap_or(0);
+    let threshold = segmenter.reported[index].threshold;
+    let sets: std::collections::BTreeMap<String, ListedSet> =
+        serde_json::from_slice(&std::fs::read(files)?)?;
+    let mut gates: Vec<Option<(f32, f32)>> = vec![None];
+    for &scale in scales {
+        anyhow::ensure!(
+            scale > 0.0 && scale < 1.0,
+            "coarse scale {scale}: in (0, 1)"
+        );
+        gates.extend(thresholds.iter().map(|&t| Some((scale, t))));
+    }
+    #[derive(Default, Clone)]
+    struct Row {
+        tally: PixelTally,
+        kept: u64,
+        reference: u64,
+        run: usize,
+        all: usize,
+        seconds: f64,
+    }
+    let mut rows = vec![Row::default(); gates.len()];
+    let mut photos = 0;
+    for set in sets.values() {
+        for [image, label] in &set.pairs {
+            let bgr = read_upright(&opts.data.join(image))?;
+            let (w, _, truth) = read_label(&opts.data.join(label), &set.crack)?;
+            photos += 1;
+            let mut full: Option<Vec<u8>> = None;
+            for (gate, row) in gates.iter().zip(rows.iter_mut()) {
+                let started = Instant::now();
+                let (p, run, all) = match gate {
+                    None => segmenter.tiled(&bgr, opts.tiling, None)?,
+                    Some((scale, t)) => segmenter.probabilities_gated(
+                        &bgr,
+                        opts.tiling,
+                        crate::vision::detect::Gate {
+                            scale: *scale,
+                            threshold: *t,
+                        },
+                    )?,
+                };
+                row.seconds += started.elapsed().as_secs_f64();
+                let predicted: Vec<u8> = p.maps[index]
+                    .iter()
+                    .map(|&v| u8::from(v >= threshold))
+                    .collect();
+                row.tally.add(&predicted, &truth, w as usize);
+                let reference = full.get_or_insert_with(|| predicted.clone());
+                row.kept += reference
+                    .iter()
+                    .zip(&predicted)
+                    .filter(|(r, p)| **r == 1 && **p == 1)
+                    .count() as u64;
+                row.reference += reference.iter().filter(|r| **r == 1).count() as u64;
+                row.run += run;
+                row.all += all;
+            }
+            eprintln!("bench-detection: gate sweep: {image}");
+        }
+    }
+    Ok(GateSweep {
+        model: segmenter.name.clone(),
+        version: segmenter.version.clone(),
+        machine: format!(
+            "{} cores, {}; one ONNX Runtime session, 1 intra-op thread",
+            crate::config::cores(),
+            crate::config::cpu_model()
+        ),
+        photos,
+        rows: gates
+            .into_iter()
+            .zip(rows)
+            .map(|(gate, r)| GateRow {
+                gate,
+                tiles_run: r.run,
+                tiles: r.all,
+                truth: r.tally.scores(),
+                kept: r.kept as f64 / r.reference.max(1) as f64,
+                seconds: r.seconds,
+            })
+            .collect(),
+    })
+}
+
+impl GateSweep {
+    pub fn markdown(&self) -> String {
+        let mut s = format!(
+            "# Coarse to fine: the crack model's gate swept\n\nModel {} ({}), {} labelled photos; {}.\n\n\
+             The crack map at its threshold, against the labels (pooled pixels) and against the full-resolution pass (kept: the share of its crack pixels the gated pass still finds).\n\n\
+             | gate (coarse scale, threshold) | tiles run | IoU | precision at 2 px | recall at 2 px | F1 at 2 px | kept | seconds, all photos |\n|---|---|---|---|---|---|---|---|\n",
+            self.model, self.version, self.photos, self.machine
+        );
+        for r in &self.rows {
+            s += &format!(
+                "| {} | {} of {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.1} |\n",
+                r.gate
+                    .map_or("none: every tile".to_string(), |(scale, t)| format!(
+                        "{scale}, {t}"
+                    )),
+                r.tiles_run,
+                r.tiles,
+                r.truth.iou,
+                r.truth.precision_2px,
+                r.truth.recall_2px,
+                r.truth.f1_2px,
+                r.kept,
+                r.seconds
+            );
+        }
+        s
+    }
+}
+
 /// The crack model's hysteresis and joining swept on `files` ([`super::joining`]).
 pub fn sweep(opts: &DetectionBenchOptions, files: &Path) -> anyhow::Result<super::joining::Sweep> {
     let runtime =
@@ -249,9 +415,19 @@ pub fn run(opts: &DetectionBenchOptions) -> anyhow::Result<DetectionBench> {
     let segmenter: Arc<Segmenter> =
         reporting("crack").ok_or_else(|| anyhow::anyhow!("models.toml lists no crack model"))?;
     let ruler = match (&opts.rulers, reporting("ruler")) {
-        (Some(dir), Some(model)) => Some(score_rulers(&model, dir, &opts.ruler_scores, opts)?),
+        (Some(dir), Some(model)) => {
+            let sides = if opts.ruler_max_sides.is_empty() {
+                vec![model.max_side]
+            } else {
+                opts.ruler_max_sides.clone()
+            };
+            sides
+                .into_iter()
+                .map(|side| score_rulers(&model, dir, &opts.ruler_scores, side, opts))
+                .collect::<anyhow::Result<_>>()?
+        }
         (Some(_), None) => anyhow::bail!("--rulers given, but models.toml lists no ruler model"),
-        _ => None,
+        _ => Vec::new(),
     };
     let tile = if opts.tiling.tile == 0 {
         segmenter.tile
@@ -356,6 +532,8 @@ struct RulerTruth {
 #[derive(Debug, Deserialize)]
 struct RulerExport {
     sha256: String,
+    /// How many renders its test set holds (its figures apply to that set only).
+    test_renders: usize,
     test: RulerExportScores,
 }
 
@@ -365,26 +543,24 @@ struct RulerExportScores {
     ap50: f64,
 }
 
+/// Truths matched at IoU 0.5 by the predictions taken best first, each truth once (the true
+/// positives of [`ap50`] at its last point).
+pub fn recalled(predictions: &[(f64, usize, usize)], ious: &[Vec<Vec<f64>>]) -> usize {
+    matched_at_50(predictions, ious)
+        .iter()
+        .filter(|&&tp| tp)
+        .count()
+}
+
 /// VOC all-point AP at IoU 0.5. `predictions`: (score, image, index into that image's found);
 /// `ious[image][found][truth]`.
 pub fn ap50(predictions: &[(f64, usize, usize)], ious: &[Vec<Vec<f64>>], truths: usize) -> f64 {
     if truths == 0 {
         return 0.0;
     }
-    let mut order: Vec<_> = predictions.to_vec();
-    order.sort_by(|a, b| b.0.total_cmp(&a.0));
-    let mut used: Vec<Vec<bool>> = ious
-        .iter()
-        .map(|found| vec![false; found.first().map_or(0, Vec::len)])
-        .collect();
     let (mut tp, mut curve) = (0usize, Vec::new());
-    for (n, (_, image, k)) in order.iter().enumerate() {
-        let row = &ious[*image][*k];
-        let best = (0..row.len()).max_by(|&a, &b| row[a].total_cmp(&row[b]));
-        if let Some(j) = best.filter(|&j| row[j] >= 0.5 && !used[*image][j]) {
-            used[*image][j] = true;
-            tp += 1;
-        }
+    for (n, hit) in matched_at_50(predictions, ious).iter().enumerate() {
+        tp += usize::from(*hit);
         curve.push((tp as f64 / truths as f64, tp as f64 / (n + 1) as f64));
     }
     let mut ap = 0.0;
@@ -397,10 +573,36 @@ pub fn ap50(predictions: &[(f64, usize, usize)], ious: &[Vec<Vec<f64>>], truths:
     ap
 }
 
+/// Whether each prediction, taken best score first, is a true positive at IoU 0.5: its best
+/// truth reaches 0.5 and no better-scored prediction took that truth.
+fn matched_at_50(predictions: &[(f64, usize, usize)], ious: &[Vec<Vec<f64>>]) -> Vec<bool> {
+    let mut order: Vec<_> = predictions.to_vec();
+    order.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let mut used: Vec<Vec<bool>> = ious
+        .iter()
+        .map(|found| vec![false; found.first().map_or(0, Vec::len)])
+        .collect();
+    order
+        .iter()
+        .map(|(_, image, k)| {
+            let row = &ious[*image][*k];
+            let best = (0..row.len()).max_by(|&a, &b| row[a].total_cmp(&row[b]));
+            match best.filter(|&j| row[j] >= 0.5 && !used[*image][j]) {
+                Some(j) => {
+                    used[*image][j] = true;
+                    true
+                }
+                None => false,
+            }
+        })
+        .collect()
+}
+
 fn score_rulers(
     segmenter: &Segmenter,
     dir: &Path,
     scores: &Path,
+    max_side: Option<u32>,
     opts: &DetectionBenchOptions,
 ) -> anyhow::Result<RulerResult> {
     let truth: std::collections::BTreeMap<String, RulerTruth> =
@@ -417,6 +619,8 @@ fn score_rulers(
             segmenter.version
         );
     }
+    // The export's figures are of its own test set, at native scale.
+    let export = export.filter(|e| e.test_renders == truth.len() && max_side.is_none());
     let mut tally = PixelTally::default();
     let (mut predictions, mut ious, mut total) = (Vec::new(), Vec::new(), 0usize);
     let (mut errors, mut tile_ms) = (Vec::new(), Vec::new());
@@ -424,7 +628,9 @@ fn score_rulers(
         let photo = dir.join(format!("{name}.jpg"));
         let started = Instant::now();
         let bgr = read_upright(&photo)?;
-        let ((w, h), found) = segmenter.detect_image(&bgr, opts.tiling)?;
+        let p = segmenter.probabilities_at(&bgr, opts.tiling, max_side)?;
+        let (w, h) = (p.width, p.height);
+        let found = segmenter.instances(&p)?;
         tile_ms.push(started.elapsed().as_secs_f64() * 1000.0);
         let ids = image::open(dir.join(format!("{name}.png")))?.to_luma8();
         anyhow::ensure!(ids.dimensions() == (w, h), "{name}: label size");
@@ -471,6 +677,8 @@ fn score_rulers(
     Ok(RulerResult {
         model: segmenter.name.clone(),
         version: segmenter.version.clone(),
+        max_side,
+        recalled: recalled(&predictions, &ious),
         images: truth.len(),
         rulers: total,
         iou: tally.scores().iou,
@@ -559,27 +767,32 @@ impl DetectionBench {
                 c.photos
             );
         }
-        if let Some(r) = &self.ruler {
+        if let Some(r) = self.ruler.first() {
             let py = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.3}"));
             s += &format!(
-                "\nRuler model {} ({}) on {} rendered test photos ({} rulers; trained and tested on rendered rulers only), through the Rust path:\n\n\
-                 | ruler IoU | AP50 | IoU (Python) | AP50 (Python) | scale read | within 5 % | median error | time per 512×512 photo |\n|---|---|---|---|---|---|---|---|\n\
-                 | {:.3} | {:.3} | {} | {} | {} of {} | {} | {} | {:.0} ms |\n",
-                r.model,
-                r.version,
-                r.images,
-                r.rulers,
-                r.iou,
-                r.ap50,
-                py(r.python_iou),
-                py(r.python_ap50),
-                r.scale_read,
-                r.images,
-                r.scale_within_5pct,
-                r.scale_median_error
-                    .map_or("–".to_string(), |e| format!("{:.1} %", e * 100.0)),
-                r.tile_ms_median
+                "\nRuler model {} ({}) on {} rendered photos ({} rulers and gauges; trained and tested on rendered rulers only), through the Rust path, \
+                 at each long side the photos were scaled down to before tiling (`max_side`; native: none):\n\n\
+                 | max_side | ruler IoU | AP50 | recalled at IoU 0.5 | IoU (Python) | AP50 (Python) | scale read | within 5 % | median error | time per photo |\n|---|---|---|---|---|---|---|---|---|---|\n",
+                r.model, r.version, r.images, r.rulers
             );
+            for r in &self.ruler {
+                s += &format!(
+                    "| {} | {:.3} | {:.3} | {} of {} | {} | {} | {} of {} | {} | {} | {:.0} ms |\n",
+                    r.max_side.map_or("native".to_string(), |m| m.to_string()),
+                    r.iou,
+                    r.ap50,
+                    r.recalled,
+                    r.rulers,
+                    py(r.python_iou),
+                    py(r.python_ap50),
+                    r.scale_read,
+                    r.images,
+                    r.scale_within_5pct,
+                    r.scale_median_error
+                        .map_or("–".to_string(), |e| format!("{:.1} %", e * 100.0)),
+                    r.tile_ms_median
+                );
+            }
         }
         s
     }

@@ -192,12 +192,20 @@ pub async fn pending_pairs(
     // The closure tops the asset's matched pairs up to its budget (k per photo) and no
     // further, likeliest pairs first, leaving room for the candidates of each photo retrieval
     // has still to match (retrieval is not capped: a new photo always gets its candidates).
-    // A pair matched again is counted already.
+    // A pair matched again is counted already. The candidates by S_zoom are reserved only
+    // where retrieval scores it: on an asset with a hand-held survey, or with
+    // `zoom_all_surveys` (a drone-only asset would otherwise hold back zoom_top_k pairs a
+    // waiting photo never takes).
+    let zoom = if cfg.zoom_all_surveys || sources.values().any(|s| s == "manual") {
+        cfg.zoom_top_k
+    } else {
+        0
+    };
     let per_photo = cfg
         .top_k
         .saturating_add(cfg.sequence_neighbours.saturating_mul(2))
         .saturating_add(cfg.gps_nearest)
-        .saturating_add(cfg.zoom_top_k);
+        .saturating_add(zoom);
     let left = budget
         .saturating_sub(matched.len())
         .saturating_sub(waiting.saturating_mul(per_photo));
@@ -300,7 +308,7 @@ async fn isolated_pairs(
     if isolated.is_empty() {
         return Ok(Vec::new());
     }
-    let scorer = Scorer::load(tx, asset_id).await?;
+    let scorer = Scorer::load(tx, asset_id, cfg).await?;
     let mut out = Vec::new();
     let mut asked = HashSet::new();
     for photo in isolated {

@@ -32,6 +32,7 @@ impl TaskHandler for Detect {
         let tiling = Tiling {
             tile: queue.config.detection.tile,
             overlap: queue.config.detection.overlap,
+            full_resolution: queue.config.detection.full_resolution,
         };
         let found = queue
             .cpu

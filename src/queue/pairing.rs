@@ -96,7 +96,7 @@ async fn choose(
     earlier: &[images::Image],
 ) -> Result<Vec<Scores>, TaskError> {
     let mut db = queue.pool.acquire().await?;
-    let scorer = Scorer::load(&mut db, image.asset_id).await?;
+    let scorer = Scorer::load(&mut db, image.asset_id, &queue.config.matching).await?;
     // Scores only for the photos that can be chosen; the survey gives the capture sequence.
     let mut surveys: HashMap<i64, Vec<Photo>> = HashMap::new();
     for survey in earlier.iter().chain([image]).map(|i| i.survey_id) {
@@ -636,7 +636,7 @@ async fn match_photo(ctx: &TaskContext, task: &Task, partners: Partners) -> Resu
                 }
             }
             let mut db = queue.pool.acquire().await?;
-            let scorer = Scorer::load(&mut db, image.asset_id).await?;
+            let scorer = Scorer::load(&mut db, image.asset_id, &queue.config.matching).await?;
             let chosen = scorer.scores(&image, &photos, queue.config.matching.alpha);
             (chosen, photos)
         }

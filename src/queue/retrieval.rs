@@ -60,15 +60,19 @@ pub struct Scorer {
     /// Each photo's TF-IDF vector (weights from all the asset's bags).
     vectors: HashMap<i64, HashMap<u32, f64>>,
     cnn: HashMap<i64, descriptor::Described>,
-    /// The asset's hand-held (`manual`) surveys: S_zoom is scored only for pairs with a photo
-    /// of one (a close-up beside an overview is the hand-held case; on a drone pass the
-    /// windows' candidates spend the pair budget the closure verifies more of, and cost 8
-    /// points of overlap recall on uavcrack's passes).
-    hand_held: std::collections::HashSet<i64>,
+    /// The surveys whose photos S_zoom is scored for (a pair with a photo of one): the asset's
+    /// hand-held (`manual`) surveys, or every survey with `matching.zoom_all_surveys`. A
+    /// close-up beside an overview is the hand-held case (docs/evaluation.md, "Chosen on
+    /// validation surveys").
+    zoom_surveys: std::collections::HashSet<i64>,
 }
 
 impl Scorer {
-    pub async fn load(db: &mut SqliteConnection, asset_id: i64) -> Result<Self, sqlx::Error> {
+    pub async fn load(
+        db: &mut SqliteConnection,
+        asset_id: i64,
+        cfg: &MatchingConfig,
+    ) -> Result<Self, sqlx::Error> {
         let bags: HashMap<i64, Bag> = matches::words(&mut *db, asset_id)
             .await?
             .into_iter()
@@ -90,16 +94,16 @@ impl Scorer {
                 (id, descriptor::Described { whole, regions })
             })
             .collect();
-        let hand_held = crate::store::surveys::sources(&mut *db, asset_id)
+        let zoom_surveys = crate::store::surveys::sources(&mut *db, asset_id)
             .await?
             .into_iter()
-            .filter(|(_, source)| source == "manual")
+            .filter(|(_, source)| cfg.zoom_all_surveys || source == "manual")
             .map(|(id, _)| id)
             .collect();
         Ok(Self {
             vectors,
             cnn,
-            hand_held,
+            zoom_surveys,
         })
     }
 
@@ -117,8 +121,8 @@ impl Scorer {
                 s_zoom: my_cnn
                     .zip(self.cnn.get(&i.id))
                     .filter(|_| {
-                        self.hand_held.contains(&image.survey_id)
-                            || self.hand_held.contains(&i.survey_id)
+                        self.zoom_surveys.contains(&image.survey_id)
+                            || self.zoom_surveys.contains(&i.survey_id)
                     })
                     .and_then(|(m, o)| descriptor::window_similarity(m, o)),
                 ..place(i)

@@ -36,6 +36,10 @@ pub enum DetectError {
 pub struct Tiling {
     pub tile: u32,
     pub overlap: u32,
+    /// Every model on every tile at full resolution, whatever its manifest entry says of a
+    /// reduced scale (`max_side`, a coarse-to-fine gate): `detection.full_resolution`, the
+    /// reference path.
+    pub full_resolution: bool,
 }
 
 /// How the model's output becomes probabilities.
@@ -74,6 +78,10 @@ pub struct Segmenter {
     pub std: [f32; 3],
     pub activation: Activation,
     pub min_area: u64,
+    /// `ModelEntry::max_side`: the long side a photo is scaled down to before tiling.
+    pub max_side: Option<u32>,
+    /// `ModelEntry::coarse_scale` and `coarse_threshold`: coarse to fine.
+    pub gate: Option<Gate>,
     /// `semantic` (tiled, per-pixel classes) or `instance` (one run on the photo scaled to
     /// `tile` on its long side, torchvision Mask R-CNN outputs).
     pub task: Task,
@@ -97,6 +105,8 @@ impl std::fmt::Debug for Segmenter {
             .field("version", &self.version)
             .field("classes", &self.classes)
             .field("tile", &self.tile)
+            .field("max_side", &self.max_side)
+            .field("gate", &self.gate)
             .finish()
     }
 }
@@ -107,6 +117,32 @@ pub struct Probabilities {
     pub height: u32,
     /// One map per entry of `Segmenter::reported`, in that order.
     pub maps: Vec<Vec<f32>>,
+}
+
+impl Probabilities {
+    /// Whether any reported class reaches `threshold` within the `tile`-sized square at
+    /// (`x0`, `y0`) (clipped to the photo).
+    pub fn reaches(&self, x0: u32, y0: u32, tile: u32, threshold: f32) -> bool {
+        let (x1, y1) = ((x0 + tile).min(self.width), (y0 + tile).min(self.height));
+        let w = self.width as usize;
+        self.maps.iter().any(|map| {
+            (y0..y1).any(|y| {
+                let row = y as usize * w;
+                map[row + x0 as usize..row + x1 as usize]
+                    .iter()
+                    .any(|&v| v >= threshold)
+            })
+        })
+    }
+}
+
+/// Coarse to fine (models.toml `coarse_scale`, `coarse_threshold`): see
+/// [`Segmenter::probabilities_gated`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Gate {
+    /// The coarse pass's scale of the photo, in (0, 1).
+    pub scale: f32,
+    pub threshold: f32,
 }
 
 /// One detected region, in the photo's (EXIF-oriented) pixels.
@@ -194,6 +230,35 @@ impl Segmenter {
                 branch_gap,
             });
         }
+        let max_side = match entry.max_side {
+            Some(side) if side < 32 => return Err(bad(format!("max_side {side}: at least 32"))),
+            Some(_) if task == Task::Instance => {
+                return Err(bad(
+                    "max_side is for semantic models (instance models scale to input_size)".into(),
+                ))
+            }
+            other => other,
+        };
+        let gate = match (entry.coarse_scale, entry.coarse_threshold) {
+            (None, None) => None,
+            (Some(scale), Some(threshold))
+                if scale > 0.0
+                    && scale < 1.0
+                    && (0.0..=1.0).contains(&threshold)
+                    && task == Task::Semantic =>
+            {
+                if max_side.is_some() {
+                    return Err(bad("coarse_scale with max_side: one scale rule at a time".into()));
+                }
+                Some(Gate { scale, threshold })
+            }
+            _ => {
+                return Err(bad(
+                    "coarse_scale (in (0, 1)) and coarse_threshold (in [0, 1]) go together, on semantic models"
+                        .into(),
+                ))
+            }
+        };
         let activation = match entry.activation.as_deref().unwrap_or("softmax") {
             "softmax" => Activation::Softmax,
             "sigmoid" => Activation::Sigmoid,
@@ -215,6 +280,8 @@ impl Segmenter {
             std: entry.std.unwrap_or([1.0; 3]),
             activation,
             min_area: entry.min_area.unwrap_or(30),
+            max_side,
+            gate,
             task,
         })
     }
@@ -229,8 +296,48 @@ impl Segmenter {
         if self.task == Task::Instance {
             return Ok((size, self.detect_instances(bgr)?));
         }
-        let probabilities = self.probabilities(bgr, tiling)?;
+        let probabilities = match self.gate {
+            _ if tiling.full_resolution => self.probabilities(bgr, tiling)?,
+            Some(gate) => self.probabilities_gated(bgr, tiling, gate)?.0,
+            None => self.probabilities_at(bgr, tiling, self.max_side)?,
+        };
         Ok((size, self.instances(&probabilities)?))
+    }
+
+    /// [`Self::probabilities`] with the photo first scaled down to `max_side` on its long side
+    /// (where it is longer), and the probabilities scaled back up (bilinear) to the photo.
+    pub fn probabilities_at(
+        &self,
+        bgr: &Mat,
+        tiling: Tiling,
+        max_side: Option<u32>,
+    ) -> Result<Probabilities, DetectError> {
+        let (width, height) = (bgr.cols(), bgr.rows());
+        let long = width.max(height);
+        let Some(side) = max_side.filter(|&s| long > s as i32) else {
+            return self.probabilities(bgr, tiling);
+        };
+        let scale = f64::from(side) / f64::from(long);
+        let size = opencv::core::Size::new(
+            ((f64::from(width) * scale).round() as i32).max(1),
+            ((f64::from(height) * scale).round() as i32).max(1),
+        );
+        let mut small = Mat::default();
+        imgproc::resize(bgr, &mut small, size, 0.0, 0.0, imgproc::INTER_AREA)?;
+        let reduced = self.probabilities(&small, tiling)?;
+        let full = opencv::core::Size::new(width, height);
+        let mut maps = Vec::with_capacity(reduced.maps.len());
+        for map in &reduced.maps {
+            let m = Mat::new_rows_cols_with_data(size.height, size.width, map)?;
+            let mut up = Mat::default();
+            imgproc::resize(&m, &mut up, full, 0.0, 0.0, imgproc::INTER_LINEAR)?;
+            maps.push(up.data_typed::<f32>()?.to_vec());
+        }
+        Ok(Probabilities {
+            width: width as u32,
+            height: height as u32,
+            maps,
+        })
     }
 
     /// An instance model on the whole photo, scaled down to `tile` on its long side; each
@@ -349,6 +456,44 @@ impl Segmenter {
 
     /// Runs the model tile by tile over an 8-bit BGR image.
     pub fn probabilities(&self, bgr: &Mat, tiling: Tiling) -> Result<Probabilities, DetectError> {
+        Ok(self.tiled(bgr, tiling, None)?.0)
+    }
+
+    /// Coarse to fine: the model first runs on the photo scaled down by `gate.scale`, and then
+    /// at full resolution only on the tiles where that coarse pass gives a reported class at
+    /// least `gate.threshold` somewhere in the tile; every other pixel keeps the coarse
+    /// probabilities (below the gate, so below any class threshold at or above it). A photo
+    /// that fits in one tile gets the full pass alone. Returns the probabilities and the
+    /// full-resolution tiles run, of all.
+    pub fn probabilities_gated(
+        &self,
+        bgr: &Mat,
+        tiling: Tiling,
+        gate: Gate,
+    ) -> Result<(Probabilities, usize, usize), DetectError> {
+        let tile = if tiling.tile == 0 {
+            self.tile
+        } else {
+            tiling.tile
+        };
+        let long = bgr.cols().max(bgr.rows()).max(1) as u32;
+        if long <= tile {
+            return self.tiled(bgr, tiling, None);
+        }
+        let side = ((f64::from(long) * f64::from(gate.scale)).round() as u32).max(32);
+        let coarse = self.probabilities_at(bgr, tiling, Some(side))?;
+        self.tiled(bgr, tiling, Some((&coarse, gate.threshold)))
+    }
+
+    /// The tiled pass, with the tiles run and of all; with a gate (coarse probabilities of the
+    /// same photo and a threshold), only over the tiles the gate opens, the other pixels taking
+    /// the coarse values.
+    pub fn tiled(
+        &self,
+        bgr: &Mat,
+        tiling: Tiling,
+        gate: Option<(&Probabilities, f32)>,
+    ) -> Result<(Probabilities, usize, usize), DetectError> {
         let tile = if tiling.tile == 0 {
             self.tile
         } else {
@@ -369,8 +514,16 @@ impl Segmenter {
         let t = tile as usize;
         let mut input = vec![0f32; 3 * t * t];
         let mut session = self.sessions.get();
-        for &y0 in &starts(height, tile, overlap) {
-            for &x0 in &starts(width, tile, overlap) {
+        let (ys, xs) = (starts(height, tile, overlap), starts(width, tile, overlap));
+        let (mut run, all) = (0usize, ys.len() * xs.len());
+        for &y0 in &ys {
+            for &x0 in &xs {
+                if let Some((coarse, threshold)) = gate {
+                    if !coarse.reaches(x0, y0, tile, threshold) {
+                        continue;
+                    }
+                }
+                run += 1;
                 // Past the photo's edge (a photo smaller than a tile), mirror it.
                 for ty in 0..t {
                     let sy = mirror(y0 as i64 + ty as i64, height);
@@ -433,16 +586,25 @@ impl Segmenter {
             }
         }
         drop(session);
-        for map in &mut maps {
-            for (v, w) in map.iter_mut().zip(&weights) {
-                *v /= w.max(1e-12);
+        for (k, map) in maps.iter_mut().enumerate() {
+            let coarse = gate.map(|(c, _)| &c.maps[k]);
+            for (i, (v, w)) in map.iter_mut().zip(&weights).enumerate() {
+                match coarse {
+                    // No full-resolution tile covers the pixel.
+                    Some(c) if *w == 0.0 => *v = c[i],
+                    _ => *v /= w.max(1e-12),
+                }
             }
         }
-        Ok(Probabilities {
-            width,
-            height,
-            maps,
-        })
+        Ok((
+            Probabilities {
+                width,
+                height,
+                maps,
+            },
+            run,
+            all,
+        ))
     }
 
     /// Connected regions above each class's threshold (grown through its continue threshold

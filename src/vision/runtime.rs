@@ -52,6 +52,19 @@ pub struct ModelEntry {
     /// Regions smaller than this many pixels are dropped (default 30).
     #[serde(default)]
     pub min_area: Option<u64>,
+    /// `semantic`: a photo longer than this is scaled down to it before tiling, and the
+    /// probabilities scaled back up to the photo (default: native scale). For objects far
+    /// larger than a tile's detail, such as rulers; never for thin cracks.
+    #[serde(default)]
+    pub max_side: Option<u32>,
+    /// `semantic`, coarse to fine: a photo larger than a tile is first run scaled down by this
+    /// factor, and at full resolution only on the tiles where that coarse pass reaches
+    /// `coarse_threshold` for a reported class (see `Segmenter::probabilities_gated`).
+    #[serde(default)]
+    pub coarse_scale: Option<f32>,
+    /// The coarse pass's probability that opens a tile to the full-resolution pass.
+    #[serde(default)]
+    pub coarse_threshold: Option<f32>,
     /// Recorded on each detection; default: the start of the SHA-256.
     #[serde(default)]
     pub version: Option<String>,
