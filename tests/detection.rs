@@ -394,43 +394,37 @@ fn the_bench_scores_the_models_own_detections_on_real_cracks() {
 }
 
 /// A models folder holding the semantic fixture (tests/fixtures/semantic-red.onnx: red pixels
-/// are `thing`), with `max_side` where given.
-fn semantic_red(
-    dir: &std::path::Path,
-    max_side: Option<u32>,
-) -> trestle::vision::runtime::RuntimeStatus {
+/// are `thing`), its manifest entry ending with `extra` (scale keys), loaded; the caller checks
+/// whether it is ready.
+fn semantic_red(dir: &std::path::Path, extra: &str) -> trestle::vision::runtime::RuntimeStatus {
     let bytes = std::fs::read(repo().join("tests/fixtures/semantic-red.onnx")).unwrap();
     std::fs::write(dir.join("semantic-red.onnx"), &bytes).unwrap();
     let sha = {
         use sha2::Digest;
         hex::encode(sha2::Sha256::digest(&bytes))
     };
-    let side = max_side.map_or(String::new(), |s| format!("max_side = {s}\n"));
     std::fs::write(
         dir.join("models.toml"),
         format!(
             "[[model]]\nname = \"red\"\nfile = \"semantic-red.onnx\"\ntask = \"semantic\"\n\
-             sha256 = \"{sha}\"\ninput_size = [128, 128]\nclasses = [\"background\", \"thing\"]\n{side}"
+             sha256 = \"{sha}\"\ninput_size = [128, 128]\nclasses = [\"background\", \"thing\"]\n{extra}"
         ),
     )
     .unwrap();
-    let runtime = trestle::vision::runtime::load(
+    trestle::vision::runtime::load(
         dir,
         &repo().join(".deps/onnxruntime/libonnxruntime.so.1.31.1"),
         1,
         trestle::config::ExecutionProvider::Cpu,
-    );
-    assert!(runtime.ready(), "{:?}", runtime.models);
-    runtime
+    )
 }
 
-#[test]
-fn a_model_with_a_max_side_runs_on_the_photo_scaled_down_and_answers_at_full_size() {
-    // 1200×900: a red bar 400×60 and a red line 600×2. Scaled down to 300 on the long side the
-    // line is averaged into the grey around it; the bar is still red.
+/// A 1200×900 grey photo with a red bar 400×60 at (300, 200) and a red line 600×2 from
+/// (300, `line_y`), read as the detect task reads it.
+fn bar_and_line(line_y: u32) -> opencv::core::Mat {
     let img = image::RgbImage::from_fn(1200, 900, |x, y| {
         let bar = (300..700).contains(&x) && (200..260).contains(&y);
-        let line = (300..900).contains(&x) && (600..602).contains(&y);
+        let line = (300..900).contains(&x) && (line_y..line_y + 2).contains(&y);
         if bar || line {
             image::Rgb([230, 20, 20])
         } else {
@@ -441,15 +435,24 @@ fn a_model_with_a_max_side_runs_on_the_photo_scaled_down_and_answers_at_full_siz
     let dir = tempfile::tempdir().unwrap();
     let photo = dir.path().join("bar.png");
     img.save(&photo).unwrap();
-    let bgr = trestle::vision::detect::read_upright(&photo).unwrap();
+    trestle::vision::detect::read_upright(&photo).unwrap()
+}
+
+#[test]
+fn a_model_with_a_max_side_runs_on_the_photo_scaled_down_and_answers_at_full_size() {
+    // Scaled down to 300 on the long side the line is averaged into the grey around it; the bar
+    // is still red.
+    let bgr = bar_and_line(600);
     let tiling = Tiling {
         tile: 0,
         overlap: 32,
         full_resolution: false,
     };
-    let boxes = |max_side| {
+    let boxes = |max_side: Option<u32>| {
         let models = tempfile::tempdir().unwrap();
-        let runtime = semantic_red(models.path(), max_side);
+        let side = max_side.map_or(String::new(), |s| format!("max_side = {s}\n"));
+        let runtime = semantic_red(models.path(), &side);
+        assert!(runtime.ready(), "{:?}", runtime.models);
         let s = &runtime.segmenters[0];
         assert_eq!(s.max_side, max_side);
         let (size, found) = s.detect_image(&bgr, tiling).unwrap();
@@ -481,35 +484,13 @@ fn a_model_with_a_max_side_runs_on_the_photo_scaled_down_and_answers_at_full_siz
 fn a_coarse_to_fine_gate_runs_full_resolution_only_where_the_coarse_pass_sees_something() {
     // The bar of the test above is red at a quarter scale too, so its tiles run at full
     // resolution and it comes back exact; the 2 px line (split between two rows of 4×4 blocks)
-    // is not red at a quarter scale, so no tile of it runs and it is not found. `full_resolution` runs every tile again.
-    let img = image::RgbImage::from_fn(1200, 900, |x, y| {
-        let bar = (300..700).contains(&x) && (200..260).contains(&y);
-        let line = (300..900).contains(&x) && (603..605).contains(&y);
-        if bar || line {
-            image::Rgb([230, 20, 20])
-        } else {
-            let v = (90 + (x * 7 + y * 13) % 40) as u8;
-            image::Rgb([v, v, v])
-        }
-    });
-    let dir = tempfile::tempdir().unwrap();
-    let photo = dir.path().join("bar.png");
-    img.save(&photo).unwrap();
-    let bgr = trestle::vision::detect::read_upright(&photo).unwrap();
+    // is not red at a quarter scale, so no tile of it runs and it is not found.
+    // `full_resolution` runs every tile again.
+    let bgr = bar_and_line(603);
     let models = tempfile::tempdir().unwrap();
-    let runtime = semantic_red(models.path(), None);
-    let manifest = std::fs::read_to_string(models.path().join("models.toml")).unwrap();
-    std::fs::write(
-        models.path().join("models.toml"),
-        format!("{manifest}coarse_scale = 0.25\ncoarse_threshold = 0.5\n"),
-    )
-    .unwrap();
-    drop(runtime);
-    let runtime = trestle::vision::runtime::load(
+    let runtime = semantic_red(
         models.path(),
-        &repo().join(".deps/onnxruntime/libonnxruntime.so.1.31.1"),
-        1,
-        trestle::config::ExecutionProvider::Cpu,
+        "coarse_scale = 0.25\ncoarse_threshold = 0.5\n",
     );
     assert!(runtime.ready(), "{:?}", runtime.models);
     let s = &runtime.segmenters[0];
@@ -546,19 +527,7 @@ fn a_manifest_with_a_half_set_gate_or_two_scale_rules_is_refused() {
         "max_side = 8\n",
     ] {
         let models = tempfile::tempdir().unwrap();
-        drop(semantic_red(models.path(), None));
-        let manifest = std::fs::read_to_string(models.path().join("models.toml")).unwrap();
-        std::fs::write(
-            models.path().join("models.toml"),
-            format!("{manifest}{extra}"),
-        )
-        .unwrap();
-        let runtime = trestle::vision::runtime::load(
-            models.path(),
-            &repo().join(".deps/onnxruntime/libonnxruntime.so.1.31.1"),
-            1,
-            trestle::config::ExecutionProvider::Cpu,
-        );
+        let runtime = semantic_red(models.path(), extra);
         assert!(!runtime.ready(), "{extra:?} was accepted");
         let error = runtime.models[0].error.clone().unwrap_or_default();
         assert!(error.contains("red:"), "{extra:?}: {error}");

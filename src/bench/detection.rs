@@ -260,14 +260,7 @@ pub fn gate_sweep(
     scales: &[f32],
     thresholds: &[f32],
 ) -> anyhow::Result<GateSweep> {
-    let runtime =
-        crate::vision::runtime::load(&opts.models, &opts.onnxruntime, 1, opts.execution_provider);
-    let segmenter = runtime
-        .segmenters
-        .iter()
-        .find(|s| s.reported.iter().any(|r| r.class == "crack"))
-        .cloned()
-        .ok_or_else(|| anyhow::anyhow!("models.toml lists no crack model"))?;
+    let segmenter = crack_model(opts)?;
     let index = segmenter
         .reported
         .iter()
@@ -300,7 +293,7 @@ pub fn gate_sweep(
             let bgr = read_upright(&opts.data.join(image))?;
             let (w, _, truth) = read_label(&opts.data.join(label), &set.crack)?;
             photos += 1;
-            let mut full: Option<Vec<u8>> = None;
+            let mut full: Option<(Vec<u8>, u64)> = None;
             for (gate, row) in gates.iter().zip(rows.iter_mut()) {
                 let started = Instant::now();
                 let (p, run, all) = match gate {
@@ -320,13 +313,17 @@ pub fn gate_sweep(
                     .map(|&v| u8::from(v >= threshold))
                     .collect();
                 row.tally.add(&predicted, &truth, w as usize);
-                let reference = full.get_or_insert_with(|| predicted.clone());
+                // The first row is every tile at full resolution: the reference.
+                let (reference, count) = full.get_or_insert_with(|| {
+                    let count = predicted.iter().filter(|p| **p == 1).count() as u64;
+                    (predicted.clone(), count)
+                });
                 row.kept += reference
                     .iter()
                     .zip(&predicted)
                     .filter(|(r, p)| **r == 1 && **p == 1)
                     .count() as u64;
-                row.reference += reference.iter().filter(|r| **r == 1).count() as u64;
+                row.reference += *count;
                 row.run += run;
                 row.all += all;
             }
@@ -388,14 +385,18 @@ impl GateSweep {
 
 /// The crack model's hysteresis and joining swept on `files` ([`super::joining`]).
 pub fn sweep(opts: &DetectionBenchOptions, files: &Path) -> anyhow::Result<super::joining::Sweep> {
-    let runtime =
-        crate::vision::runtime::load(&opts.models, &opts.onnxruntime, 1, opts.execution_provider);
-    let segmenter = runtime
+    let segmenter = crack_model(opts)?;
+    super::joining::run(&segmenter, &opts.data, files, opts.tiling)
+}
+
+/// The manifest's crack model, loaded with one session (what the sweeps run).
+fn crack_model(opts: &DetectionBenchOptions) -> anyhow::Result<Arc<Segmenter>> {
+    crate::vision::runtime::load(&opts.models, &opts.onnxruntime, 1, opts.execution_provider)
         .segmenters
         .iter()
         .find(|s| s.reported.iter().any(|r| r.class == "crack"))
-        .ok_or_else(|| anyhow::anyhow!("models.toml lists no crack model"))?;
-    super::joining::run(segmenter, &opts.data, files, opts.tiling)
+        .cloned()
+        .ok_or_else(|| anyhow::anyhow!("models.toml lists no crack model"))
 }
 
 pub fn run(opts: &DetectionBenchOptions) -> anyhow::Result<DetectionBench> {
@@ -421,19 +422,12 @@ pub fn run(opts: &DetectionBenchOptions) -> anyhow::Result<DetectionBench> {
             } else {
                 opts.ruler_max_sides.clone()
             };
-            sides
-                .into_iter()
-                .map(|side| score_rulers(&model, dir, &opts.ruler_scores, side, opts))
-                .collect::<anyhow::Result<_>>()?
+            score_rulers(&model, dir, &opts.ruler_scores, &sides, opts)?
         }
         (Some(_), None) => anyhow::bail!("--rulers given, but models.toml lists no ruler model"),
         _ => Vec::new(),
     };
-    let tile = if opts.tiling.tile == 0 {
-        segmenter.tile
-    } else {
-        opts.tiling.tile
-    };
+    let tile = opts.tiling.side(segmenter.tile);
 
     // One tile: a real photo, as large as a tile.
     let files = export
@@ -598,13 +592,15 @@ fn matched_at_50(predictions: &[(f64, usize, usize)], ious: &[Vec<Vec<f64>>]) ->
         .collect()
 }
 
+/// The ruler model on a rendered set at each of `sides` (the long side photos are scaled down
+/// to; None: native scale), one result each; every photo and label is read once for all.
 fn score_rulers(
     segmenter: &Segmenter,
     dir: &Path,
     scores: &Path,
-    max_side: Option<u32>,
+    sides: &[Option<u32>],
     opts: &DetectionBenchOptions,
-) -> anyhow::Result<RulerResult> {
+) -> anyhow::Result<Vec<RulerResult>> {
     let truth: std::collections::BTreeMap<String, RulerTruth> =
         serde_json::from_slice(&std::fs::read(dir.join("truth.json"))?)?;
     let export: Option<RulerExport> = std::fs::read(scores)
@@ -619,77 +615,98 @@ fn score_rulers(
             segmenter.version
         );
     }
-    // The export's figures are of its own test set, at native scale.
-    let export = export.filter(|e| e.test_renders == truth.len() && max_side.is_none());
-    let mut tally = PixelTally::default();
-    let (mut predictions, mut ious, mut total) = (Vec::new(), Vec::new(), 0usize);
-    let (mut errors, mut tile_ms) = (Vec::new(), Vec::new());
+    #[derive(Default)]
+    struct Side {
+        tally: PixelTally,
+        predictions: Vec<(f64, usize, usize)>,
+        ious: Vec<Vec<Vec<f64>>>,
+        errors: Vec<f64>,
+        ms: Vec<f64>,
+    }
+    let mut runs: Vec<Side> = sides.iter().map(|_| Side::default()).collect();
+    let mut total = 0usize;
     for (image, (name, t)) in truth.iter().enumerate() {
-        let photo = dir.join(format!("{name}.jpg"));
         let started = Instant::now();
-        let bgr = read_upright(&photo)?;
-        let p = segmenter.probabilities_at(&bgr, opts.tiling, max_side)?;
-        let (w, h) = (p.width, p.height);
-        let found = segmenter.instances(&p)?;
-        tile_ms.push(started.elapsed().as_secs_f64() * 1000.0);
+        let bgr = read_upright(&dir.join(format!("{name}.jpg")))?;
+        let read_ms = started.elapsed().as_secs_f64() * 1000.0;
         let ids = image::open(dir.join(format!("{name}.png")))?.to_luma8();
-        anyhow::ensure!(ids.dimensions() == (w, h), "{name}: label size");
         let n = ids.pixels().map(|p| p[0]).max().unwrap_or(0) as usize;
         total += n;
+        let mut sizes = vec![0u64; n + 1];
+        for p in ids.pixels() {
+            sizes[p[0] as usize] += 1;
+        }
         let truth_mask: Vec<u8> = ids.pixels().map(|p| u8::from(p[0] > 0)).collect();
-        let mut predicted = vec![0u8; truth_mask.len()];
-        let mut per_found = Vec::new();
-        for (k, f) in found.iter().enumerate() {
-            let [x0, y0, cw, ch] = f.bbox;
-            let mut inter = vec![0u64; n + 1];
-            for y in 0..ch {
-                for x in 0..cw {
-                    if f.crop[(y * cw + x) as usize] != 0 {
-                        let at = ((y0 + y) * w + x0 + x) as usize;
-                        predicted[at] = 1;
-                        inter[ids.as_raw()[at] as usize] += 1;
+        for (&max_side, run) in sides.iter().zip(runs.iter_mut()) {
+            let started = Instant::now();
+            let p = segmenter.probabilities_at(&bgr, opts.tiling, max_side)?;
+            let (w, h) = (p.width, p.height);
+            let found = segmenter.instances(&p)?;
+            // Time per photo: read, tiled, regions.
+            run.ms
+                .push(read_ms + started.elapsed().as_secs_f64() * 1000.0);
+            anyhow::ensure!(ids.dimensions() == (w, h), "{name}: label size");
+            let mut predicted = vec![0u8; truth_mask.len()];
+            let mut per_found = Vec::new();
+            for (k, f) in found.iter().enumerate() {
+                let [x0, y0, cw, ch] = f.bbox;
+                let mut inter = vec![0u64; n + 1];
+                for y in 0..ch {
+                    for x in 0..cw {
+                        if f.crop[(y * cw + x) as usize] != 0 {
+                            let at = ((y0 + y) * w + x0 + x) as usize;
+                            predicted[at] = 1;
+                            inter[ids.as_raw()[at] as usize] += 1;
+                        }
                     }
                 }
+                let row = (1..=n)
+                    .map(|id| inter[id] as f64 / (f.area + sizes[id] - inter[id]).max(1) as f64)
+                    .collect();
+                per_found.push(row);
+                run.predictions.push((f.score, image, k));
             }
-            let row = (1..=n)
-                .map(|id| {
-                    let size = ids.pixels().filter(|p| p[0] as usize == id).count() as u64;
-                    inter[id] as f64 / (f.area + size - inter[id]).max(1) as f64
-                })
-                .collect();
-            per_found.push(row);
-            predictions.push((f.score, image, k));
-        }
-        ious.push(per_found);
-        tally.add(&predicted, &truth_mask, w as usize);
-        let rulers: Vec<_> = found.iter().filter(|f| f.class == "ruler").collect();
-        if let Some(read) = crate::vision::scale::read(&bgr, &rulers)? {
-            // Against the nearest of the rulers drawn (a gauge alone has no scale to read).
-            let error = t
-                .px_per_mm
-                .iter()
-                .map(|px| (read * px - 1.0).abs())
-                .fold(f64::INFINITY, f64::min);
-            errors.push(error);
+            run.ious.push(per_found);
+            run.tally.add(&predicted, &truth_mask, w as usize);
+            let rulers: Vec<_> = found.iter().filter(|f| f.class == "ruler").collect();
+            if let Some(read) = crate::vision::scale::read(&bgr, &rulers)? {
+                // Against the nearest of the rulers drawn (a gauge alone has no scale to read).
+                let error = t
+                    .px_per_mm
+                    .iter()
+                    .map(|px| (read * px - 1.0).abs())
+                    .fold(f64::INFINITY, f64::min);
+                run.errors.push(error);
+            }
         }
     }
-    errors.sort_by(f64::total_cmp);
-    Ok(RulerResult {
-        model: segmenter.name.clone(),
-        version: segmenter.version.clone(),
-        max_side,
-        recalled: recalled(&predictions, &ious),
-        images: truth.len(),
-        rulers: total,
-        iou: tally.scores().iou,
-        ap50: ap50(&predictions, &ious, total),
-        python_iou: export.as_ref().map(|e| e.test.iou),
-        python_ap50: export.as_ref().map(|e| e.test.ap50),
-        scale_read: errors.len(),
-        scale_median_error: errors.get(errors.len() / 2).copied(),
-        scale_within_5pct: errors.iter().filter(|e| **e <= 0.05).count(),
-        tile_ms_median: median(tile_ms),
-    })
+    Ok(sides
+        .iter()
+        .zip(runs)
+        .map(|(&max_side, mut run)| {
+            run.errors.sort_by(f64::total_cmp);
+            // The export's figures are of its own test set, at native scale.
+            let export = export
+                .as_ref()
+                .filter(|e| e.test_renders == truth.len() && max_side.is_none());
+            RulerResult {
+                model: segmenter.name.clone(),
+                version: segmenter.version.clone(),
+                max_side,
+                recalled: recalled(&run.predictions, &run.ious),
+                images: truth.len(),
+                rulers: total,
+                iou: run.tally.scores().iou,
+                ap50: ap50(&run.predictions, &run.ious, total),
+                python_iou: export.map(|e| e.test.iou),
+                python_ap50: export.map(|e| e.test.ap50),
+                scale_read: run.errors.len(),
+                scale_median_error: run.errors.get(run.errors.len() / 2).copied(),
+                scale_within_5pct: run.errors.iter().filter(|e| **e <= 0.05).count(),
+                tile_ms_median: median(run.ms),
+            }
+        })
+        .collect())
 }
 
 impl DetectionBench {

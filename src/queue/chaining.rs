@@ -17,7 +17,7 @@ use crate::store::tasks::{self, Task};
 use crate::store::{chains, detections, images, matches, surveys, Tx};
 
 use super::pairing::Known;
-use super::retrieval::{further, Scorer};
+use super::retrieval::{further, zoom_surveys, Scorer};
 
 pub struct Chains;
 
@@ -193,13 +193,12 @@ pub async fn pending_pairs(
     // further, likeliest pairs first, leaving room for the candidates of each photo retrieval
     // has still to match (retrieval is not capped: a new photo always gets its candidates).
     // A pair matched again is counted already. The candidates by S_zoom are reserved only
-    // where retrieval scores it: on an asset with a hand-held survey, or with
-    // `zoom_all_surveys` (a drone-only asset would otherwise hold back zoom_top_k pairs a
-    // waiting photo never takes).
-    let zoom = if cfg.zoom_all_surveys || sources.values().any(|s| s == "manual") {
-        cfg.zoom_top_k
-    } else {
+    // where retrieval scores it (a drone-only asset would otherwise hold back zoom_top_k pairs
+    // a waiting photo never takes).
+    let zoom = if zoom_surveys(&sources, cfg).is_empty() {
         0
+    } else {
+        cfg.zoom_top_k
     };
     let per_photo = cfg
         .top_k

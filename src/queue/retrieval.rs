@@ -94,12 +94,8 @@ impl Scorer {
                 (id, descriptor::Described { whole, regions })
             })
             .collect();
-        let zoom_surveys = crate::store::surveys::sources(&mut *db, asset_id)
-            .await?
-            .into_iter()
-            .filter(|(_, source)| cfg.zoom_all_surveys || source == "manual")
-            .map(|(id, _)| id)
-            .collect();
+        let sources = crate::store::surveys::sources(&mut *db, asset_id).await?;
+        let zoom_surveys = zoom_surveys(&sources, cfg);
         Ok(Self {
             vectors,
             cnn,
@@ -162,6 +158,19 @@ impl Scorer {
             .map(|o| Scores::of(o, ranking.alpha))
             .collect()
     }
+}
+
+/// The surveys of an asset (id → source) whose photos S_zoom is scored for, a pair with a
+/// photo of one: the hand-held (`manual`) surveys, or every survey with `zoom_all_surveys`.
+pub fn zoom_surveys(
+    sources: &HashMap<i64, String>,
+    cfg: &MatchingConfig,
+) -> std::collections::HashSet<i64> {
+    sources
+        .iter()
+        .filter(|(_, source)| cfg.zoom_all_surveys || *source == "manual")
+        .map(|(&id, _)| id)
+        .collect()
 }
 
 /// Retrieval's ranking, from the matching config.

@@ -42,6 +42,17 @@ pub struct Tiling {
     pub full_resolution: bool,
 }
 
+impl Tiling {
+    /// The tile side for a model whose native input is `native` (`tile = 0`: native).
+    pub fn side(&self, native: u32) -> u32 {
+        if self.tile == 0 {
+            native
+        } else {
+            self.tile
+        }
+    }
+}
+
 /// How the model's output becomes probabilities.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Activation {
@@ -296,10 +307,12 @@ impl Segmenter {
         if self.task == Task::Instance {
             return Ok((size, self.detect_instances(bgr)?));
         }
-        let probabilities = match self.gate {
-            _ if tiling.full_resolution => self.probabilities(bgr, tiling)?,
-            Some(gate) => self.probabilities_gated(bgr, tiling, gate)?.0,
-            None => self.probabilities_at(bgr, tiling, self.max_side)?,
+        let probabilities = if tiling.full_resolution {
+            self.probabilities(bgr, tiling)?
+        } else if let Some(gate) = self.gate {
+            self.probabilities_gated(bgr, tiling, gate)?.0
+        } else {
+            self.probabilities_at(bgr, tiling, self.max_side)?
         };
         Ok((size, self.instances(&probabilities)?))
     }
@@ -471,13 +484,8 @@ impl Segmenter {
         tiling: Tiling,
         gate: Gate,
     ) -> Result<(Probabilities, usize, usize), DetectError> {
-        let tile = if tiling.tile == 0 {
-            self.tile
-        } else {
-            tiling.tile
-        };
         let long = bgr.cols().max(bgr.rows()).max(1) as u32;
-        if long <= tile {
+        if long <= tiling.side(self.tile) {
             return self.tiled(bgr, tiling, None);
         }
         let side = ((f64::from(long) * f64::from(gate.scale)).round() as u32).max(32);
@@ -494,11 +502,7 @@ impl Segmenter {
         tiling: Tiling,
         gate: Option<(&Probabilities, f32)>,
     ) -> Result<(Probabilities, usize, usize), DetectError> {
-        let tile = if tiling.tile == 0 {
-            self.tile
-        } else {
-            tiling.tile
-        };
+        let tile = tiling.side(self.tile);
         let overlap = tiling.overlap.min(tile / 2);
         let (width, height) = (bgr.cols() as u32, bgr.rows() as u32);
         let continuous = if bgr.is_continuous() {
