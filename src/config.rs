@@ -41,6 +41,21 @@ pub struct DetectionConfig {
     /// asks for (a ruler model's `max_side`, a crack model's coarse-to-fine gate): the
     /// reference path, slower (bench variant `full-resolution`).
     pub full_resolution: bool,
+    /// Every quantized model replaced by the full-precision model it was made from (its
+    /// `reference_file` in `models.toml`): the reference path, slower (bench variant
+    /// `full-precision`).
+    pub full_precision: bool,
+}
+
+impl DetectionConfig {
+    /// How the models are loaded for `sessions` CPU workers.
+    pub fn load_options(&self, sessions: usize) -> crate::vision::runtime::LoadOptions {
+        crate::vision::runtime::LoadOptions {
+            sessions,
+            provider: self.execution_provider,
+            full_precision: self.full_precision,
+        }
+    }
 }
 
 /// `detection.execution_provider`.
@@ -68,6 +83,7 @@ impl Default for DetectionConfig {
             overlap: 64,
             execution_provider: ExecutionProvider::Cpu,
             full_resolution: false,
+            full_precision: false,
         }
     }
 }

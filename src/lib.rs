@@ -47,10 +47,9 @@ impl Service {
         let blobs = BlobStore::open(&config.data_dir).await?;
         let runtime_dir = config.models.dir.clone();
         let library = config.models.onnxruntime.clone();
-        let sessions = config.queue.cpu_threads;
-        let provider = config.detection.execution_provider;
+        let options = config.detection.load_options(config.queue.cpu_threads);
         let runtime = tokio::task::spawn_blocking(move || {
-            vision::runtime::load(&runtime_dir, &library, sessions, provider)
+            vision::runtime::load(&runtime_dir, &library, options)
         })
         .await?;
         let queue = Queue {

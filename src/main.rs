@@ -120,7 +120,7 @@ enum Command {
         /// exhaustive (every pair), k20 (top_k 20, pair budgets 20 and 40 per photo),
         /// gps (plus photos taken within 2.5 m), gps-nearest (plus the 8 nearest by GPS),
         /// sift (S = S_SIFT), cnn (S = S_CNN), alpha=A (S = A·S_SIFT + (1-A)·S_CNN), k=K (top_k),
-        /// inliers=N (min_inliers), checks=N (flann_checks: FLANN's search effort), features=N (max_features), contrast=C (contrast_threshold: SIFT's contrast threshold), isolated=N (isolated_top_k: how far retrieval reaches for a photo that verified no pair; 0 is off), no-guided (no second, guided try of pairs the placement predicts to overlap), one-way (retrieval from the new photo only, not also from the earlier photos that would now choose it), no-zoom (no candidates by S_zoom, the photos' windows against each other whole; zoom_top_k 0), zoom-all (S_zoom for every pair, not only those with a hand-held photo; zoom_all_surveys), zoom=N (zoom_top_k), full-resolution (detection.full_resolution: every model on every tile at full resolution, the reference path), guided-radius=R (guided_radius_px), budget=N (max_pairs_per_photo and max_pairs_per_hand_held_photo), no-rectify (no third try of a predicted pair, described from the other photo's view), no-retry (no second match of a pair that failed before anything predicted it, once the closure predicts it), no-last-try (no last match, on the quiet asset, of the pairs that failed under a prediction), no-skip (match every retrieval candidate, even those the
+        /// inliers=N (min_inliers), checks=N (flann_checks: FLANN's search effort), features=N (max_features), contrast=C (contrast_threshold: SIFT's contrast threshold), isolated=N (isolated_top_k: how far retrieval reaches for a photo that verified no pair; 0 is off), no-guided (no second, guided try of pairs the placement predicts to overlap), one-way (retrieval from the new photo only, not also from the earlier photos that would now choose it), no-zoom (no candidates by S_zoom, the photos' windows against each other whole; zoom_top_k 0), zoom-all (S_zoom for every pair, not only those with a hand-held photo; zoom_all_surveys), zoom=N (zoom_top_k), full-resolution (detection.full_resolution: every model on every tile at full resolution, the reference path), full-precision (detection.full_precision: quantized models replaced by their full-precision references), guided-radius=R (guided_radius_px), budget=N (max_pairs_per_photo and max_pairs_per_hand_held_photo), no-rectify (no third try of a predicted pair, described from the other photo's view), no-retry (no second match of a pair that failed before anything predicted it, once the closure predicts it), no-last-try (no last match, on the quiet asset, of the pairs that failed under a prediction), no-skip (match every retrieval candidate, even those the
         /// verified homographies place apart), closure=O (the overlap the closure needs predicted), closure-overlap=O (the same, without
         /// also trying pairs predicted to bring defects together),
         /// votes-only (the paper's rule: votes from ratio-test matches, no geometric check),
@@ -168,6 +168,10 @@ enum Command {
         rulers: Option<PathBuf>,
         #[arg(long, default_value = "models/ruler-seg.scores.json")]
         ruler_scores: PathBuf,
+        /// Score only these of the export's test sets (comma-separated, e.g. `uav75`; default
+        /// all): on a slow machine the 748 uavcrack tiles take a while.
+        #[arg(long, value_delimiter = ',')]
+        sets: Vec<String>,
         /// Score the rulers at each of these long sides (comma-separated; 0: native scale)
         /// instead of the manifest's own `max_side`.
         #[arg(long, value_delimiter = ',')]
@@ -416,6 +420,7 @@ fn main() -> anyhow::Result<()> {
                     "one-way" => config.matching.retrieval_both_ways = false,
                     "no-zoom" => config.matching.zoom_top_k = 0,
                     "full-resolution" => config.detection.full_resolution = true,
+                    "full-precision" => config.detection.full_precision = true,
                     "zoom-all" => config.matching.zoom_all_surveys = true,
                     "no-rectify" => config.matching.rectify = false,
                     "no-retry" => config.matching.retry_predicted = false,
@@ -516,6 +521,7 @@ fn main() -> anyhow::Result<()> {
             work,
             rulers,
             ruler_scores,
+            sets,
             ruler_max_side,
             sweep,
             gate_sweep,
@@ -553,7 +559,8 @@ fn main() -> anyhow::Result<()> {
                     .into_iter()
                     .map(|s| (s > 0).then_some(s))
                     .collect(),
-                execution_provider: config.detection.execution_provider,
+                load: config.detection.load_options(1),
+                sets,
             };
             if let Some(files) = sweep {
                 let result = trestle::bench::detection::sweep(&options, &files)?;

@@ -11,6 +11,7 @@ use common::*;
 use trestle::bench::detection::{read_label, score_set, ExportScores};
 use trestle::eval::{CrackCounts, PixelTally};
 use trestle::vision::detect::Tiling;
+use trestle::vision::runtime::LoadOptions;
 
 fn data() -> Option<PathBuf> {
     let dir = repo().join("../shared/data");
@@ -29,12 +30,15 @@ fn export() -> ExportScores {
         .unwrap()
 }
 
-fn segmenter() -> std::sync::Arc<trestle::vision::detect::Segmenter> {
+/// The bundled crack model as shipped, or (`full_precision`) the model it was quantized from.
+fn segmenter(full_precision: bool) -> std::sync::Arc<trestle::vision::detect::Segmenter> {
     let runtime = trestle::vision::runtime::load(
         &repo().join("models"),
         &repo().join(".deps/onnxruntime/libonnxruntime.so.1.31.1"),
-        1,
-        trestle::config::ExecutionProvider::Cpu,
+        LoadOptions {
+            full_precision,
+            ..LoadOptions::one_cpu_session()
+        },
     );
     assert!(runtime.ready(), "{:?}", runtime.models);
     runtime.segmenters[0].clone()
@@ -45,8 +49,10 @@ fn the_rust_path_reproduces_the_model_card_on_uav75() {
     let Some(data) = data() else { return };
     let export = export();
     let files = &export.test_files["uav75"];
-    let python = &export.test["uav75"];
-    let segmenter = segmenter();
+    let segmenter = segmenter(false);
+    let python = &export
+        .test_of(&segmenter.version)
+        .expect("crack-seg.scores.json scores the shipped model")["uav75"];
     let tiling = Tiling {
         tile: 0,
         overlap: 64,
@@ -64,6 +70,59 @@ fn the_rust_path_reproduces_the_model_card_on_uav75() {
     );
     // And the model is of some use: most true crack pixels are found within 2 px.
     assert!(rust.recall_2px > 0.5, "{rust:?}");
+}
+
+/// The shipped crack model is the INT8 quantization of an fp32 export (`reference_file` in
+/// models.toml, run with `detection.full_precision`). On real photos the two must draw the same
+/// cracks: pixel for pixel on uav75's longest test crack, and by the scores on every uav75 test
+/// photo.
+#[test]
+fn the_quantized_crack_model_agrees_with_its_fp32_reference_on_real_photos() {
+    let Some(data) = data() else { return };
+    let export = export();
+    let shipped = segmenter(false);
+    let reference = segmenter(true);
+    assert_ne!(
+        shipped.version, reference.version,
+        "models.toml names no full-precision reference for the crack model"
+    );
+    assert!(
+        reference.version == export.sha256[..12],
+        "the reference is the scored fp32 export"
+    );
+    let tiling = Tiling {
+        tile: 0,
+        overlap: 64,
+        full_resolution: false,
+    };
+    let photo =
+        trestle::vision::detect::read_upright(&data.join("uav75/val_img/DSC00551.jpg")).unwrap();
+    let threshold = shipped.reported[0].threshold;
+    let [q, f] = [&shipped, &reference].map(|s| {
+        s.probabilities(&photo, tiling).unwrap().maps[0]
+            .iter()
+            .map(|&p| p >= threshold)
+            .collect::<Vec<_>>()
+    });
+    let both = q.iter().zip(&f).filter(|(a, b)| **a && **b).count();
+    let either = q.iter().zip(&f).filter(|(a, b)| **a || **b).count();
+    assert!(
+        either > 1000,
+        "fp32 draws the crack of DSC00551: {either} px"
+    );
+    let agreement = both as f64 / either as f64;
+    assert!(
+        agreement > 0.8,
+        "INT8 and fp32 masks overlap at IoU {agreement:.3}"
+    );
+
+    let files = &export.test_files["uav75"];
+    let (int8, _, _) = score_set(&shipped, &data, files, "crack", tiling).unwrap();
+    let (fp32, _, _) = score_set(&reference, &data, files, "crack", tiling).unwrap();
+    assert!(
+        int8.f1_2px > fp32.f1_2px - 0.02 && int8.recall_2px > fp32.recall_2px - 0.03,
+        "INT8 {int8:?} against fp32 {fp32:?}"
+    );
 }
 
 #[tokio::test]
@@ -171,7 +230,7 @@ async fn one_long_crack_on_a_real_photo_is_one_detection() {
     };
 
     // The pieces the model's map falls into at one threshold, without joining.
-    let segmenter = segmenter();
+    let segmenter = segmenter(false);
     let bgr = trestle::vision::detect::read_upright(&image).unwrap();
     let p = segmenter
         .probabilities(
@@ -414,8 +473,7 @@ fn semantic_red(dir: &std::path::Path, extra: &str) -> trestle::vision::runtime:
     trestle::vision::runtime::load(
         dir,
         &repo().join(".deps/onnxruntime/libonnxruntime.so.1.31.1"),
-        1,
-        trestle::config::ExecutionProvider::Cpu,
+        LoadOptions::one_cpu_session(),
     )
 }
 
@@ -518,13 +576,15 @@ fn a_coarse_to_fine_gate_runs_full_resolution_only_where_the_coarse_pass_sees_so
 }
 
 #[test]
-fn a_manifest_with_a_half_set_gate_or_two_scale_rules_is_refused() {
+fn a_manifest_with_a_half_set_gate_two_scale_rules_or_half_a_reference_is_refused() {
     for extra in [
         "coarse_scale = 0.25\n",
         "coarse_threshold = 0.5\n",
         "coarse_scale = 1.5\ncoarse_threshold = 0.5\n",
         "coarse_scale = 0.25\ncoarse_threshold = 0.5\nmax_side = 512\n",
         "max_side = 8\n",
+        "reference_file = \"semantic-red.onnx\"\n",
+        "reference_sha256 = \"00\"\n",
     ] {
         let models = tempfile::tempdir().unwrap();
         let runtime = semantic_red(models.path(), extra);

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import os
 import json
 import time
 
@@ -91,7 +92,7 @@ def main():
         digest = hashlib.sha256(open(args.out, "rb").read()).hexdigest()
         print(f"sha256 = \"{digest}\"\nthresholds = {{ crack = {best_t} }}")
         if args.manifest:
-            update_manifest(args.manifest, "crack-seg", digest, best_t)
+            update_manifest(args.manifest, "crack-seg", digest, best_t, file=os.path.basename(args.out))
         return
 
     scores = {}
@@ -106,7 +107,6 @@ def main():
         scores[name]["images"] = len(samples)
         print(name, scores[name], f"{time.time() - t0:.0f} s", flush=True)
     digest = hashlib.sha256(open(args.out, "rb").read()).hexdigest()
-    import os
     rel = lambda p: os.path.relpath(p, args.data)
     files = {n: {"crack": crack_data.CRACK_RULE[n],
                  "pairs": [[rel(s.image_path), rel(s.label_path)] for s in samples[:: args.every]]}
@@ -119,17 +119,23 @@ def main():
         f.write("\n")
     print(f"sha256 = \"{digest}\"\nthresholds = {{ crack = {best_t} }}")
     if args.manifest:
-        update_manifest(args.manifest, "crack-seg", digest, best_t)
+        update_manifest(args.manifest, "crack-seg", digest, best_t, file=os.path.basename(args.out))
 
 
-def update_manifest(path: str, name: str, digest: str, threshold: float, cls: str = "crack"):
-    """Rewrites the sha256 and the class threshold of the [[model]] table named `name`."""
+def update_manifest(path: str, name: str, digest: str, threshold: float, cls: str = "crack",
+                    file: str | None = None):
+    """Rewrites the sha256 and the class threshold of the [[model]] table named `name`, and with
+    `file` its file. A quantized model made from the old file no longer matches: the table runs
+    the new file itself until quantize_crack.py --manifest makes and names a new one."""
     import re
 
     text = open(path).read()
     tables = text.split("[[model]]")
     for i, table in enumerate(tables):
         if re.search(rf'^name = "{re.escape(name)}"$', table, re.M):
+            table = re.sub(r'^(reference_file|reference_sha256) = ".*"\n', "", table, flags=re.M)
+            if file:
+                table = re.sub(r'^file = ".*"$', f'file = "{file}"', table, flags=re.M)
             table = re.sub(r'^sha256 = ".*"$', f'sha256 = "{digest}"', table, flags=re.M)
             table = re.sub(r"^thresholds = .*$", f"thresholds = {{ {cls} = {threshold} }}",
                            table, flags=re.M)

@@ -32,8 +32,10 @@ pub struct DetectionBenchOptions {
     /// The long sides the ruler model is scored at (None: native scale), one row each; empty:
     /// the manifest's own `max_side`.
     pub ruler_max_sides: Vec<Option<u32>>,
-    /// `detection.execution_provider`.
-    pub execution_provider: crate::config::ExecutionProvider,
+    /// `detection.execution_provider` and `detection.full_precision`, one session.
+    pub load: crate::vision::runtime::LoadOptions,
+    /// The export's test sets scored (empty: all).
+    pub sets: Vec<String>,
 }
 
 /// The ruler model on its rendered test set, through the Rust path.
@@ -68,6 +70,38 @@ pub struct ExportScores {
     pub threshold: f32,
     pub test: std::collections::BTreeMap<String, PixelScores>,
     pub test_files: std::collections::BTreeMap<String, ListedSet>,
+    /// What `quantize_crack.py --test` wrote: the quantized model and its test scores.
+    #[serde(default)]
+    pub int8: Option<QuantizedScores>,
+}
+
+/// The `int8` section of the scores: the quantized model's file and both models' test scores
+/// through ONNX Runtime, measured one after the other.
+#[derive(Debug, Deserialize)]
+pub struct QuantizedScores {
+    pub model: String,
+    pub sha256: String,
+    pub int8: QuantizedRun,
+}
+
+#[derive(Debug, Deserialize)]
+pub struct QuantizedRun {
+    pub sets: std::collections::BTreeMap<String, PixelScores>,
+}
+
+impl ExportScores {
+    /// The test scores Python measured for the model whose version (the start of its SHA-256)
+    /// is `version`: the fp32 export's or the quantized model's.
+    pub fn test_of(
+        &self,
+        version: &str,
+    ) -> Option<&std::collections::BTreeMap<String, PixelScores>> {
+        match &self.int8 {
+            Some(q) if q.sha256.starts_with(version) => Some(&q.int8.sets),
+            _ if self.sha256.starts_with(version) => Some(&self.test),
+            _ => None,
+        }
+    }
 }
 
 #[derive(Debug, Serialize)]
@@ -391,7 +425,7 @@ pub fn sweep(opts: &DetectionBenchOptions, files: &Path) -> anyhow::Result<super
 
 /// The manifest's crack model, loaded with one session (what the sweeps run).
 fn crack_model(opts: &DetectionBenchOptions) -> anyhow::Result<Arc<Segmenter>> {
-    crate::vision::runtime::load(&opts.models, &opts.onnxruntime, 1, opts.execution_provider)
+    crate::vision::runtime::load(&opts.models, &opts.onnxruntime, opts.load)
         .segmenters
         .iter()
         .find(|s| s.reported.iter().any(|r| r.class == "crack"))
@@ -401,8 +435,7 @@ fn crack_model(opts: &DetectionBenchOptions) -> anyhow::Result<Arc<Segmenter>> {
 
 pub fn run(opts: &DetectionBenchOptions) -> anyhow::Result<DetectionBench> {
     let export: ExportScores = serde_json::from_slice(&std::fs::read(&opts.scores)?)?;
-    let runtime =
-        crate::vision::runtime::load(&opts.models, &opts.onnxruntime, 1, opts.execution_provider);
+    let runtime = crate::vision::runtime::load(&opts.models, &opts.onnxruntime, opts.load);
     if let Some(m) = runtime.models.iter().find(|m| !m.loaded) {
         anyhow::bail!("model {} not loaded: {:?}", m.name, m.error);
     }
@@ -415,6 +448,14 @@ pub fn run(opts: &DetectionBenchOptions) -> anyhow::Result<DetectionBench> {
     };
     let segmenter: Arc<Segmenter> =
         reporting("crack").ok_or_else(|| anyhow::anyhow!("models.toml lists no crack model"))?;
+    anyhow::ensure!(
+        export.test_of(&segmenter.version).is_some(),
+        "{} scores model {} (and its quantization {:?}); models.toml loads version {}",
+        opts.scores.display(),
+        export.sha256,
+        export.int8.as_ref().map(|q| &q.sha256),
+        segmenter.version
+    );
     let ruler = match (&opts.rulers, reporting("ruler")) {
         (Some(dir), Some(model)) => {
             let sides = if opts.ruler_max_sides.is_empty() {
@@ -444,7 +485,17 @@ pub fn run(opts: &DetectionBenchOptions) -> anyhow::Result<DetectionBench> {
     }
 
     let mut sets = Vec::new();
+    if let Some(unknown) = opts
+        .sets
+        .iter()
+        .find(|n| !export.test_files.contains_key(*n))
+    {
+        anyhow::bail!("the scores list no test set {unknown:?}");
+    }
     for (name, files) in &export.test_files {
+        if !opts.sets.is_empty() && !opts.sets.contains(name) {
+            continue;
+        }
         let started = Instant::now();
         let (rust, detections, counts) =
             score_set(&segmenter, &opts.data, files, "crack", opts.tiling)?;
@@ -455,7 +506,10 @@ pub fn run(opts: &DetectionBenchOptions) -> anyhow::Result<DetectionBench> {
             rust,
             detections,
             counts,
-            python: export.test.get(name).cloned(),
+            python: export
+                .test_of(&segmenter.version)
+                .and_then(|t| t.get(name))
+                .cloned(),
             seconds: started.elapsed().as_secs_f64(),
         });
     }
@@ -477,8 +531,11 @@ pub fn run(opts: &DetectionBenchOptions) -> anyhow::Result<DetectionBench> {
         }
         photo_s.push(started.elapsed().as_secs_f64());
     }
-    DetectionBench {
-        model: export.model,
+    Ok(DetectionBench {
+        model: match &export.int8 {
+            Some(q) if q.sha256.starts_with(&segmenter.version) => q.model.clone(),
+            _ => export.model,
+        },
         version: segmenter.version.clone(),
         machine: format!(
             "{} cores, {}; one ONNX Runtime session, 1 intra-op thread",
@@ -513,8 +570,7 @@ pub fn run(opts: &DetectionBenchOptions) -> anyhow::Result<DetectionBench> {
         peak_rss_mib: super::peak_rss_mib(),
         sets,
         ruler,
-    }
-    .checked(&export.sha256)
+    })
 }
 
 #[derive(Debug, Deserialize)]
@@ -711,15 +767,6 @@ fn score_rulers(
 
 impl DetectionBench {
     /// The scores file must be of the model that was loaded.
-    fn checked(self, sha256: &str) -> anyhow::Result<Self> {
-        anyhow::ensure!(
-            sha256.starts_with(&self.version),
-            "the scores file is for model {sha256}, models.toml loads version {}",
-            self.version
-        );
-        Ok(self)
-    }
-
     pub fn markdown(&self) -> String {
         let mut s = format!(
             "# Detection bench: {} ({})\n\nMachine: {}. Tiles {} px, overlap {} px, crack threshold {}.\n\n",

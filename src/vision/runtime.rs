@@ -68,6 +68,12 @@ pub struct ModelEntry {
     /// Recorded on each detection; default: the start of the SHA-256.
     #[serde(default)]
     pub version: Option<String>,
+    /// A quantized model's full-precision original, run instead of `file` where
+    /// `detection.full_precision` is set (the reference path). Needs `reference_sha256`.
+    #[serde(default)]
+    pub reference_file: Option<PathBuf>,
+    #[serde(default)]
+    pub reference_sha256: Option<String>,
 }
 
 impl ModelEntry {
@@ -76,6 +82,50 @@ impl ModelEntry {
         self.version
             .clone()
             .unwrap_or_else(|| self.sha256.chars().take(12).collect())
+    }
+
+    /// The entry as it runs: with `full_precision`, a quantized model's `reference_file` (and
+    /// its hash, hence its default version) in place of `file`. A reference named without its
+    /// hash is refused.
+    pub fn in_use(&self, full_precision: bool) -> Result<ModelEntry, String> {
+        match (&self.reference_file, &self.reference_sha256) {
+            (None, None) => Ok(self.clone()),
+            (Some(file), Some(sha256)) => Ok(if full_precision {
+                ModelEntry {
+                    file: file.clone(),
+                    sha256: sha256.clone(),
+                    ..self.clone()
+                }
+            } else {
+                self.clone()
+            }),
+            _ => Err(format!(
+                "{}: reference_file and reference_sha256 go together",
+                self.name
+            )),
+        }
+    }
+}
+
+/// How the models are loaded.
+#[derive(Debug, Clone, Copy)]
+pub struct LoadOptions {
+    /// Sessions of each model, one per CPU worker: how many may run at once.
+    pub sessions: usize,
+    /// Where they run, if this library has it (`detection.execution_provider`).
+    pub provider: ExecutionProvider,
+    /// Quantized models replaced by their full-precision references (`detection.full_precision`).
+    pub full_precision: bool,
+}
+
+impl LoadOptions {
+    /// One session on the CPU, every model as shipped (what benches and tests load).
+    pub fn one_cpu_session() -> Self {
+        Self {
+            sessions: 1,
+            provider: ExecutionProvider::Cpu,
+            full_precision: false,
+        }
     }
 }
 
@@ -302,14 +352,13 @@ fn load_model(
     open_session(env, &path, provider).map_err(|e| e.to_string())
 }
 
-/// Loads ONNX Runtime and every model of the manifest; `sessions` is how many of each model may
-/// run at once (one per CPU worker), on the execution provider `requested` where it is there.
-pub fn load(
-    models_dir: &Path,
-    library: &Path,
-    sessions: usize,
-    requested: ExecutionProvider,
-) -> RuntimeStatus {
+/// Loads ONNX Runtime and every model of the manifest, as `options` say.
+pub fn load(models_dir: &Path, library: &Path, options: LoadOptions) -> RuntimeStatus {
+    let LoadOptions {
+        sessions,
+        provider: requested,
+        full_precision,
+    } = options;
     let onnxruntime = init_onnxruntime(library);
     let execution_provider = if onnxruntime.is_ok() {
         ProviderInUse::choose(requested)
@@ -335,8 +384,11 @@ pub fn load(
         (Ok(_), Ok(manifest)) => manifest
             .models
             .iter()
-            .map(|m| {
-                let result = environment(library).and_then(|env| {
+            .map(|listed| {
+                let in_use = listed.in_use(full_precision);
+                let m = in_use.as_ref().unwrap_or(listed);
+                let result = in_use.as_ref().map_err(Clone::clone).and_then(|m| {
+                    let env = environment(library)?;
                     let first = load_model(env, models_dir, m, provider)?;
                     if m.task == "descriptor" {
                         let d = load_descriptor(env, models_dir, m, first, sessions, provider)?;
