@@ -42,8 +42,10 @@ pub struct DetectionConfig {
     /// reference path, slower (bench variant `full-resolution`).
     pub full_resolution: bool,
     /// Every quantized model replaced by the full-precision model it was made from (its
-    /// `reference_file` in `models.toml`): the reference path, slower (bench variant
-    /// `full-precision`).
+    /// `reference_file` in `models.toml`). On by default: on CPUs without VNNI or AMX (AVX2
+    /// only) the INT8 crack model is no faster and a little less accurate; turn it off where
+    /// INT8 pays (an Intel Xeon with AMX: 39 % less time a tile). Bench variants
+    /// `full-precision` and `int8`.
     pub full_precision: bool,
 }
 
@@ -83,7 +85,7 @@ impl Default for DetectionConfig {
             overlap: 64,
             execution_provider: ExecutionProvider::Cpu,
             full_resolution: false,
-            full_precision: false,
+            full_precision: true,
         }
     }
 }

@@ -11,6 +11,8 @@ of work: "2 sessions x 1 thread" times two sessions side by side, each on its ow
     /path/to/venv/bin/python scripts/lab/ort_options.py models/crack-seg-effnetlite1.onnx \
         models/crack-seg-effnetlite1-int8.onnx models/ruler-seg-effnetlite0.onnx \
         --out docs/bench/ort-options.json
+    /path/to/venv/bin/python scripts/lab/ort_options.py models/crack-seg-effnetlite1.onnx \
+        models/crack-seg-effnetlite1-int8.onnx --alternate 4 --runs 3
 
 Needs numpy, onnx and onnxruntime (the training venv of models/training/requirements.txt). Run it
 with nothing else on the machine.
@@ -92,7 +94,18 @@ def main():
     ap.add_argument("models", nargs="+")
     ap.add_argument("--runs", type=int, default=7)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--alternate", type=int, default=0,
+                    help="instead: the models in turn, this many rounds of --runs tiles each, at "
+                         "the service's setting (a machine whose speed drifts compares fairly so)")
     args = ap.parse_args()
+    if args.alternate:
+        sessions = {os.path.basename(p): session(p) for p in args.models}
+        rounds = {n: [] for n in sessions}
+        for _ in range(args.alternate):
+            for n, s in sessions.items():
+                rounds[n].append(round(per_tile(s, 1, args.runs), 1))
+        print(json.dumps({n: {"rounds": r, "median": statistics.median(r)} for n, r in rounds.items()}))
+        return
     cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")),
                "unknown CPU")
     result = {"machine": cpu, "cores": os.cpu_count(), "runs": args.runs, "ms_per_tile": {}}

@@ -119,12 +119,13 @@ pub struct LoadOptions {
 }
 
 impl LoadOptions {
-    /// One session on the CPU, every model as shipped (what benches and tests load).
+    /// One session on the CPU, every model as the default configuration runs it (what benches
+    /// and tests load).
     pub fn one_cpu_session() -> Self {
         Self {
             sessions: 1,
             provider: ExecutionProvider::Cpu,
-            full_precision: false,
+            full_precision: true,
         }
     }
 }
