@@ -30,7 +30,8 @@ fn export() -> ExportScores {
         .unwrap()
 }
 
-/// The bundled crack model as shipped, or (`full_precision`) the model it was quantized from.
+/// The bundled crack model: with `full_precision` (the default configuration) the fp32 export,
+/// without it the INT8 file made from it.
 fn segmenter(full_precision: bool) -> std::sync::Arc<trestle::vision::detect::Segmenter> {
     let runtime = trestle::vision::runtime::load(
         &repo().join("models"),
@@ -52,7 +53,7 @@ fn the_rust_path_reproduces_the_model_card_on_uav75() {
     let segmenter = segmenter(false);
     let python = &export
         .test_of(&segmenter.version)
-        .expect("crack-seg.scores.json scores the shipped model")["uav75"];
+        .expect("crack-seg.scores.json scores the INT8 model")["uav75"];
     let tiling = Tiling {
         tile: 0,
         overlap: 64,
@@ -72,8 +73,8 @@ fn the_rust_path_reproduces_the_model_card_on_uav75() {
     assert!(rust.recall_2px > 0.5, "{rust:?}");
 }
 
-/// The shipped crack model is the INT8 quantization of an fp32 export (`reference_file` in
-/// models.toml, run with `detection.full_precision`). On real photos the two must draw the same
+/// The bundled INT8 crack model is the quantization of the fp32 export (its `reference_file` in
+/// models.toml, run with `detection.full_precision`, the default). On real photos the two must draw the same
 /// cracks: pixel for pixel on uav75's longest test crack, and by the scores on every uav75 test
 /// photo.
 #[test]
@@ -230,7 +231,7 @@ async fn one_long_crack_on_a_real_photo_is_one_detection() {
     };
 
     // The pieces the model's map falls into at one threshold, without joining.
-    let segmenter = segmenter(false);
+    let segmenter = segmenter(true);
     let bgr = trestle::vision::detect::read_upright(&image).unwrap();
     let p = segmenter
         .probabilities(

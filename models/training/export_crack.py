@@ -14,8 +14,9 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import os
 import json
+import os
+import re
 import time
 
 import numpy as np
@@ -122,29 +123,39 @@ def main():
         update_manifest(args.manifest, "crack-seg", digest, best_t, file=os.path.basename(args.out))
 
 
-def update_manifest(path: str, name: str, digest: str, threshold: float, cls: str = "crack",
-                    file: str | None = None):
-    """Rewrites the sha256 and the class threshold of the [[model]] table named `name`, and with
-    `file` its file. A quantized model made from the old file no longer matches: the table runs
-    the new file itself until quantize_crack.py --manifest makes and names a new one."""
-    import re
-
+def edit_table(path: str, name: str, edit):
+    """Rewrites the [[model]] table named `name` of models.toml at `path` as `edit(table)` says,
+    with any reference_file and reference_sha256 lines taken out first."""
     text = open(path).read()
     tables = text.split("[[model]]")
     for i, table in enumerate(tables):
         if re.search(rf'^name = "{re.escape(name)}"$', table, re.M):
             table = re.sub(r'^(reference_file|reference_sha256) = ".*"\n', "", table, flags=re.M)
-            if file:
-                table = re.sub(r'^file = ".*"$', f'file = "{file}"', table, flags=re.M)
-            table = re.sub(r'^sha256 = ".*"$', f'sha256 = "{digest}"', table, flags=re.M)
-            table = re.sub(r"^thresholds = .*$", f"thresholds = {{ {cls} = {threshold} }}",
-                           table, flags=re.M)
-            tables[i] = table
+            tables[i] = edit(table)
             break
     else:
         raise SystemExit(f"{path} has no [[model]] named {name}")
     open(path, "w").write("[[model]]".join(tables))
     print(f"updated {path}")
+
+
+def set_line(table: str, key: str, line: str) -> str:
+    """The table with its `key = ...` line replaced by `line` (one line or more)."""
+    return re.sub(rf"^{key} = .*$", line.replace("\\", "\\\\"), table, flags=re.M)
+
+
+def update_manifest(path: str, name: str, digest: str, threshold: float, cls: str = "crack",
+                    file: str | None = None):
+    """Rewrites the sha256 and the class threshold of the [[model]] table named `name`, and with
+    `file` its file. A quantized model made from the old file no longer matches: the table runs
+    the new file itself until quantize_crack.py --manifest makes and names a new one."""
+    def edit(table):
+        if file:
+            table = set_line(table, "file", f'file = "{file}"')
+        table = set_line(table, "sha256", f'sha256 = "{digest}"')
+        return set_line(table, "thresholds", f"thresholds = {{ {cls} = {threshold} }}")
+
+    edit_table(path, name, edit)
 
 
 if __name__ == "__main__":

@@ -30,7 +30,6 @@ import hashlib
 import json
 import os
 import random
-import re
 import statistics
 import time
 
@@ -43,6 +42,7 @@ from PIL import Image
 
 import crack_data
 from crack_eval import Tally, tiled_probability
+from export_crack import edit_table, set_line
 
 REPO = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..")
 
@@ -138,23 +138,12 @@ def cpu_name() -> str:
 
 
 def update_manifest(path: str, name: str, file: str, digest: str, reference: str, reference_digest: str):
-    """The [[model]] table `name` runs `file`, with `reference` as its full-precision original."""
-    text = open(path).read()
-    tables = text.split("[[model]]")
-    for i, table in enumerate(tables):
-        if re.search(rf'^name = "{re.escape(name)}"$', table, re.M):
-            table = re.sub(r'^(reference_file|reference_sha256) = ".*"\n', "", table, flags=re.M)
-            table = re.sub(r'^file = ".*"$', f'file = "{file}"\nreference_file = "{reference}"',
-                           table, flags=re.M)
-            table = re.sub(r'^sha256 = ".*"$',
-                           f'sha256 = "{digest}"\nreference_sha256 = "{reference_digest}"',
-                           table, flags=re.M)
-            tables[i] = table
-            break
-    else:
-        raise SystemExit(f"{path} has no [[model]] named {name}")
-    open(path, "w").write("[[model]]".join(tables))
-    print(f"updated {path}")
+    """The [[model]] table `name` lists `file`, with `reference` as its full-precision original."""
+    def edit(table):
+        table = set_line(table, "file", f'file = "{file}"\nreference_file = "{reference}"')
+        return set_line(table, "sha256", f'sha256 = "{digest}"\nreference_sha256 = "{reference_digest}"')
+
+    edit_table(path, name, edit)
 
 
 def main():

@@ -90,17 +90,25 @@ pub struct QuantizedRun {
 }
 
 impl ExportScores {
-    /// The test scores Python measured for the model whose version (the start of its SHA-256)
-    /// is `version`: the fp32 export's or the quantized model's.
+    /// The file and the test scores Python measured for the model whose version (the start of
+    /// its SHA-256) is `version`: the fp32 export's or the quantized model's.
+    pub fn scored(
+        &self,
+        version: &str,
+    ) -> Option<(&str, &std::collections::BTreeMap<String, PixelScores>)> {
+        match &self.int8 {
+            Some(q) if q.sha256.starts_with(version) => Some((&q.model, &q.int8.sets)),
+            _ if self.sha256.starts_with(version) => Some((&self.model, &self.test)),
+            _ => None,
+        }
+    }
+
+    /// The test scores of [`Self::scored`].
     pub fn test_of(
         &self,
         version: &str,
     ) -> Option<&std::collections::BTreeMap<String, PixelScores>> {
-        match &self.int8 {
-            Some(q) if q.sha256.starts_with(version) => Some(&q.int8.sets),
-            _ if self.sha256.starts_with(version) => Some(&self.test),
-            _ => None,
-        }
+        self.scored(version).map(|(_, test)| test)
     }
 }
 
@@ -448,14 +456,15 @@ pub fn run(opts: &DetectionBenchOptions) -> anyhow::Result<DetectionBench> {
     };
     let segmenter: Arc<Segmenter> =
         reporting("crack").ok_or_else(|| anyhow::anyhow!("models.toml lists no crack model"))?;
-    anyhow::ensure!(
-        export.test_of(&segmenter.version).is_some(),
-        "{} scores model {} (and its quantization {:?}); models.toml loads version {}",
-        opts.scores.display(),
-        export.sha256,
-        export.int8.as_ref().map(|q| &q.sha256),
-        segmenter.version
-    );
+    let (model_file, python) = export.scored(&segmenter.version).ok_or_else(|| {
+        anyhow::anyhow!(
+            "{} scores model {} (and its quantization {:?}); models.toml loads version {}",
+            opts.scores.display(),
+            export.sha256,
+            export.int8.as_ref().map(|q| &q.sha256),
+            segmenter.version
+        )
+    })?;
     let ruler = match (&opts.rulers, reporting("ruler")) {
         (Some(dir), Some(model)) => {
             let sides = if opts.ruler_max_sides.is_empty() {
@@ -506,10 +515,7 @@ pub fn run(opts: &DetectionBenchOptions) -> anyhow::Result<DetectionBench> {
             rust,
             detections,
             counts,
-            python: export
-                .test_of(&segmenter.version)
-                .and_then(|t| t.get(name))
-                .cloned(),
+            python: python.get(name).cloned(),
             seconds: started.elapsed().as_secs_f64(),
         });
     }
@@ -532,10 +538,7 @@ pub fn run(opts: &DetectionBenchOptions) -> anyhow::Result<DetectionBench> {
         photo_s.push(started.elapsed().as_secs_f64());
     }
     Ok(DetectionBench {
-        model: match &export.int8 {
-            Some(q) if q.sha256.starts_with(&segmenter.version) => q.model.clone(),
-            _ => export.model,
-        },
+        model: model_file.to_string(),
         version: segmenter.version.clone(),
         machine: format!(
             "{} cores, {}; one ONNX Runtime session, 1 intra-op thread",
@@ -766,7 +769,6 @@ fn score_rulers(
 }
 
 impl DetectionBench {
-    /// The scores file must be of the model that was loaded.
     pub fn markdown(&self) -> String {
         let mut s = format!(
             "# Detection bench: {} ({})\n\nMachine: {}. Tiles {} px, overlap {} px, crack threshold {}.\n\n",

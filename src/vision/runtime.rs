@@ -89,20 +89,16 @@ impl ModelEntry {
     /// hash is refused.
     pub fn in_use(&self, full_precision: bool) -> Result<ModelEntry, String> {
         match (&self.reference_file, &self.reference_sha256) {
-            (None, None) => Ok(self.clone()),
-            (Some(file), Some(sha256)) => Ok(if full_precision {
-                ModelEntry {
-                    file: file.clone(),
-                    sha256: sha256.clone(),
-                    ..self.clone()
-                }
-            } else {
-                self.clone()
+            (Some(file), Some(sha256)) if full_precision => Ok(ModelEntry {
+                file: file.clone(),
+                sha256: sha256.clone(),
+                ..self.clone()
             }),
-            _ => Err(format!(
+            (Some(_), None) | (None, Some(_)) => Err(format!(
                 "{}: reference_file and reference_sha256 go together",
                 self.name
             )),
+            _ => Ok(self.clone()),
         }
     }
 }
@@ -122,11 +118,7 @@ impl LoadOptions {
     /// One session on the CPU, every model as the default configuration runs it (what benches
     /// and tests load).
     pub fn one_cpu_session() -> Self {
-        Self {
-            sessions: 1,
-            provider: ExecutionProvider::Cpu,
-            full_precision: true,
-        }
+        crate::config::DetectionConfig::default().load_options(1)
     }
 }
 
@@ -388,7 +380,7 @@ pub fn load(models_dir: &Path, library: &Path, options: LoadOptions) -> RuntimeS
             .map(|listed| {
                 let in_use = listed.in_use(full_precision);
                 let m = in_use.as_ref().unwrap_or(listed);
-                let result = in_use.as_ref().map_err(Clone::clone).and_then(|m| {
+                let result = in_use.as_ref().map_err(Clone::clone).and_then(|_| {
                     let env = environment(library)?;
                     let first = load_model(env, models_dir, m, provider)?;
                     if m.task == "descriptor" {
