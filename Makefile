@@ -15,18 +15,18 @@ run: build
 
 lint:
 	./scripts/bootstrap --test
-	cargo clippy --locked --all-targets -- -D warnings
+	cargo clippy --locked --workspace --all-targets -- -D warnings
 
 # Every test binary runs (--no-fail-fast), so one failure does not hide the rest. The crash and
 # load suites hold one lock per binary, so their tests run one at a time; the load suite
 # measures behaviour under load, so it runs in a release build (ignored in the debug run).
 test: lint
-	cargo test --locked --no-fail-fast
+	cargo test --locked --workspace --no-fail-fast
 	cargo test --locked --release --test load
 
 # A small simulated survey through the service on ./data; then `make run` and open /ui/.
 demo: build
-	./target/release/trestle demo --data-dir $(DATA_DIR)
+	./target/release/trestle-lab demo --data-dir $(DATA_DIR)
 
 # Rewrites the committed spec after an API change (the drift test compares against it).
 openapi:

@@ -10,7 +10,7 @@ use axum::body::Body;
 use axum::http::{header, Request, StatusCode};
 use http_body_util::BodyExt;
 use tower::ServiceExt;
-use trestle::coco::{rle_of_crop, Mask};
+use trestle_core::coco::{rle_of_crop, Mask};
 
 /// The multipart boundary the upload target's inputs use.
 pub const BOUNDARY: &str = "trestlefuzz";
@@ -53,7 +53,7 @@ pub fn coco_rle(data: &[u8]) {
 
 /// EXIF and DJI XMP from arbitrary bytes: never a panic, and whatever is read is in range.
 pub fn exif(data: &[u8]) {
-    let e = trestle::vision::exif::from_bytes(data);
+    let e = trestle_vision::exif::from_bytes(data);
     if let Some(o) = e.orientation {
         assert!((1..=8).contains(&o), "orientation {o}");
     }

@@ -5,6 +5,8 @@ use std::path::{Path, PathBuf};
 use figment::providers::{Env, Format, Serialized, Toml};
 use figment::Figment;
 use serde::{Deserialize, Serialize};
+use trestle_core::machine::cores;
+pub use trestle_vision::runtime::ExecutionProvider;
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
@@ -51,29 +53,11 @@ pub struct DetectionConfig {
 
 impl DetectionConfig {
     /// How the models are loaded for `sessions` CPU workers.
-    pub fn load_options(&self, sessions: usize) -> crate::vision::runtime::LoadOptions {
-        crate::vision::runtime::LoadOptions {
+    pub fn load_options(&self, sessions: usize) -> trestle_vision::runtime::LoadOptions {
+        trestle_vision::runtime::LoadOptions {
             sessions,
             provider: self.execution_provider,
             full_precision: self.full_precision,
-        }
-    }
-}
-
-/// `detection.execution_provider`.
-#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize, PartialEq, Eq)]
-#[serde(rename_all = "lowercase")]
-pub enum ExecutionProvider {
-    #[default]
-    Cpu,
-    Cuda,
-}
-
-impl ExecutionProvider {
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Cpu => "cpu",
-            Self::Cuda => "cuda",
         }
     }
 }
@@ -85,7 +69,7 @@ impl Default for DetectionConfig {
             overlap: 64,
             execution_provider: ExecutionProvider::Cpu,
             full_resolution: false,
-            full_precision: true,
+            full_precision: trestle_vision::runtime::FULL_PRECISION_BY_DEFAULT,
         }
     }
 }
@@ -191,8 +175,8 @@ pub struct MatchingConfig {
 
 impl MatchingConfig {
     /// How the photos' SIFT features are computed.
-    pub fn features(&self) -> crate::vision::features::Settings {
-        crate::vision::features::Settings {
+    pub fn features(&self) -> trestle_vision::features::Settings {
+        trestle_vision::features::Settings {
             max_side: self.max_side,
             max_features: self.max_features,
             contrast: self.contrast_threshold,
@@ -307,37 +291,6 @@ pub struct RateLimit {
     pub per_second: f64,
     /// Requests a key may make in a burst.
     pub burst: u32,
-}
-
-pub fn cores() -> usize {
-    std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(2)
-}
-
-/// The CPU's model name and its widest matrix or vector unit (AMX, AVX-512, AVX2; Linux:
-/// /proc/cpuinfo), for the benches to name beside their timings.
-pub fn cpu_model() -> String {
-    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-    let field = |name: &str| {
-        info.lines()
-            .find(|l| l.starts_with(name))
-            .and_then(|l| l.split_once(':'))
-            .map(|(_, v)| v.trim().to_string())
-    };
-    let name = field("model name").unwrap_or_else(|| "unknown CPU".into());
-    let flags = field("flags").unwrap_or_default();
-    let has = |f: &str| flags.split_whitespace().any(|x| x == f);
-    let unit = if has("amx_tile") {
-        " (AMX)"
-    } else if has("avx512f") {
-        " (AVX-512)"
-    } else if has("avx2") {
-        " (AVX2)"
-    } else {
-        ""
-    };
-    format!("{name}{unit}")
 }
 
 impl Default for Config {

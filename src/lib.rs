@@ -1,19 +1,13 @@
 //! Trestle: bridge and structure inspection as a long-running HTTP service.
 
 pub mod api;
-pub mod bench;
-pub mod chains;
-pub mod coco;
 pub mod config;
 pub mod error;
-pub mod eval;
 pub mod failpoint;
 pub mod index;
 pub mod queue;
 pub mod render;
-pub mod simulate;
 pub mod store;
-pub mod vision;
 
 use std::os::unix::fs::OpenOptionsExt;
 use std::sync::atomic::AtomicBool;
@@ -49,7 +43,7 @@ impl Service {
         let library = config.models.onnxruntime.clone();
         let options = config.detection.load_options(config.queue.cpu_threads);
         let runtime = tokio::task::spawn_blocking(move || {
-            vision::runtime::load(&runtime_dir, &library, options)
+            trestle_vision::runtime::load(&runtime_dir, &library, options)
         })
         .await?;
         let queue = Queue {
@@ -99,7 +93,7 @@ impl Service {
             metrics: api::metrics_handle(),
             task_kinds,
             shutting_down: Arc::new(AtomicBool::new(false)),
-            requests: CpuPool::new(crate::config::cores().div_ceil(2)),
+            requests: CpuPool::new(trestle_core::machine::cores().div_ceil(2)),
         };
         Ok(Self {
             state,
@@ -144,4 +138,22 @@ async fn ensure_admin_key(queue: &Queue) -> anyhow::Result<Option<String>> {
     file.sync_all()?;
     tx.commit().await?;
     Ok(Some(secret))
+}
+
+/// Logs to stderr at `log_level` (or RUST_LOG), as JSON lines with `log_json`.
+pub fn init_logging(config: &Config) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(&config.log_level));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    if config.log_json {
+        builder
+            .json()
+            .flatten_event(true)
+            .with_current_span(true)
+            .init();
+    } else {
+        builder.init();
+    }
 }

@@ -18,13 +18,13 @@ async fn simulated_survey_chains_match_the_truth() {
         (Some(6), Some(0)),
         "{progress}"
     );
-    let export: trestle::coco::CocoFile =
+    let export: trestle_core::coco::CocoFile =
         serde_json::from_slice(&app.get(&format!("/v1/assets/{asset}/export")).await.body).unwrap();
-    let truth: trestle::coco::CocoFile =
+    let truth: trestle_core::coco::CocoFile =
         serde_json::from_slice(&std::fs::read(sim.path().join("truth.json")).unwrap()).unwrap();
-    let overlap_truth: trestle::eval::OverlapTruth =
+    let overlap_truth: trestle_lab::eval::OverlapTruth =
         serde_json::from_slice(&std::fs::read(sim.path().join("overlaps.json")).unwrap()).unwrap();
-    let report = trestle::eval::evaluate(&truth, &export, Some(&overlap_truth)).unwrap();
+    let report = trestle_lab::eval::evaluate(&truth, &export, Some(&overlap_truth)).unwrap();
     assert!(
         report.chains.recall >= 0.8 && report.chains.precision >= 0.8,
         "{}",
@@ -252,7 +252,7 @@ async fn candidates_the_verified_photos_place_apart_are_skipped() {
         every.len()
     );
     // Nothing that truly overlaps more than the rule asks for is lost.
-    let truth: trestle::eval::OverlapTruth =
+    let truth: trestle_lab::eval::OverlapTruth =
         serde_json::from_slice(&std::fs::read(sim.path().join("overlaps.json")).unwrap()).unwrap();
     let mut kept = 0;
     for p in truth.pairs.iter().filter(|p| p.overlap >= 0.6) {

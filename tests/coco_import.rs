@@ -12,7 +12,7 @@ use std::process::Command;
 use axum::http::StatusCode;
 use common::*;
 use serde_json::{json, Value};
-use trestle::coco::{CocoFile, Mask};
+use trestle_core::coco::{CocoFile, Mask};
 
 const FIXTURES: [&str; 3] = [
     "cvat-coco-1.0",

@@ -319,7 +319,9 @@ fn sigterm_drains_then_restart_finishes_the_work() {
 }
 
 /// Each chain as the set of (file name, bbox) of its members: comparable across runs.
-fn chain_partition(export: &trestle::coco::CocoFile) -> std::collections::BTreeSet<Vec<String>> {
+fn chain_partition(
+    export: &trestle_core::coco::CocoFile,
+) -> std::collections::BTreeSet<Vec<String>> {
     let names: HashMap<i64, &str> = export
         .images
         .iter()
@@ -343,7 +345,7 @@ fn chain_partition(export: &trestle::coco::CocoFile) -> std::collections::BTreeS
         .collect()
 }
 
-async fn export(remote: &Remote, asset: i64) -> trestle::coco::CocoFile {
+async fn export(remote: &Remote, asset: i64) -> trestle_core::coco::CocoFile {
     serde_json::from_value(remote.get_json(&format!("/v1/assets/{asset}/export")).await).unwrap()
 }
 
@@ -353,7 +355,7 @@ fn a_restart_in_the_middle_changes_no_result() {
     let sim = tempfile::tempdir().unwrap();
     simulate_uav(sim.path(), 8, 9);
     let rt = tokio::runtime::Runtime::new().unwrap();
-    let export_of = |server: &Server, asset: i64| -> trestle::coco::CocoFile {
+    let export_of = |server: &Server, asset: i64| -> trestle_core::coco::CocoFile {
         rt.block_on(async {
             wait_all_finished(server).await;
             export(server, asset).await

@@ -8,10 +8,11 @@ use std::path::PathBuf;
 
 use axum::http::{Method, StatusCode};
 use common::*;
-use trestle::bench::detection::{read_label, score_set, ExportScores};
-use trestle::eval::{CrackCounts, PixelTally};
-use trestle::vision::detect::Tiling;
-use trestle::vision::runtime::LoadOptions;
+use trestle_lab::bench::detection::{score_set, ExportScores};
+use trestle_lab::bench::labels::read_label;
+use trestle_lab::eval::{CrackCounts, PixelTally};
+use trestle_vision::detect::Tiling;
+use trestle_vision::runtime::LoadOptions;
 
 fn data() -> Option<PathBuf> {
     let dir = repo().join("../shared/data");
@@ -32,8 +33,8 @@ fn export() -> ExportScores {
 
 /// The bundled crack model: with `full_precision` (the default configuration) the fp32 export,
 /// without it the INT8 file made from it.
-fn segmenter(full_precision: bool) -> std::sync::Arc<trestle::vision::detect::Segmenter> {
-    let runtime = trestle::vision::runtime::load(
+fn segmenter(full_precision: bool) -> std::sync::Arc<trestle_vision::detect::Segmenter> {
+    let runtime = trestle_vision::runtime::load(
         &repo().join("models"),
         &repo().join(".deps/onnxruntime/libonnxruntime.so.1.31.1"),
         LoadOptions {
@@ -97,7 +98,7 @@ fn the_quantized_crack_model_agrees_with_its_fp32_reference_on_real_photos() {
         full_resolution: false,
     };
     let photo =
-        trestle::vision::detect::read_upright(&data.join("uav75/val_img/DSC00551.jpg")).unwrap();
+        trestle_vision::detect::read_upright(&data.join("uav75/val_img/DSC00551.jpg")).unwrap();
     let threshold = shipped.reported[0].threshold;
     let [q, f] = [&shipped, &reference].map(|s| {
         s.probabilities(&photo, tiling).unwrap().maps[0]
@@ -173,7 +174,7 @@ async fn a_photo_of_a_cracked_bridge_gets_crack_detections_on_its_cracks() {
         let size = [h, w];
         assert_eq!(d["segmentation"]["size"], serde_json::json!(size));
         let mask =
-            trestle::coco::Mask::from_rle(size, d["segmentation"]["counts"].as_str().unwrap())
+            trestle_core::coco::Mask::from_rle(size, d["segmentation"]["counts"].as_str().unwrap())
                 .unwrap();
         assert_eq!(mask.area() as i64, d["area"].as_i64().unwrap());
         for (p, m) in predicted.iter_mut().zip(&mask.data) {
@@ -232,7 +233,7 @@ async fn one_long_crack_on_a_real_photo_is_one_detection() {
 
     // The pieces the model's map falls into at one threshold, without joining.
     let segmenter = segmenter(true);
-    let bgr = trestle::vision::detect::read_upright(&image).unwrap();
+    let bgr = trestle_vision::detect::read_upright(&image).unwrap();
     let p = segmenter
         .probabilities(
             &bgr,
@@ -248,7 +249,7 @@ async fn one_long_crack_on_a_real_photo_is_one_detection() {
         r.continue_threshold = None;
         r.join_gap = None;
     }
-    let pieces = trestle::vision::detect::found_in(&p, &plain, segmenter.min_area).unwrap();
+    let pieces = trestle_vision::detect::found_in(&p, &plain, segmenter.min_area).unwrap();
     let boxes: Vec<([u32; 4], &[u8])> =
         pieces.iter().map(|f| (f.bbox, f.crop.as_slice())).collect();
     let before = on_the_crack(&boxes);
@@ -259,14 +260,17 @@ async fn one_long_crack_on_a_real_photo_is_one_detection() {
     let app = TestApp::start().await;
     let photo = std::fs::read(&image).unwrap();
     let (image_id, list) = detections_of(&app, "DSC00551.jpg", &photo).await;
-    let masks: Vec<trestle::coco::Mask> = list["items"]
+    let masks: Vec<trestle_core::coco::Mask> = list["items"]
         .as_array()
         .unwrap()
         .iter()
         .filter(|d| d["class"] == "crack")
         .map(|d| {
-            trestle::coco::Mask::from_rle([h, w], d["segmentation"]["counts"].as_str().unwrap())
-                .unwrap()
+            trestle_core::coco::Mask::from_rle(
+                [h, w],
+                d["segmentation"]["counts"].as_str().unwrap(),
+            )
+            .unwrap()
         })
         .collect();
     // What a person sees: the overlay, kept for reading by eye.
@@ -394,7 +398,7 @@ async fn an_instance_model_is_registered_in_the_manifest_without_code_changes() 
     assert!(ruler["model"].as_str().unwrap().starts_with("red-things@"));
 }
 
-/// `trestle bench --detection model` end to end on a small wall of held-out real cracks
+/// `trestle-lab bench --detection model` end to end on a small wall of held-out real cracks
 /// (models/crack-seg.test-sources.json, uav75's val photos and CrackForest's test photos): the
 /// bundled models detect, nothing of the truth is imported, and the report scores the models'
 /// detections against the truth. With the truth imported instead, the same survey's
@@ -403,8 +407,8 @@ async fn an_instance_model_is_registered_in_the_manifest_without_code_changes() 
 fn the_bench_scores_the_models_own_detections_on_real_cracks() {
     let Some(data) = data() else { return };
     let sim = tempfile::tempdir().unwrap();
-    trestle::simulate::run(&trestle::simulate::Options {
-        mode: trestle::simulate::Mode::Uav,
+    trestle_lab::simulate::run(&trestle_lab::simulate::Options {
+        mode: trestle_lab::simulate::Mode::Uav,
         out: sim.path().to_path_buf(),
         photos: 6,
         seed: 3,
@@ -417,30 +421,30 @@ fn the_bench_scores_the_models_own_detections_on_real_cracks() {
         source: vec![repo().join("models/crack-seg.test-sources.json")],
         source_root: data,
         source_mm_per_px: 1.0,
-        layout: trestle::simulate::Layout::Grid,
+        layout: trestle_lab::simulate::Layout::Grid,
         passes: 1,
     })
     .unwrap();
     let work = tempfile::tempdir().unwrap();
     let run = |detection| {
-        let options = trestle::bench::BenchOptions {
+        let options = trestle_lab::bench::BenchOptions {
             input: sim.path().to_path_buf(),
             work: work.path().to_path_buf(),
             variants: vec![("retrieval".into(), test_config(work.path()))],
             detection,
             runs: 1,
             colmap: None,
-            load: trestle::bench::load::LoadOptions {
+            load: trestle_lab::bench::load::LoadOptions {
                 seconds: 1,
                 connections: 1,
             },
         };
         tokio::runtime::Runtime::new()
             .unwrap()
-            .block_on(trestle::bench::run(&options))
+            .block_on(trestle_lab::bench::run(&options))
             .unwrap()
     };
-    let model = run(trestle::bench::Detections::Model);
+    let model = run(trestle_lab::bench::Detections::Model);
     let crack = &model.variants[0].report.detection["crack"];
     assert!(
         crack.iou > 0.05 && crack.iou < 0.95,
@@ -448,7 +452,7 @@ fn the_bench_scores_the_models_own_detections_on_real_cracks() {
     );
     assert!(crack.instances.precision > 0.3, "{crack:?}");
     assert!(model.markdown().contains("## Detections against the truth"));
-    let truth = run(trestle::bench::Detections::Truth);
+    let truth = run(trestle_lab::bench::Detections::Truth);
     let crack = &truth.variants[0].report.detection["crack"];
     assert!((crack.iou - 1.0).abs() < 1e-9, "{crack:?}");
 }
@@ -456,7 +460,7 @@ fn the_bench_scores_the_models_own_detections_on_real_cracks() {
 /// A models folder holding the semantic fixture (tests/fixtures/semantic-red.onnx: red pixels
 /// are `thing`), its manifest entry ending with `extra` (scale keys), loaded; the caller checks
 /// whether it is ready.
-fn semantic_red(dir: &std::path::Path, extra: &str) -> trestle::vision::runtime::RuntimeStatus {
+fn semantic_red(dir: &std::path::Path, extra: &str) -> trestle_vision::runtime::RuntimeStatus {
     let bytes = std::fs::read(repo().join("tests/fixtures/semantic-red.onnx")).unwrap();
     std::fs::write(dir.join("semantic-red.onnx"), &bytes).unwrap();
     let sha = {
@@ -471,7 +475,7 @@ fn semantic_red(dir: &std::path::Path, extra: &str) -> trestle::vision::runtime:
         ),
     )
     .unwrap();
-    trestle::vision::runtime::load(
+    trestle_vision::runtime::load(
         dir,
         &repo().join(".deps/onnxruntime/libonnxruntime.so.1.31.1"),
         LoadOptions::one_cpu_session(),
@@ -494,7 +498,7 @@ fn bar_and_line(line_y: u32) -> opencv::core::Mat {
     let dir = tempfile::tempdir().unwrap();
     let photo = dir.path().join("bar.png");
     img.save(&photo).unwrap();
-    trestle::vision::detect::read_upright(&photo).unwrap()
+    trestle_vision::detect::read_upright(&photo).unwrap()
 }
 
 #[test]

@@ -59,7 +59,7 @@ fn jpeg_with_absurd_exif() -> Vec<u8> {
     }
     let mut tiff = std::io::Cursor::new(Vec::new());
     writer.write(&mut tiff, false).unwrap();
-    trestle::simulate::render::insert_exif(&jpeg(120, 90, 5), &tiff.into_inner())
+    trestle_lab::simulate::render::insert_exif(&jpeg(120, 90, 5), &tiff.into_inner())
 }
 
 async fn raw_json(app: &TestApp, method: Method, uri: &str, body: String) -> Reply {

@@ -1,4 +1,4 @@
-//! The load harness of `trestle bench --variants load` end to end on a small simulated
+//! The load harness of `trestle-lab bench --variants load` end to end on a small simulated
 //! survey: wrk drives the read endpoints and a tablet posts photos while the survey processes,
 //! and every request is answered without error. (`scripts/bootstrap --test` installs wrk.) The figures themselves
 //! come from the bench (docs/reliability.md), never from a timed test.
@@ -6,7 +6,7 @@
 mod common;
 
 use common::*;
-use trestle::bench::{load::LoadOptions, BenchOptions};
+use trestle_lab::bench::{load::LoadOptions, BenchOptions};
 
 #[test]
 #[cfg_attr(
@@ -29,7 +29,7 @@ fn wrk_drives_the_read_endpoints_while_a_survey_processes() {
         input: sim.path().to_path_buf(),
         work: work.path().to_path_buf(),
         variants: vec![("load".into(), test_config(work.path()))],
-        detection: trestle::bench::Detections::Truth,
+        detection: trestle_lab::bench::Detections::Truth,
         runs: 1,
         colmap: None,
         load: LoadOptions {
@@ -39,7 +39,7 @@ fn wrk_drives_the_read_endpoints_while_a_survey_processes() {
     };
     let result = tokio::runtime::Runtime::new()
         .unwrap()
-        .block_on(trestle::bench::run(&options))
+        .block_on(trestle_lab::bench::run(&options))
         .unwrap();
     let variant = &result.variants[0];
     assert_eq!(variant.photos, 12);

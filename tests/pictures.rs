@@ -7,7 +7,7 @@ mod common;
 use axum::http::{header, Method, StatusCode};
 use common::*;
 use serde_json::Value;
-use trestle::coco::Mask;
+use trestle_core::coco::Mask;
 
 fn decode(bytes: &[u8]) -> image::RgbImage {
     image::load_from_memory(bytes)

@@ -5,8 +5,8 @@
 mod common;
 
 use common::*;
-use trestle::coco::CocoFile;
-use trestle::eval::{overlap_score, OverlapTruth};
+use trestle_core::coco::CocoFile;
+use trestle_lab::eval::{overlap_score, OverlapTruth};
 
 type Pairs = Vec<(String, String)>;
 
@@ -25,7 +25,7 @@ fn uav75_survey() -> Option<tempfile::TempDir> {
         return None;
     }
     let sim = tempfile::tempdir().unwrap();
-    trestle::bench::pairs::prepare(
+    trestle_lab::bench::pairs::prepare(
         &repo().join("docs/bench/uav75-pairs.json"),
         &data,
         sim.path(),
@@ -155,7 +155,7 @@ async fn a_close_up_at_2_5x_of_a_real_photo_is_within_its_top_k() {
     std::fs::create_dir(later.path().join("photos")).unwrap();
     std::fs::write(
         later.path().join("photos").join(&name),
-        trestle::simulate::render::encode_jpeg(&close_up, 92),
+        trestle_lab::simulate::render::encode_jpeg(&close_up, 92),
     )
     .unwrap();
     let none = serde_json::json!({

@@ -1,4 +1,4 @@
-"""Crack scores, the same definitions as `trestle bench detection` computes in Rust:
+"""Crack scores, the same definitions as `trestle-lab bench detection` computes in Rust:
 
 - IoU: crack pixels, TP / (TP + FP + FN), summed over the whole set.
 - accuracy: crack pixel accuracy, TP / (TP + FN) (the paper's Table 3 "accuracy").

@@ -52,7 +52,7 @@ def spread(values: list[float]) -> dict:
 
 
 def write_held(data: str, k: int, out: str):
-    """Fold k's held-out photos and labels, in the form `trestle bench-detection --sweep`
+    """Fold k's held-out photos and labels, in the form `trestle-lab bench-detection --sweep`
     reads (models/crack-seg.validation.json): per set, its crack rule and [photo, label]
     paths relative to the data root."""
     import crack_data

@@ -7,7 +7,7 @@ on the validation sets and scores the test sets through ONNX Runtime with the se
 Input `image`: float32 [1, 3, H, W], RGB in [0, 1], H and W multiples of 32 (the service
 uses 512×512 tiles). Output `logits`: float32 [1, 3, H, W] (background, crack, planking).
 Writes the scores to models/crack-seg.scores.json; MODEL_CARD.md quotes them and
-`trestle bench detection` recomputes them through the Rust path.
+`trestle-lab bench detection` recomputes them through the Rust path.
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """Exports the ruler model to ONNX, checks it against PyTorch, picks its threshold on validation
-renders, renders the fixed test set (written to --test-out for `trestle bench-detection`) and
+renders, renders the fixed test set (written to --test-out for `trestle-lab bench-detection`) and
 scores it through ONNX Runtime with the service's tiling: ruler pixel IoU and instance AP50.
 
     python models/training/export_ruler.py --checkpoint /tmp/ruler-train/best.pt \
@@ -8,7 +8,7 @@ scores it through ONNX Runtime with the service's tiling: ruler pixel IoU and in
 The test renders lie on the test surfaces (uav75 val, cfd test, uavcrack test photos), seed
 999: `test-NNN.jpg`, `test-NNN.png` (instance ids 1..N) and `truth.json` (px per mm of each ruler drawn).
 They do not depend on the model: `--test-set-only` writes them alone (no checkpoint needed), for
-`trestle bench-detection --rulers` after a fresh checkout.
+`trestle-lab bench-detection --rulers` after a fresh checkout.
 """
 
 from __future__ import annotations

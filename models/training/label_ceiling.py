@@ -4,7 +4,7 @@
         --model models/crack-seg-effnetlite1.onnx --threshold 0.65 --overlays target/label-ceiling
 
 Two measurements per test set, with the scores of crack_eval.Tally (those of the model card
-and of `trestle bench-detection`):
+and of `trestle-lab bench-detection`):
 
 - The labels against themselves moved by one pixel: shifted one pixel (the mean over the four
   directions) and grown by one pixel on every side. Such a drawing finds every labelled crack

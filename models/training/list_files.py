@@ -1,5 +1,5 @@
 """Writes the photo and label files of one split of crack_data.py's sets, relative to the data
-root, in the form of export_crack.py's `test_files`: what `trestle bench-detection --sweep`
+root, in the form of export_crack.py's `test_files`: what `trestle-lab bench-detection --sweep`
 reads. The validation list is committed as models/crack-seg.validation.json, so that the
 settings chosen on it can be chosen again without Python:
 

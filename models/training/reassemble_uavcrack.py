@@ -8,7 +8,7 @@ spanning tree of the neighbour graph from one tile; every other neighbour edge m
 them to the pixel, or the script stops. Each connected group of tiles becomes one photo and its
 mask (the OR of the tile masks), written to OUT/images (RGBA: transparent where no tile covers
 the photo's bounding box) and OUT/masks, and OUT/sources.json lists
-them in the form `trestle simulate --source` reads (paths relative to OUT's parent).
+them in the form `trestle-lab simulate --source` reads (paths relative to OUT's parent).
 
     python models/training/reassemble_uavcrack.py --data ../shared/data \\
         --prefixes ckjx2mkml000l3968m2ld3z1h ckjx2uwnc000m3968wsrc61tv --out ../uavcrack-sources

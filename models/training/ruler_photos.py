@@ -6,7 +6,7 @@ Each render is one real surface photo (cropped to the photo's aspect, enlarged t
 with one or two rulers or gauges drawn at 1.5–8 px/mm: a 12 MP frame 4000 px across shows
 0.5–2.7 m of wall. `--split val` draws on the validation surfaces (for choosing `max_side`),
 `--split test` on the test surfaces (read once, with the choice made). Writes what
-`trestle bench-detection --rulers` reads: NAME.jpg, NAME.png (instance ids) and truth.json.
+`trestle-lab bench-detection --rulers` reads: NAME.jpg, NAME.png (instance ids) and truth.json.
 
     python models/training/ruler_photos.py --split val --out target/ruler-photos-val
     python models/training/ruler_photos.py --split test --out target/ruler-photos-test

@@ -1,5 +1,5 @@
 """Finds the uav75 photos that truly overlap, with the homography between them: the truth of a
-real-photo survey, uav75 train + val as one survey (`trestle bench --pairs`).
+real-photo survey, uav75 train + val as one survey (`trestle-lab bench --pairs`).
 
 Some uav75 photos show the same surface (crops of one frame, or neighbouring frames, at scale
 changes up to 2.5x), and the repetitive planking joints give confident but false SIFT
@@ -20,12 +20,12 @@ third says whether its labels do:
 
     python3 models/training/uav75_pairs.py search --data ../shared/data \
         --out docs/bench/uav75-pairs.json
-    cargo run --release -- bench --pairs docs/bench/uav75-pairs.json --detection model \
+    cargo run --release --bin trestle-lab -- bench --pairs docs/bench/uav75-pairs.json --detection model \
         --variants retrieval --out docs/bench/uav75-pairs-model.md
 
 `search` writes every candidate with its checks (kept or not, and why), so the list can be read
 and argued with; the photos are listed by path relative to --data, and never copied.
-`trestle bench --pairs` (src/bench/pairs.rs) turns the list into its survey: truth cracks are
+`trestle-lab bench --pairs` (src/bench/pairs.rs) turns the list into its survey: truth cracks are
 the labels' cracks, one defect where two agree under a kept pair's homography. Needs
 python3-opencv (Debian) and numpy.
 """

@@ -4,7 +4,7 @@ alone, the whole photo's top k (either way) with and without each grid's windows
 best window against the other photo whole, either way). Chooses vision::descriptor::REGIONS and
 matching.zoom_top_k away from the reported surveys (docs/evaluation.md, "Zoomed views").
 
-    cargo run --release -- simulate --mode manual --photos 80 --seed 5 --out target/bench/hand-held-val
+    cargo run --release --bin trestle-lab -- simulate --mode manual --photos 80 --seed 5 --out target/bench/hand-held-val
     /path/to/venv/bin/python scripts/lab/zoom_windows_survey.py target/bench/hand-held-val
 
 Needs numpy, pillow and onnxruntime (the training venv of models/training/requirements.txt).

@@ -15,9 +15,9 @@ use super::detections::{to_dto, Detection};
 use super::dto::{list_type, ts, PageQuery};
 use super::extract::{ApiPath, ApiQuery};
 use super::AppState;
-use crate::coco::{CocoAnnotation, CocoCategory, CocoFile, CocoImage};
 use crate::error::{ApiError, ApiResult, ErrorCode};
 use crate::store::{chains, detections, images, matches, surveys};
+use trestle_core::coco::{CocoAnnotation, CocoCategory, CocoFile, CocoImage};
 
 #[derive(Debug, Serialize, ToSchema)]
 pub struct Occurrence {
@@ -442,7 +442,7 @@ pub async fn export_asset(
                 d.bbox_w as f64,
                 d.bbox_h as f64,
             ]),
-            segmentation: crate::coco::Segmentation::Rle {
+            segmentation: trestle_core::coco::Segmentation::Rle {
                 size: [d.mask_height as u32, d.mask_width as u32],
                 counts: d.rle.clone(),
             },

@@ -14,12 +14,12 @@ use super::extract::{ApiJson, ApiPath};
 use super::images::visible_image;
 use super::surveys::visible_survey;
 use super::AppState;
-use crate::coco::{CocoFile, Mask, Segmentation};
 use crate::error::{ApiError, ApiResult, ErrorCode};
 use crate::queue::INDEX;
 use crate::store::detections::{self, NewDetection};
 use crate::store::images::{self, Image};
 use crate::store::{begin_write, chains, tasks, Tx};
+use trestle_core::coco::{CocoFile, Mask, Segmentation};
 
 /// One detection with its COCO RLE mask.
 #[derive(Debug, Clone, Serialize, ToSchema)]

@@ -6,6 +6,7 @@ pub mod chains;
 pub mod detections;
 pub mod dto;
 pub mod extract;
+pub mod files;
 pub mod images;
 pub mod keys;
 pub mod models;
@@ -35,7 +36,7 @@ use utoipa_swagger_ui::SwaggerUi;
 
 use crate::error::{ApiError, ErrorCode};
 use crate::queue::Queue;
-use crate::vision::runtime::RuntimeStatus;
+use trestle_vision::runtime::RuntimeStatus;
 
 #[derive(Clone)]
 pub struct AppState {
@@ -184,8 +185,8 @@ pub fn api_router() -> (Router<AppState>, OpenApiDoc) {
         .routes(routes!(surveys::get_survey, surveys::delete_survey))
         .routes(routes!(images::upload_images, images::list_images))
         .routes(routes!(images::get_image, images::delete_image))
-        .routes(routes!(images::get_image_file))
-        .routes(routes!(images::get_image_thumbnail))
+        .routes(routes!(files::get_image_file))
+        .routes(routes!(files::get_image_thumbnail))
         .routes(routes!(detections::import_survey_detections))
         .routes(routes!(
             detections::put_image_detections,

@@ -84,12 +84,12 @@ pub async fn list_models(
             }
         })
         .collect();
-    let known: Vec<String> = crate::coco::truth_categories()
+    let known: Vec<String> = trestle_core::coco::truth_categories()
         .into_iter()
         .map(|c| c.name)
         .collect();
     let known: Vec<&str> = known.iter().map(String::as_str).collect();
-    let classes = crate::vision::detect::coverage(&known, &runtime.segmenters)
+    let classes = trestle_vision::detect::coverage(&known, &runtime.segmenters)
         .into_iter()
         .map(|(class, model)| ClassCoverage {
             class: class.to_string(),

@@ -18,13 +18,14 @@ use super::assets::visible;
 use super::auth::{scope, Authorized};
 use super::chains::{chain_not_found, visible_chain, AssetResults};
 use super::extract::{ApiPath, ApiQuery};
-use super::images::{send_file, visible_image};
+use super::files::send_file;
+use super::images::visible_image;
 use super::AppState;
-use crate::coco::Mask;
 use crate::error::{ApiError, ApiResult, ErrorCode};
 use crate::render::{self, Cell, Drawn, Encoding, Link};
 use crate::store::{chains, detections, images, matches};
-use crate::vision::geometry::{inverse, Mat3};
+use trestle_core::coco::Mask;
+use trestle_vision::geometry::{inverse, Mat3};
 
 /// Occurrences drawn in one chain view at most; the heading counts the rest.
 const MAX_CELLS: usize = 12;

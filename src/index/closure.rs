@@ -9,7 +9,7 @@
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 
-use crate::vision::geometry::{apply, clip_convex, inverse, mul, polygon_area, Mat3};
+use trestle_vision::geometry::{apply, clip_convex, inverse, mul, polygon_area, Mat3};
 
 /// A verified pair, `h` mapping a to b where a homography explained it.
 #[derive(Debug, Clone)]

@@ -9,8 +9,8 @@
 use std::collections::{HashMap, VecDeque};
 
 use super::closure::Edge;
-use crate::chains::Joined;
-use crate::vision::geometry::{inverse, mul, Mat3};
+use trestle_core::chains::Joined;
+use trestle_vision::geometry::{inverse, mul, Mat3};
 
 const IDENTITY: Mat3 = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
 
@@ -108,7 +108,7 @@ impl Placement {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::vision::geometry::apply;
+    use trestle_vision::geometry::apply;
 
     fn shift(dx: f64, dy: f64) -> Mat3 {
         [[1.0, 0.0, dx], [0.0, 1.0, dy], [0.0, 0.0, 1.0]]

@@ -6,7 +6,7 @@ use opencv::core::{DMatch, Mat, TermCriteria, TermCriteria_Type, Vector};
 use opencv::features2d;
 use opencv::prelude::*;
 
-use crate::vision::features::{FeatureError, Features, QUANT};
+use trestle_vision::features::{FeatureError, Features, QUANT};
 
 const MAGIC: &[u8; 8] = b"TRVOC001";
 
@@ -76,7 +76,7 @@ impl Vocabulary {
         words: usize,
         per_image: usize,
     ) -> Result<Self, FeatureError> {
-        let settings = crate::vision::features::Settings {
+        let settings = trestle_vision::features::Settings {
             max_side: 1600,
             max_features: (per_image * 4) as i32,
             // OpenCV's default, as models/vocabulary.bin was made.
@@ -84,7 +84,7 @@ impl Vocabulary {
         };
         let mut samples = Vec::new();
         for path in photos {
-            let f = crate::vision::features::extract(path, settings, |_, _| true)?;
+            let f = trestle_vision::features::extract(path, settings, |_, _| true)?;
             let step = (f.descriptors.len() / per_image.max(1)).max(1);
             samples.extend(f.descriptors.iter().step_by(step).take(per_image).copied());
         }

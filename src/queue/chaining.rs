@@ -10,14 +10,14 @@ use std::collections::{BTreeMap, HashMap, HashSet};
 use async_trait::async_trait;
 
 use super::{TaskContext, TaskError, TaskHandler, CHAINS, MATCH_PAIRS, NOT_DEFECTS};
-use crate::chains::{components, keep_ids};
 use crate::config::MatchingConfig;
 use crate::index::closure::{self, Closure, Edge};
 use crate::store::tasks::{self, Task};
 use crate::store::{chains, detections, images, matches, surveys, Tx};
+use trestle_core::chains::{components, keep_ids};
 
-use super::pairing::Known;
 use super::retrieval::{further, zoom_surveys, Scorer};
+use crate::store::matches::Known;
 
 pub struct Chains;
 

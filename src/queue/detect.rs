@@ -8,7 +8,7 @@ use super::{TaskContext, TaskError, TaskHandler, DETECT, INDEX};
 use crate::store::detections::{self, NewDetection};
 use crate::store::images::{self, Stage};
 use crate::store::tasks::{self, Task};
-use crate::vision::detect::{DetectError, Tiling};
+use trestle_vision::detect::{DetectError, Tiling};
 
 pub struct Detect;
 
@@ -37,7 +37,7 @@ impl TaskHandler for Detect {
         let found = queue
             .cpu
             .run(move || -> Result<Vec<NewDetection>, DetectError> {
-                let bgr = crate::vision::detect::read_upright(&path)?;
+                let bgr = trestle_vision::detect::read_upright(&path)?;
                 let mut all = Vec::new();
                 for s in &segmenters {
                     let (size, found) = s.detect_image(&bgr, tiling)?;
@@ -49,7 +49,7 @@ impl TaskHandler for Detect {
                     .flat_map(|(_, _, found)| found.iter())
                     .filter(|f| super::MASKED_OUT.contains(&f.class.as_str()))
                     .collect();
-                let mm_per_px = crate::vision::scale::read(&bgr, &rulers)?;
+                let mm_per_px = trestle_vision::scale::read(&bgr, &rulers)?;
                 let mut out = Vec::new();
                 for (s, (w, h), found) in all {
                     for f in found {

@@ -9,7 +9,7 @@ use crate::index::vocabulary::Vocabulary;
 use crate::store::images::{self, Stage};
 use crate::store::tasks::{self, Task};
 use crate::store::{detections, matches};
-use crate::vision::features::{extract, FeatureError};
+use trestle_vision::features::{extract, FeatureError};
 
 pub struct Index;
 
@@ -88,8 +88,8 @@ impl TaskHandler for Index {
         let words = bag.map(|b| b.encode());
         let cnn = cnn.map(|d| {
             let regions = (!d.regions.is_empty())
-                .then(|| crate::vision::descriptor::encode_regions(&d.regions));
-            (crate::vision::descriptor::encode(&d.whole), regions)
+                .then(|| trestle_vision::descriptor::encode_regions(&d.regions));
+            (trestle_vision::descriptor::encode(&d.whole), regions)
         });
         matches::set_index(
             &mut tx,

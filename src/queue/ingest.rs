@@ -7,7 +7,7 @@ use async_trait::async_trait;
 use super::{TaskContext, TaskError, TaskHandler, INGEST};
 use crate::store::images;
 use crate::store::tasks::Task;
-use crate::vision::{decode, exif};
+use trestle_vision::{decode, exif};
 
 pub const THUMBNAIL_SIDE: u32 = 320;
 

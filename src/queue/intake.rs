@@ -9,7 +9,7 @@ use crate::store::blobs::WrittenBlob;
 use crate::store::images::{self, Image, NewImage};
 use crate::store::surveys::Survey;
 use crate::store::{begin_write, tasks, StoreError};
-use crate::vision::decode::{self, DecodeError, Format};
+use trestle_vision::decode::{self, DecodeError, Format};
 
 /// One uploaded file, written and hashed, not yet accepted.
 pub struct Incoming {

@@ -7,6 +7,7 @@ pub mod detect;
 pub mod index;
 pub mod ingest;
 pub mod intake;
+pub mod match_photo;
 pub mod pairing;
 pub mod purge;
 pub mod retrieval;
@@ -39,26 +40,28 @@ pub const PURGE: &str = "purge";
 /// Detection classes whose keypoints are dropped before retrieval and matching.
 pub const MASKED_OUT: &[&str] = &["ruler", "gauge"];
 /// Detection classes that are not defects: they never join chains.
-pub const NOT_DEFECTS: &[&str] = &["ruler", "gauge", "column"];
+pub use trestle_core::NOT_DEFECTS;
 
 /// Detection rows as masks for voting, dilated by `dilate_px`; undecodable ones are skipped.
 pub fn regions(
     dets: &[crate::store::detections::Detection],
     dilate_px: i64,
-) -> Vec<crate::vision::votes::Region> {
+) -> Vec<trestle_vision::votes::Region> {
     dets.iter()
         .filter_map(|d| {
-            let mask =
-                crate::coco::Mask::from_rle([d.mask_height as u32, d.mask_width as u32], &d.rle)
-                    .ok()?;
-            crate::vision::votes::Region::new(d.id, d.class.clone(), mask, dilate_px)
+            let mask = trestle_core::coco::Mask::from_rle(
+                [d.mask_height as u32, d.mask_width as u32],
+                &d.rle,
+            )
+            .ok()?;
+            trestle_vision::votes::Region::new(d.id, d.class.clone(), mask, dilate_px)
         })
         .collect()
 }
 
 /// Whether (x, y) lies in one of the dilated `regions`: the keypoints the index and the
 /// matching leave out under rulers.
-pub fn covered(regions: &[crate::vision::votes::Region], x: f32, y: f32) -> bool {
+pub fn covered(regions: &[trestle_vision::votes::Region], x: f32, y: f32) -> bool {
     regions
         .iter()
         .any(|r| r.dilated.contains(f64::from(x), f64::from(y)))
@@ -130,9 +133,9 @@ pub struct Queue {
     pub cpu: CpuPool,
     pub wake: Arc<Notify>,
     /// The CNN descriptor of retrieval, if models.toml lists one.
-    pub descriptor: Option<Arc<crate::vision::descriptor::Descriptor>>,
+    pub descriptor: Option<Arc<trestle_vision::descriptor::Descriptor>>,
     /// The detection models, if models.toml lists any.
-    pub segmenters: Vec<Arc<crate::vision::detect::Segmenter>>,
+    pub segmenters: Vec<Arc<trestle_vision::detect::Segmenter>>,
 }
 
 impl Queue {
@@ -191,8 +194,8 @@ pub fn handlers() -> Vec<Arc<dyn TaskHandler>> {
         Arc::new(ingest::Ingest),
         Arc::new(detect::Detect),
         Arc::new(index::Index),
-        Arc::new(pairing::Match),
-        Arc::new(pairing::MatchPairs),
+        Arc::new(match_photo::Match),
+        Arc::new(match_photo::MatchPairs),
         Arc::new(chaining::Chains),
         Arc::new(purge::Purge),
     ]

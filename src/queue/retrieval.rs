@@ -10,7 +10,7 @@ use crate::config::MatchingConfig;
 use crate::index::bow::{cosine, Bag, Weights};
 use crate::index::{candidates, fused, Photo, Ranking};
 use crate::store::{images, matches};
-use crate::vision::descriptor;
+use trestle_vision::descriptor;
 
 /// A chosen photo and its retrieval scores.
 pub struct Scores {

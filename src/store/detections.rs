@@ -137,7 +137,7 @@ pub async fn defects_per_image(
     db: impl SqliteExecutor<'_>,
     survey_id: i64,
 ) -> Result<std::collections::HashMap<i64, i64>, sqlx::Error> {
-    let not_defects = serde_json::to_string(crate::queue::NOT_DEFECTS).unwrap_or_default();
+    let not_defects = serde_json::to_string(trestle_core::NOT_DEFECTS).unwrap_or_default();
     let rows: Vec<(i64, i64)> = sqlx::query_as(
         "SELECT d.image_id, COUNT(*) FROM detections d JOIN images i ON i.id = d.image_id
           WHERE i.survey_id = ? AND d.class NOT IN (SELECT value FROM json_each(?))

@@ -5,7 +5,7 @@ use std::collections::HashSet;
 use sqlx::{FromRow, SqliteExecutor, SqlitePool};
 
 use super::{now_ms, Page, Tx};
-use crate::vision::exif::Exif;
+use trestle_vision::exif::Exif;
 
 #[derive(Debug, Clone, FromRow)]
 pub struct Image {

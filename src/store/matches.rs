@@ -391,3 +391,15 @@ mod tests {
         assert!(decode_points(&[1, 2, 3]).is_empty());
     }
 }
+
+/// What was known of where a pair lies when it was matched (`overlaps.predicted`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Known {
+    /// Nothing placed its photos: plain matching only.
+    Nothing = 0,
+    /// The placement (or the closure, which asked for it) predicted it: a failed plain match
+    /// was tried again guided and described from the other's view.
+    Predicted = 1,
+    /// Matched a last time under the placement of the quiet asset.
+    Last = 2,
+}

@@ -206,7 +206,7 @@ impl TestApp {
     }
 }
 
-pub use trestle::bench::multipart;
+pub use trestle_lab::bench::multipart;
 
 /// A textured RGB image, different for every seed (so uploads are not duplicates).
 pub fn picture(w: u32, h: u32, seed: u32) -> image::RgbImage {
@@ -656,7 +656,7 @@ pub async fn external_survey_of(
         .collect();
     let up = app.upload(survey, &files).await;
     assert_eq!(up.status, StatusCode::CREATED, "{:?}", up.json());
-    let truth: trestle::coco::CocoFile =
+    let truth: trestle_core::coco::CocoFile =
         serde_json::from_slice(&std::fs::read(sim.join("truth.json")).unwrap()).unwrap();
     let import = app
         .post(
@@ -685,7 +685,7 @@ pub fn simulate_uav(dir: &Path, photos: usize, seed: u64) {
 }
 
 /// Every pair of the flight `simulated_flight(photos, seed)` whose footprints overlap at all.
-pub async fn flight_overlaps(photos: usize, seed: u64) -> trestle::eval::OverlapTruth {
+pub async fn flight_overlaps(photos: usize, seed: u64) -> trestle_lab::eval::OverlapTruth {
     let sim = tempfile::tempdir().unwrap();
     let dir = sim.path().to_path_buf();
     tokio::task::spawn_blocking(move || simulate_uav_listing(&dir, photos, seed, 1e-6))
@@ -707,8 +707,8 @@ pub fn simulate_uav_with(
     min_overlap: f64,
     (forward_overlap, side_overlap): (f64, f64),
 ) {
-    let options = trestle::simulate::Options {
-        mode: trestle::simulate::Mode::Uav,
+    let options = trestle_lab::simulate::Options {
+        mode: trestle_lab::simulate::Mode::Uav,
         out: dir.to_path_buf(),
         photos,
         seed,
@@ -721,10 +721,10 @@ pub fn simulate_uav_with(
         source: vec![],
         source_root: std::path::PathBuf::new(),
         source_mm_per_px: 1.0,
-        layout: trestle::simulate::Layout::Grid,
+        layout: trestle_lab::simulate::Layout::Grid,
         passes: 1,
     };
-    trestle::simulate::run(&options).unwrap();
+    trestle_lab::simulate::run(&options).unwrap();
 }
 
 /// Uploads one photo to a new asset's `detection: model` survey and waits for every task: the
@@ -758,7 +758,7 @@ pub async fn import_survey(server: &Server, sim: &Path) -> i64 {
         .await["id"]
         .as_i64()
         .unwrap();
-    let truth: trestle::coco::CocoFile =
+    let truth: trestle_core::coco::CocoFile =
         serde_json::from_slice(&std::fs::read(sim.join("truth.json")).unwrap()).unwrap();
     let photos: Vec<(String, Vec<u8>)> = truth
         .images

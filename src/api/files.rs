@@ -1,0 +1,129 @@
+//! A photo's bytes: the original as uploaded and its thumbnail, with ETags (304 on
+//! If-None-Match) and the headers a download needs.
+
+use super::images::{io_error, visible_image};
+use axum::body::Body;
+use axum::extract::State;
+use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+
+use super::auth::{scope, Authorized};
+use super::extract::ApiPath;
+use super::AppState;
+use crate::error::{ApiError, ApiResult, ErrorCode};
+use crate::queue::ingest::THUMBNAIL_SIDE;
+
+pub(super) async fn send_file(
+    path: &std::path::Path,
+    content_type: &str,
+    etag: &str,
+    headers: &HeaderMap,
+    extra: &[(header::HeaderName, String)],
+) -> ApiResult<Response> {
+    let etag = format!("\"{etag}\"");
+    if headers
+        .get(header::IF_NONE_MATCH)
+        .and_then(|v| v.to_str().ok())
+        == Some(etag.as_str())
+    {
+        return Ok((StatusCode::NOT_MODIFIED, [(header::ETAG, etag)]).into_response());
+    }
+    let file = tokio::fs::File::open(path)
+        .await
+        .map_err(ApiError::internal)?;
+    let len = file.metadata().await.map_err(ApiError::internal)?.len();
+    let mut response = Body::from_stream(tokio_util::io::ReaderStream::new(file)).into_response();
+    let h = response.headers_mut();
+    h.insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_str(content_type).map_err(ApiError::internal)?,
+    );
+    h.insert(header::CONTENT_LENGTH, HeaderValue::from(len));
+    h.insert(
+        header::ETAG,
+        HeaderValue::from_str(&etag).map_err(ApiError::internal)?,
+    );
+    h.insert(
+        header::CACHE_CONTROL,
+        HeaderValue::from_static("private, max-age=31536000, immutable"),
+    );
+    for (name, value) in extra {
+        if let Ok(value) = HeaderValue::from_str(value) {
+            h.insert(name, value);
+        }
+    }
+    Ok(response)
+}
+
+#[utoipa::path(get, path = "/v1/images/{image_id}/file", tag = "images",
+    params(("image_id" = i64, Path, description = "Image id")),
+    responses((status = 200, description = "The original bytes, as uploaded", content_type = "image/*", body = Vec<u8>)),
+    security(("api_key" = ["assets.read"])))]
+pub async fn get_image_file(
+    State(state): State<AppState>,
+    Authorized(caller, _): Authorized<scope::AssetsRead>,
+    ApiPath(id): ApiPath<i64>,
+    headers: HeaderMap,
+) -> ApiResult<Response> {
+    let image = visible_image(&state, &caller, id).await?;
+    let path = state.queue.blobs.path(&image.sha256);
+    let ascii: String = image
+        .file_name
+        .chars()
+        .map(|c| {
+            if c.is_ascii_graphic() && c != '"' && c != '\\' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    let disposition = format!("attachment; filename=\"{ascii}\"");
+    send_file(
+        &path,
+        &image.content_type,
+        &image.sha256,
+        &headers,
+        &[(header::CONTENT_DISPOSITION, disposition)],
+    )
+    .await
+}
+
+#[utoipa::path(get, path = "/v1/images/{image_id}/thumbnail", tag = "images",
+    params(("image_id" = i64, Path, description = "Image id")),
+    responses((status = 200, description = "An upright JPEG, long side 320 px", content_type = "image/jpeg", body = Vec<u8>)),
+    security(("api_key" = ["assets.read"])))]
+pub async fn get_image_thumbnail(
+    State(state): State<AppState>,
+    Authorized(caller, _): Authorized<scope::AssetsRead>,
+    ApiPath(id): ApiPath<i64>,
+    headers: HeaderMap,
+) -> ApiResult<Response> {
+    let image = visible_image(&state, &caller, id).await?;
+    let blobs = &state.queue.blobs;
+    let path = blobs.thumbnail_path(&image.sha256);
+    if !tokio::fs::try_exists(&path).await.unwrap_or(false) {
+        // Not ingested yet: make it now rather than make the viewer wait.
+        let source = blobs.path(&image.sha256);
+        let max_pixels = state.queue.config.limits.max_pixels;
+        let jpeg = state
+            .queue
+            .cpu
+            .run(move || crate::queue::ingest::make_thumbnail(&source, max_pixels, THUMBNAIL_SIDE))
+            .await
+            .map_err(ApiError::internal)?
+            .map_err(|e| ApiError::new(ErrorCode::UndecodableImage, e.to_string()))?;
+        blobs
+            .write_thumbnail(&image.sha256, &jpeg)
+            .await
+            .map_err(io_error)?;
+    }
+    send_file(
+        &path,
+        "image/jpeg",
+        &format!("{}-t{THUMBNAIL_SIDE}", image.sha256),
+        &headers,
+        &[],
+    )
+    .await
+}

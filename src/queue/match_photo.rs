@@ -1,0 +1,237 @@
+//! `match` and `match_pairs`: pair a photo with the asset's other photos (retrieval's
+//! candidates, or the pairs the overlap graph's closure asks for), through the pairing engine
+//! (`pairing.rs`), and store the overlaps and defect matches it finds.
+
+use std::collections::{HashMap, HashSet};
+
+use async_trait::async_trait;
+
+use super::chaining::verified_edges;
+use super::pairing::*;
+use super::retrieval::{self, place, Scorer, Scores};
+use super::{TaskContext, TaskError, TaskHandler, CHAINS, MASKED_OUT, MATCH, MATCH_PAIRS};
+use crate::index::placement::Placement;
+use crate::index::Photo;
+use crate::store::detections::{self, Detection};
+use crate::store::images::{self, Stage};
+use crate::store::matches::{self, Known};
+use crate::store::tasks::{self, Task};
+
+pub struct Match;
+
+impl PairedPhoto {
+    async fn load(
+        queue: &crate::queue::Queue,
+        image: &images::Image,
+        features: Vec<u8>,
+    ) -> Result<Self, TaskError> {
+        let (utilities, all): (Vec<Detection>, Vec<Detection>) =
+            detections::for_image(&queue.pool, image.id)
+                .await?
+                .into_iter()
+                .partition(|d| MASKED_OUT.contains(&d.class.as_str()));
+        Ok(Self {
+            features,
+            defects: defects_of(all),
+            path: queue.blobs.path(&image.sha256),
+            utilities,
+        })
+    }
+}
+
+/// Retrieval: the earlier-indexed photos worth matching with `image`, with their scores. With
+/// `matching.retrieval_both_ways`, also each earlier photo that would choose `image` among all
+/// the photos it can see now. Retrieval is not symmetric: of a zoomed pair, one photo may rank
+/// the other first while the other ranks it far down (uav75's DSC00553 ranks its 1.5× close-up
+/// DSC00560b first, DSC00560b ranks DSC00553 20th), and an earlier photo chose before `image`
+/// existed.
+async fn choose(
+    queue: &crate::queue::Queue,
+    image: &images::Image,
+    earlier: &[images::Image],
+) -> Result<Vec<Scores>, TaskError> {
+    let mut db = queue.pool.acquire().await?;
+    let scorer = Scorer::load(&mut db, image.asset_id, &queue.config.matching).await?;
+    // Scores only for the photos that can be chosen; the survey gives the capture sequence.
+    let mut surveys: HashMap<i64, Vec<Photo>> = HashMap::new();
+    for survey in earlier.iter().chain([image]).map(|i| i.survey_id) {
+        if let std::collections::hash_map::Entry::Vacant(e) = surveys.entry(survey) {
+            let photos = images::for_survey(&mut *db, survey).await?;
+            e.insert(photos.iter().map(place).collect());
+        }
+    }
+    let ranking = retrieval::ranking(&queue.config.matching);
+    let mut chosen = scorer.choose(image, earlier, &surveys[&image.survey_id], &ranking);
+    if queue.config.matching.retrieval_both_ways {
+        let mut seen: Vec<images::Image> = earlier.to_vec();
+        seen.push(image.clone());
+        let picked: HashSet<i64> = chosen.iter().map(|s| s.image_id).collect();
+        let back: Vec<images::Image> = earlier
+            .iter()
+            .filter(|a| !picked.contains(&a.id))
+            .filter(|a| {
+                scorer
+                    .choose(a, &seen, &surveys[&a.survey_id], &ranking)
+                    .iter()
+                    .any(|s| s.image_id == image.id)
+            })
+            .cloned()
+            .collect();
+        chosen.extend(scorer.scores(image, &back, ranking.alpha));
+    }
+    Ok(chosen)
+}
+
+/// Which photos a match task pairs its photo with.
+enum Partners {
+    /// Retrieval's candidates among the photos whose inputs changed before this one's, and
+    /// any matched before (their old result is stale now).
+    Retrieved,
+    /// These, and only these (the overlap graph's closure), and whether this is their last try
+    /// (under the quiet asset's placement).
+    Given(Vec<i64>, bool),
+}
+
+#[derive(serde::Deserialize)]
+struct PairsPayload {
+    pairs: Vec<i64>,
+    #[serde(default)]
+    last: bool,
+}
+
+#[async_trait]
+impl TaskHandler for Match {
+    fn kind(&self) -> &'static str {
+        MATCH
+    }
+
+    async fn run(&self, ctx: &TaskContext, task: &Task) -> Result<(), TaskError> {
+        match_photo(ctx, task, Partners::Retrieved).await
+    }
+}
+
+pub struct MatchPairs;
+
+#[async_trait]
+impl TaskHandler for MatchPairs {
+    fn kind(&self) -> &'static str {
+        MATCH_PAIRS
+    }
+
+    async fn run(&self, ctx: &TaskContext, task: &Task) -> Result<(), TaskError> {
+        let payload: PairsPayload = serde_json::from_str(&task.payload)
+            .map_err(|e| TaskError::Input(format!("bad payload: {e}")))?;
+        match_photo(ctx, task, Partners::Given(payload.pairs, payload.last)).await
+    }
+}
+
+async fn match_photo(ctx: &TaskContext, task: &Task, partners: Partners) -> Result<(), TaskError> {
+    let queue = &ctx.queue;
+    let image_id = task
+        .image_id
+        .ok_or_else(|| TaskError::Input("match task without an image".into()))?;
+    let Some(image) = images::get(&queue.pool, image_id).await? else {
+        let tx = ctx.begin().await?;
+        return ctx.succeed(tx, task).await;
+    };
+    if image.indexed_at.is_none() {
+        return Err(TaskError::Transient("the photo is not indexed yet".into()));
+    }
+    let read = |id: i64| {
+        let path = queue.blobs.features_path(id);
+        async move { tokio::fs::read(&path).await }
+    };
+    let own = read(image_id)
+        .await
+        .map_err(|e| TaskError::Transient(format!("reading features: {e}")))?;
+    let own = PairedPhoto::load(queue, &image, own).await?;
+    let m = &queue.config.matching;
+    // Where the verified photos place each other: retrieval's candidates are checked against
+    // it (the closure's pairs were chosen that way already), and pairs it predicts to overlap
+    // are matched again under the prediction when plain matching fails. Retrieval re-matches
+    // the photo, so its old pairs place nothing; the closure's pairs add to them.
+    let retrieved = matches!(partners, Partners::Retrieved);
+    // What each pair's row says at least of how it was matched (see `pair_all`).
+    let known = match partners {
+        Partners::Retrieved => Known::Nothing,
+        Partners::Given(_, false) => Known::Predicted,
+        Partners::Given(_, true) => Known::Last,
+    };
+    let skip = retrieved && m.skip_placed_apart && m.verify;
+    let placement = if skip || (m.guided && m.verify) {
+        let mut edges = verified_edges(&queue.pool, image.asset_id).await?;
+        if retrieved {
+            edges.retain(|e| e.a != image_id && e.b != image_id);
+        }
+        Some(Placement::new(&edges))
+    } else {
+        None
+    };
+    // The chosen photos, and the rows they were chosen from (for their files and detections).
+    let (chosen, rows): (Vec<Scores>, Vec<images::Image>) = match partners {
+        Partners::Retrieved => {
+            let older = images::changed_before(&queue.pool, &image).await?;
+            let mut chosen = choose(queue, &image, &older).await?;
+            for other in matches::paired_with(&queue.pool, image_id).await? {
+                if older.iter().any(|o| o.id == other)
+                    && !chosen.iter().any(|c| c.image_id == other)
+                {
+                    chosen.push(Scores::unscored(other));
+                }
+            }
+            (chosen, older)
+        }
+        Partners::Given(ids, _) => {
+            let mut photos = Vec::new();
+            for id in ids {
+                if let Some(other) = images::get(&queue.pool, id).await? {
+                    if other.asset_id == image.asset_id
+                        && other.indexed_at.is_some()
+                        && id != image_id
+                    {
+                        photos.push(other);
+                    }
+                }
+            }
+            let mut db = queue.pool.acquire().await?;
+            let scorer = Scorer::load(&mut db, image.asset_id, &queue.config.matching).await?;
+            let chosen = scorer.scores(&image, &photos, queue.config.matching.alpha);
+            (chosen, photos)
+        }
+    };
+    let rows: HashMap<i64, images::Image> = rows.into_iter().map(|i| (i.id, i)).collect();
+    let mut candidates = Vec::new();
+    for scores in chosen {
+        let Ok(features) = read(scores.image_id).await else {
+            continue;
+        };
+        let Some(other) = rows.get(&scores.image_id) else {
+            continue;
+        };
+        let photo = PairedPhoto::load(queue, other, features).await?;
+        candidates.push(Candidate { scores, photo });
+    }
+    let others: Vec<i64> = candidates.iter().map(|c| c.scores.image_id).collect();
+    let cfg = queue.config.matching.clone();
+    let results = queue
+        .cpu
+        .run(move || pair_all(image_id, &own, &candidates, &cfg, placement, skip, known))
+        .await
+        .map_err(|e| TaskError::Transient(format!("match worker: {e}")))?
+        .map_err(TaskError::Input)?;
+
+    let mut tx = ctx.begin().await?;
+    matches::clear_pairs(&mut tx, image_id, &others).await?;
+    for r in &results {
+        matches::insert_overlap(&mut tx, image.asset_id, &r.overlap).await?;
+        for (a, b, n, agree, points) in &r.defects {
+            matches::insert_defect_match(&mut tx, image.asset_id, *a, *b, *n, *agree, points)
+                .await?;
+        }
+    }
+    images::set_stage(&mut tx, image_id, Stage::Matched).await?;
+    let mut chains = queue.new_task(CHAINS);
+    chains.asset_id = Some(image.asset_id);
+    tasks::enqueue_once(&mut tx, &chains).await?;
+    ctx.succeed(tx, task).await
+}
