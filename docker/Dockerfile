@@ -3,7 +3,7 @@
 FROM rust:1.95-bookworm AS build
 WORKDIR /src
 COPY . .
-RUN ./scripts/bootstrap && cargo build --release --locked
+RUN ./scripts/bootstrap && cargo build --release --locked -p trestle --bin trestle
 
 FROM debian:bookworm-slim
 RUN apt-get update && apt-get install -y --no-install-recommends ca-certificates && rm -rf /var/lib/apt/lists/*

@@ -1,8 +1,8 @@
-//! The house rules that cargo cannot check by itself (docs/layout.md): inside each crate no two
+//! The house rules that cargo cannot check by itself (docs/layout.md). Inside each crate no two
 //! modules use each other, directly or through others. A module may use its ancestors (a
 //! child reads its parent's shared types) and its descendants; any other path that leads back
 //! to where it started is a cycle. The crates themselves are acyclic because cargo refuses
-//! anything else.
+//! anything else. And no source file runs past 500 lines.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -219,4 +219,28 @@ fn the_cycle_check_finds_a_cycle_and_lets_a_child_use_its_parent() {
     assert!(
         found[0].contains("jobs::a") && found[0].contains("store") && found[0].contains("jobs::b")
     );
+}
+
+/// One job per file: no source file of a crate runs past this many lines (unit tests, in their
+/// own `tests.rs`, aside).
+const MAX_LINES: usize = 500;
+
+#[test]
+fn no_source_file_runs_past_500_lines() {
+    let workspace = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut long = Vec::new();
+    for krate in CRATES {
+        let mut files = Vec::new();
+        rust_files(&workspace.join(krate), &mut files);
+        for file in files {
+            if file.file_name().is_some_and(|n| n == "tests.rs") {
+                continue;
+            }
+            let lines = std::fs::read_to_string(&file).unwrap().lines().count();
+            if lines > MAX_LINES {
+                long.push(format!("{}: {lines} lines", file.display()));
+            }
+        }
+    }
+    assert!(long.is_empty(), "over {MAX_LINES} lines:\n{}", long.join("\n"));
 }

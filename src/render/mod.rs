@@ -11,13 +11,13 @@ mod tests;
 
 use std::path::Path;
 
+use draw::*;
 use opencv::core::{Mat, Point, Rect, Scalar, Size, Vector, CV_8UC1, CV_8UC3};
 use opencv::prelude::*;
 use opencv::{core, imgcodecs, imgproc};
 
 use crate::store::matches::PointPair;
 pub use chain_view::*;
-use draw::*;
 pub use overlay::*;
 pub use pair_view::*;
 use trestle_core::chains::Joined;

@@ -225,22 +225,6 @@ enum Command {
     },
 }
 
-fn collect_photos(dir: &std::path::Path, out: &mut Vec<PathBuf>) -> anyhow::Result<()> {
-    for entry in std::fs::read_dir(dir).map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))? {
-        let path = entry?.path();
-        if path.is_dir() {
-            collect_photos(&path, out)?;
-        } else if path
-            .extension()
-            .and_then(|e| e.to_str())
-            .is_some_and(|e| matches!(e.to_ascii_lowercase().as_str(), "jpg" | "jpeg" | "png"))
-        {
-            out.push(path);
-        }
-    }
-    Ok(())
-}
-
 fn read_json<T: serde::de::DeserializeOwned>(path: &std::path::Path) -> anyhow::Result<T> {
     let text =
         std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
@@ -316,65 +300,19 @@ fn main() -> anyhow::Result<()> {
                 log_level: "warn".into(),
                 ..Config::default()
             });
-            let input = match (input, cameras) {
-                (Some(dir), _) => dir,
-                (None, None) if pairs.is_some() => {
-                    let list = pairs.unwrap_or_default();
-                    let name = list
-                        .file_stem()
-                        .map_or("pairs".into(), |n| n.to_string_lossy().into_owned());
-                    let dir = work.join(format!("pairs-{name}"));
-                    std::fs::create_dir_all(&dir)?;
-                    let (photos, defects, overlaps) =
-                        trestle_lab::bench::pairs::prepare(&list, &source_root, &dir)?;
-                    eprintln!(
-                        "bench: {photos} photos from {}, {defects} cracks seen twice or more, {overlaps} true overlaps",
-                        list.display()
-                    );
-                    dir
-                }
-                (None, Some(root)) => {
-                    let name = root
-                        .file_name()
-                        .map_or("cameras".into(), |n| n.to_string_lossy().into_owned());
-                    let dir = work.join(format!("cameras-{name}"));
-                    std::fs::create_dir_all(&dir)?;
-                    let (photos, pairs) = trestle_lab::bench::cameras::prepare(&root, &dir, 0.15)?;
-                    eprintln!(
-                        "bench: {photos} photos from {}, {pairs} true overlaps from their cameras",
-                        root.display()
-                    );
-                    dir
-                }
-                (None, None) => {
-                    let dir = work.join(format!(
-                        "sim-{}{}-{photos}-{seed}",
-                        serde_json::to_value(mode)?.as_str().unwrap_or("uav"),
-                        if source.is_empty() { "" } else { "-real" }
-                    ));
-                    if !dir.join("truth.json").exists() {
-                        let options = trestle_lab::simulate::Options {
-                            mode,
-                            out: dir.clone(),
-                            photos,
-                            seed,
-                            width: 2000,
-                            height: 1500,
-                            forward_overlap: 0.7,
-                            side_overlap: 0.6,
-                            years: 3,
-                            min_overlap: 0.15,
-                            source: source.clone(),
-                            source_root: source_root.clone(),
-                            source_mm_per_px: 1.0,
-                            layout: trestle_lab::simulate::Layout::Grid,
-                            passes: 1,
-                        };
-                        trestle_lab::simulate::run(&options)?;
-                    }
-                    dir
-                }
-            };
+            let input = trestle_lab::bench::inputs::prepare(
+                trestle_lab::bench::inputs::Given {
+                    input,
+                    cameras,
+                    pairs,
+                    mode,
+                    photos,
+                    seed,
+                    source,
+                    source_root,
+                },
+                &work,
+            )?;
             let base = Config::load(cli.config.as_deref(), serde_json::json!({}))?;
             let mut list = Vec::new();
             let mut colmap = None;
@@ -402,7 +340,7 @@ fn main() -> anyhow::Result<()> {
                 .enable_all()
                 .build()?
                 .block_on(trestle_lab::bench::run(&options))?;
-            write_report(&result.markdown(), &result, out.as_deref())?;
+            trestle_lab::bench::write_report(&result.markdown(), &result, out.as_deref())?;
             let errors: u64 = result
                 .variants
                 .iter()
@@ -466,7 +404,11 @@ fn main() -> anyhow::Result<()> {
             };
             if let Some(files) = sweep {
                 let result = trestle_lab::bench::detection::sweep(&options, &files)?;
-                return write_report(&result.markdown(), &result, out.as_deref());
+                return trestle_lab::bench::write_report(
+                    &result.markdown(),
+                    &result,
+                    out.as_deref(),
+                );
             }
             if let Some(survey) = gate_sweep {
                 let result = trestle_lab::bench::detection::gate_sweep(
@@ -475,10 +417,14 @@ fn main() -> anyhow::Result<()> {
                     &coarse_scale,
                     &coarse_threshold,
                 )?;
-                return write_report(&result.markdown(), &result, out.as_deref());
+                return trestle_lab::bench::write_report(
+                    &result.markdown(),
+                    &result,
+                    out.as_deref(),
+                );
             }
             let result = trestle_lab::bench::detection::run(&options)?;
-            write_report(&result.markdown(), &result, out.as_deref())
+            trestle_lab::bench::write_report(&result.markdown(), &result, out.as_deref())
         }
         Command::Demo {
             data_dir,
@@ -490,30 +436,7 @@ fn main() -> anyhow::Result<()> {
                 log_level: "warn".into(),
                 ..Config::default()
             });
-            let input = work.join(format!("uav-{photos}-{seed}"));
-            if !input.join("truth.json").exists() {
-                eprintln!(
-                    "demo: simulating {photos} drone photos of a cracked wall into {}",
-                    input.display()
-                );
-                trestle_lab::simulate::run(&trestle_lab::simulate::Options {
-                    mode: trestle_lab::simulate::Mode::Uav,
-                    out: input.clone(),
-                    photos,
-                    seed,
-                    width: 1600,
-                    height: 1200,
-                    forward_overlap: 0.7,
-                    side_overlap: 0.6,
-                    years: 1,
-                    min_overlap: 0.15,
-                    source: vec![],
-                    source_root: PathBuf::new(),
-                    source_mm_per_px: 1.0,
-                    layout: trestle_lab::simulate::Layout::Grid,
-                    passes: 1,
-                })?;
-            }
+            let input = trestle_lab::bench::inputs::demo_survey(&work, photos, seed)?;
             let mut config = Config::load(cli.config.as_deref(), serde_json::json!({}))?;
             config.data_dir = data_dir.clone();
             eprintln!("demo: uploading, importing the truth detections, matching (about a minute)");
@@ -537,20 +460,13 @@ fn main() -> anyhow::Result<()> {
             out,
         } => {
             let started = std::time::Instant::now();
-            let mut photos = Vec::new();
-            for dir in &input {
-                collect_photos(dir, &mut photos)?;
-            }
-            photos.sort();
-            let step = (photos.len() / max_images.max(1)).max(1);
-            let chosen: Vec<PathBuf> = photos.into_iter().step_by(step).take(max_images).collect();
-            let vocabulary =
-                trestle::index::vocabulary::Vocabulary::train(&chosen, words, per_image)?;
+            let (vocabulary, chosen) =
+                trestle_lab::vocab::build(&input, words, per_image, max_images)?;
             vocabulary.save(&out)?;
             println!(
                 "{} words from {} photos in {:.0} s -> {}",
                 vocabulary.len(),
-                chosen.len(),
+                chosen,
                 started.elapsed().as_secs_f64(),
                 out.display()
             );
@@ -574,21 +490,4 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         }
     }
-}
-
-/// Prints a bench report and, with `--out`, writes it and its figures (a .json beside it).
-fn write_report(
-    markdown: &str,
-    figures: &impl serde::Serialize,
-    out: Option<&std::path::Path>,
-) -> anyhow::Result<()> {
-    print!("{markdown}");
-    if let Some(out) = out {
-        std::fs::write(out, markdown)?;
-        std::fs::write(
-            out.with_extension("json"),
-            serde_json::to_string_pretty(figures)?,
-        )?;
-    }
-    Ok(())
 }

@@ -7,9 +7,10 @@ mod tests;
 
 use std::collections::HashMap;
 
-pub use mask::*;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
+
+pub use mask::*;
 
 /// OpenAPI schemas for the fixed-length arrays serde reads as tuples: `[id, id]`, `[id, id,
 /// votes]`, `[height, width]`, `[x, y, w, h]` (utoipa alone would not state their lengths).
