@@ -5,9 +5,10 @@ pub mod config;
 pub mod error;
 pub mod failpoint;
 pub mod index;
-pub mod queue;
+pub mod jobs;
 pub mod render;
 pub mod store;
+pub mod upload;
 
 use std::os::unix::fs::OpenOptionsExt;
 use std::sync::atomic::AtomicBool;
@@ -20,7 +21,7 @@ use tokio::sync::Notify;
 use crate::api::auth::{generate_key, hash_key, key_prefix, RateLimiter, Scope};
 use crate::api::AppState;
 use crate::config::Config;
-use crate::queue::{CpuPool, Queue, Workers};
+use crate::jobs::{CpuPool, Queue, Workers};
 use crate::store::blobs::BlobStore;
 use crate::store::{begin_write, keys, tasks};
 
@@ -65,7 +66,7 @@ impl Service {
                 "requeued tasks left processing by the last run"
             );
         }
-        queue::sweep_orphans(&queue, Duration::ZERO).await?;
+        jobs::sweep_orphans(&queue, Duration::ZERO).await?;
 
         let new_admin_key = ensure_admin_key(&queue).await?;
         match &runtime.onnxruntime {
@@ -80,9 +81,9 @@ impl Service {
             tracing::warn!(model = %model.name, error = ?model.error, "model not loaded");
         }
 
-        let handlers = queue::handlers();
-        let task_kinds = Arc::new(handlers.iter().map(|h| h.kind()).collect());
-        let workers = queue::start_workers(queue.clone(), handlers);
+        let handlers = jobs::handlers();
+        let task_kinds = Arc::new(handlers.iter().map(|h| h.kind().as_str()).collect());
+        let workers = jobs::start_workers(queue.clone(), handlers);
         let state = AppState {
             limiter: Arc::new(RateLimiter::new(
                 config.rate_limit.per_second,

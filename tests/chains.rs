@@ -107,7 +107,7 @@ async fn pending(
 ) -> Vec<(i64, i64)> {
     let pool = &app.service.state.queue.pool;
     let mut tx = trestle::store::begin_write(pool).await.unwrap();
-    trestle::queue::chaining::pending_pairs(&mut tx, asset, matching)
+    trestle::jobs::chains::pending_pairs(&mut tx, asset, matching)
         .await
         .unwrap()
 }
@@ -116,7 +116,7 @@ async fn pending(
 async fn enqueue(
     app: &TestApp,
     tx: &mut trestle::store::Tx,
-    kind: &'static str,
+    kind: trestle::jobs::TaskKind,
     asset: i64,
     image: Option<i64>,
     payload: serde_json::Value,
@@ -350,13 +350,13 @@ async fn retrieval_reaches_further_for_photos_that_verified_nothing() {
     enqueue(
         &off,
         &mut tx,
-        trestle::queue::MATCH,
+        trestle::jobs::TaskKind::Match,
         asset,
         None,
         serde_json::json!({}),
     )
     .await;
-    let busy = trestle::queue::chaining::pending_pairs(&mut tx, asset, &reaching)
+    let busy = trestle::jobs::chains::pending_pairs(&mut tx, asset, &reaching)
         .await
         .unwrap();
     assert!(
@@ -481,14 +481,14 @@ async fn pairs_already_queued_are_not_asked_again_and_count_against_the_budget()
         enqueue(
             &app,
             &mut tx,
-            trestle::queue::MATCH_PAIRS,
+            trestle::jobs::TaskKind::MatchPairs,
             asset,
             Some(photo),
             payload,
         )
         .await;
     }
-    let next = trestle::queue::chaining::pending_pairs(&mut tx, asset, &roomy)
+    let next = trestle::jobs::chains::pending_pairs(&mut tx, asset, &roomy)
         .await
         .unwrap();
     drop(tx);
@@ -511,7 +511,7 @@ async fn a_failed_pair_is_matched_again_once_predicted_and_a_last_time_on_the_qu
     let pool = &app.service.state.queue.pool;
     // A verified pair the closure would predict worth matching, were it not verified: through
     // a verified partner in common, homographies on both sides.
-    let edges = trestle::queue::chaining::verified_edges(pool, asset)
+    let edges = trestle::jobs::chains::verified_edges(pool, asset)
         .await
         .unwrap();
     let sizes: std::collections::HashMap<i64, (u32, u32)> =
@@ -521,7 +521,7 @@ async fn a_failed_pair_is_matched_again_once_predicted_and_a_last_time_on_the_qu
             .iter()
             .map(|i| (i.id, trestle::store::images::oriented_size(i)))
             .collect();
-    let rule = trestle::queue::chaining::closure_rule(&app.service.state.queue.config.matching);
+    let rule = trestle::jobs::chains::closure_rule(&app.service.state.queue.config.matching);
     let all: std::collections::HashSet<(i64, i64)> =
         edges.iter().map(|e| (e.a.min(e.b), e.a.max(e.b))).collect();
     let (a, b) = edges
@@ -570,7 +570,7 @@ async fn a_failed_pair_is_matched_again_once_predicted_and_a_last_time_on_the_qu
         let pool = app.service.state.queue.pool.clone();
         async move {
             let mut tx = trestle::store::begin_write(&pool).await.unwrap();
-            trestle::queue::chaining::last_tries(&mut tx, asset, &matching)
+            trestle::jobs::chains::last_tries(&mut tx, asset, &matching)
                 .await
                 .unwrap()
         }
@@ -595,7 +595,7 @@ async fn a_failed_pair_is_matched_again_once_predicted_and_a_last_time_on_the_qu
     enqueue(
         &app,
         &mut tx,
-        trestle::queue::CHAINS,
+        trestle::jobs::TaskKind::Chains,
         asset,
         None,
         serde_json::json!({}),

@@ -15,8 +15,8 @@ const CRATES: &[&str] = &[
     "crates/trestle-lab/src",
 ];
 
-/// Module path of a source file under its crate root: `queue/pairing.rs` is `queue::pairing`,
-/// `queue/mod.rs` is `queue`, `lib.rs` is the crate root (empty).
+/// Module path of a source file under its crate root: `jobs/pairing.rs` is `jobs::pairing`,
+/// `jobs/mod.rs` is `jobs`, `lib.rs` is the crate root (empty).
 fn module_of(root: &Path, file: &Path) -> Vec<String> {
     let rel = file.strip_prefix(root).unwrap();
     let mut parts: Vec<String> = rel
@@ -242,5 +242,9 @@ fn no_source_file_runs_past_500_lines() {
             }
         }
     }
-    assert!(long.is_empty(), "over {MAX_LINES} lines:\n{}", long.join("\n"));
+    assert!(
+        long.is_empty(),
+        "over {MAX_LINES} lines:\n{}",
+        long.join("\n")
+    );
 }

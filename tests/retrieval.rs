@@ -188,7 +188,7 @@ async fn a_close_up_at_2_5x_of_a_real_photo_is_within_its_top_k() {
     let (overview, close_up) = (of(overview), of(&name));
     let mut db = pool.acquire().await.unwrap();
     let cfg = &app.service.state.queue.config.matching;
-    let scorer = trestle::queue::retrieval::Scorer::load(&mut db, asset, cfg)
+    let scorer = trestle::jobs::retrieval::Scorer::load(&mut db, asset, cfg)
         .await
         .unwrap();
     let others: Vec<_> = photos
@@ -202,16 +202,16 @@ async fn a_close_up_at_2_5x_of_a_real_photo_is_within_its_top_k() {
         .await
         .unwrap()
         .iter()
-        .map(trestle::queue::retrieval::place)
+        .map(trestle::jobs::retrieval::place)
         .collect();
-    let ranking = trestle::queue::retrieval::ranking(cfg);
+    let ranking = trestle::jobs::retrieval::ranking(cfg);
     let chosen: Vec<i64> = scorer
         .choose(&overview, &others, &survey, &ranking)
         .iter()
         .map(|s| s.image_id)
         .collect();
     let mut by_s = scorer.scores(&overview, &others, cfg.alpha);
-    let rank_by = |key: &dyn Fn(&trestle::queue::retrieval::Scores) -> Option<f64>| {
+    let rank_by = |key: &dyn Fn(&trestle::jobs::retrieval::Scores) -> Option<f64>| {
         let mine = by_s
             .iter()
             .find(|s| s.image_id == close_up.id)
@@ -251,7 +251,7 @@ async fn a_close_up_at_2_5x_of_a_real_photo_is_within_its_top_k() {
         .filter(|i| i.survey_id == overview.survey_id)
         .cloned()
         .collect();
-    let zoom_of = |scorer: &trestle::queue::retrieval::Scorer, photos: &[_]| {
+    let zoom_of = |scorer: &trestle::jobs::retrieval::Scorer, photos: &[_]| {
         scorer
             .score(&overview, photos)
             .iter()
@@ -264,7 +264,7 @@ async fn a_close_up_at_2_5x_of_a_real_photo_is_within_its_top_k() {
         zoom_all_surveys: true,
         ..cfg.clone()
     };
-    let scorer = trestle::queue::retrieval::Scorer::load(&mut db, asset, &every)
+    let scorer = trestle::jobs::retrieval::Scorer::load(&mut db, asset, &every)
         .await
         .unwrap();
     assert_eq!(zoom_of(&scorer, &drone), drone.len());

@@ -12,8 +12,8 @@ use super::dto::{double_option, list_type, text, ts, PageQuery, TaskSummary};
 use super::extract::{ApiJson, ApiPath, ApiQuery};
 use super::AppState;
 use crate::error::{ApiError, ApiResult, ErrorCode};
-use crate::queue::purge::PurgePayload;
-use crate::queue::PURGE;
+use crate::jobs::purge::PurgePayload;
+use crate::jobs::TaskKind;
 use crate::store::{assets, begin_write, images, tasks};
 
 #[derive(Debug, Serialize, ToSchema)]
@@ -219,8 +219,7 @@ pub async fn purge_task(
     asset_id: Option<i64>,
     sha256: Vec<String>,
 ) -> ApiResult<tasks::Task> {
-    let mut new = state.queue.new_task(PURGE);
-    new.priority = 20;
+    let mut new = state.queue.new_task(TaskKind::Purge);
     new.asset_id = asset_id;
     new.payload = serde_json::to_value(PurgePayload { sha256 }).map_err(ApiError::internal)?;
     Ok(tasks::enqueue(tx, &new).await?)

@@ -15,7 +15,7 @@ use super::images::visible_image;
 use super::surveys::visible_survey;
 use super::AppState;
 use crate::error::{ApiError, ApiResult, ErrorCode};
-use crate::queue::INDEX;
+use crate::jobs::TaskKind;
 use crate::store::detections::{self, NewDetection};
 use crate::store::images::{self, Image};
 use crate::store::{begin_write, chains, tasks, Tx};
@@ -201,8 +201,7 @@ async fn store(
 ) -> ApiResult<tasks::Task> {
     detections::replace(tx, image.id, image.asset_id, "external", new).await?;
     images::set_stage(tx, image.id, images::Stage::Detected).await?;
-    let mut task = state.queue.new_task(INDEX);
-    task.priority = 8;
+    let mut task = state.queue.new_task(TaskKind::Index);
     task.asset_id = Some(image.asset_id);
     task.survey_id = Some(image.survey_id);
     task.image_id = Some(image.id);

@@ -11,7 +11,7 @@ use super::auth::{scope, Authorized};
 use super::extract::ApiPath;
 use super::AppState;
 use crate::error::{ApiError, ApiResult, ErrorCode};
-use crate::queue::ingest::THUMBNAIL_SIDE;
+use crate::jobs::ingest::THUMBNAIL_SIDE;
 
 pub(super) async fn send_file(
     path: &std::path::Path,
@@ -109,7 +109,7 @@ pub async fn get_image_thumbnail(
         let jpeg = state
             .queue
             .cpu
-            .run(move || crate::queue::ingest::make_thumbnail(&source, max_pixels, THUMBNAIL_SIDE))
+            .run(move || crate::jobs::ingest::make_thumbnail(&source, max_pixels, THUMBNAIL_SIDE))
             .await
             .map_err(ApiError::internal)?
             .map_err(|e| ApiError::new(ErrorCode::UndecodableImage, e.to_string()))?;

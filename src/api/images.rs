@@ -16,8 +16,8 @@ use super::extract::{ApiPath, ApiQuery};
 use super::surveys::visible_survey;
 use super::AppState;
 use crate::error::{is_storage_full, ApiError, ApiResult, ErrorCode};
-use crate::queue::intake::{self, Incoming, IntakeError, Outcome, Rejection, TempFiles};
 use crate::store::{begin_write, images, tasks};
+use crate::upload::{self, Incoming, IntakeError, Outcome, Rejection, TempFiles};
 
 #[derive(Debug, Serialize, ToSchema)]
 pub struct Gps {
@@ -355,7 +355,7 @@ pub async fn upload_images(
             "the form holds no `file` part",
         ));
     }
-    let accepted = intake::accept(&state.queue, &state.requests, &survey, incoming)
+    let accepted = upload::accept(&state.queue, &state.requests, &survey, incoming)
         .await
         .map_err(|e| intake_error(e, limits))?;
     drop(temps);

@@ -35,7 +35,7 @@ use utoipa_axum::routes;
 use utoipa_swagger_ui::SwaggerUi;
 
 use crate::error::{ApiError, ErrorCode};
-use crate::queue::Queue;
+use crate::jobs::Queue;
 use trestle_vision::runtime::RuntimeStatus;
 
 #[derive(Clone)]
@@ -49,7 +49,7 @@ pub struct AppState {
     /// The work a client waits on (checking uploaded photos, drawing pictures) has its own
     /// small pool, so a request is not queued behind the background tasks (detection,
     /// indexing, matching) that hold the queue's.
-    pub requests: crate::queue::CpuPool,
+    pub requests: crate::jobs::CpuPool,
 }
 
 impl AppState {

@@ -150,7 +150,7 @@ fn detection_label(d: &detections::Detection) -> String {
     if let Some(s) = d.score {
         label.push_str(&format!(" {s:.2}"));
     }
-    if d.length_px > 0.0 && !crate::queue::NOT_DEFECTS.contains(&d.class.as_str()) {
+    if d.length_px > 0.0 && !crate::jobs::NOT_DEFECTS.contains(&d.class.as_str()) {
         label.push_str(&format!(" L {:.0} px", d.length_px));
     }
     label

@@ -5,6 +5,9 @@
 pub mod chains;
 pub mod coco;
 pub mod machine;
+pub mod task_kind;
+
+pub use task_kind::TaskKind;
 
 /// Classes a model may detect that are not defects (rulers and structural elements): kept out
 /// of matching and chains.

@@ -4,7 +4,7 @@
 use async_trait::async_trait;
 use serde::{Deserialize, Serialize};
 
-use super::{TaskContext, TaskError, TaskHandler, PURGE};
+use super::{TaskContext, TaskError, TaskHandler, TaskKind};
 use crate::store::tasks::Task;
 use crate::store::{images, tasks};
 
@@ -17,8 +17,8 @@ pub struct Purge;
 
 #[async_trait]
 impl TaskHandler for Purge {
-    fn kind(&self) -> &'static str {
-        PURGE
+    fn kind(&self) -> TaskKind {
+        TaskKind::Purge
     }
 
     async fn run(&self, ctx: &TaskContext, task: &Task) -> Result<(), TaskError> {
@@ -49,7 +49,7 @@ impl TaskHandler for Purge {
                 .await?
                 .is_some()
             {
-                let mut chains = ctx.queue.new_task(super::CHAINS);
+                let mut chains = ctx.queue.new_task(TaskKind::Chains);
                 chains.asset_id = Some(asset_id);
                 tasks::enqueue_once(&mut tx, &chains).await?;
             }

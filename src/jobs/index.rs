@@ -3,7 +3,7 @@
 
 use async_trait::async_trait;
 
-use super::{covered, regions, TaskContext, TaskError, TaskHandler, INDEX, MASKED_OUT, MATCH};
+use super::{covered, regions, TaskContext, TaskError, TaskHandler, TaskKind, MASKED_OUT};
 use crate::index::bow::Bag;
 use crate::index::vocabulary::Vocabulary;
 use crate::store::images::{self, Stage};
@@ -15,8 +15,8 @@ pub struct Index;
 
 #[async_trait]
 impl TaskHandler for Index {
-    fn kind(&self) -> &'static str {
-        INDEX
+    fn kind(&self) -> TaskKind {
+        TaskKind::Index
     }
 
     async fn run(&self, ctx: &TaskContext, task: &Task) -> Result<(), TaskError> {
@@ -117,8 +117,7 @@ async fn enqueue_match(
     if survey.is_some_and(|s| s.detection == "external") && image.detected_at.is_none() {
         return Ok(());
     }
-    let mut next = ctx.queue.new_task(MATCH);
-    next.priority = 5;
+    let mut next = ctx.queue.new_task(TaskKind::Match);
     next.asset_id = Some(image.asset_id);
     next.survey_id = Some(image.survey_id);
     next.image_id = Some(image.id);

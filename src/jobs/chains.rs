@@ -9,7 +9,7 @@ use std::collections::{BTreeMap, HashMap, HashSet};
 
 use async_trait::async_trait;
 
-use super::{TaskContext, TaskError, TaskHandler, CHAINS, MATCH_PAIRS, NOT_DEFECTS};
+use super::{TaskContext, TaskError, TaskHandler, TaskKind, NOT_DEFECTS};
 use crate::config::MatchingConfig;
 use crate::index::closure::{self, Closure, Edge};
 use crate::store::tasks::{self, Task};
@@ -23,8 +23,8 @@ pub struct Chains;
 
 #[async_trait]
 impl TaskHandler for Chains {
-    fn kind(&self) -> &'static str {
-        CHAINS
+    fn kind(&self) -> TaskKind {
+        TaskKind::Chains
     }
 
     async fn run(&self, ctx: &TaskContext, task: &Task) -> Result<(), TaskError> {
@@ -80,8 +80,7 @@ impl TaskHandler for Chains {
         let mut tx = ctx.begin().await?;
         chains::replace_all(&mut tx, asset_id, &rows).await?;
         for (image, others) in by_photo {
-            let mut next = ctx.queue.new_task(MATCH_PAIRS);
-            next.priority = 4;
+            let mut next = ctx.queue.new_task(TaskKind::MatchPairs);
             next.asset_id = Some(asset_id);
             next.image_id = Some(image);
             next.payload = serde_json::json!({ "pairs": others, "last": last });
@@ -129,11 +128,12 @@ pub async fn pending_pairs(
     let edges = verified_edges(&mut **tx, asset_id).await?;
     // Pairs already asked for (queued, not matched yet) count as matched: asked again they would
     // be matched twice, and left out of the count the asset would go over its budget.
-    let queued: HashSet<(i64, i64)> = tasks::queued_pairs(&mut **tx, asset_id, MATCH_PAIRS)
-        .await?
-        .into_iter()
-        .map(|(a, b)| (a.min(b), a.max(b)))
-        .collect();
+    let queued: HashSet<(i64, i64)> =
+        tasks::queued_pairs(&mut **tx, asset_id, TaskKind::MatchPairs.as_str())
+            .await?
+            .into_iter()
+            .map(|(a, b)| (a.min(b), a.max(b)))
+            .collect();
     let matched: HashSet<(i64, i64)> = matches::matched_pairs(&mut **tx, asset_id)
         .await?
         .into_iter()
@@ -216,7 +216,7 @@ pub async fn pending_pairs(
 /// Whether the asset is quiet: every photo matched, and no task of it queued but chains.
 async fn quiet(tx: &mut Tx, asset_id: i64, photos: &[images::Image]) -> Result<bool, sqlx::Error> {
     Ok(photos.iter().all(|i| i.matched_at.is_some())
-        && tasks::unfinished_besides(&mut **tx, asset_id, CHAINS).await? == 0)
+        && tasks::unfinished_besides(&mut **tx, asset_id, TaskKind::Chains.as_str()).await? == 0)
 }
 
 /// The photos' sizes, and their defects' boxes where the closure looks for them.

@@ -4,7 +4,7 @@
 
 use std::path::PathBuf;
 
-use super::{CpuPool, Queue, INGEST};
+use crate::jobs::{CpuPool, Queue, TaskKind};
 use crate::store::blobs::WrittenBlob;
 use crate::store::images::{self, Image, NewImage};
 use crate::store::surveys::Survey;
@@ -163,8 +163,7 @@ pub async fn accept(
             },
         )
         .await?;
-        let mut task = queue.new_task(INGEST);
-        task.priority = 10;
+        let mut task = queue.new_task(TaskKind::Ingest);
         task.asset_id = Some(image.asset_id);
         task.survey_id = Some(image.survey_id);
         task.image_id = Some(image.id);

@@ -4,7 +4,7 @@
 
 use async_trait::async_trait;
 
-use super::{TaskContext, TaskError, TaskHandler, DETECT, INDEX};
+use super::{TaskContext, TaskError, TaskHandler, TaskKind};
 use crate::store::detections::{self, NewDetection};
 use crate::store::images::{self, Stage};
 use crate::store::tasks::{self, Task};
@@ -14,8 +14,8 @@ pub struct Detect;
 
 #[async_trait]
 impl TaskHandler for Detect {
-    fn kind(&self) -> &'static str {
-        DETECT
+    fn kind(&self) -> TaskKind {
+        TaskKind::Detect
     }
 
     async fn run(&self, ctx: &TaskContext, task: &Task) -> Result<(), TaskError> {
@@ -84,8 +84,7 @@ impl TaskHandler for Detect {
         let mut tx = ctx.begin().await?;
         detections::replace(&mut tx, image.id, image.asset_id, "model", &found).await?;
         images::set_stage(&mut tx, image.id, Stage::Detected).await?;
-        let mut next = queue.new_task(INDEX);
-        next.priority = 8;
+        let mut next = queue.new_task(TaskKind::Index);
         next.asset_id = Some(image.asset_id);
         next.survey_id = Some(image.survey_id);
         next.image_id = Some(image.id);

@@ -1,15 +1,15 @@
-//! `match` and `match_pairs`: pair a photo with the asset's other photos (retrieval's
-//! candidates, or the pairs the overlap graph's closure asks for), through the pairing engine
-//! (`pairing.rs`), and store the overlaps and defect matches it finds.
+//! `match`: pairs a photo with the earlier photos of its asset that retrieval chooses (and
+//! those that would choose it), through the pairing engine (`pairing.rs`), and stores the
+//! overlaps and defect matches it finds. `match_pairs` runs the same on given pairs.
 
 use std::collections::{HashMap, HashSet};
 
 use async_trait::async_trait;
 
-use super::chaining::verified_edges;
+use super::chains::verified_edges;
 use super::pairing::*;
 use super::retrieval::{self, place, Scorer, Scores};
-use super::{TaskContext, TaskError, TaskHandler, CHAINS, MASKED_OUT, MATCH, MATCH_PAIRS};
+use super::{TaskContext, TaskError, TaskHandler, TaskKind, MASKED_OUT};
 use crate::index::placement::Placement;
 use crate::index::Photo;
 use crate::store::detections::{self, Detection};
@@ -21,7 +21,7 @@ pub struct Match;
 
 impl PairedPhoto {
     async fn load(
-        queue: &crate::queue::Queue,
+        queue: &crate::jobs::Queue,
         image: &images::Image,
         features: Vec<u8>,
     ) -> Result<Self, TaskError> {
@@ -46,7 +46,7 @@ impl PairedPhoto {
 /// DSC00560b first, DSC00560b ranks DSC00553 20th), and an earlier photo chose before `image`
 /// existed.
 async fn choose(
-    queue: &crate::queue::Queue,
+    queue: &crate::jobs::Queue,
     image: &images::Image,
     earlier: &[images::Image],
 ) -> Result<Vec<Scores>, TaskError> {
@@ -83,7 +83,7 @@ async fn choose(
 }
 
 /// Which photos a match task pairs its photo with.
-enum Partners {
+pub(super) enum Partners {
     /// Retrieval's candidates among the photos whose inputs changed before this one's, and
     /// any matched before (their old result is stale now).
     Retrieved,
@@ -92,17 +92,10 @@ enum Partners {
     Given(Vec<i64>, bool),
 }
 
-#[derive(serde::Deserialize)]
-struct PairsPayload {
-    pairs: Vec<i64>,
-    #[serde(default)]
-    last: bool,
-}
-
 #[async_trait]
 impl TaskHandler for Match {
-    fn kind(&self) -> &'static str {
-        MATCH
+    fn kind(&self) -> TaskKind {
+        TaskKind::Match
     }
 
     async fn run(&self, ctx: &TaskContext, task: &Task) -> Result<(), TaskError> {
@@ -110,22 +103,11 @@ impl TaskHandler for Match {
     }
 }
 
-pub struct MatchPairs;
-
-#[async_trait]
-impl TaskHandler for MatchPairs {
-    fn kind(&self) -> &'static str {
-        MATCH_PAIRS
-    }
-
-    async fn run(&self, ctx: &TaskContext, task: &Task) -> Result<(), TaskError> {
-        let payload: PairsPayload = serde_json::from_str(&task.payload)
-            .map_err(|e| TaskError::Input(format!("bad payload: {e}")))?;
-        match_photo(ctx, task, Partners::Given(payload.pairs, payload.last)).await
-    }
-}
-
-async fn match_photo(ctx: &TaskContext, task: &Task, partners: Partners) -> Result<(), TaskError> {
+pub(super) async fn match_photo(
+    ctx: &TaskContext,
+    task: &Task,
+    partners: Partners,
+) -> Result<(), TaskError> {
     let queue = &ctx.queue;
     let image_id = task
         .image_id
@@ -230,7 +212,7 @@ async fn match_photo(ctx: &TaskContext, task: &Task, partners: Partners) -> Resu
         }
     }
     images::set_stage(&mut tx, image_id, Stage::Matched).await?;
-    let mut chains = queue.new_task(CHAINS);
+    let mut chains = queue.new_task(TaskKind::Chains);
     chains.asset_id = Some(image.asset_id);
     tasks::enqueue_once(&mut tx, &chains).await?;
     ctx.succeed(tx, task).await

@@ -4,7 +4,7 @@ use std::path::Path;
 
 use async_trait::async_trait;
 
-use super::{TaskContext, TaskError, TaskHandler, INGEST};
+use super::{TaskContext, TaskError, TaskHandler, TaskKind};
 use crate::store::images;
 use crate::store::tasks::Task;
 use trestle_vision::{decode, exif};
@@ -15,8 +15,8 @@ pub struct Ingest;
 
 #[async_trait]
 impl TaskHandler for Ingest {
-    fn kind(&self) -> &'static str {
-        INGEST
+    fn kind(&self) -> TaskKind {
+        TaskKind::Ingest
     }
 
     async fn run(&self, ctx: &TaskContext, task: &Task) -> Result<(), TaskError> {
@@ -50,8 +50,11 @@ impl TaskHandler for Ingest {
         // Photos of a `detection: model` survey are detected first (the index masks rulers).
         let survey = crate::store::surveys::get(&mut *tx, image.survey_id).await?;
         let detect = !queue.segmenters.is_empty() && survey.is_some_and(|s| s.detection == "model");
-        let mut next = queue.new_task(if detect { super::DETECT } else { super::INDEX });
-        next.priority = 8;
+        let mut next = queue.new_task(if detect {
+            TaskKind::Detect
+        } else {
+            TaskKind::Index
+        });
         next.asset_id = Some(image.asset_id);
         next.survey_id = Some(image.survey_id);
         next.image_id = Some(image.id);

@@ -4,7 +4,7 @@
 //! into defect matches. The `match` and `match_pairs` tasks (`match_photo.rs`) load what it
 //! needs and store what it finds.
 
-use super::chaining::closure_rule;
+use super::chains::closure_rule;
 use super::retrieval::Scores;
 use super::{covered, regions, NOT_DEFECTS};
 use crate::config::MatchingConfig;
@@ -121,7 +121,7 @@ pub(super) fn boxes(dets: &[Detection]) -> Vec<Region> {
 /// it place it. Each result says what was known of where its pair lies when it was matched, at
 /// least `known` (the closure's pairs were predicted by it): a pair that failed without a
 /// prediction is tried again when the closure comes to predict it, and once more on the quiet
-/// asset (see `queue::chaining`).
+/// asset (see `jobs::chains`).
 pub(super) fn pair_all(
     image_id: i64,
     own: &PairedPhoto,

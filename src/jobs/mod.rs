@@ -1,12 +1,12 @@
 //! The durable task queue: a worker pool that claims tasks with a lease, renews it while the
 //! handler runs, retries with backoff, and gives work back on shutdown. Task handlers here are
-//! the only glue between stored rows and computation.
+//! the only glue between stored rows and computation: one file per task kind.
 
-pub mod chaining;
+pub mod chains;
 pub mod detect;
 pub mod index;
 pub mod ingest;
-pub mod intake;
+pub mod match_pairs;
 pub mod match_photo;
 pub mod pairing;
 pub mod purge;
@@ -26,16 +26,7 @@ use crate::store::Tx;
 
 pub use worker::{start_workers, sweep_orphans, Workers};
 
-/// Task kinds of this service. Each has exactly one handler.
-pub const INGEST: &str = "ingest";
-/// Runs the detection models on a photo of a `detection: model` survey.
-pub const DETECT: &str = "detect";
-pub const INDEX: &str = "index";
-pub const MATCH: &str = "match";
-/// Matching of given pairs: the photos that overlap a photo's verified partners (see `chains`).
-pub const MATCH_PAIRS: &str = "match_pairs";
-pub const CHAINS: &str = "chains";
-pub const PURGE: &str = "purge";
+pub use trestle_core::TaskKind;
 
 /// Detection classes whose keypoints are dropped before retrieval and matching.
 pub const MASKED_OUT: &[&str] = &["ruler", "gauge"];
@@ -144,9 +135,11 @@ impl Queue {
         self.wake.notify_waiters();
     }
 
-    pub fn new_task(&self, kind: &'static str) -> NewTask {
+    /// A task of `kind` at its kind's priority.
+    pub fn new_task(&self, kind: TaskKind) -> NewTask {
         NewTask {
-            kind,
+            kind: kind.as_str(),
+            priority: kind.priority(),
             max_attempts: self.config.queue.max_attempts,
             ..NewTask::default()
         }
@@ -184,7 +177,7 @@ impl TaskContext {
 
 #[async_trait]
 pub trait TaskHandler: Send + Sync + 'static {
-    fn kind(&self) -> &'static str;
+    fn kind(&self) -> TaskKind;
     async fn run(&self, ctx: &TaskContext, task: &Task) -> Result<(), TaskError>;
 }
 
@@ -195,8 +188,8 @@ pub fn handlers() -> Vec<Arc<dyn TaskHandler>> {
         Arc::new(detect::Detect),
         Arc::new(index::Index),
         Arc::new(match_photo::Match),
-        Arc::new(match_photo::MatchPairs),
-        Arc::new(chaining::Chains),
+        Arc::new(match_pairs::MatchPairs),
+        Arc::new(chains::Chains),
         Arc::new(purge::Purge),
     ]
 }

@@ -48,8 +48,12 @@ enum Outcome {
 pub fn start_workers(queue: Queue, handlers: Vec<Arc<dyn TaskHandler>>) -> Workers {
     let stop_claiming = CancellationToken::new();
     let abort_running = CancellationToken::new();
-    let handlers: Arc<HashMap<&'static str, Arc<dyn TaskHandler>>> =
-        Arc::new(handlers.into_iter().map(|h| (h.kind(), h)).collect());
+    let handlers: Arc<HashMap<&'static str, Arc<dyn TaskHandler>>> = Arc::new(
+        handlers
+            .into_iter()
+            .map(|h| (h.kind().as_str(), h))
+            .collect(),
+    );
     let mut set = JoinSet::new();
     let instance = uuid::Uuid::new_v4().simple().to_string();
     for n in 0..queue.config.queue.workers {

@@ -1,0 +1,83 @@
+//! The kinds of task the service's queue runs, each with its place in the queue.
+
+/// A kind of task. Each has exactly one handler (`src/jobs/<kind>.rs`) and is stored by its
+/// name (`tasks.kind`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum TaskKind {
+    /// Checks a stored photo, reads its EXIF and makes its thumbnail.
+    Ingest,
+    /// Runs the detection models on a photo of a `detection: model` survey.
+    Detect,
+    /// Extracts a photo's features and its retrieval descriptors.
+    Index,
+    /// Matches a photo with the asset's other photos that retrieval chooses.
+    Match,
+    /// Matches given pairs: those the overlap graph's closure asks for.
+    MatchPairs,
+    /// Joins an asset's defect matches into chains and plans the pairs still to match.
+    Chains,
+    /// Deletes what a deleted asset, survey or photo left behind.
+    Purge,
+}
+
+impl TaskKind {
+    pub const ALL: [TaskKind; 7] = [
+        TaskKind::Ingest,
+        TaskKind::Detect,
+        TaskKind::Index,
+        TaskKind::Match,
+        TaskKind::MatchPairs,
+        TaskKind::Chains,
+        TaskKind::Purge,
+    ];
+
+    /// The name it is stored and reported by.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            TaskKind::Ingest => "ingest",
+            TaskKind::Detect => "detect",
+            TaskKind::Index => "index",
+            TaskKind::Match => "match",
+            TaskKind::MatchPairs => "match_pairs",
+            TaskKind::Chains => "chains",
+            TaskKind::Purge => "purge",
+        }
+    }
+
+    pub fn parse(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|k| k.as_str() == name)
+    }
+
+    /// Higher runs first: deletions free storage before anything else, a new upload is
+    /// checked before older photos are worked on, and a photo goes through detection and the
+    /// index before matching, which comes before the pairs the closure asks for and the chains.
+    pub fn priority(self) -> i64 {
+        match self {
+            TaskKind::Purge => 20,
+            TaskKind::Ingest => 10,
+            TaskKind::Detect | TaskKind::Index => 8,
+            TaskKind::Match => 5,
+            TaskKind::MatchPairs => 4,
+            TaskKind::Chains => 0,
+        }
+    }
+}
+
+impl std::fmt::Display for TaskKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_kind_parses_back_from_its_name() {
+        for kind in TaskKind::ALL {
+            assert_eq!(TaskKind::parse(kind.as_str()), Some(kind));
+        }
+        assert_eq!(TaskKind::parse("unknown"), None);
+    }
+}
