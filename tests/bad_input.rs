@@ -255,3 +255,85 @@ fn a_real_server_refuses_hostile_requests_and_keeps_serving() {
         assert_eq!(list["total"], 0);
     });
 }
+
+/// Body limits come from the configuration (`limits`): a detection import may be larger than
+/// any other JSON body (`max_import_bytes`); a body that declares no length, as these
+/// in-process requests do, is cut at its limit; and one that declares too much is refused
+/// before it is read. Each refusal is 413 `payload_too_large` with nothing stored.
+#[tokio::test]
+async fn a_detection_import_has_its_own_body_limit_and_every_body_is_cut_at_its_limit() {
+    let app = TestApp::start_with(|c| c.limits.max_import_bytes = 3 << 20).await;
+    let asset = app.new_asset("limits").await;
+    let survey = app
+        .post(
+            &format!("/v1/assets/{asset}/surveys"),
+            serde_json::json!({"name": "s", "captured_on": "2024-05-01", "source": "uav", "detection": "external"}),
+        )
+        .await
+        .json()["id"]
+        .as_i64()
+        .unwrap();
+    let up = app.upload(survey, &[("a.jpg", &jpeg(200, 150, 3))]).await;
+    assert_eq!(up.status, StatusCode::CREATED, "{:?}", up.json());
+    // An import padded past 2 MiB by a field COCO readers ignore.
+    let import = |pad: usize| {
+        serde_json::json!({
+            "images": [{"id": 1, "file_name": "a.jpg", "width": 200, "height": 150}],
+            "categories": [{"id": 1, "name": "crack"}],
+            "annotations": [{"id": 1, "image_id": 1, "category_id": 1, "bbox": [10, 10, 20, 20],
+                             "segmentation": [[10, 10, 30, 10, 30, 30, 10, 30]]}],
+            "info": {"description": "x".repeat(pad)}
+        })
+    };
+    let too_big = app
+        .post(&format!("/v1/surveys/{survey}/detections"), import(7 << 19))
+        .await;
+    assert_eq!(too_big.status, StatusCode::PAYLOAD_TOO_LARGE);
+    assert_eq!(too_big.code(), "payload_too_large");
+    assert_eq!(
+        stored_detections(&app, survey).await,
+        0,
+        "a refused import stored nothing"
+    );
+    let fits = app
+        .post(&format!("/v1/surveys/{survey}/detections"), import(5 << 19))
+        .await;
+    assert_eq!(fits.status, StatusCode::ACCEPTED, "{:?}", fits.json());
+    assert_eq!(stored_detections(&app, survey).await, 1);
+
+    // Any other JSON body: 2 MiB, whether it says its length or not.
+    let assets_before = app.get("/v1/assets").await.json()["total"]
+        .as_i64()
+        .unwrap();
+    let long = serde_json::json!({"name": "long", "description": "x".repeat(5 << 19)});
+    let cut = app.post("/v1/assets", long.clone()).await;
+    assert_eq!(cut.status, StatusCode::PAYLOAD_TOO_LARGE);
+    assert_eq!(cut.code(), "payload_too_large");
+    let declared = app
+        .send(
+            axum::http::Request::post("/v1/assets")
+                .header("authorization", format!("Bearer {}", app.admin))
+                .header("content-type", "application/json")
+                .header("content-length", (3u64 << 20).to_string())
+                .body(axum::body::Body::from("{}"))
+                .unwrap(),
+        )
+        .await;
+    assert_eq!(declared.status, StatusCode::PAYLOAD_TOO_LARGE);
+    let assets_after = app.get("/v1/assets").await.json()["total"]
+        .as_i64()
+        .unwrap();
+    assert_eq!(assets_after, assets_before, "no asset was created");
+}
+
+/// How many detections the survey's first photo has.
+async fn stored_detections(app: &TestApp, survey: i64) -> usize {
+    let images = app
+        .get(&format!("/v1/surveys/{survey}/images"))
+        .await
+        .json();
+    let id = images["items"][0]["id"].as_i64().unwrap();
+    app.get(&format!("/v1/images/{id}/detections")).await.json()["items"]
+        .as_array()
+        .map_or(0, Vec::len)
+}

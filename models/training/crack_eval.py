@@ -81,7 +81,7 @@ def crack_probability(model, image) -> torch.Tensor:
 
 
 def starts(length: int, tile: int, overlap: int) -> list[int]:
-    """Tile origins along one side, as src/vision/detect.rs computes them."""
+    """Tile origins along one side, as crates/trestle-vision/src/detect/ computes them."""
     if length <= tile:
         return [0]
     stride = max(1, tile - overlap)

@@ -25,7 +25,7 @@ third says whether its labels do:
 
 `search` writes every candidate with its checks (kept or not, and why), so the list can be read
 and argued with; the photos are listed by path relative to --data, and never copied.
-`trestle-lab bench --pairs` (src/bench/pairs.rs) turns the list into its survey: truth cracks are
+`trestle-lab bench --pairs` (crates/trestle-lab/src/bench/pairs.rs) turns the list into its survey: truth cracks are
 the labels' cracks, one defect where two agree under a kept pair's homography. Needs
 python3-opencv (Debian) and numpy.
 """

@@ -241,19 +241,35 @@ fn is_upload(request: &Request) -> bool {
     request.method() == Method::POST && request.uri().path().ends_with("/images")
 }
 
-/// Refuses a declared body over the limit before a byte of it is read.
+/// A detection import: a COCO file for a survey, or one photo's detections.
+fn is_import(request: &Request) -> bool {
+    matches!(*request.method(), Method::POST | Method::PUT)
+        && request.uri().path().ends_with("/detections")
+}
+
+/// The most bytes a request's body may hold (`limits` in the configuration): an upload of
+/// photos `max_request_bytes`, a detection import `max_import_bytes`, any other JSON body
+/// 2 MiB.
+fn body_limit(limits: &crate::config::Limits, request: &Request) -> u64 {
+    if is_upload(request) {
+        limits.max_request_bytes
+    } else if is_import(request) {
+        limits.max_import_bytes
+    } else {
+        JSON_BODY_LIMIT
+    }
+}
+
+/// Refuses a declared body over its limit before a byte of it is read. A body that declares
+/// no length (chunked) is cut at the limit while it is read: a JSON body then gets the same
+/// 413, and an upload's own checks bound every file of it.
 async fn refuse_oversized(State(state): State<AppState>, request: Request, next: Next) -> Response {
-    let limits = &state.queue.config.limits;
+    let limit = body_limit(&state.queue.config.limits, &request);
     let declared = request
         .headers()
         .get(header::CONTENT_LENGTH)
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.parse::<u64>().ok());
-    let limit = if is_upload(&request) {
-        limits.max_request_bytes
-    } else {
-        JSON_BODY_LIMIT
-    };
     if declared.is_some_and(|n| n > limit) {
         return ApiError::new(
             ErrorCode::PayloadTooLarge,
@@ -261,10 +277,19 @@ async fn refuse_oversized(State(state): State<AppState>, request: Request, next:
         )
         .into_response();
     }
+    if is_upload(&request) {
+        return next.run(request).await;
+    }
+    let request = request.map(|body| {
+        axum::body::Body::new(http_body_util::Limited::new(
+            body,
+            usize::try_from(limit).unwrap_or(usize::MAX),
+        ))
+    });
     next.run(request).await
 }
 
-/// JSON bodies are small; axum's default limit (2 MiB) applies to them.
+/// JSON bodies other than detection imports are small: 2 MiB.
 const JSON_BODY_LIMIT: u64 = 2 << 20;
 
 /// Every request has a deadline; uploads have their own, longer one.

@@ -1,4 +1,4 @@
-//! The house rules that cargo cannot check by itself (docs/layout.md). Inside each crate no two
+//! The rules of the code that cargo cannot check by itself (docs/architecture.md). Inside each crate no two
 //! modules use each other, directly or through others. A module may use its ancestors (a
 //! child reads its parent's shared types) and its descendants; any other path that leads back
 //! to where it started is a cycle. The crates themselves are acyclic because cargo refuses
