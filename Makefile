@@ -18,11 +18,12 @@ lint:
 	cargo clippy --locked --workspace --all-targets -- -D warnings
 
 # Every test binary runs (--no-fail-fast), so one failure does not hide the rest. The crash and
-# load suites hold one lock per binary, so their tests run one at a time; the load suite
-# measures behaviour under load, so it runs in a release build (ignored in the debug run).
+# load suites hold one lock per binary, so their tests run one at a time. The load suite checks
+# behaviour under load (no request fails), not speed, so it runs in the debug build with the
+# rest: the dependencies are optimised there too, and a release build of everything would
+# double the suite's compile time.
 test: lint
 	cargo test --locked --workspace --no-fail-fast
-	cargo test --locked --release --test load
 
 # A small simulated survey through the service on ./data; then `make run` and open /ui/.
 demo: build

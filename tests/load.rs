@@ -9,10 +9,6 @@ use common::*;
 use trestle_lab::bench::{load::LoadOptions, BenchOptions};
 
 #[test]
-#[cfg_attr(
-    debug_assertions,
-    ignore = "measures behaviour under load: make test runs it in release (cargo test --release --test load)"
-)]
 fn wrk_drives_the_read_endpoints_while_a_survey_processes() {
     let _suite = one_at_a_time();
     assert!(
