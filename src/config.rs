@@ -6,7 +6,7 @@ use figment::providers::{Env, Format, Serialized, Toml};
 use figment::Figment;
 use serde::{Deserialize, Serialize};
 use trestle_core::machine::cores;
-pub use trestle_vision::runtime::ExecutionProvider;
+pub use trestle_vision::onnx::ExecutionProvider;
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]

@@ -250,8 +250,8 @@ fn is_import(request: &Request) -> bool {
 /// The most bytes a request's body may hold (`limits` in the configuration): an upload of
 /// photos `max_request_bytes`, a detection import `max_import_bytes`, any other JSON body
 /// 2 MiB.
-fn body_limit(limits: &crate::config::Limits, request: &Request) -> u64 {
-    if is_upload(request) {
+fn body_limit(limits: &crate::config::Limits, request: &Request, upload: bool) -> u64 {
+    if upload {
         limits.max_request_bytes
     } else if is_import(request) {
         limits.max_import_bytes
@@ -264,7 +264,8 @@ fn body_limit(limits: &crate::config::Limits, request: &Request) -> u64 {
 /// no length (chunked) is cut at the limit while it is read: a JSON body then gets the same
 /// 413, and an upload's own checks bound every file of it.
 async fn refuse_oversized(State(state): State<AppState>, request: Request, next: Next) -> Response {
-    let limit = body_limit(&state.queue.config.limits, &request);
+    let upload = is_upload(&request);
+    let limit = body_limit(&state.queue.config.limits, &request, upload);
     let declared = request
         .headers()
         .get(header::CONTENT_LENGTH)
@@ -277,7 +278,7 @@ async fn refuse_oversized(State(state): State<AppState>, request: Request, next:
         )
         .into_response();
     }
-    if is_upload(&request) {
+    if upload {
         return next.run(request).await;
     }
     let request = request.map(|body| {

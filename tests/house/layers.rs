@@ -141,20 +141,17 @@ fn cycles(root: &Path) -> Vec<String> {
             }
             frontier = next;
         }
-        if let Some(mut m) = back {
-            let mut way = vec![start.clone(), m.clone()];
+        if let Some(last) = back {
+            // Walked back from the last module before `start`: every module found on the way
+            // was reached from the one before it, the first from `start` itself.
+            let mut way = vec![start.clone()];
+            let mut m = last;
             while &m != start {
-                match previous.get(&m) {
-                    Some(p) if p != start => {
-                        m = p.clone();
-                        way.push(m.clone());
-                    }
-                    _ => break,
-                }
+                way.push(m.clone());
+                m = previous.get(&m).unwrap_or(start).clone();
             }
             way.push(start.clone());
             way.reverse();
-            way.dedup();
             reported.extend(way.iter().cloned());
             let name = |m: &Vec<String>| {
                 if m.is_empty() {

@@ -21,16 +21,6 @@ pub enum TaskKind {
 }
 
 impl TaskKind {
-    pub const ALL: [TaskKind; 7] = [
-        TaskKind::Ingest,
-        TaskKind::Detect,
-        TaskKind::Index,
-        TaskKind::Match,
-        TaskKind::MatchPairs,
-        TaskKind::Chains,
-        TaskKind::Purge,
-    ];
-
     /// The name it is stored and reported by.
     pub fn as_str(self) -> &'static str {
         match self {
@@ -42,10 +32,6 @@ impl TaskKind {
             TaskKind::Chains => "chains",
             TaskKind::Purge => "purge",
         }
-    }
-
-    pub fn parse(name: &str) -> Option<Self> {
-        Self::ALL.into_iter().find(|k| k.as_str() == name)
     }
 
     /// Higher runs first: deletions free storage before anything else, a new upload is
@@ -60,24 +46,5 @@ impl TaskKind {
             TaskKind::MatchPairs => 4,
             TaskKind::Chains => 0,
         }
-    }
-}
-
-impl std::fmt::Display for TaskKind {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn every_kind_parses_back_from_its_name() {
-        for kind in TaskKind::ALL {
-            assert_eq!(TaskKind::parse(kind.as_str()), Some(kind));
-        }
-        assert_eq!(TaskKind::parse("unknown"), None);
     }
 }

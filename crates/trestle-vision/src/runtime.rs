@@ -6,8 +6,7 @@ use std::path::Path;
 use serde::Serialize;
 
 use crate::manifest::{read_manifest, sha256_file, ModelEntry};
-pub use crate::onnx::ExecutionProvider;
-use crate::onnx::{environment, init_onnxruntime, open_session, ProviderInUse};
+use crate::onnx::{environment, init_onnxruntime, open_session, ExecutionProvider, ProviderInUse};
 
 /// Whether quantized models are replaced by their full-precision references unless configured
 /// otherwise (`detection.full_precision`): on CPUs without VNNI or AMX the INT8 crack model is
