@@ -147,37 +147,16 @@ impl IntoResponse for ApiError {
     }
 }
 
-impl From<sqlx::Error> for ApiError {
-    fn from(err: sqlx::Error) -> Self {
-        if let sqlx::Error::Database(db) = &err {
-            let msg = db.message();
-            if msg.contains("database or disk is full") {
-                return ApiError::new(
-                    ErrorCode::InsufficientStorage,
-                    "the server is out of storage",
-                );
-            }
-        }
-        ApiError::internal(err)
-    }
-}
-
 impl From<crate::store::StoreError> for ApiError {
     fn from(err: crate::store::StoreError) -> Self {
-        use crate::store::StoreError;
         match err {
-            StoreError::Sql(e) => e.into(),
-            StoreError::Io(e) if is_storage_full(&e) => ApiError::new(
+            crate::store::StoreError::Full(_) => ApiError::new(
                 ErrorCode::InsufficientStorage,
                 "the server is out of storage",
             ),
             other => ApiError::internal(other),
         }
     }
-}
-
-pub fn is_storage_full(err: &std::io::Error) -> bool {
-    err.raw_os_error() == Some(28) || err.kind() == std::io::ErrorKind::StorageFull
 }
 
 pub type ApiResult<T> = Result<T, ApiError>;

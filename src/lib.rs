@@ -22,8 +22,8 @@ use crate::api::auth::{generate_key, hash_key, key_prefix, RateLimiter, Scope};
 use crate::api::AppState;
 use crate::config::Config;
 use crate::jobs::{CpuPool, Queue, Workers};
-use crate::store::blobs::BlobStore;
-use crate::store::{begin_write, keys, tasks};
+use crate::store::blobs::LocalFolder;
+use crate::store::{keys, tasks};
 
 /// A started service: state for the router, and the workers behind it.
 pub struct Service {
@@ -38,8 +38,8 @@ impl Service {
     pub async fn start(config: Config) -> anyhow::Result<Self> {
         let config = Arc::new(config);
         std::fs::create_dir_all(&config.data_dir)?;
-        let pool = store::open(&config.db_path()).await?;
-        let blobs = BlobStore::open(&config.data_dir).await?;
+        let db = store::Db::open(&config.db_path()).await?;
+        let blobs = Arc::new(LocalFolder::open(&config.data_dir).await?);
         let runtime_dir = config.models.dir.clone();
         let library = config.models.onnxruntime.clone();
         let options = config.detection.load_options(config.queue.cpu_threads);
@@ -48,7 +48,7 @@ impl Service {
         })
         .await?;
         let queue = Queue {
-            pool: pool.clone(),
+            db: db.clone(),
             blobs,
             cpu: CpuPool::new(config.queue.cpu_threads),
             config: config.clone(),
@@ -59,7 +59,7 @@ impl Service {
 
         // Nothing else runs yet: every `processing` task was orphaned by the last exit, and
         // every file no row names is left over from an interrupted upload or deletion.
-        let requeued = tasks::recover(&pool, true).await?;
+        let requeued = tasks::recover(&db, true).await?;
         if requeued > 0 {
             tracing::warn!(
                 tasks = requeued,
@@ -110,8 +110,8 @@ impl Service {
 
 /// On the first start, creates an admin key (scope `*`) and writes it to `<data-dir>/admin.key` (mode 0600).
 async fn ensure_admin_key(queue: &Queue) -> anyhow::Result<Option<String>> {
-    let mut tx = begin_write(&queue.pool).await?;
-    if keys::count(&mut *tx).await? > 0 {
+    let mut tx = queue.db.write().await?;
+    if keys::count(&mut tx).await? > 0 {
         return Ok(None);
     }
     let secret = generate_key();

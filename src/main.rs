@@ -102,7 +102,7 @@ async fn serve(config: Config) -> anyhow::Result<()> {
         })
         .await?;
     service.workers.shutdown().await;
-    service.state.queue.pool.close().await;
+    service.state.queue.db.close().await;
     tracing::info!("stopped");
     Ok(())
 }

@@ -2,13 +2,11 @@
 //! ones into the blob store, then insert images and their ingest tasks in one transaction.
 //! An upload is all-or-nothing: one bad file refuses the whole request and stores nothing.
 
-use std::path::PathBuf;
-
 use crate::jobs::{CpuPool, Queue, TaskKind};
 use crate::store::blobs::WrittenBlob;
 use crate::store::images::{self, Image, NewImage};
 use crate::store::surveys::Survey;
-use crate::store::{begin_write, tasks, StoreError};
+use crate::store::{tasks, StoreError};
 use trestle_vision::decode::{self, DecodeError, Format};
 
 /// One uploaded file, written and hashed, not yet accepted.
@@ -52,24 +50,6 @@ pub enum IntakeError {
     Store(#[from] StoreError),
 }
 
-impl From<sqlx::Error> for IntakeError {
-    fn from(e: sqlx::Error) -> Self {
-        IntakeError::Store(StoreError::Sql(e))
-    }
-}
-
-/// Removes the upload's temp files on every path out, a dropped request included.
-#[derive(Default)]
-pub struct TempFiles(pub Vec<PathBuf>);
-
-impl Drop for TempFiles {
-    fn drop(&mut self) {
-        for path in &self.0 {
-            let _ = std::fs::remove_file(path);
-        }
-    }
-}
-
 /// The checks every file passes before it is stored: type by magic bytes, the name agrees
 /// with it, the header's pixel count is under the cap, and the whole image decodes.
 fn check(
@@ -84,7 +64,7 @@ fn check(
     if !decode::extension_agrees(file_name, format) {
         return Err(Rejection::NameMismatch(format));
     }
-    let image = decode::decode(&blob.path, format, max_pixels).map_err(|e| match e {
+    let image = decode::decode(&blob.spool, format, max_pixels).map_err(|e| match e {
         DecodeError::TooLarge {
             width,
             height,
@@ -116,7 +96,7 @@ pub async fn accept(
         let (verdict, name, blob) = cpu
             .run(move || (check(&name, &blob, max_pixels), name, blob))
             .await
-            .map_err(|e| StoreError::Io(std::io::Error::other(e)))?;
+            .map_err(|e| StoreError::Other(format!("upload check: {e}")))?;
         match verdict {
             Ok((format, w, h)) => checked.push((name, blob, format, w, h)),
             Err(reason) => {
@@ -134,11 +114,11 @@ pub async fn accept(
 
     let _uploading = queue.blobs.upload_guard().await;
     for (_, blob, ..) in &checked {
-        queue.blobs.persist(blob).await.map_err(StoreError::Io)?;
+        queue.blobs.persist(blob).await.map_err(StoreError::from)?;
     }
     crate::failpoint::hit(crate::failpoint::BLOB_AFTER_RENAME)
-        .map_err(|e| StoreError::Io(e.into()))?;
-    let mut tx = begin_write(&queue.pool).await?;
+        .map_err(|e| StoreError::from(std::io::Error::from(e)))?;
+    let mut tx = queue.db.write().await?;
     let mut accepted = Vec::with_capacity(checked.len());
     for (file_name, blob, format, width, height) in checked {
         if let Some(image) = images::find_by_hash(&mut tx, survey.asset_id, &blob.sha256).await? {

@@ -105,8 +105,7 @@ async fn pending(
     asset: i64,
     matching: &trestle::config::MatchingConfig,
 ) -> Vec<(i64, i64)> {
-    let pool = &app.service.state.queue.pool;
-    let mut tx = trestle::store::begin_write(pool).await.unwrap();
+    let mut tx = app.service.state.queue.db.write().await.unwrap();
     trestle::jobs::chains::pending_pairs(&mut tx, asset, matching)
         .await
         .unwrap()
@@ -345,8 +344,7 @@ async fn retrieval_reaches_further_for_photos_that_verified_nothing() {
         ..off.service.state.queue.config.matching.clone()
     };
     assert!(!pending(&off, asset, &reaching).await.is_empty());
-    let pool = &off.service.state.queue.pool;
-    let mut tx = trestle::store::begin_write(pool).await.unwrap();
+    let mut tx = off.service.state.queue.db.write().await.unwrap();
     enqueue(
         &off,
         &mut tx,
@@ -474,8 +472,7 @@ async fn pairs_already_queued_are_not_asked_again_and_count_against_the_budget()
         .collect();
     assert_eq!(others.len(), 4, "photos {photos:?}");
     let (asked_c, asked_a) = candidates[0];
-    let pool = &app.service.state.queue.pool;
-    let mut tx = trestle::store::begin_write(pool).await.unwrap();
+    let mut tx = app.service.state.queue.db.write().await.unwrap();
     for (photo, with) in [(asked_c, vec![asked_a]), (first, others)] {
         let payload = serde_json::json!({ "pairs": with });
         enqueue(
@@ -508,7 +505,7 @@ async fn pairs_already_queued_are_not_asked_again_and_count_against_the_budget()
 async fn a_failed_pair_is_matched_again_once_predicted_and_a_last_time_on_the_quiet_asset() {
     let app = TestApp::start().await;
     let (asset, _, _sim) = simulated_asset(&app, 8, 5).await;
-    let pool = &app.service.state.queue.pool;
+    let pool = app.service.state.queue.db.sqlite();
     // A verified pair the closure would predict worth matching, were it not verified: through
     // a verified partner in common, homographies on both sides.
     let edges = trestle::jobs::chains::verified_edges(pool, asset)
@@ -567,9 +564,9 @@ async fn a_failed_pair_is_matched_again_once_predicted_and_a_last_time_on_the_qu
     // Failed under a prediction already: not asked again, until the asset is quiet and nothing
     // else is pending; then it has a last try (and after that, none).
     let last = |app: &TestApp, matching: trestle::config::MatchingConfig| {
-        let pool = app.service.state.queue.pool.clone();
+        let db = app.service.state.queue.db.clone();
         async move {
-            let mut tx = trestle::store::begin_write(&pool).await.unwrap();
+            let mut tx = db.write().await.unwrap();
             trestle::jobs::chains::last_tries(&mut tx, asset, &matching)
                 .await
                 .unwrap()
@@ -591,7 +588,7 @@ async fn a_failed_pair_is_matched_again_once_predicted_and_a_last_time_on_the_qu
     assert!(pending(&app, asset, &cfg).await.contains(&(a, b)));
     assert!(!pending(&app, asset, &off).await.contains(&(a, b)));
     // The chains task asks for it; matched again it verifies, and is not asked for again.
-    let mut tx = trestle::store::begin_write(pool).await.unwrap();
+    let mut tx = app.service.state.queue.db.write().await.unwrap();
     enqueue(
         &app,
         &mut tx,

@@ -87,7 +87,8 @@ async fn upload_until_killed(
 }
 
 async fn count_processing(db: &Path) -> i64 {
-    let pool = trestle::store::open(db).await.unwrap();
+    let db = trestle::store::Db::open(db).await.unwrap();
+    let pool = db.sqlite().clone();
     let n = sqlx::query_scalar("SELECT COUNT(*) FROM tasks WHERE status = 'processing'")
         .fetch_one(&pool)
         .await
@@ -245,11 +246,11 @@ fn kill_nine_while_uploading_loses_nothing_acknowledged() {
     // The database is sound, the index holds exactly the stored photos, and every file on disk
     // belongs to a row.
     let (integrity, hashes, indexed, images) = rt.block_on(async {
-        let pool = trestle::store::open(&db).await.unwrap();
-        let integrity = trestle::store::integrity_check(&pool).await.unwrap();
-        let hashes = trestle::store::images::all_hashes(&pool).await.unwrap();
+        let db = trestle::store::Db::open(&db).await.unwrap();
+        let integrity = db.integrity_check().await.unwrap();
+        let hashes = trestle::store::images::all_hashes(&db).await.unwrap();
         let ids = |sql: &'static str| {
-            let pool = pool.clone();
+            let pool = db.sqlite().clone();
             async move {
                 let mut v: Vec<i64> = sqlx::query_scalar(sql).fetch_all(&pool).await.unwrap();
                 v.sort_unstable();

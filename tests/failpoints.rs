@@ -24,16 +24,19 @@ fn with(failpoints: &str) -> Vec<(&str, &str)> {
 }
 
 async fn scalar(db: &Path, sql: &str) -> i64 {
-    let pool = trestle::store::open(db).await.unwrap();
-    let n = sqlx::query_scalar(sql).fetch_one(&pool).await.unwrap();
-    pool.close().await;
+    let db = trestle::store::Db::open(db).await.unwrap();
+    let n = sqlx::query_scalar(sql)
+        .fetch_one(db.sqlite())
+        .await
+        .unwrap();
+    db.close().await;
     n
 }
 
 async fn integrity(db: &Path) -> String {
-    let pool = trestle::store::open(db).await.unwrap();
-    let ok = trestle::store::integrity_check(&pool).await.unwrap();
-    pool.close().await;
+    let db = trestle::store::Db::open(db).await.unwrap();
+    let ok = db.integrity_check().await.unwrap();
+    db.close().await;
     ok
 }
 

@@ -14,7 +14,7 @@ use super::AppState;
 use crate::error::{ApiError, ApiResult, ErrorCode};
 use crate::jobs::purge::PurgePayload;
 use crate::jobs::TaskKind;
-use crate::store::{assets, begin_write, images, tasks};
+use crate::store::{assets, images, tasks};
 
 #[derive(Debug, Serialize, ToSchema)]
 pub struct Asset {
@@ -97,7 +97,7 @@ fn not_found(id: i64) -> ApiError {
 /// The asset, if it exists and the caller may see it.
 pub async fn visible(state: &AppState, caller: &Caller, id: i64) -> ApiResult<assets::Asset> {
     caller.check_asset(id, not_found(id))?;
-    assets::get(&state.queue.pool, id)
+    assets::get(&state.queue.db, id)
         .await?
         .ok_or_else(|| not_found(id))
 }
@@ -122,7 +122,7 @@ pub async fn create_asset(
         .as_deref()
         .map(|d| text("description", d, DESCRIPTION_MAX))
         .transpose()?;
-    let mut tx = begin_write(&state.queue.pool).await?;
+    let mut tx = state.queue.db.write().await?;
     let asset = assets::create(&mut tx, &name, description.as_deref()).await?;
     tx.commit().await?;
     Ok((StatusCode::CREATED, Json(asset.into())))
@@ -137,7 +137,7 @@ pub async fn list_assets(
     ApiQuery(query): ApiQuery<PageQuery>,
 ) -> ApiResult<Json<AssetList>> {
     let page = query.page()?;
-    let (rows, total) = assets::list(&state.queue.pool, caller.allowed_assets(), page).await?;
+    let (rows, total) = assets::list(&state.queue.db, caller.allowed_assets(), page).await?;
     Ok(Json(AssetList::new(
         rows.into_iter().map(Into::into).collect(),
         total,
@@ -178,7 +178,7 @@ pub async fn update_asset(
         Some(None) => Some(None),
         Some(Some(d)) => Some(Some(text("description", d, DESCRIPTION_MAX)?)),
     };
-    let mut tx = begin_write(&state.queue.pool).await?;
+    let mut tx = state.queue.db.write().await?;
     let asset = assets::update(
         &mut tx,
         id,
@@ -201,7 +201,7 @@ pub async fn delete_asset(
     ApiPath(id): ApiPath<i64>,
 ) -> ApiResult<(StatusCode, Json<TaskSummary>)> {
     caller.check_asset(id, not_found(id))?;
-    let mut tx = begin_write(&state.queue.pool).await?;
+    let mut tx = state.queue.db.write().await?;
     tasks::cancel_owned(&mut tx, tasks::Owner::Asset(id)).await?;
     let hashes = assets::delete(&mut tx, id)
         .await?
@@ -235,8 +235,8 @@ pub async fn asset_progress(
     ApiPath(id): ApiPath<i64>,
 ) -> ApiResult<Json<Progress>> {
     visible(&state, &caller, id).await?;
-    let p = images::progress(&state.queue.pool, id).await?;
-    let pending = tasks::unfinished(&state.queue.pool, Some(id)).await?;
+    let p = images::progress(&state.queue.db, id).await?;
+    let pending = tasks::unfinished(&state.queue.db, Some(id)).await?;
     Ok(Json(Progress {
         asset_id: id,
         images_total: p.images_total,

@@ -147,7 +147,7 @@ async fn authenticate(parts: &Parts, state: &AppState) -> ApiResult<Caller> {
             )
         })?;
     let invalid = || ApiError::new(ErrorCode::InvalidApiKey, "the API key is not valid");
-    let key = keys::find_by_hash(&state.queue.pool, &hash_key(token))
+    let key = keys::find_by_hash(&state.queue.db, &hash_key(token))
         .await?
         .ok_or_else(invalid)?;
     if key.revoked_at.is_some() {

@@ -132,7 +132,7 @@ pub(super) struct AssetResults {
 
 impl AssetResults {
     pub(super) async fn load(state: &AppState, asset_id: i64) -> ApiResult<Self> {
-        let pool = &state.queue.pool;
+        let pool = &state.queue.db;
         let (survey_rows, _) = surveys::list(
             pool,
             asset_id,
@@ -304,7 +304,7 @@ pub(super) async fn visible_chain(
     caller: &super::auth::Caller,
     id: i64,
 ) -> ApiResult<chains::Chain> {
-    let chain = chains::get(&state.queue.pool, id)
+    let chain = chains::get(&state.queue.db, id)
         .await?
         .ok_or_else(|| chain_not_found(id))?;
     caller.check_asset(chain.asset_id, chain_not_found(id))?;
@@ -328,8 +328,8 @@ pub async fn list_overlaps(
     .page()?;
     visible(&state, &caller, asset_id).await?;
     let verified = q.verified.unwrap_or(false);
-    let rows = matches::overlaps(&state.queue.pool, asset_id, verified, page).await?;
-    let total = matches::count_overlaps(&state.queue.pool, asset_id, verified).await?;
+    let rows = matches::overlaps(&state.queue.db, asset_id, verified, page).await?;
+    let total = matches::count_overlaps(&state.queue.db, asset_id, verified).await?;
     let items = rows
         .into_iter()
         .map(|o| Overlap {
@@ -357,7 +357,7 @@ pub async fn list_matches(
     ApiPath(asset_id): ApiPath<i64>,
 ) -> ApiResult<Json<DefectMatchList>> {
     visible(&state, &caller, asset_id).await?;
-    let items: Vec<DefectMatch> = matches::defect_matches(&state.queue.pool, asset_id)
+    let items: Vec<DefectMatch> = matches::defect_matches(&state.queue.db, asset_id)
         .await?
         .into_iter()
         .map(|m| DefectMatch {
@@ -385,7 +385,7 @@ pub async fn export_asset(
     ApiPath(asset_id): ApiPath<i64>,
 ) -> ApiResult<Json<CocoFile>> {
     visible(&state, &caller, asset_id).await?;
-    let pool = &state.queue.pool;
+    let pool = &state.queue.db;
     let results = AssetResults::load(&state, asset_id).await?;
     let chain_of: HashMap<i64, i64> = results
         .members

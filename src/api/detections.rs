@@ -18,7 +18,7 @@ use crate::error::{ApiError, ApiResult, ErrorCode};
 use crate::jobs::TaskKind;
 use crate::store::detections::{self, NewDetection};
 use crate::store::images::{self, Image};
-use crate::store::{begin_write, chains, tasks, Tx};
+use crate::store::{chains, tasks, Tx};
 use trestle_core::coco::{CocoFile, Mask, Segmentation};
 
 /// One detection with its COCO RLE mask.
@@ -234,7 +234,7 @@ pub async fn import_survey_detections(
 ) -> ApiResult<(StatusCode, Json<ImportResult>)> {
     let survey = visible_survey(&state, &caller, survey_id).await?;
     external_only(&survey)?;
-    let survey_photos = images::for_survey(&state.queue.pool, survey_id).await?;
+    let survey_photos = images::for_survey(&state.queue.db, survey_id).await?;
     // Uploaded names are base names already (`clean_file_name`); two photos may share one.
     let mut by_name: HashMap<&str, Vec<&Image>> = HashMap::new();
     for i in &survey_photos {
@@ -313,7 +313,7 @@ pub async fn import_survey_detections(
                 .push(d);
         }
     }
-    let mut tx = begin_write(&state.queue.pool).await?;
+    let mut tx = state.queue.db.write().await?;
     let mut summaries = Vec::new();
     let mut count = 0;
     for (photo, dets) in by_image.values() {
@@ -366,7 +366,7 @@ pub async fn put_image_detections(
             new.push(d);
         }
     }
-    let mut tx = begin_write(&state.queue.pool).await?;
+    let mut tx = state.queue.db.write().await?;
     let task = store(&state, &mut tx, &image, &new).await?;
     tx.commit().await?;
     state.queue.wake_workers();
@@ -383,8 +383,8 @@ pub async fn list_image_detections(
     ApiPath(image_id): ApiPath<i64>,
 ) -> ApiResult<Json<DetectionList>> {
     let image = visible_image(&state, &caller, image_id).await?;
-    let chain_of = chains::memberships(&state.queue.pool, image.asset_id).await?;
-    let items: Vec<Detection> = detections::for_image(&state.queue.pool, image_id)
+    let chain_of = chains::memberships(&state.queue.db, image.asset_id).await?;
+    let items: Vec<Detection> = detections::for_image(&state.queue.db, image_id)
         .await?
         .into_iter()
         .map(|d| {

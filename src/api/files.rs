@@ -12,9 +12,12 @@ use super::extract::ApiPath;
 use super::AppState;
 use crate::error::{ApiError, ApiResult, ErrorCode};
 use crate::jobs::ingest::THUMBNAIL_SIDE;
+use crate::store::blobs::{Blob, BlobStore};
 
-pub(super) async fn send_file(
-    path: &std::path::Path,
+/// Sends a stored blob, or 304 when the client holds it (If-None-Match).
+pub(super) async fn send_blob(
+    blobs: &dyn BlobStore,
+    blob: Blob<'_>,
     content_type: &str,
     etag: &str,
     headers: &HeaderMap,
@@ -28,11 +31,13 @@ pub(super) async fn send_file(
     {
         return Ok((StatusCode::NOT_MODIFIED, [(header::ETAG, etag)]).into_response());
     }
-    let file = tokio::fs::File::open(path)
+    let reading = blobs
+        .read(blob)
         .await
-        .map_err(ApiError::internal)?;
-    let len = file.metadata().await.map_err(ApiError::internal)?.len();
-    let mut response = Body::from_stream(tokio_util::io::ReaderStream::new(file)).into_response();
+        .map_err(ApiError::internal)?
+        .ok_or_else(|| ApiError::internal(format!("{blob:?} is not stored")))?;
+    let len = reading.len;
+    let mut response = Body::from_stream(reading.chunks).into_response();
     let h = response.headers_mut();
     h.insert(
         header::CONTENT_TYPE,
@@ -66,7 +71,6 @@ pub async fn get_image_file(
     headers: HeaderMap,
 ) -> ApiResult<Response> {
     let image = visible_image(&state, &caller, id).await?;
-    let path = state.queue.blobs.path(&image.sha256);
     let ascii: String = image
         .file_name
         .chars()
@@ -79,8 +83,9 @@ pub async fn get_image_file(
         })
         .collect();
     let disposition = format!("attachment; filename=\"{ascii}\"");
-    send_file(
-        &path,
+    send_blob(
+        state.queue.blobs.as_ref(),
+        Blob::Photo(&image.sha256),
         &image.content_type,
         &image.sha256,
         &headers,
@@ -100,26 +105,29 @@ pub async fn get_image_thumbnail(
     headers: HeaderMap,
 ) -> ApiResult<Response> {
     let image = visible_image(&state, &caller, id).await?;
-    let blobs = &state.queue.blobs;
-    let path = blobs.thumbnail_path(&image.sha256);
-    if !tokio::fs::try_exists(&path).await.unwrap_or(false) {
+    let blobs = state.queue.blobs.as_ref();
+    let thumbnail = Blob::Thumbnail(&image.sha256);
+    if !blobs.exists(thumbnail).await.unwrap_or(false) {
         // Not ingested yet: make it now rather than make the viewer wait.
-        let source = blobs.path(&image.sha256);
+        let source = blobs
+            .local_file(Blob::Photo(&image.sha256))
+            .await
+            .map_err(io_error)?;
         let max_pixels = state.queue.config.limits.max_pixels;
         let jpeg = state
             .queue
             .cpu
-            .run(move || crate::jobs::ingest::make_thumbnail(&source, max_pixels, THUMBNAIL_SIDE))
+            .run(move || {
+                crate::jobs::ingest::make_thumbnail(source.path(), max_pixels, THUMBNAIL_SIDE)
+            })
             .await
             .map_err(ApiError::internal)?
             .map_err(|e| ApiError::new(ErrorCode::UndecodableImage, e.to_string()))?;
-        blobs
-            .write_thumbnail(&image.sha256, &jpeg)
-            .await
-            .map_err(io_error)?;
+        blobs.put(thumbnail, jpeg).await.map_err(io_error)?;
     }
-    send_file(
-        &path,
+    send_blob(
+        blobs,
+        thumbnail,
         "image/jpeg",
         &format!("{}-t{THUMBNAIL_SIDE}", image.sha256),
         &headers,

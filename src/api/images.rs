@@ -15,9 +15,9 @@ use super::dto::{list_type, ts, ts_opt, PageQuery, TaskSummary};
 use super::extract::{ApiPath, ApiQuery};
 use super::surveys::visible_survey;
 use super::AppState;
-use crate::error::{is_storage_full, ApiError, ApiResult, ErrorCode};
-use crate::store::{begin_write, images, tasks};
-use crate::upload::{self, Incoming, IntakeError, Outcome, Rejection, TempFiles};
+use crate::error::{ApiError, ApiResult, ErrorCode};
+use crate::store::{images, is_storage_full, tasks};
+use crate::upload::{self, Incoming, IntakeError, Outcome, Rejection};
 
 #[derive(Debug, Serialize, ToSchema)]
 pub struct Gps {
@@ -166,7 +166,7 @@ fn not_found(id: i64) -> ApiError {
 
 /// The image, if it exists and the caller may see its asset.
 pub async fn visible_image(state: &AppState, caller: &Caller, id: i64) -> ApiResult<images::Image> {
-    let image = images::get(&state.queue.pool, id)
+    let image = images::get(&state.queue.db, id)
         .await?
         .ok_or_else(|| not_found(id))?;
     caller.check_asset(image.asset_id, not_found(id))?;
@@ -297,7 +297,7 @@ pub async fn upload_images(
         )
     })?;
     let limits = &state.queue.config.limits;
-    let free = state.queue.blobs.free_bytes().map_err(io_error)?;
+    let free = state.queue.blobs.spool_free_bytes().map_err(io_error)?;
     let declared = content_length.unwrap_or(0);
     if free < limits.min_free_disk_bytes.saturating_add(declared) {
         return Err(ApiError::new(
@@ -310,7 +310,6 @@ pub async fn upload_images(
         )
         .retry_after(300));
     }
-    let mut temps = TempFiles::default();
     let mut incoming = Vec::new();
     while let Some(mut field) = multipart.next_field().await.map_err(multipart_error)? {
         if field.name() != Some("file") {
@@ -330,7 +329,6 @@ pub async fn upload_images(
         }
         let file_name = clean_file_name(field.file_name());
         let mut blob = state.queue.blobs.begin().await.map_err(io_error)?;
-        temps.0.push(blob.path.clone());
         while let Some(chunk) = field.chunk().await.map_err(multipart_error)? {
             if blob.size + chunk.len() as u64 > limits.max_file_bytes {
                 return Err(ApiError::new(
@@ -358,7 +356,6 @@ pub async fn upload_images(
     let accepted = upload::accept(&state.queue, &state.requests, &survey, incoming)
         .await
         .map_err(|e| intake_error(e, limits))?;
-    drop(temps);
     let created = accepted
         .iter()
         .filter(|a| a.outcome == Outcome::Created)
@@ -399,8 +396,8 @@ pub async fn list_images(
 ) -> ApiResult<Json<ImageList>> {
     let page = query.page()?;
     visible_survey(&state, &caller, survey_id).await?;
-    let (rows, total) = images::list_by_survey(&state.queue.pool, survey_id, page).await?;
-    let defects = crate::store::detections::defects_per_image(&state.queue.pool, survey_id).await?;
+    let (rows, total) = images::list_by_survey(&state.queue.db, survey_id, page).await?;
+    let defects = crate::store::detections::defects_per_image(&state.queue.db, survey_id).await?;
     Ok(Json(ImageList::new(
         rows.into_iter()
             .map(|i| {
@@ -438,7 +435,7 @@ pub async fn delete_image(
     ApiPath(id): ApiPath<i64>,
 ) -> ApiResult<(StatusCode, Json<TaskSummary>)> {
     let image = visible_image(&state, &caller, id).await?;
-    let mut tx = begin_write(&state.queue.pool).await?;
+    let mut tx = state.queue.db.write().await?;
     tasks::cancel_owned(&mut tx, tasks::Owner::Image(id)).await?;
     let sha = images::delete(&mut tx, id)
         .await?

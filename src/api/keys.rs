@@ -12,7 +12,7 @@ use super::dto::{text, ts, ts_opt};
 use super::extract::{ApiJson, ApiPath};
 use super::AppState;
 use crate::error::{ApiError, ApiResult, ErrorCode};
-use crate::store::{assets, begin_write, keys, now_ms};
+use crate::store::{assets, keys, now_ms};
 
 #[derive(Debug, Serialize, ToSchema)]
 pub struct ApiKey {
@@ -140,7 +140,7 @@ pub async fn create_key(
             ids.sort_unstable();
             ids.dedup();
             for id in &ids {
-                if !caller.can_see(*id) || assets::get(&state.queue.pool, *id).await?.is_none() {
+                if !caller.can_see(*id) || assets::get(&state.queue.db, *id).await?.is_none() {
                     return Err(ApiError::new(
                         ErrorCode::AssetNotFound,
                         format!("asset {id} does not exist"),
@@ -153,7 +153,7 @@ pub async fn create_key(
     };
     let secret = generate_key();
     let scopes: Vec<String> = body.scopes.iter().map(|s| s.as_str().to_string()).collect();
-    let mut tx = begin_write(&state.queue.pool).await?;
+    let mut tx = state.queue.db.write().await?;
     let key = keys::create(
         &mut tx,
         &keys::NewKey {
@@ -183,7 +183,7 @@ pub async fn list_keys(
     State(state): State<AppState>,
     Authorized(caller, _): Authorized<scope::KeysAdmin>,
 ) -> ApiResult<Json<KeyList>> {
-    let items: Vec<ApiKey> = keys::list(&state.queue.pool)
+    let items: Vec<ApiKey> = keys::list(&state.queue.db)
         .await?
         .into_iter()
         .filter(|k| manages(&caller, k))
@@ -204,13 +204,13 @@ pub async fn delete_key(
     Authorized(caller, _): Authorized<scope::KeysAdmin>,
     ApiPath(id): ApiPath<i64>,
 ) -> ApiResult<StatusCode> {
-    let key = keys::get(&state.queue.pool, id)
+    let key = keys::get(&state.queue.db, id)
         .await?
         .ok_or_else(|| not_found(id))?;
     if !manages(&caller, &key) {
         return Err(not_found(id));
     }
-    let mut tx = begin_write(&state.queue.pool).await?;
+    let mut tx = state.queue.db.write().await?;
     keys::revoke(&mut tx, id).await?;
     tx.commit().await?;
     Ok(StatusCode::NO_CONTENT)

@@ -18,11 +18,12 @@ use super::assets::visible;
 use super::auth::{scope, Authorized};
 use super::chains::{chain_not_found, visible_chain, AssetResults};
 use super::extract::{ApiPath, ApiQuery};
-use super::files::send_file;
-use super::images::visible_image;
+use super::files::send_blob;
+use super::images::{io_error, visible_image};
 use super::AppState;
 use crate::error::{ApiError, ApiResult, ErrorCode};
 use crate::render::{self, Cell, Drawn, Encoding, Link};
+use crate::store::blobs::{Blob, LocalFile};
 use crate::store::{chains, detections, images, matches};
 use trestle_core::coco::Mask;
 use trestle_vision::geometry::{inverse, Mat3};
@@ -65,25 +66,39 @@ fn key(parts: &[String]) -> String {
     hex::encode(h.finalize())
 }
 
-/// Serves the cached picture for `key`, drawing it first if needed.
+/// Serves the cached picture for `key`, drawing it first if needed from `photos` (by
+/// content hash), which `draw` gets as files on this machine, in the same order; they are
+/// fetched from the blob store only when the picture is not cached.
 async fn picture(
     state: &AppState,
     headers: &HeaderMap,
     key: String,
     encoding: Encoding,
-    draw: impl FnOnce() -> Result<opencv::core::Mat, render::RenderError> + Send + 'static,
+    photos: Vec<String>,
+    draw: impl FnOnce(Vec<LocalFile>) -> Result<opencv::core::Mat, render::RenderError> + Send + 'static,
 ) -> ApiResult<Response> {
-    let blobs = &state.queue.blobs;
-    let ext = encoding.extension();
-    let path = blobs.render_path(&key, ext);
+    let blobs = state.queue.blobs.as_ref();
+    let cached = Blob::Picture {
+        key: &key,
+        extension: encoding.extension(),
+    };
     let etag = format!("render-{key}");
-    if tokio::fs::try_exists(&path).await.unwrap_or(false) {
-        return send_file(&path, encoding.mime(), &etag, headers, &[]).await;
+    if blobs.exists(cached).await.unwrap_or(false) {
+        return send_blob(blobs, cached, encoding.mime(), &etag, headers, &[]).await;
+    }
+    let mut files = Vec::with_capacity(photos.len());
+    for sha256 in &photos {
+        files.push(
+            blobs
+                .local_file(Blob::Photo(sha256))
+                .await
+                .map_err(io_error)?,
+        );
     }
     let limits = &state.queue.config.limits;
     let deadline = Duration::from_secs(limits.render_timeout_secs);
     let job = state.requests.run(move || {
-        let picture = draw()?;
+        let picture = draw(files)?;
         render::encode(&picture, encoding)
     });
     let bytes = match tokio::time::timeout(deadline, job).await {
@@ -102,18 +117,15 @@ async fn picture(
             other => ApiError::internal(other),
         })?,
     };
-    let path = blobs
-        .write_render(&key, ext, &bytes)
-        .await
-        .map_err(ApiError::internal)?;
+    blobs.put(cached, bytes).await.map_err(io_error)?;
     let budget = limits.render_cache_bytes;
-    let cache = blobs.clone();
+    let cache = state.queue.blobs.clone();
     tokio::spawn(async move {
-        if let Err(e) = cache.trim_renders(budget).await {
+        if let Err(e) = cache.trim_pictures(budget).await {
             tracing::warn!(error = %e, "trimming the picture cache");
         }
     });
-    send_file(&path, encoding.mime(), &etag, headers, &[]).await
+    send_blob(blobs, cached, encoding.mime(), &etag, headers, &[]).await
 }
 
 fn mask_of(d: &detections::Detection) -> ApiResult<Mask> {
@@ -166,7 +178,7 @@ async fn overlay(
 ) -> ApiResult<Response> {
     let w = width(&state, &q)?;
     let image = visible_image(&state, &caller, id).await?;
-    let dets = detections::for_image(&state.queue.pool, id).await?;
+    let dets = detections::for_image(&state.queue.db, id).await?;
     let mut parts = vec![
         STYLE.into(),
         "overlay".into(),
@@ -185,14 +197,21 @@ async fn overlay(
             })
         })
         .collect::<ApiResult<Vec<_>>>()?;
-    let source = state.queue.blobs.path(&image.sha256);
     let orientation = image.orientation.map(|o| o as u16);
     let max_pixels = state.queue.config.limits.max_pixels;
-    picture(&state, &headers, key(&parts), encoding, move || {
-        let photo = render::photo(&source, orientation, max_pixels)?;
-        let width = w.map(|w| w.min(photo.cols() as u32 * 4));
-        render::overlay(&photo, &drawn, width)
-    })
+    let photos = vec![image.sha256.clone()];
+    picture(
+        &state,
+        &headers,
+        key(&parts),
+        encoding,
+        photos,
+        move |files| {
+            let photo = render::photo(files[0].path(), orientation, max_pixels)?;
+            let width = w.map(|w| w.min(photo.cols() as u32 * 4));
+            render::overlay(&photo, &drawn, width)
+        },
+    )
     .await
 }
 
@@ -237,7 +256,7 @@ pub async fn chain_view(
 ) -> ApiResult<Response> {
     let w = width(&state, &q)?;
     let not_found = || chain_not_found(id);
-    let pool = &state.queue.pool;
+    let pool = &state.queue.db;
     let chain = visible_chain(&state, &caller, id).await?;
     let results = AssetResults::load(&state, chain.asset_id).await?;
     let occurrences = results.occurrences(id);
@@ -253,6 +272,7 @@ pub async fn chain_view(
         occurrences.len().to_string(),
     ];
     let mut inputs = Vec::new();
+    let mut photos = Vec::new();
     for o in &shown {
         let d = results
             .detections
@@ -263,8 +283,8 @@ pub async fn chain_view(
             "{}:{}:{}:{}",
             d.id, d.created_at, image.sha256, o.captured_on
         ));
+        photos.push(image.sha256.clone());
         inputs.push((
-            state.queue.blobs.path(&image.sha256),
             image.orientation.map(|v| v as u16),
             mask_of(d)?,
             d.class.clone(),
@@ -341,17 +361,25 @@ pub async fn chain_view(
         if surveys == 1 { "" } else { "s" }
     );
     let max_pixels = state.queue.config.limits.max_pixels;
-    picture(&state, &headers, key(&parts), Encoding::Png, move || {
-        let mut cells = Vec::with_capacity(inputs.len());
-        for ((path, orientation, mask, class, caption), earlier) in inputs.into_iter().zip(earlier)
-        {
-            // Only the crop is kept: a dozen full drone photos would not fit in memory.
-            let photo = render::photo(&path, orientation, max_pixels)?;
-            cells.push(Cell::of_photo(&photo, mask, class, caption, earlier)?);
-        }
-        let (view, _) = render::chain_view(&title, &cells, &links, more)?;
-        render::fit_width(view, w)
-    })
+    picture(
+        &state,
+        &headers,
+        key(&parts),
+        Encoding::Png,
+        photos,
+        move |files| {
+            let mut cells = Vec::with_capacity(inputs.len());
+            for (((orientation, mask, class, caption), earlier), file) in
+                inputs.into_iter().zip(earlier).zip(files)
+            {
+                // Only the crop is kept: a dozen full drone photos would not fit in memory.
+                let photo = render::photo(file.path(), orientation, max_pixels)?;
+                cells.push(Cell::of_photo(&photo, mask, class, caption, earlier)?);
+            }
+            let (view, _) = render::chain_view(&title, &cells, &links, more)?;
+            render::fit_width(view, w)
+        },
+    )
     .await
 }
 
@@ -367,7 +395,7 @@ pub async fn chain_thumbnail(
     headers: HeaderMap,
 ) -> ApiResult<Response> {
     let side = width(&state, &q)?.unwrap_or(THUMBNAIL_WIDTH);
-    let pool = &state.queue.pool;
+    let pool = &state.queue.db;
     visible_chain(&state, &caller, id).await?;
     // The largest occurrence only: not the whole asset's results, for every row of a table.
     let d = chains::largest_member(pool, id)
@@ -382,16 +410,23 @@ pub async fn chain_thumbnail(
         side.to_string(),
         format!("{}:{}:{}", d.id, d.created_at, image.sha256),
     ];
-    let path = state.queue.blobs.path(&image.sha256);
     let orientation = image.orientation.map(|v| v as u16);
     let mask = mask_of(&d)?;
     let class = d.class.clone();
     let max_pixels = state.queue.config.limits.max_pixels;
-    picture(&state, &headers, key(&parts), Encoding::Jpeg, move || {
-        let photo = render::photo(&path, orientation, max_pixels)?;
-        let cell = Cell::of_photo(&photo, mask, class, Vec::new(), None)?;
-        render::thumbnail(&cell, side)
-    })
+    let photos = vec![image.sha256.clone()];
+    picture(
+        &state,
+        &headers,
+        key(&parts),
+        Encoding::Jpeg,
+        photos,
+        move |files| {
+            let photo = render::photo(files[0].path(), orientation, max_pixels)?;
+            let cell = Cell::of_photo(&photo, mask, class, Vec::new(), None)?;
+            render::thumbnail(&cell, side)
+        },
+    )
     .await
 }
 
@@ -410,7 +445,7 @@ pub async fn overlap_view(
 ) -> ApiResult<Response> {
     let w = width(&state, &q)?;
     visible(&state, &caller, asset_id).await?;
-    let pool = &state.queue.pool;
+    let pool = &state.queue.db;
     let not_found = || {
         ApiError::new(
             ErrorCode::OverlapNotFound,
@@ -456,23 +491,27 @@ pub async fn overlap_view(
         format!("{a}:{b}:{}", o.created_at),
         format!("{w:?}"),
     ];
-    let (pa, pb) = (
-        state.queue.blobs.path(&ia.sha256),
-        state.queue.blobs.path(&ib.sha256),
-    );
+    let photos = vec![ia.sha256.clone(), ib.sha256.clone()];
     let (oa, ob) = (
         ia.orientation.map(|v| v as u16),
         ib.orientation.map(|v| v as u16),
     );
     let max_pixels = state.queue.config.limits.max_pixels;
-    picture(&state, &headers, key(&parts), Encoding::Png, move || {
-        let photo_a = render::photo(&pa, oa, max_pixels)?;
-        let photo_b = render::photo(&pb, ob, max_pixels)?;
-        let height = PAIR_HEIGHT.min(photo_a.rows().max(photo_b.rows()));
-        render::fit_width(
-            render::pair_view(&photo_a, &photo_b, &points, &caption, height)?,
-            w,
-        )
-    })
+    picture(
+        &state,
+        &headers,
+        key(&parts),
+        Encoding::Png,
+        photos,
+        move |files| {
+            let photo_a = render::photo(files[0].path(), oa, max_pixels)?;
+            let photo_b = render::photo(files[1].path(), ob, max_pixels)?;
+            let height = PAIR_HEIGHT.min(photo_a.rows().max(photo_b.rows()));
+            render::fit_width(
+                render::pair_view(&photo_a, &photo_b, &points, &caption, height)?,
+                w,
+            )
+        },
+    )
     .await
 }

@@ -13,7 +13,7 @@ use super::dto::{list_type, text, ts, PageQuery, TaskSummary};
 use super::extract::{ApiJson, ApiPath, ApiQuery};
 use super::AppState;
 use crate::error::{ApiError, ApiResult, ErrorCode};
-use crate::store::{begin_write, surveys, tasks};
+use crate::store::{surveys, tasks, StoreError};
 
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, ToSchema, PartialEq, Eq)]
 #[serde(rename_all = "snake_case")]
@@ -119,7 +119,7 @@ pub async fn visible_survey(
     caller: &Caller,
     id: i64,
 ) -> ApiResult<surveys::Survey> {
-    let survey = surveys::get(&state.queue.pool, id)
+    let survey = surveys::get(&state.queue.db, id)
         .await?
         .ok_or_else(|| not_found(id))?;
     caller.check_asset(survey.asset_id, not_found(id))?;
@@ -139,7 +139,7 @@ pub async fn create_survey(
     visible(&state, &caller, asset_id).await?;
     let name = text("name", &body.name, 200)?;
     let captured_on = body.captured_on.format("%Y-%m-%d").to_string();
-    let mut tx = begin_write(&state.queue.pool).await?;
+    let mut tx = state.queue.db.write().await?;
     let survey = surveys::create(
         &mut tx,
         &surveys::NewSurvey {
@@ -152,7 +152,7 @@ pub async fn create_survey(
     )
     .await
     .map_err(|e| match &e {
-        sqlx::Error::Database(d) if d.is_foreign_key_violation() => ApiError::new(
+        StoreError::NotFound(_) => ApiError::new(
             ErrorCode::AssetNotFound,
             format!("asset {asset_id} does not exist"),
         ),
@@ -174,7 +174,7 @@ pub async fn list_surveys(
 ) -> ApiResult<Json<SurveyList>> {
     let page = query.page()?;
     visible(&state, &caller, asset_id).await?;
-    let (rows, total) = surveys::list(&state.queue.pool, asset_id, page).await?;
+    let (rows, total) = surveys::list(&state.queue.db, asset_id, page).await?;
     Ok(Json(SurveyList::new(
         rows.into_iter().map(Into::into).collect(),
         total,
@@ -204,7 +204,7 @@ pub async fn delete_survey(
     ApiPath(id): ApiPath<i64>,
 ) -> ApiResult<(StatusCode, Json<TaskSummary>)> {
     let survey = visible_survey(&state, &caller, id).await?;
-    let mut tx = begin_write(&state.queue.pool).await?;
+    let mut tx = state.queue.db.write().await?;
     tasks::cancel_owned(&mut tx, tasks::Owner::Survey(id)).await?;
     let hashes = surveys::delete(&mut tx, id)
         .await?

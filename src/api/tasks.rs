@@ -11,7 +11,6 @@ use super::dto::{list_type, ts, ts_opt};
 use super::extract::{ApiPath, ApiQuery};
 use super::AppState;
 use crate::error::{ApiError, ApiResult, ErrorCode};
-use crate::store::begin_write;
 use crate::store::tasks::{self, CancelOutcome, TaskFilter};
 
 #[derive(Debug, Serialize, ToSchema)]
@@ -124,7 +123,7 @@ pub async fn list_tasks(
         return Ok(Json(TaskList::new(vec![], 0, page)));
     }
     let (rows, total) =
-        tasks::list(&state.queue.pool, &filter, caller.allowed_assets(), page).await?;
+        tasks::list(&state.queue.db, &filter, caller.allowed_assets(), page).await?;
     Ok(Json(TaskList::new(
         rows.into_iter().map(Into::into).collect(),
         total,
@@ -141,7 +140,7 @@ pub async fn get_task(
     Authorized(caller, _): Authorized<scope::TasksRead>,
     ApiPath(id): ApiPath<i64>,
 ) -> ApiResult<Json<Task>> {
-    let task = tasks::get(&state.queue.pool, id)
+    let task = tasks::get(&state.queue.db, id)
         .await?
         .ok_or_else(|| not_found(id))?;
     check_task(&caller, &task)?;
@@ -160,11 +159,11 @@ pub async fn cancel_task(
     Authorized(caller, _): Authorized<scope::TasksCancel>,
     ApiPath(id): ApiPath<i64>,
 ) -> ApiResult<Json<Task>> {
-    let task = tasks::get(&state.queue.pool, id)
+    let task = tasks::get(&state.queue.db, id)
         .await?
         .ok_or_else(|| not_found(id))?;
     check_task(&caller, &task)?;
-    let mut tx = begin_write(&state.queue.pool).await?;
+    let mut tx = state.queue.db.write().await?;
     let outcome = tasks::cancel(&mut tx, id)
         .await?
         .ok_or_else(|| not_found(id))?;
@@ -175,7 +174,7 @@ pub async fn cancel_task(
             format!("task {id} has already finished ({})", task.status),
         ));
     }
-    let task = tasks::get(&mut *tx, id)
+    let task = tasks::get(&mut tx, id)
         .await?
         .ok_or_else(|| not_found(id))?;
     tx.commit().await?;

@@ -13,7 +13,7 @@ use super::{TaskContext, TaskError, TaskHandler, TaskKind, NOT_DEFECTS};
 use crate::config::MatchingConfig;
 use crate::index::closure::{self, Closure, Edge};
 use crate::store::tasks::{self, Task};
-use crate::store::{chains, detections, images, matches, surveys, Tx};
+use crate::store::{chains, detections, images, matches, surveys, Conn, StoreError, Tx};
 use trestle_core::chains::{components, keep_ids};
 
 use super::retrieval::{further, zoom_surveys, Scorer};
@@ -38,19 +38,19 @@ impl TaskHandler for Chains {
         // "database is locked" (issue 24). Only this task writes chains, and it runs one at a
         // time per asset; a match that commits meanwhile enqueues the next chains task, which
         // sees it.
-        let mut read = ctx.queue.pool.begin().await?;
-        let edges: Vec<(i64, i64)> = matches::defect_matches(&mut *read, asset_id)
+        let mut read = ctx.queue.db.read().await?;
+        let edges: Vec<(i64, i64)> = matches::defect_matches(&mut read, asset_id)
             .await?
             .into_iter()
             .map(|m| (m.detection_a, m.detection_b))
             .collect();
-        let class: HashMap<i64, String> = detections::for_asset(&mut *read, asset_id)
+        let class: HashMap<i64, String> = detections::for_asset(&mut read, asset_id)
             .await?
             .into_iter()
             .map(|d| (d.id, d.class))
             .collect();
         let groups = components(&edges);
-        let previous = chains::memberships(&mut *read, asset_id).await?;
+        let previous = chains::memberships(&mut read, asset_id).await?;
         let ids = keep_ids(&groups, &previous);
         let rows: Vec<(Option<i64>, String, Vec<i64>)> = groups
             .into_iter()
@@ -100,10 +100,7 @@ pub fn closure_rule(cfg: &MatchingConfig) -> Closure {
 }
 
 /// The asset's verified pairs, with the homography (a to b) where one explained the pair.
-pub async fn verified_edges(
-    db: impl sqlx::SqliteExecutor<'_>,
-    asset_id: i64,
-) -> Result<Vec<Edge>, sqlx::Error> {
+pub async fn verified_edges(db: impl Conn<'_>, asset_id: i64) -> Result<Vec<Edge>, StoreError> {
     Ok(matches::verified_pairs(db, asset_id)
         .await?
         .into_iter()
@@ -124,17 +121,17 @@ pub async fn pending_pairs(
     tx: &mut Tx,
     asset_id: i64,
     cfg: &MatchingConfig,
-) -> Result<Vec<(i64, i64)>, sqlx::Error> {
-    let edges = verified_edges(&mut **tx, asset_id).await?;
+) -> Result<Vec<(i64, i64)>, StoreError> {
+    let edges = verified_edges(&mut *tx, asset_id).await?;
     // Pairs already asked for (queued, not matched yet) count as matched: asked again they would
     // be matched twice, and left out of the count the asset would go over its budget.
     let queued: HashSet<(i64, i64)> =
-        tasks::queued_pairs(&mut **tx, asset_id, TaskKind::MatchPairs.as_str())
+        tasks::queued_pairs(&mut *tx, asset_id, TaskKind::MatchPairs.as_str())
             .await?
             .into_iter()
             .map(|(a, b)| (a.min(b), a.max(b)))
             .collect();
-    let matched: HashSet<(i64, i64)> = matches::matched_pairs(&mut **tx, asset_id)
+    let matched: HashSet<(i64, i64)> = matches::matched_pairs(&mut *tx, asset_id)
         .await?
         .into_iter()
         .chain(queued.iter().copied())
@@ -144,7 +141,7 @@ pub async fn pending_pairs(
     // view (each once: a pair the closure asks for is matched knowing where it lies).
     let retry: HashSet<(i64, i64)> =
         if cfg.retry_predicted && cfg.transitive && cfg.guided && cfg.verify {
-            matches::failures(&mut **tx, asset_id, Known::Nothing as i64)
+            matches::failures(&mut *tx, asset_id, Known::Nothing as i64)
                 .await?
                 .into_iter()
                 .filter(|p| !queued.contains(p))
@@ -152,9 +149,9 @@ pub async fn pending_pairs(
         } else {
             HashSet::new()
         };
-    let photos = images::for_asset(&mut **tx, asset_id).await?;
+    let photos = images::for_asset(&mut *tx, asset_id).await?;
     let (sizes, defects) = shapes(tx, asset_id, &photos, cfg).await?;
-    let sources = surveys::sources(&mut **tx, asset_id).await?;
+    let sources = surveys::sources(&mut *tx, asset_id).await?;
     let budget: usize = photos
         .iter()
         .map(|i| match sources.get(&i.survey_id).map(String::as_str) {
@@ -214,9 +211,9 @@ pub async fn pending_pairs(
 }
 
 /// Whether the asset is quiet: every photo matched, and no task of it queued but chains.
-async fn quiet(tx: &mut Tx, asset_id: i64, photos: &[images::Image]) -> Result<bool, sqlx::Error> {
+async fn quiet(tx: &mut Tx, asset_id: i64, photos: &[images::Image]) -> Result<bool, StoreError> {
     Ok(photos.iter().all(|i| i.matched_at.is_some())
-        && tasks::unfinished_besides(&mut **tx, asset_id, TaskKind::Chains.as_str()).await? == 0)
+        && tasks::unfinished_besides(&mut *tx, asset_id, TaskKind::Chains.as_str()).await? == 0)
 }
 
 /// The photos' sizes, and their defects' boxes where the closure looks for them.
@@ -225,14 +222,14 @@ async fn shapes(
     asset_id: i64,
     photos: &[images::Image],
     cfg: &MatchingConfig,
-) -> Result<Shapes, sqlx::Error> {
+) -> Result<Shapes, StoreError> {
     let sizes: HashMap<i64, (u32, u32)> = photos
         .iter()
         .map(|i| (i.id, images::oriented_size(i)))
         .collect();
     let mut defects: HashMap<i64, Vec<closure::Region>> = HashMap::new();
     if cfg.transitive && cfg.transitive_defects {
-        for (image, class, bbox) in detections::boxes_for_asset(&mut **tx, asset_id).await? {
+        for (image, class, bbox) in detections::boxes_for_asset(&mut *tx, asset_id).await? {
             if !NOT_DEFECTS.contains(&class.as_str()) {
                 defects
                     .entry(image)
@@ -254,24 +251,24 @@ pub async fn last_tries(
     tx: &mut Tx,
     asset_id: i64,
     cfg: &MatchingConfig,
-) -> Result<Vec<(i64, i64)>, sqlx::Error> {
+) -> Result<Vec<(i64, i64)>, StoreError> {
     if !(cfg.last_tries && cfg.retry_predicted && cfg.transitive && cfg.guided && cfg.verify) {
         return Ok(Vec::new());
     }
-    let photos = images::for_asset(&mut **tx, asset_id).await?;
+    let photos = images::for_asset(&mut *tx, asset_id).await?;
     if !quiet(tx, asset_id, &photos).await? {
         return Ok(Vec::new());
     }
     let failed: HashSet<(i64, i64)> =
-        matches::failures(&mut **tx, asset_id, Known::Predicted as i64)
+        matches::failures(&mut *tx, asset_id, Known::Predicted as i64)
             .await?
             .into_iter()
             .collect();
     if failed.is_empty() {
         return Ok(Vec::new());
     }
-    let edges = verified_edges(&mut **tx, asset_id).await?;
-    let matched: HashSet<(i64, i64)> = matches::matched_pairs(&mut **tx, asset_id)
+    let edges = verified_edges(&mut *tx, asset_id).await?;
+    let matched: HashSet<(i64, i64)> = matches::matched_pairs(&mut *tx, asset_id)
         .await?
         .into_iter()
         .collect();
@@ -298,7 +295,7 @@ async fn isolated_pairs(
     edges: &[Edge],
     matched: &HashSet<(i64, i64)>,
     cfg: &MatchingConfig,
-) -> Result<Vec<(i64, i64)>, sqlx::Error> {
+) -> Result<Vec<(i64, i64)>, StoreError> {
     let verified: HashSet<i64> = edges.iter().flat_map(|e| [e.a, e.b]).collect();
     let isolated: Vec<&images::Image> = photos
         .iter()

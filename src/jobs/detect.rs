@@ -23,11 +23,11 @@ impl TaskHandler for Detect {
         let image_id = task
             .image_id
             .ok_or_else(|| TaskError::Input("detect task without an image".into()))?;
-        let Some(image) = images::get(&queue.pool, image_id).await? else {
+        let Some(image) = images::get(&queue.db, image_id).await? else {
             let tx = ctx.begin().await?;
             return ctx.succeed(tx, task).await;
         };
-        let path = queue.blobs.path(&image.sha256);
+        let photo = queue.photo_file(&image.sha256).await?;
         let segmenters = queue.segmenters.clone();
         let tiling = Tiling {
             tile: queue.config.detection.tile,
@@ -37,7 +37,7 @@ impl TaskHandler for Detect {
         let found = queue
             .cpu
             .run(move || -> Result<Vec<NewDetection>, DetectError> {
-                let bgr = trestle_vision::detect::read_upright(&path)?;
+                let bgr = trestle_vision::detect::read_upright(photo.path())?;
                 let mut all = Vec::new();
                 for s in &segmenters {
                     let (size, found) = s.detect_image(&bgr, tiling)?;

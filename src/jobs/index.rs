@@ -6,6 +6,7 @@ use async_trait::async_trait;
 use super::{covered, regions, TaskContext, TaskError, TaskHandler, TaskKind, MASKED_OUT};
 use crate::index::bow::Bag;
 use crate::index::vocabulary::Vocabulary;
+use crate::store::blobs::Blob;
 use crate::store::images::{self, Stage};
 use crate::store::tasks::{self, Task};
 use crate::store::{detections, matches};
@@ -24,25 +25,25 @@ impl TaskHandler for Index {
         let image_id = task
             .image_id
             .ok_or_else(|| TaskError::Input("index task without an image".into()))?;
-        let Some(image) = images::get(&queue.pool, image_id).await? else {
+        let Some(image) = images::get(&queue.db, image_id).await? else {
             let tx = ctx.begin().await?;
             return ctx.succeed(tx, task).await;
         };
         let cfg = queue.config.matching.clone();
-        let dets = detections::for_image(&queue.pool, image_id).await?;
+        let dets = detections::for_image(&queue.db, image_id).await?;
         let utilities: Vec<_> = dets
             .into_iter()
             .filter(|d| MASKED_OUT.contains(&d.class.as_str()))
             .collect();
         let key = utility_key(&utilities);
         let descriptor = queue.descriptor.clone();
-        let fresh = matches::utility_key(&queue.pool, image_id)
-            .await?
-            .as_deref()
+        let fresh = matches::utility_key(&queue.db, image_id).await?.as_deref()
             == Some(key.as_str())
             && (descriptor.is_none()
-                || matches::has_descriptor(&queue.pool, image_id, cfg.zoom_top_k > 0).await?)
-            && tokio::fs::try_exists(queue.blobs.features_path(image_id))
+                || matches::has_descriptor(&queue.db, image_id, cfg.zoom_top_k > 0).await?)
+            && queue
+                .blobs
+                .exists(Blob::Features(image_id))
                 .await
                 .unwrap_or(false);
         if fresh {
@@ -51,7 +52,7 @@ impl TaskHandler for Index {
             enqueue_match(ctx, &mut tx, &image).await?;
             return ctx.succeed(tx, task).await;
         }
-        let path = queue.blobs.path(&image.sha256);
+        let photo = queue.photo_file(&image.sha256).await?;
         let (features, bag, cnn) = queue
             .cpu
             .run(move || -> Result<_, String> {
@@ -59,7 +60,8 @@ impl TaskHandler for Index {
                 let settings = cfg.features();
                 let on_ruler = |x: f32, y: f32| covered(&masked, x, y);
                 let failed = |e: FeatureError| format!("features: {e}");
-                let features = extract(&path, settings, |x, y| !on_ruler(x, y)).map_err(failed)?;
+                let features =
+                    extract(photo.path(), settings, |x, y| !on_ruler(x, y)).map_err(failed)?;
                 let bag = if cfg.vocabulary.exists() {
                     let mut vocabulary = Vocabulary::load(&cfg.vocabulary).map_err(failed)?;
                     Some(Bag::from_words(
@@ -69,7 +71,7 @@ impl TaskHandler for Index {
                     None
                 };
                 let cnn = descriptor
-                    .map(|d| d.describe(&path, on_ruler, cfg.zoom_top_k > 0))
+                    .map(|d| d.describe(photo.path(), on_ruler, cfg.zoom_top_k > 0))
                     .transpose()
                     .map_err(|e| format!("descriptor: {e}"))?;
                 Ok((features, bag, cnn))
@@ -79,7 +81,7 @@ impl TaskHandler for Index {
             .map_err(TaskError::Input)?;
         queue
             .blobs
-            .write_features(image_id, features.encode())
+            .put(Blob::Features(image_id), features.encode())
             .await
             .map_err(|e| TaskError::Transient(format!("writing features: {e}")))?;
         crate::failpoint::hit(crate::failpoint::INDEX_AFTER_FEATURES)
@@ -113,7 +115,7 @@ async fn enqueue_match(
     tx: &mut crate::store::Tx,
     image: &images::Image,
 ) -> Result<(), TaskError> {
-    let survey = crate::store::surveys::get(&mut **tx, image.survey_id).await?;
+    let survey = crate::store::surveys::get(&mut *tx, image.survey_id).await?;
     if survey.is_some_and(|s| s.detection == "external") && image.detected_at.is_none() {
         return Ok(());
     }

@@ -5,6 +5,7 @@ use std::path::Path;
 use async_trait::async_trait;
 
 use super::{TaskContext, TaskError, TaskHandler, TaskKind};
+use crate::store::blobs::Blob;
 use crate::store::images;
 use crate::store::tasks::Task;
 use trestle_vision::{decode, exif};
@@ -24,16 +25,16 @@ impl TaskHandler for Ingest {
         let image_id = task
             .image_id
             .ok_or_else(|| TaskError::Input("ingest task without an image".into()))?;
-        let Some(image) = images::get(&queue.pool, image_id).await? else {
+        let Some(image) = images::get(&queue.db, image_id).await? else {
             // Deleted since it was queued: nothing left to do.
             let tx = ctx.begin().await?;
             return ctx.succeed(tx, task).await;
         };
-        let path = queue.blobs.path(&image.sha256);
+        let photo = queue.photo_file(&image.sha256).await?;
         let max_pixels = queue.config.limits.max_pixels;
         let (meta, thumb) = queue
             .cpu
-            .run(move || examine(&path, max_pixels, THUMBNAIL_SIDE))
+            .run(move || examine(photo.path(), max_pixels, THUMBNAIL_SIDE))
             .await
             .map_err(|e| TaskError::Transient(format!("ingest worker: {e}")))?
             .map_err(|e| match e {
@@ -42,13 +43,13 @@ impl TaskHandler for Ingest {
             })?;
         queue
             .blobs
-            .write_thumbnail(&image.sha256, &thumb)
+            .put(Blob::Thumbnail(&image.sha256), thumb)
             .await
             .map_err(|e| TaskError::Transient(format!("writing thumbnail: {e}")))?;
         let mut tx = ctx.begin().await?;
         images::set_ingested(&mut tx, image.id, &meta).await?;
         // Photos of a `detection: model` survey are detected first (the index masks rulers).
-        let survey = crate::store::surveys::get(&mut *tx, image.survey_id).await?;
+        let survey = crate::store::surveys::get(&mut tx, image.survey_id).await?;
         let detect = !queue.segmenters.is_empty() && survey.is_some_and(|s| s.detection == "model");
         let mut next = queue.new_task(if detect {
             TaskKind::Detect

@@ -12,6 +12,7 @@ use super::retrieval::{self, place, Scorer, Scores};
 use super::{TaskContext, TaskError, TaskHandler, TaskKind, MASKED_OUT};
 use crate::index::placement::Placement;
 use crate::index::Photo;
+use crate::store::blobs::Blob;
 use crate::store::detections::{self, Detection};
 use crate::store::images::{self, Stage};
 use crate::store::matches::{self, Known};
@@ -26,14 +27,14 @@ impl PairedPhoto {
         features: Vec<u8>,
     ) -> Result<Self, TaskError> {
         let (utilities, all): (Vec<Detection>, Vec<Detection>) =
-            detections::for_image(&queue.pool, image.id)
+            detections::for_image(&queue.db, image.id)
                 .await?
                 .into_iter()
                 .partition(|d| MASKED_OUT.contains(&d.class.as_str()));
         Ok(Self {
             features,
             defects: defects_of(all),
-            path: queue.blobs.path(&image.sha256),
+            photo: queue.photo_file(&image.sha256).await?,
             utilities,
         })
     }
@@ -50,13 +51,13 @@ async fn choose(
     image: &images::Image,
     earlier: &[images::Image],
 ) -> Result<Vec<Scores>, TaskError> {
-    let mut db = queue.pool.acquire().await?;
+    let mut db = queue.db.read().await?;
     let scorer = Scorer::load(&mut db, image.asset_id, &queue.config.matching).await?;
     // Scores only for the photos that can be chosen; the survey gives the capture sequence.
     let mut surveys: HashMap<i64, Vec<Photo>> = HashMap::new();
     for survey in earlier.iter().chain([image]).map(|i| i.survey_id) {
         if let std::collections::hash_map::Entry::Vacant(e) = surveys.entry(survey) {
-            let photos = images::for_survey(&mut *db, survey).await?;
+            let photos = images::for_survey(&mut db, survey).await?;
             e.insert(photos.iter().map(place).collect());
         }
     }
@@ -112,16 +113,21 @@ pub(super) async fn match_photo(
     let image_id = task
         .image_id
         .ok_or_else(|| TaskError::Input("match task without an image".into()))?;
-    let Some(image) = images::get(&queue.pool, image_id).await? else {
+    let Some(image) = images::get(&queue.db, image_id).await? else {
         let tx = ctx.begin().await?;
         return ctx.succeed(tx, task).await;
     };
     if image.indexed_at.is_none() {
         return Err(TaskError::Transient("the photo is not indexed yet".into()));
     }
-    let read = |id: i64| {
-        let path = queue.blobs.features_path(id);
-        async move { tokio::fs::read(&path).await }
+    let read = |id: i64| async move {
+        match queue.blobs.read(Blob::Features(id)).await? {
+            Some(reading) => reading.bytes().await,
+            None => Err(std::io::Error::new(
+                std::io::ErrorKind::NotFound,
+                format!("no features stored for photo {id}"),
+            )),
+        }
     };
     let own = read(image_id)
         .await
@@ -141,7 +147,7 @@ pub(super) async fn match_photo(
     };
     let skip = retrieved && m.skip_placed_apart && m.verify;
     let placement = if skip || (m.guided && m.verify) {
-        let mut edges = verified_edges(&queue.pool, image.asset_id).await?;
+        let mut edges = verified_edges(&queue.db, image.asset_id).await?;
         if retrieved {
             edges.retain(|e| e.a != image_id && e.b != image_id);
         }
@@ -152,9 +158,9 @@ pub(super) async fn match_photo(
     // The chosen photos, and the rows they were chosen from (for their files and detections).
     let (chosen, rows): (Vec<Scores>, Vec<images::Image>) = match partners {
         Partners::Retrieved => {
-            let older = images::changed_before(&queue.pool, &image).await?;
+            let older = images::changed_before(&queue.db, &image).await?;
             let mut chosen = choose(queue, &image, &older).await?;
-            for other in matches::paired_with(&queue.pool, image_id).await? {
+            for other in matches::paired_with(&queue.db, image_id).await? {
                 if older.iter().any(|o| o.id == other)
                     && !chosen.iter().any(|c| c.image_id == other)
                 {
@@ -166,7 +172,7 @@ pub(super) async fn match_photo(
         Partners::Given(ids, _) => {
             let mut photos = Vec::new();
             for id in ids {
-                if let Some(other) = images::get(&queue.pool, id).await? {
+                if let Some(other) = images::get(&queue.db, id).await? {
                     if other.asset_id == image.asset_id
                         && other.indexed_at.is_some()
                         && id != image_id
@@ -175,7 +181,7 @@ pub(super) async fn match_photo(
                     }
                 }
             }
-            let mut db = queue.pool.acquire().await?;
+            let mut db = queue.db.read().await?;
             let scorer = Scorer::load(&mut db, image.asset_id, &queue.config.matching).await?;
             let chosen = scorer.scores(&image, &photos, queue.config.matching.alpha);
             (chosen, photos)

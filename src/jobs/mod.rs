@@ -16,13 +16,12 @@ mod worker;
 use std::sync::Arc;
 
 use async_trait::async_trait;
-use sqlx::SqlitePool;
 use tokio::sync::{Notify, Semaphore};
 
 use crate::config::Config;
-use crate::store::blobs::BlobStore;
+use crate::store::blobs::{Blob, BlobStore, LocalFile};
 use crate::store::tasks::{self, NewTask, Task};
-use crate::store::Tx;
+use crate::store::{Db, StoreError, Tx};
 
 pub use worker::{start_workers, sweep_orphans, Workers};
 
@@ -72,9 +71,9 @@ pub enum TaskError {
     LeaseLost,
 }
 
-impl From<sqlx::Error> for TaskError {
-    fn from(e: sqlx::Error) -> Self {
-        TaskError::Transient(format!("database: {e}"))
+impl From<StoreError> for TaskError {
+    fn from(e: StoreError) -> Self {
+        TaskError::Transient(e.to_string())
     }
 }
 
@@ -118,8 +117,8 @@ impl CpuPool {
 /// What the API and the handlers share to reach the queue.
 #[derive(Clone)]
 pub struct Queue {
-    pub pool: SqlitePool,
-    pub blobs: BlobStore,
+    pub db: Db,
+    pub blobs: Arc<dyn BlobStore>,
     pub config: Arc<Config>,
     pub cpu: CpuPool,
     pub wake: Arc<Notify>,
@@ -145,9 +144,24 @@ impl Queue {
         }
     }
 
+    /// The photo as a file on this machine. A photo missing from the store fails its task at
+    /// once (no retry brings it back); any other error is retried.
+    pub async fn photo_file(&self, sha256: &str) -> Result<LocalFile, TaskError> {
+        self.blobs
+            .local_file(Blob::Photo(sha256))
+            .await
+            .map_err(|e| {
+                if e.kind() == std::io::ErrorKind::NotFound {
+                    TaskError::Input("the stored file is missing".into())
+                } else {
+                    TaskError::Transient(format!("reading the stored file: {e}"))
+                }
+            })
+    }
+
     /// Refuses new work when the backlog is at its bound.
-    pub async fn has_room(&self) -> Result<bool, sqlx::Error> {
-        Ok(tasks::unfinished(&self.pool, None).await? < self.config.limits.max_pending_tasks)
+    pub async fn has_room(&self) -> Result<bool, StoreError> {
+        Ok(tasks::unfinished(&self.db, None).await? < self.config.limits.max_pending_tasks)
     }
 }
 
@@ -159,7 +173,7 @@ pub struct TaskContext {
 
 impl TaskContext {
     pub async fn begin(&self) -> Result<Tx, TaskError> {
-        Ok(crate::store::begin_write(&self.queue.pool).await?)
+        Ok(self.queue.db.write().await?)
     }
 
     /// Marks the task succeeded in the same transaction as its result, then commits both.

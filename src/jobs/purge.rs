@@ -5,6 +5,7 @@ use async_trait::async_trait;
 use serde::{Deserialize, Serialize};
 
 use super::{TaskContext, TaskError, TaskHandler, TaskKind};
+use crate::store::blobs::Blob;
 use crate::store::tasks::Task;
 use crate::store::{images, tasks};
 
@@ -30,14 +31,16 @@ impl TaskHandler for Purge {
             if sha.len() != 64 || !sha.bytes().all(|b| b.is_ascii_hexdigit()) {
                 return Err(TaskError::Input(format!("not a content hash: {sha}")));
             }
-            if !images::hash_is_referenced(&ctx.queue.pool, sha).await? {
-                blobs
-                    .remove(sha)
-                    .await
-                    .map_err(|e| TaskError::Transient(format!("removing blob {sha}: {e}")))?;
+            if !images::hash_is_referenced(&ctx.queue.db, sha).await? {
+                for blob in [Blob::Photo(sha), Blob::Thumbnail(sha)] {
+                    blobs
+                        .remove(blob)
+                        .await
+                        .map_err(|e| TaskError::Transient(format!("removing blob {sha}: {e}")))?;
+                }
             }
         }
-        let existing = images::all_ids(&ctx.queue.pool).await?;
+        let existing = images::all_ids(&ctx.queue.db).await?;
         blobs
             .sweep_features(&existing)
             .await
@@ -45,7 +48,7 @@ impl TaskHandler for Purge {
         let mut tx = ctx.begin().await?;
         // The asset's chains lose the deleted photos' detections.
         if let Some(asset_id) = task.asset_id {
-            if crate::store::assets::get(&mut *tx, asset_id)
+            if crate::store::assets::get(&mut tx, asset_id)
                 .await?
                 .is_some()
             {

@@ -4,12 +4,10 @@
 
 use std::collections::HashMap;
 
-use sqlx::SqliteConnection;
-
 use crate::config::MatchingConfig;
 use crate::index::bow::{cosine, Bag, Weights};
 use crate::index::{candidates, fused, Photo, Ranking};
-use crate::store::{images, matches};
+use crate::store::{images, matches, StoreError, Tx};
 use trestle_vision::descriptor;
 
 /// A chosen photo and its retrieval scores.
@@ -69,10 +67,10 @@ pub struct Scorer {
 
 impl Scorer {
     pub async fn load(
-        db: &mut SqliteConnection,
+        db: &mut Tx,
         asset_id: i64,
         cfg: &MatchingConfig,
-    ) -> Result<Self, sqlx::Error> {
+    ) -> Result<Self, StoreError> {
         let bags: HashMap<i64, Bag> = matches::words(&mut *db, asset_id)
             .await?
             .into_iter()

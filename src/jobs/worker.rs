@@ -12,7 +12,7 @@ use tokio_util::sync::CancellationToken;
 use super::{Queue, TaskContext, TaskError, TaskHandler};
 use crate::failpoint;
 use crate::store::tasks::{self, Lease, Task};
-use crate::store::{begin_write, images};
+use crate::store::{images, StoreError};
 
 /// The running worker pool and the background maintenance loops.
 pub struct Workers {
@@ -89,7 +89,7 @@ async fn worker_loop(
     let poll = Duration::from_millis(cfg.poll_interval_ms);
     while !stop.is_cancelled() {
         let wake = ctx.queue.wake.notified();
-        match tasks::claim(&ctx.queue.pool, &ctx.owner, lease_ms, &kinds).await {
+        match tasks::claim(&ctx.queue.db, &ctx.owner, lease_ms, &kinds).await {
             Ok(Some(task)) => {
                 let handler = handlers[task.kind.as_str()].clone();
                 run_one(&ctx, handler.as_ref(), task, &abort).await;
@@ -136,7 +136,7 @@ async fn run_one(
                 result = &mut work => break Outcome::Finished(result.unwrap_or_else(|panic| {
                     Err(TaskError::Transient(format!("the handler panicked: {}", panic_message(panic.as_ref()))))
                 })),
-                _ = beat.tick() => match tasks::heartbeat(&ctx.queue.pool, task.id, &ctx.owner, lease_ms).await {
+                _ = beat.tick() => match tasks::heartbeat(&ctx.queue.db, task.id, &ctx.owner, lease_ms).await {
                     Ok(Lease::Held) => {}
                     Ok(Lease::CancelRequested) => break Outcome::Canceled,
                     Ok(Lease::Lost) => break Outcome::LeaseLost,
@@ -174,8 +174,8 @@ async fn run_one(
             tracing::warn!(parent: &span, "lease lost: result discarded");
             Ok(())
         }
-        Outcome::Canceled => tasks::finish_canceled(&ctx.queue.pool, task.id, &ctx.owner).await,
-        Outcome::Shutdown => tasks::requeue(&ctx.queue.pool, task.id, &ctx.owner).await,
+        Outcome::Canceled => tasks::finish_canceled(&ctx.queue.db, task.id, &ctx.owner).await,
+        Outcome::Shutdown => tasks::requeue(&ctx.queue.db, task.id, &ctx.owner).await,
     };
     if let Err(e) = result {
         // The lease runs out and recovery requeues the task.
@@ -196,8 +196,8 @@ async fn record_failure(
     task: &Task,
     error: &str,
     retry_in_ms: Option<i64>,
-) -> Result<(), sqlx::Error> {
-    let mut tx = begin_write(&ctx.queue.pool).await?;
+) -> Result<(), StoreError> {
+    let mut tx = ctx.queue.db.write().await?;
     let status = tasks::fail_attempt(&mut tx, task, &ctx.owner, error, retry_in_ms).await?;
     if status == Some(tasks::FAILED) {
         if let Some(image_id) = task.image_id {
@@ -219,7 +219,7 @@ async fn maintenance_loop(queue: Queue, stop: CancellationToken) {
     loop {
         tokio::select! {
             _ = stop.cancelled() => return,
-            _ = reap.tick() => match tasks::recover(&queue.pool, false).await {
+            _ = reap.tick() => match tasks::recover(&queue.db, false).await {
                 Ok(0) => {}
                 Ok(n) => { tracing::warn!(tasks = n, "requeued tasks whose lease ran out"); queue.wake_workers(); }
                 Err(e) => tracing::warn!(error = %e, "lease recovery failed"),
@@ -238,11 +238,11 @@ pub async fn sweep_orphans(
     grace: Duration,
 ) -> Result<crate::store::blobs::SweepReport, crate::store::StoreError> {
     let _gc = queue.blobs.gc_guard().await;
-    let referenced = images::all_hashes(&queue.pool).await?;
+    let referenced = images::all_hashes(&queue.db).await?;
     let report = queue.blobs.sweep(&referenced, grace).await?;
     queue
         .blobs
-        .sweep_features(&images::all_ids(&queue.pool).await?)
+        .sweep_features(&images::all_ids(&queue.db).await?)
         .await?;
     if report.orphan_blobs + report.temp_files > 0 {
         tracing::info!(

@@ -1,8 +1,8 @@
 //! Assets: the structures under inspection.
 
-use sqlx::{FromRow, SqliteExecutor, SqlitePool};
+use sqlx::{FromRow, SqliteExecutor};
 
-use super::{now_ms, Page, Tx};
+use super::{now_ms, Db, Page, StoreError, Tx};
 
 #[derive(Debug, Clone, FromRow)]
 pub struct Asset {
@@ -22,7 +22,7 @@ pub async fn create(
     tx: &mut Tx,
     name: &str,
     description: Option<&str>,
-) -> Result<Asset, sqlx::Error> {
+) -> Result<Asset, StoreError> {
     let now = now_ms();
     sqlx::query_as(
         "INSERT INTO assets (name, description, created_at, updated_at) VALUES (?, ?, ?, ?) RETURNING *",
@@ -31,28 +31,29 @@ pub async fn create(
     .bind(description)
     .bind(now)
     .bind(now)
-    .fetch_one(&mut **tx)
-    .await
+    .fetch_one(tx.conn())
+    .await.map_err(StoreError::from)
 }
 
-pub async fn get(db: impl SqliteExecutor<'_>, id: i64) -> Result<Option<Asset>, sqlx::Error> {
+pub async fn get(db: impl SqliteExecutor<'_>, id: i64) -> Result<Option<Asset>, StoreError> {
     sqlx::query_as("SELECT * FROM assets WHERE id = ?")
         .bind(id)
         .fetch_optional(db)
         .await
+        .map_err(StoreError::from)
 }
 
 pub async fn list(
-    pool: &SqlitePool,
+    pool: &Db,
     allowed: Option<&[i64]>,
     page: Page,
-) -> Result<(Vec<Asset>, i64), sqlx::Error> {
+) -> Result<(Vec<Asset>, i64), StoreError> {
     let scope = scope_json(allowed);
     let total: i64 = sqlx::query_scalar(
         "SELECT COUNT(*) FROM assets WHERE (?1 IS NULL OR id IN (SELECT value FROM json_each(?1)))",
     )
     .bind(&scope)
-    .fetch_one(pool)
+    .fetch_one(&pool.pool)
     .await?;
     let rows = sqlx::query_as(
         "SELECT * FROM assets WHERE (?1 IS NULL OR id IN (SELECT value FROM json_each(?1)))
@@ -61,7 +62,7 @@ pub async fn list(
     .bind(&scope)
     .bind(page.limit)
     .bind(page.offset)
-    .fetch_all(pool)
+    .fetch_all(&pool.pool)
     .await?;
     Ok((rows, total))
 }
@@ -72,7 +73,7 @@ pub async fn update(
     id: i64,
     name: Option<&str>,
     description: Option<Option<&str>>,
-) -> Result<Option<Asset>, sqlx::Error> {
+) -> Result<Option<Asset>, StoreError> {
     sqlx::query_as(
         "UPDATE assets SET name = COALESCE(?2, name),
                 description = CASE WHEN ?3 THEN ?4 ELSE description END,
@@ -84,20 +85,21 @@ pub async fn update(
     .bind(description.is_some())
     .bind(description.flatten())
     .bind(now_ms())
-    .fetch_optional(&mut **tx)
+    .fetch_optional(tx.conn())
     .await
+    .map_err(StoreError::from)
 }
 
 /// Deletes the asset with its surveys and images; returns the content hashes it held.
-pub async fn delete(tx: &mut Tx, id: i64) -> Result<Option<Vec<String>>, sqlx::Error> {
+pub async fn delete(tx: &mut Tx, id: i64) -> Result<Option<Vec<String>>, StoreError> {
     let hashes: Vec<String> =
         sqlx::query_scalar("SELECT DISTINCT sha256 FROM images WHERE asset_id = ?")
             .bind(id)
-            .fetch_all(&mut **tx)
+            .fetch_all(tx.conn())
             .await?;
     let done = sqlx::query("DELETE FROM assets WHERE id = ?")
         .bind(id)
-        .execute(&mut **tx)
+        .execute(tx.conn())
         .await?;
     Ok((done.rows_affected() > 0).then_some(hashes))
 }

@@ -4,7 +4,7 @@ use std::collections::HashMap;
 
 use sqlx::{FromRow, SqliteExecutor};
 
-use super::{now_ms, Tx};
+use super::{now_ms, StoreError, Tx};
 
 #[derive(Debug, Clone, FromRow)]
 pub struct Chain {
@@ -19,7 +19,7 @@ pub struct Chain {
 pub async fn memberships(
     db: impl SqliteExecutor<'_>,
     asset_id: i64,
-) -> Result<HashMap<i64, i64>, sqlx::Error> {
+) -> Result<HashMap<i64, i64>, StoreError> {
     let rows: Vec<(i64, i64)> = sqlx::query_as(
         "SELECT m.detection_id, m.chain_id FROM chain_members m JOIN chains c ON c.id = m.chain_id WHERE c.asset_id = ?",
     )
@@ -35,7 +35,7 @@ pub async fn replace_all(
     tx: &mut Tx,
     asset_id: i64,
     chains: &[(Option<i64>, String, Vec<i64>)],
-) -> Result<Vec<i64>, sqlx::Error> {
+) -> Result<Vec<i64>, StoreError> {
     let now = now_ms();
     let kept: Vec<i64> = chains.iter().filter_map(|c| c.0).collect();
     sqlx::query(
@@ -43,13 +43,13 @@ pub async fn replace_all(
     )
     .bind(asset_id)
     .bind(serde_json::to_string(&kept).unwrap_or_else(|_| "[]".into()))
-    .execute(&mut **tx)
+    .execute(tx.conn())
     .await?;
     sqlx::query(
         "DELETE FROM chain_members WHERE chain_id IN (SELECT id FROM chains WHERE asset_id = ?)",
     )
     .bind(asset_id)
-    .execute(&mut **tx)
+    .execute(tx.conn())
     .await?;
     let mut ids = Vec::with_capacity(chains.len());
     for (keep, class, members) in chains {
@@ -59,7 +59,7 @@ pub async fn replace_all(
                     .bind(class)
                     .bind(now)
                     .bind(id)
-                    .execute(&mut **tx)
+                    .execute(tx.conn())
                     .await?;
                 *id
             }
@@ -69,7 +69,7 @@ pub async fn replace_all(
                     .bind(class)
                     .bind(now)
                     .bind(now)
-                    .fetch_one(&mut **tx)
+                    .fetch_one(tx.conn())
                     .await?
             }
         };
@@ -77,7 +77,7 @@ pub async fn replace_all(
             sqlx::query("INSERT INTO chain_members (detection_id, chain_id) VALUES (?, ?)")
                 .bind(d)
                 .bind(id)
-                .execute(&mut **tx)
+                .execute(tx.conn())
                 .await?;
         }
         ids.push(id);
@@ -85,25 +85,27 @@ pub async fn replace_all(
     Ok(ids)
 }
 
-pub async fn list(db: impl SqliteExecutor<'_>, asset_id: i64) -> Result<Vec<Chain>, sqlx::Error> {
+pub async fn list(db: impl SqliteExecutor<'_>, asset_id: i64) -> Result<Vec<Chain>, StoreError> {
     sqlx::query_as("SELECT * FROM chains WHERE asset_id = ? ORDER BY id")
         .bind(asset_id)
         .fetch_all(db)
         .await
+        .map_err(StoreError::from)
 }
 
-pub async fn get(db: impl SqliteExecutor<'_>, id: i64) -> Result<Option<Chain>, sqlx::Error> {
+pub async fn get(db: impl SqliteExecutor<'_>, id: i64) -> Result<Option<Chain>, StoreError> {
     sqlx::query_as("SELECT * FROM chains WHERE id = ?")
         .bind(id)
         .fetch_optional(db)
         .await
+        .map_err(StoreError::from)
 }
 
 /// The chain's largest member detection (by area; the lowest id among equals).
 pub async fn largest_member(
     db: impl SqliteExecutor<'_>,
     chain_id: i64,
-) -> Result<Option<crate::store::detections::Detection>, sqlx::Error> {
+) -> Result<Option<crate::store::detections::Detection>, StoreError> {
     sqlx::query_as(
         "SELECT d.* FROM detections d JOIN chain_members m ON m.detection_id = d.id
           WHERE m.chain_id = ? ORDER BY d.area DESC, d.id ASC LIMIT 1",
@@ -111,13 +113,14 @@ pub async fn largest_member(
     .bind(chain_id)
     .fetch_optional(db)
     .await
+    .map_err(StoreError::from)
 }
 
 /// Member detection ids per chain of the asset.
 pub async fn members(
     db: impl SqliteExecutor<'_>,
     asset_id: i64,
-) -> Result<HashMap<i64, Vec<i64>>, sqlx::Error> {
+) -> Result<HashMap<i64, Vec<i64>>, StoreError> {
     let rows: Vec<(i64, i64)> = sqlx::query_as(
         "SELECT m.chain_id, m.detection_id FROM chain_members m JOIN chains c ON c.id = m.chain_id WHERE c.asset_id = ? ORDER BY m.detection_id",
     )

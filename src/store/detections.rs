@@ -2,7 +2,7 @@
 
 use sqlx::{FromRow, SqliteExecutor};
 
-use super::{now_ms, Tx};
+use super::{now_ms, StoreError, Tx};
 
 #[derive(Debug, Clone, FromRow)]
 pub struct Detection {
@@ -61,11 +61,11 @@ pub async fn replace(
     asset_id: i64,
     source: &str,
     new: &[NewDetection],
-) -> Result<Vec<i64>, sqlx::Error> {
+) -> Result<Vec<i64>, StoreError> {
     sqlx::query("DELETE FROM detections WHERE image_id = ? AND source = ?")
         .bind(image_id)
         .bind(source)
-        .execute(&mut **tx)
+        .execute(tx.conn())
         .await?;
     let now = now_ms();
     let mut ids = Vec::with_capacity(new.len());
@@ -97,7 +97,7 @@ pub async fn replace(
         .bind(&d.polygons)
         .bind(d.mm_per_px)
         .bind(d.crowd)
-        .fetch_one(&mut **tx)
+        .fetch_one(tx.conn())
         .await?;
         ids.push(id);
     }
@@ -107,18 +107,19 @@ pub async fn replace(
 pub async fn for_image(
     db: impl SqliteExecutor<'_>,
     image_id: i64,
-) -> Result<Vec<Detection>, sqlx::Error> {
+) -> Result<Vec<Detection>, StoreError> {
     sqlx::query_as("SELECT * FROM detections WHERE image_id = ? ORDER BY id")
         .bind(image_id)
         .fetch_all(db)
         .await
+        .map_err(StoreError::from)
 }
 
 /// Each detection's photo, class and bounding box `[x, y, w, h]`, without its mask.
 pub async fn boxes_for_asset(
     db: impl SqliteExecutor<'_>,
     asset_id: i64,
-) -> Result<Vec<(i64, String, [i64; 4])>, sqlx::Error> {
+) -> Result<Vec<(i64, String, [i64; 4])>, StoreError> {
     let rows: Vec<(i64, String, i64, i64, i64, i64)> = sqlx::query_as(
         "SELECT image_id, class, bbox_x, bbox_y, bbox_w, bbox_h FROM detections WHERE asset_id = ? ORDER BY id",
     )
@@ -136,7 +137,7 @@ pub async fn boxes_for_asset(
 pub async fn defects_per_image(
     db: impl SqliteExecutor<'_>,
     survey_id: i64,
-) -> Result<std::collections::HashMap<i64, i64>, sqlx::Error> {
+) -> Result<std::collections::HashMap<i64, i64>, StoreError> {
     let not_defects = serde_json::to_string(trestle_core::NOT_DEFECTS).unwrap_or_default();
     let rows: Vec<(i64, i64)> = sqlx::query_as(
         "SELECT d.image_id, COUNT(*) FROM detections d JOIN images i ON i.id = d.image_id
@@ -153,9 +154,10 @@ pub async fn defects_per_image(
 pub async fn for_asset(
     db: impl SqliteExecutor<'_>,
     asset_id: i64,
-) -> Result<Vec<Detection>, sqlx::Error> {
+) -> Result<Vec<Detection>, StoreError> {
     sqlx::query_as("SELECT * FROM detections WHERE asset_id = ? ORDER BY id")
         .bind(asset_id)
         .fetch_all(db)
         .await
+        .map_err(StoreError::from)
 }

@@ -2,9 +2,9 @@
 
 use std::collections::HashSet;
 
-use sqlx::{FromRow, SqliteExecutor, SqlitePool};
+use sqlx::{FromRow, SqliteExecutor};
 
-use super::{now_ms, Page, Tx};
+use super::{now_ms, Db, Page, StoreError, Tx};
 use trestle_vision::exif::Exif;
 
 #[derive(Debug, Clone, FromRow)]
@@ -52,15 +52,16 @@ pub async fn find_by_hash(
     tx: &mut Tx,
     asset_id: i64,
     sha256: &str,
-) -> Result<Option<Image>, sqlx::Error> {
+) -> Result<Option<Image>, StoreError> {
     sqlx::query_as("SELECT * FROM images WHERE asset_id = ? AND sha256 = ?")
         .bind(asset_id)
         .bind(sha256)
-        .fetch_optional(&mut **tx)
+        .fetch_optional(tx.conn())
         .await
+        .map_err(StoreError::from)
 }
 
-pub async fn insert(tx: &mut Tx, new: &NewImage<'_>) -> Result<Image, sqlx::Error> {
+pub async fn insert(tx: &mut Tx, new: &NewImage<'_>) -> Result<Image, StoreError> {
     sqlx::query_as(
         "INSERT INTO images (asset_id, survey_id, sha256, file_name, content_type, byte_size, width, height, created_at)
          VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING *",
@@ -74,38 +75,39 @@ pub async fn insert(tx: &mut Tx, new: &NewImage<'_>) -> Result<Image, sqlx::Erro
     .bind(new.width)
     .bind(new.height)
     .bind(now_ms())
-    .fetch_one(&mut **tx)
-    .await
+    .fetch_one(tx.conn())
+    .await.map_err(StoreError::from)
 }
 
-pub async fn get(db: impl SqliteExecutor<'_>, id: i64) -> Result<Option<Image>, sqlx::Error> {
+pub async fn get(db: impl SqliteExecutor<'_>, id: i64) -> Result<Option<Image>, StoreError> {
     sqlx::query_as("SELECT * FROM images WHERE id = ?")
         .bind(id)
         .fetch_optional(db)
         .await
+        .map_err(StoreError::from)
 }
 
 pub async fn list_by_survey(
-    pool: &SqlitePool,
+    pool: &Db,
     survey_id: i64,
     page: Page,
-) -> Result<(Vec<Image>, i64), sqlx::Error> {
+) -> Result<(Vec<Image>, i64), StoreError> {
     let total = sqlx::query_scalar("SELECT COUNT(*) FROM images WHERE survey_id = ?")
         .bind(survey_id)
-        .fetch_one(pool)
+        .fetch_one(&pool.pool)
         .await?;
     let rows =
         sqlx::query_as("SELECT * FROM images WHERE survey_id = ? ORDER BY id LIMIT ? OFFSET ?")
             .bind(survey_id)
             .bind(page.limit)
             .bind(page.offset)
-            .fetch_all(pool)
+            .fetch_all(&pool.pool)
             .await?;
     Ok((rows, total))
 }
 
 /// Records what the ingest task read from the file; clears an earlier failure.
-pub async fn set_ingested(tx: &mut Tx, id: i64, exif: &Exif) -> Result<bool, sqlx::Error> {
+pub async fn set_ingested(tx: &mut Tx, id: i64, exif: &Exif) -> Result<bool, StoreError> {
     let done = sqlx::query(
         "UPDATE images SET captured_at = ?, gps_lat = ?, gps_lon = ?, gps_alt = ?, camera_make = ?,
                 camera_model = ?, orientation = ?, gimbal_yaw = ?, gimbal_pitch = ?, gimbal_roll = ?,
@@ -124,7 +126,7 @@ pub async fn set_ingested(tx: &mut Tx, id: i64, exif: &Exif) -> Result<bool, sql
     .bind(exif.gimbal.map(|g| g.roll))
     .bind(now_ms())
     .bind(id)
-    .execute(&mut **tx)
+    .execute(tx.conn())
     .await?;
     Ok(done.rows_affected() > 0)
 }
@@ -137,7 +139,7 @@ pub enum Stage {
     Matched,
 }
 
-pub async fn set_stage(tx: &mut Tx, id: i64, stage: Stage) -> Result<bool, sqlx::Error> {
+pub async fn set_stage(tx: &mut Tx, id: i64, stage: Stage) -> Result<bool, StoreError> {
     let column = match stage {
         Stage::Detected => "detected_at",
         Stage::Indexed => "indexed_at",
@@ -146,7 +148,7 @@ pub async fn set_stage(tx: &mut Tx, id: i64, stage: Stage) -> Result<bool, sqlx:
     let done = sqlx::query(&format!("UPDATE images SET {column} = ? WHERE id = ?"))
         .bind(now_ms())
         .bind(id)
-        .execute(&mut **tx)
+        .execute(tx.conn())
         .await?;
     Ok(done.rows_affected() > 0)
 }
@@ -165,7 +167,7 @@ pub fn match_version(image: &Image) -> i64 {
 pub async fn changed_before(
     db: impl SqliteExecutor<'_>,
     image: &Image,
-) -> Result<Vec<Image>, sqlx::Error> {
+) -> Result<Vec<Image>, StoreError> {
     sqlx::query_as(
         "SELECT * FROM images WHERE asset_id = ?1 AND id != ?2 AND indexed_at IS NOT NULL
            AND (MAX(indexed_at, COALESCE(detected_at, 0)) < ?3
@@ -177,26 +179,29 @@ pub async fn changed_before(
     .bind(match_version(image))
     .fetch_all(db)
     .await
+    .map_err(StoreError::from)
 }
 
 pub async fn for_survey(
     db: impl SqliteExecutor<'_>,
     survey_id: i64,
-) -> Result<Vec<Image>, sqlx::Error> {
+) -> Result<Vec<Image>, StoreError> {
     sqlx::query_as("SELECT * FROM images WHERE survey_id = ? ORDER BY id")
         .bind(survey_id)
         .fetch_all(db)
         .await
+        .map_err(StoreError::from)
 }
 
 pub async fn for_asset(
     db: impl SqliteExecutor<'_>,
     asset_id: i64,
-) -> Result<Vec<Image>, sqlx::Error> {
+) -> Result<Vec<Image>, StoreError> {
     sqlx::query_as("SELECT * FROM images WHERE asset_id = ? ORDER BY id")
         .bind(asset_id)
         .fetch_all(db)
         .await
+        .map_err(StoreError::from)
 }
 
 /// Width and height as the photo is displayed (EXIF orientations 5-8 swap them).
@@ -209,42 +214,44 @@ pub fn oriented_size(image: &Image) -> (u32, u32) {
     }
 }
 
-pub async fn set_failed(tx: &mut Tx, id: i64, error: &str) -> Result<(), sqlx::Error> {
+pub async fn set_failed(tx: &mut Tx, id: i64, error: &str) -> Result<(), StoreError> {
     sqlx::query("UPDATE images SET failed_at = ?, last_error = ? WHERE id = ?")
         .bind(now_ms())
         .bind(error)
         .bind(id)
-        .execute(&mut **tx)
+        .execute(tx.conn())
         .await?;
     Ok(())
 }
 
 /// Deletes the image row; returns its content hash.
-pub async fn delete(tx: &mut Tx, id: i64) -> Result<Option<String>, sqlx::Error> {
+pub async fn delete(tx: &mut Tx, id: i64) -> Result<Option<String>, StoreError> {
     sqlx::query_scalar("DELETE FROM images WHERE id = ? RETURNING sha256")
         .bind(id)
-        .fetch_optional(&mut **tx)
+        .fetch_optional(tx.conn())
         .await
+        .map_err(StoreError::from)
 }
 
 pub async fn hash_is_referenced(
     db: impl SqliteExecutor<'_>,
     sha256: &str,
-) -> Result<bool, sqlx::Error> {
+) -> Result<bool, StoreError> {
     sqlx::query_scalar("SELECT EXISTS (SELECT 1 FROM images WHERE sha256 = ?)")
         .bind(sha256)
         .fetch_one(db)
         .await
+        .map_err(StoreError::from)
 }
 
-pub async fn all_hashes(db: impl SqliteExecutor<'_>) -> Result<HashSet<String>, sqlx::Error> {
+pub async fn all_hashes(db: impl SqliteExecutor<'_>) -> Result<HashSet<String>, StoreError> {
     let rows: Vec<String> = sqlx::query_scalar("SELECT DISTINCT sha256 FROM images")
         .fetch_all(db)
         .await?;
     Ok(rows.into_iter().collect())
 }
 
-pub async fn all_ids(db: impl SqliteExecutor<'_>) -> Result<HashSet<i64>, sqlx::Error> {
+pub async fn all_ids(db: impl SqliteExecutor<'_>) -> Result<HashSet<i64>, StoreError> {
     let rows: Vec<i64> = sqlx::query_scalar("SELECT id FROM images")
         .fetch_all(db)
         .await?;
@@ -261,7 +268,7 @@ pub struct Progress {
     pub failed: i64,
 }
 
-pub async fn progress(pool: &SqlitePool, asset_id: i64) -> Result<Progress, sqlx::Error> {
+pub async fn progress(pool: &Db, asset_id: i64) -> Result<Progress, StoreError> {
     sqlx::query_as(
         "SELECT COUNT(*) AS images_total,
                 COUNT(ingested_at) AS ingested,
@@ -272,6 +279,7 @@ pub async fn progress(pool: &SqlitePool, asset_id: i64) -> Result<Progress, sqlx
          FROM images WHERE asset_id = ?",
     )
     .bind(asset_id)
-    .fetch_one(pool)
+    .fetch_one(&pool.pool)
     .await
+    .map_err(StoreError::from)
 }

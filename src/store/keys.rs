@@ -1,8 +1,8 @@
 //! API keys, stored as SHA-256 hashes.
 
-use sqlx::{FromRow, SqliteExecutor, SqlitePool};
+use sqlx::{FromRow, SqliteExecutor};
 
-use super::{now_ms, Tx};
+use super::{now_ms, Db, StoreError, Tx};
 
 #[derive(Debug, Clone, FromRow)]
 pub struct ApiKey {
@@ -37,7 +37,7 @@ pub struct NewKey<'a> {
     pub expires_at: Option<i64>,
 }
 
-pub async fn create(tx: &mut Tx, new: &NewKey<'_>) -> Result<ApiKey, sqlx::Error> {
+pub async fn create(tx: &mut Tx, new: &NewKey<'_>) -> Result<ApiKey, StoreError> {
     sqlx::query_as(
         "INSERT INTO api_keys (name, prefix, key_hash, scopes, asset_ids, created_at, expires_at)
          VALUES (?, ?, ?, ?, ?, ?, ?) RETURNING *",
@@ -49,44 +49,46 @@ pub async fn create(tx: &mut Tx, new: &NewKey<'_>) -> Result<ApiKey, sqlx::Error
     .bind(super::assets::scope_json(new.asset_ids))
     .bind(now_ms())
     .bind(new.expires_at)
-    .fetch_one(&mut **tx)
+    .fetch_one(tx.conn())
     .await
+    .map_err(StoreError::from)
 }
 
-pub async fn find_by_hash(
-    pool: &SqlitePool,
-    key_hash: &str,
-) -> Result<Option<ApiKey>, sqlx::Error> {
+pub async fn find_by_hash(pool: &Db, key_hash: &str) -> Result<Option<ApiKey>, StoreError> {
     sqlx::query_as("SELECT * FROM api_keys WHERE key_hash = ?")
         .bind(key_hash)
-        .fetch_optional(pool)
+        .fetch_optional(&pool.pool)
         .await
+        .map_err(StoreError::from)
 }
 
-pub async fn get(db: impl SqliteExecutor<'_>, id: i64) -> Result<Option<ApiKey>, sqlx::Error> {
+pub async fn get(db: impl SqliteExecutor<'_>, id: i64) -> Result<Option<ApiKey>, StoreError> {
     sqlx::query_as("SELECT * FROM api_keys WHERE id = ?")
         .bind(id)
         .fetch_optional(db)
         .await
+        .map_err(StoreError::from)
 }
 
-pub async fn list(pool: &SqlitePool) -> Result<Vec<ApiKey>, sqlx::Error> {
+pub async fn list(pool: &Db) -> Result<Vec<ApiKey>, StoreError> {
     sqlx::query_as("SELECT * FROM api_keys ORDER BY id")
-        .fetch_all(pool)
+        .fetch_all(&pool.pool)
         .await
+        .map_err(StoreError::from)
 }
 
-pub async fn revoke(tx: &mut Tx, id: i64) -> Result<bool, sqlx::Error> {
+pub async fn revoke(tx: &mut Tx, id: i64) -> Result<bool, StoreError> {
     let done = sqlx::query("UPDATE api_keys SET revoked_at = COALESCE(revoked_at, ?) WHERE id = ?")
         .bind(now_ms())
         .bind(id)
-        .execute(&mut **tx)
+        .execute(tx.conn())
         .await?;
     Ok(done.rows_affected() > 0)
 }
 
-pub async fn count(db: impl SqliteExecutor<'_>) -> Result<i64, sqlx::Error> {
+pub async fn count(db: impl SqliteExecutor<'_>) -> Result<i64, StoreError> {
     sqlx::query_scalar("SELECT COUNT(*) FROM api_keys")
         .fetch_one(db)
         .await
+        .map_err(StoreError::from)
 }

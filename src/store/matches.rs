@@ -2,7 +2,7 @@
 
 use sqlx::{FromRow, SqliteExecutor};
 
-use super::{now_ms, Page, Tx};
+use super::{now_ms, Page, StoreError, Tx};
 
 #[derive(Debug, Clone, FromRow)]
 pub struct Overlap {
@@ -70,7 +70,7 @@ pub async fn set_index(
     words: Option<&[u8]>,
     cnn: Option<(&[u8], Option<&[u8]>)>,
     utility_key: &str,
-) -> Result<(), sqlx::Error> {
+) -> Result<(), StoreError> {
     sqlx::query("INSERT OR REPLACE INTO image_index (image_id, asset_id, words, cnn, cnn_regions, utility_key) VALUES (?, ?, ?, ?, ?, ?)")
         .bind(image_id)
         .bind(asset_id)
@@ -78,7 +78,7 @@ pub async fn set_index(
         .bind(cnn.map(|c| c.0))
         .bind(cnn.and_then(|c| c.1))
         .bind(utility_key)
-        .execute(&mut **tx)
+        .execute(tx.conn())
         .await?;
     Ok(())
 }
@@ -87,24 +87,26 @@ pub async fn set_index(
 pub async fn utility_key(
     db: impl SqliteExecutor<'_>,
     image_id: i64,
-) -> Result<Option<String>, sqlx::Error> {
+) -> Result<Option<String>, StoreError> {
     sqlx::query_scalar("SELECT utility_key FROM image_index WHERE image_id = ?")
         .bind(image_id)
         .fetch_optional(db)
         .await
+        .map_err(StoreError::from)
 }
 
 /// image id -> encoded bag of words, for the asset.
 pub async fn words(
     db: impl SqliteExecutor<'_>,
     asset_id: i64,
-) -> Result<Vec<(i64, Vec<u8>)>, sqlx::Error> {
+) -> Result<Vec<(i64, Vec<u8>)>, StoreError> {
     sqlx::query_as(
         "SELECT image_id, words FROM image_index WHERE asset_id = ? AND words IS NOT NULL",
     )
     .bind(asset_id)
     .fetch_all(db)
     .await
+    .map_err(StoreError::from)
 }
 
 /// Whether the photo's CNN descriptor is in the index, with its windows' where `regions`.
@@ -112,7 +114,7 @@ pub async fn has_descriptor(
     db: impl SqliteExecutor<'_>,
     image_id: i64,
     regions: bool,
-) -> Result<bool, sqlx::Error> {
+) -> Result<bool, StoreError> {
     sqlx::query_scalar(
         "SELECT cnn IS NOT NULL AND (cnn_regions IS NOT NULL OR NOT ?) FROM image_index WHERE image_id = ?",
     )
@@ -121,39 +123,41 @@ pub async fn has_descriptor(
         .fetch_optional(db)
         .await
         .map(|v: Option<bool>| v.unwrap_or(false))
+        .map_err(StoreError::from)
 }
 
 /// image id -> encoded CNN descriptor and its windows' (where computed), for the asset.
 pub async fn descriptors(
     db: impl SqliteExecutor<'_>,
     asset_id: i64,
-) -> Result<Vec<(i64, Vec<u8>, Option<Vec<u8>>)>, sqlx::Error> {
+) -> Result<Vec<(i64, Vec<u8>, Option<Vec<u8>>)>, StoreError> {
     sqlx::query_as(
         "SELECT image_id, cnn, cnn_regions FROM image_index WHERE asset_id = ? AND cnn IS NOT NULL",
     )
     .bind(asset_id)
     .fetch_all(db)
     .await
+    .map_err(StoreError::from)
 }
 
 /// The asset's verified pairs, with the homography (image_a -> image_b) where one was kept.
 pub async fn verified_pairs(
     db: impl SqliteExecutor<'_>,
     asset_id: i64,
-) -> Result<Vec<(i64, i64, Option<String>, i64)>, sqlx::Error> {
+) -> Result<Vec<(i64, i64, Option<String>, i64)>, StoreError> {
     sqlx::query_as(
         "SELECT image_a, image_b, homography, inliers FROM overlaps WHERE asset_id = ? AND verified = 1 ORDER BY image_a, image_b",
     )
     .bind(asset_id)
     .fetch_all(db)
-    .await
+    .await.map_err(StoreError::from)
 }
 
 /// The verified pairs between the given photos, with their homographies (image_a < image_b).
 pub async fn verified_among(
     db: impl SqliteExecutor<'_>,
     images: &[i64],
-) -> Result<Vec<(i64, i64, Option<String>)>, sqlx::Error> {
+) -> Result<Vec<(i64, i64, Option<String>)>, StoreError> {
     let ids = serde_json::to_string(images).unwrap_or_else(|_| "[]".into());
     sqlx::query_as(
         "SELECT image_a, image_b, homography FROM overlaps WHERE verified = 1
@@ -164,17 +168,19 @@ pub async fn verified_among(
     .bind(ids)
     .fetch_all(db)
     .await
+    .map_err(StoreError::from)
 }
 
 /// Every pair of the asset that was matched, verified or not (image_a < image_b).
 pub async fn matched_pairs(
     db: impl SqliteExecutor<'_>,
     asset_id: i64,
-) -> Result<Vec<(i64, i64)>, sqlx::Error> {
+) -> Result<Vec<(i64, i64)>, StoreError> {
     sqlx::query_as("SELECT image_a, image_b FROM overlaps WHERE asset_id = ?")
         .bind(asset_id)
         .fetch_all(db)
         .await
+        .map_err(StoreError::from)
 }
 
 /// The asset's pairs that failed to verify when `predicted` was what was known of where they
@@ -183,26 +189,26 @@ pub async fn failures(
     db: impl SqliteExecutor<'_>,
     asset_id: i64,
     predicted: i64,
-) -> Result<Vec<(i64, i64)>, sqlx::Error> {
+) -> Result<Vec<(i64, i64)>, StoreError> {
     sqlx::query_as(
         "SELECT image_a, image_b FROM overlaps WHERE asset_id = ? AND verified = 0 AND predicted = ?",
     )
     .bind(asset_id)
     .bind(predicted)
     .fetch_all(db)
-    .await
+    .await.map_err(StoreError::from)
 }
 
 /// The photos `image` was matched with before.
-pub async fn paired_with(db: impl SqliteExecutor<'_>, image: i64) -> Result<Vec<i64>, sqlx::Error> {
+pub async fn paired_with(db: impl SqliteExecutor<'_>, image: i64) -> Result<Vec<i64>, StoreError> {
     sqlx::query_scalar("SELECT CASE WHEN image_a = ?1 THEN image_b ELSE image_a END FROM overlaps WHERE image_a = ?1 OR image_b = ?1")
         .bind(image)
         .fetch_all(db)
-        .await
+        .await.map_err(StoreError::from)
 }
 
 /// Forgets everything matched between `image` and `others` (before matching them again).
-pub async fn clear_pairs(tx: &mut Tx, image: i64, others: &[i64]) -> Result<(), sqlx::Error> {
+pub async fn clear_pairs(tx: &mut Tx, image: i64, others: &[i64]) -> Result<(), StoreError> {
     let others = serde_json::to_string(others).unwrap_or_else(|_| "[]".into());
     sqlx::query(
         "DELETE FROM overlaps WHERE (image_a = ?1 AND image_b IN (SELECT value FROM json_each(?2)))
@@ -210,7 +216,7 @@ pub async fn clear_pairs(tx: &mut Tx, image: i64, others: &[i64]) -> Result<(), 
     )
     .bind(image)
     .bind(&others)
-    .execute(&mut **tx)
+    .execute(tx.conn())
     .await?;
     sqlx::query(
         "DELETE FROM defect_matches WHERE (image_a = ?1 AND image_b IN (SELECT value FROM json_each(?2)))
@@ -218,7 +224,7 @@ pub async fn clear_pairs(tx: &mut Tx, image: i64, others: &[i64]) -> Result<(), 
     )
     .bind(image)
     .bind(&others)
-    .execute(&mut **tx)
+    .execute(tx.conn())
     .await?;
     Ok(())
 }
@@ -241,7 +247,7 @@ pub struct NewOverlap {
     pub predicted: i64,
 }
 
-pub async fn insert_overlap(tx: &mut Tx, asset_id: i64, o: &NewOverlap) -> Result<(), sqlx::Error> {
+pub async fn insert_overlap(tx: &mut Tx, asset_id: i64, o: &NewOverlap) -> Result<(), StoreError> {
     sqlx::query(
         "INSERT OR REPLACE INTO overlaps (image_a, image_b, asset_id, s_sift, s_cnn, s, tentative, inliers, model, verified, homography, created_at, points, predicted)
          VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
@@ -264,7 +270,7 @@ pub async fn insert_overlap(tx: &mut Tx, asset_id: i64, o: &NewOverlap) -> Resul
         swap_points(&o.points)
     }))
     .bind(o.predicted)
-    .execute(&mut **tx)
+    .execute(tx.conn())
     .await?;
     Ok(())
 }
@@ -277,7 +283,7 @@ pub async fn insert_defect_match(
     votes: i64,
     agreement: Option<f64>,
     points: &[PointPair],
-) -> Result<(), sqlx::Error> {
+) -> Result<(), StoreError> {
     let ((da, ia), (db, ib), points) = if detection_a < detection_b {
         (
             (detection_a, image_a),
@@ -304,7 +310,7 @@ pub async fn insert_defect_match(
     .bind(agreement)
     .bind(now_ms())
     .bind(encode_points(&points))
-    .execute(&mut **tx)
+    .execute(tx.conn())
     .await?;
     Ok(())
 }
@@ -314,21 +320,21 @@ pub async fn overlaps(
     asset_id: i64,
     verified_only: bool,
     page: Page,
-) -> Result<Vec<Overlap>, sqlx::Error> {
+) -> Result<Vec<Overlap>, StoreError> {
     sqlx::query_as("SELECT * FROM overlaps WHERE asset_id = ? AND (? = 0 OR verified = 1) ORDER BY image_a, image_b LIMIT ? OFFSET ?")
         .bind(asset_id)
         .bind(verified_only)
         .bind(page.limit)
         .bind(page.offset)
         .fetch_all(db)
-        .await
+        .await.map_err(StoreError::from)
 }
 
 pub async fn count_overlaps(
     db: impl SqliteExecutor<'_>,
     asset_id: i64,
     verified_only: bool,
-) -> Result<i64, sqlx::Error> {
+) -> Result<i64, StoreError> {
     sqlx::query_scalar(
         "SELECT COUNT(*) FROM overlaps WHERE asset_id = ? AND (? = 0 OR verified = 1)",
     )
@@ -336,18 +342,20 @@ pub async fn count_overlaps(
     .bind(verified_only)
     .fetch_one(db)
     .await
+    .map_err(StoreError::from)
 }
 
 pub async fn defect_matches(
     db: impl SqliteExecutor<'_>,
     asset_id: i64,
-) -> Result<Vec<DefectMatch>, sqlx::Error> {
+) -> Result<Vec<DefectMatch>, StoreError> {
     sqlx::query_as(
         "SELECT * FROM defect_matches WHERE asset_id = ? ORDER BY detection_a, detection_b",
     )
     .bind(asset_id)
     .fetch_all(db)
     .await
+    .map_err(StoreError::from)
 }
 
 /// One matched pair, as stored (image_a < image_b).
@@ -355,19 +363,20 @@ pub async fn overlap(
     db: impl SqliteExecutor<'_>,
     image_a: i64,
     image_b: i64,
-) -> Result<Option<Overlap>, sqlx::Error> {
+) -> Result<Option<Overlap>, StoreError> {
     sqlx::query_as("SELECT * FROM overlaps WHERE image_a = ? AND image_b = ?")
         .bind(image_a.min(image_b))
         .bind(image_a.max(image_b))
         .fetch_optional(db)
         .await
+        .map_err(StoreError::from)
 }
 
 /// The defect matches between members of one chain.
 pub async fn within_chain(
     db: impl SqliteExecutor<'_>,
     chain_id: i64,
-) -> Result<Vec<DefectMatch>, sqlx::Error> {
+) -> Result<Vec<DefectMatch>, StoreError> {
     sqlx::query_as(
         "SELECT m.* FROM defect_matches m
            JOIN chain_members a ON a.detection_id = m.detection_a AND a.chain_id = ?1
@@ -377,6 +386,7 @@ pub async fn within_chain(
     .bind(chain_id)
     .fetch_all(db)
     .await
+    .map_err(StoreError::from)
 }
 
 #[cfg(test)]

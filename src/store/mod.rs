@@ -1,4 +1,7 @@
-//! SQLite repositories and the blob store. No HTTP types here.
+//! The repository and the blob store: everything the service keeps. Nothing outside this
+//! module names the database engine or where a file lies; the rest of the service sees `Db`
+//! (the repository), `Tx` (one unit of work on it), `StoreError` and the blob store's handles.
+//! SQLite (one file, WAL) is the default engine. No HTTP types here.
 
 pub mod assets;
 pub mod blobs;
@@ -14,54 +17,257 @@ use std::path::Path;
 use std::str::FromStr;
 use std::time::Duration;
 
+use futures_util::future::BoxFuture;
+use futures_util::stream::BoxStream;
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
-use sqlx::{Sqlite, SqlitePool, Transaction};
+use sqlx::sqlite::{SqliteQueryResult, SqliteRow, SqliteStatement, SqliteTypeInfo};
+use sqlx::{Sqlite, SqliteConnection, SqlitePool, Transaction};
 
+/// What can go wrong in the store, as the layers above decide on it.
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {
-    #[error("database: {0}")]
-    Sql(#[from] sqlx::Error),
-    #[error("migration: {0}")]
-    Migrate(#[from] sqlx::migrate::MigrateError),
-    #[error("i/o: {0}")]
-    Io(#[from] std::io::Error),
+    /// A row the operation needs is not there (a referenced asset, say).
+    #[error("not found: {0}")]
+    NotFound(String),
+    /// The operation clashes with what is stored (a unique value taken).
+    #[error("conflict: {0}")]
+    Conflict(String),
+    /// The database or the disk under it is full.
+    #[error("out of storage: {0}")]
+    Full(String),
+    /// Anything else: the engine, the file system, a stored value that cannot be read.
     #[error("{0}")]
-    Corrupt(String),
+    Other(String),
 }
 
-pub type Tx = Transaction<'static, Sqlite>;
-
-/// Opens (creating if needed) the database and brings its schema up to date.
-pub async fn open(db_path: &Path) -> Result<SqlitePool, StoreError> {
-    let options = SqliteConnectOptions::from_str(&format!("sqlite://{}", db_path.display()))?
-        .create_if_missing(true)
-        .journal_mode(SqliteJournalMode::Wal)
-        .synchronous(SqliteSynchronous::Normal)
-        .foreign_keys(true)
-        .busy_timeout(Duration::from_secs(10));
-    let pool = SqlitePoolOptions::new()
-        .max_connections(8)
-        .acquire_timeout(Duration::from_secs(15))
-        .connect_with(options)
-        .await?;
-    sqlx::migrate!("./migrations").run(&pool).await?;
-    Ok(pool)
+impl From<sqlx::Error> for StoreError {
+    fn from(err: sqlx::Error) -> Self {
+        match &err {
+            sqlx::Error::RowNotFound => StoreError::NotFound(err.to_string()),
+            sqlx::Error::Database(db) if db.is_foreign_key_violation() => {
+                StoreError::NotFound(db.message().to_string())
+            }
+            sqlx::Error::Database(db) if db.is_unique_violation() => {
+                StoreError::Conflict(db.message().to_string())
+            }
+            sqlx::Error::Database(db) if db.message().contains("database or disk is full") => {
+                StoreError::Full(db.message().to_string())
+            }
+            sqlx::Error::Io(io) if is_storage_full(io) => StoreError::Full(io.to_string()),
+            _ => StoreError::Other(format!("database: {err}")),
+        }
+    }
 }
 
-/// A write transaction that takes SQLite's write lock up front, so it never fails half-way on a lock upgrade.
-pub async fn begin_write(pool: &SqlitePool) -> Result<Tx, sqlx::Error> {
-    pool.begin_with("BEGIN IMMEDIATE").await
+impl From<sqlx::migrate::MigrateError> for StoreError {
+    fn from(err: sqlx::migrate::MigrateError) -> Self {
+        StoreError::Other(format!("migration: {err}"))
+    }
+}
+
+impl From<std::io::Error> for StoreError {
+    fn from(err: std::io::Error) -> Self {
+        if is_storage_full(&err) {
+            StoreError::Full(err.to_string())
+        } else {
+            StoreError::Other(format!("i/o: {err}"))
+        }
+    }
+}
+
+/// ENOSPC, however the platform reports it.
+pub fn is_storage_full(err: &std::io::Error) -> bool {
+    err.raw_os_error() == Some(28) || err.kind() == std::io::ErrorKind::StorageFull
+}
+
+/// The repository: the service's rows, behind the store's functions.
+#[derive(Clone, Debug)]
+pub struct Db {
+    pool: SqlitePool,
+}
+
+/// One unit of work on the repository: a write (`Db::write`) or a consistent read
+/// (`Db::read`). Dropped without `commit`, it is rolled back.
+#[derive(Debug)]
+pub struct Tx(Transaction<'static, Sqlite>);
+
+/// What a store function that only reads runs on: `&Db` or `&mut Tx`, for the code above the
+/// store that reads the same way in and out of a unit of work.
+pub trait Conn<'c>: sqlx::Executor<'c, Database = Sqlite> {}
+
+impl<'c, T: sqlx::Executor<'c, Database = Sqlite>> Conn<'c> for T {}
+
+// A store function runs its queries on the repository itself (`&Db`, each query on a
+// connection of its own) or on one open unit of work (`&mut Tx`): both are executors, for the
+// store's functions only, since neither type shows its engine outside this module.
+impl<'p> sqlx::Executor<'p> for &'_ Db {
+    type Database = Sqlite;
+
+    fn fetch_many<'e, 'q: 'e, E>(
+        self,
+        query: E,
+    ) -> BoxStream<'e, Result<sqlx::Either<SqliteQueryResult, SqliteRow>, sqlx::Error>>
+    where
+        'p: 'e,
+        E: 'q + sqlx::Execute<'q, Sqlite>,
+    {
+        (&self.pool).fetch_many(query)
+    }
+
+    fn fetch_optional<'e, 'q: 'e, E>(
+        self,
+        query: E,
+    ) -> BoxFuture<'e, Result<Option<SqliteRow>, sqlx::Error>>
+    where
+        'p: 'e,
+        E: 'q + sqlx::Execute<'q, Sqlite>,
+    {
+        (&self.pool).fetch_optional(query)
+    }
+
+    fn prepare_with<'e, 'q: 'e>(
+        self,
+        sql: &'q str,
+        parameters: &'e [SqliteTypeInfo],
+    ) -> BoxFuture<'e, Result<SqliteStatement<'q>, sqlx::Error>>
+    where
+        'p: 'e,
+    {
+        (&self.pool).prepare_with(sql, parameters)
+    }
+
+    fn describe<'e, 'q: 'e>(
+        self,
+        sql: &'q str,
+    ) -> BoxFuture<'e, Result<sqlx::Describe<Sqlite>, sqlx::Error>>
+    where
+        'p: 'e,
+    {
+        (&self.pool).describe(sql)
+    }
+}
+
+impl<'c> sqlx::Executor<'c> for &'c mut Tx {
+    type Database = Sqlite;
+
+    fn fetch_many<'e, 'q: 'e, E>(
+        self,
+        query: E,
+    ) -> BoxStream<'e, Result<sqlx::Either<SqliteQueryResult, SqliteRow>, sqlx::Error>>
+    where
+        'c: 'e,
+        E: 'q + sqlx::Execute<'q, Sqlite>,
+    {
+        self.conn().fetch_many(query)
+    }
+
+    fn fetch_optional<'e, 'q: 'e, E>(
+        self,
+        query: E,
+    ) -> BoxFuture<'e, Result<Option<SqliteRow>, sqlx::Error>>
+    where
+        'c: 'e,
+        E: 'q + sqlx::Execute<'q, Sqlite>,
+    {
+        self.conn().fetch_optional(query)
+    }
+
+    fn prepare_with<'e, 'q: 'e>(
+        self,
+        sql: &'q str,
+        parameters: &'e [SqliteTypeInfo],
+    ) -> BoxFuture<'e, Result<SqliteStatement<'q>, sqlx::Error>>
+    where
+        'c: 'e,
+    {
+        self.conn().prepare_with(sql, parameters)
+    }
+
+    fn describe<'e, 'q: 'e>(
+        self,
+        sql: &'q str,
+    ) -> BoxFuture<'e, Result<sqlx::Describe<Sqlite>, sqlx::Error>>
+    where
+        'c: 'e,
+    {
+        self.conn().describe(sql)
+    }
+}
+
+impl Db {
+    /// Opens (creating if needed) the database and brings its schema up to date.
+    pub async fn open(db_path: &Path) -> Result<Db, StoreError> {
+        let options = SqliteConnectOptions::from_str(&format!("sqlite://{}", db_path.display()))?
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            .synchronous(SqliteSynchronous::Normal)
+            .foreign_keys(true)
+            .busy_timeout(Duration::from_secs(10));
+        let pool = SqlitePoolOptions::new()
+            .max_connections(8)
+            .acquire_timeout(Duration::from_secs(15))
+            .connect_with(options)
+            .await?;
+        sqlx::migrate!("./migrations").run(&pool).await?;
+        Ok(Db { pool })
+    }
+
+    /// A write: it takes the write lock up front, so it never fails half-way on a lock
+    /// upgrade.
+    pub async fn write(&self) -> Result<Tx, StoreError> {
+        Ok(Tx(self.pool.begin_with("BEGIN IMMEDIATE").await?))
+    }
+
+    /// A read that sees one state of the database throughout, and blocks no writer.
+    pub async fn read(&self) -> Result<Tx, StoreError> {
+        Ok(Tx(self.pool.begin().await?))
+    }
+
+    /// Whether the database answers a query.
+    pub async fn ping(&self) -> Result<(), StoreError> {
+        sqlx::query_scalar::<_, i64>("SELECT 1")
+            .fetch_one(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    /// "ok" when the database file is sound (`PRAGMA integrity_check`).
+    pub async fn integrity_check(&self) -> Result<String, StoreError> {
+        Ok(sqlx::query_scalar("PRAGMA integrity_check")
+            .fetch_one(&self.pool)
+            .await?)
+    }
+
+    /// Waits for every connection to be returned, then closes them.
+    pub async fn close(&self) {
+        self.pool.close().await;
+    }
+
+    /// The SQLite pool underneath, for the tests that read rows the API does not show.
+    /// The service never calls it (tests/house checks that nothing outside the store names
+    /// sqlx).
+    #[doc(hidden)]
+    pub fn sqlite(&self) -> &SqlitePool {
+        &self.pool
+    }
+}
+
+impl Tx {
+    pub async fn commit(self) -> Result<(), StoreError> {
+        Ok(self.0.commit().await?)
+    }
+
+    pub async fn rollback(self) -> Result<(), StoreError> {
+        Ok(self.0.rollback().await?)
+    }
+
+    fn conn(&mut self) -> &mut SqliteConnection {
+        &mut self.0
+    }
 }
 
 pub fn now_ms() -> i64 {
     chrono::Utc::now().timestamp_millis()
-}
-
-/// `PRAGMA integrity_check`: "ok" when the database file is sound.
-pub async fn integrity_check(pool: &SqlitePool) -> Result<String, sqlx::Error> {
-    sqlx::query_scalar("PRAGMA integrity_check")
-        .fetch_one(pool)
-        .await
 }
 
 /// A page of a list: `limit` rows from `offset`, out of `total`.

@@ -1,8 +1,8 @@
 //! Surveys: one inspection of an asset, on a date, from a source.
 
-use sqlx::{FromRow, SqliteExecutor, SqlitePool};
+use sqlx::{FromRow, SqliteExecutor};
 
-use super::{now_ms, Page, Tx};
+use super::{now_ms, Db, Page, StoreError, Tx};
 
 #[derive(Debug, Clone, FromRow)]
 pub struct Survey {
@@ -26,7 +26,7 @@ pub struct NewSurvey<'a> {
     pub detection: &'a str,
 }
 
-pub async fn create(tx: &mut Tx, new: &NewSurvey<'_>) -> Result<Survey, sqlx::Error> {
+pub async fn create(tx: &mut Tx, new: &NewSurvey<'_>) -> Result<Survey, StoreError> {
     let id: i64 = sqlx::query_scalar(
         "INSERT INTO surveys (asset_id, name, captured_on, source, detection, created_at)
          VALUES (?, ?, ?, ?, ?, ?) RETURNING id",
@@ -37,29 +37,27 @@ pub async fn create(tx: &mut Tx, new: &NewSurvey<'_>) -> Result<Survey, sqlx::Er
     .bind(new.source)
     .bind(new.detection)
     .bind(now_ms())
-    .fetch_one(&mut **tx)
+    .fetch_one(tx.conn())
     .await?;
     sqlx::query_as(&format!("{SELECT} WHERE s.id = ?"))
         .bind(id)
-        .fetch_one(&mut **tx)
+        .fetch_one(tx.conn())
         .await
+        .map_err(StoreError::from)
 }
 
-pub async fn get(db: impl SqliteExecutor<'_>, id: i64) -> Result<Option<Survey>, sqlx::Error> {
+pub async fn get(db: impl SqliteExecutor<'_>, id: i64) -> Result<Option<Survey>, StoreError> {
     sqlx::query_as(&format!("{SELECT} WHERE s.id = ?"))
         .bind(id)
         .fetch_optional(db)
         .await
+        .map_err(StoreError::from)
 }
 
-pub async fn list(
-    pool: &SqlitePool,
-    asset_id: i64,
-    page: Page,
-) -> Result<(Vec<Survey>, i64), sqlx::Error> {
+pub async fn list(pool: &Db, asset_id: i64, page: Page) -> Result<(Vec<Survey>, i64), StoreError> {
     let total = sqlx::query_scalar("SELECT COUNT(*) FROM surveys WHERE asset_id = ?")
         .bind(asset_id)
-        .fetch_one(pool)
+        .fetch_one(&pool.pool)
         .await?;
     let rows = sqlx::query_as(&format!(
         "{SELECT} WHERE s.asset_id = ? ORDER BY s.captured_on, s.id LIMIT ? OFFSET ?"
@@ -67,7 +65,7 @@ pub async fn list(
     .bind(asset_id)
     .bind(page.limit)
     .bind(page.offset)
-    .fetch_all(pool)
+    .fetch_all(&pool.pool)
     .await?;
     Ok((rows, total))
 }
@@ -76,7 +74,7 @@ pub async fn list(
 pub async fn sources(
     db: impl SqliteExecutor<'_>,
     asset_id: i64,
-) -> Result<std::collections::HashMap<i64, String>, sqlx::Error> {
+) -> Result<std::collections::HashMap<i64, String>, StoreError> {
     let rows: Vec<(i64, String)> =
         sqlx::query_as("SELECT id, source FROM surveys WHERE asset_id = ?")
             .bind(asset_id)
@@ -86,15 +84,15 @@ pub async fn sources(
 }
 
 /// Deletes the survey and its images; returns the content hashes they held.
-pub async fn delete(tx: &mut Tx, id: i64) -> Result<Option<Vec<String>>, sqlx::Error> {
+pub async fn delete(tx: &mut Tx, id: i64) -> Result<Option<Vec<String>>, StoreError> {
     let hashes: Vec<String> =
         sqlx::query_scalar("SELECT DISTINCT sha256 FROM images WHERE survey_id = ?")
             .bind(id)
-            .fetch_all(&mut **tx)
+            .fetch_all(tx.conn())
             .await?;
     let done = sqlx::query("DELETE FROM surveys WHERE id = ?")
         .bind(id)
-        .execute(&mut **tx)
+        .execute(tx.conn())
         .await?;
     Ok((done.rows_affected() > 0).then_some(hashes))
 }

@@ -1,9 +1,9 @@
 //! The durable task queue's rows: enqueue, claim with a lease, heartbeat, finish, recover.
 //! All task-claim logic lives here, so moving to another engine touches one file.
 
-use sqlx::{FromRow, SqliteExecutor, SqlitePool};
+use sqlx::{FromRow, SqliteExecutor};
 
-use super::{now_ms, Page, Tx};
+use super::{now_ms, Db, Page, StoreError, Tx};
 
 pub const ENQUEUED: &str = "enqueued";
 pub const PROCESSING: &str = "processing";
@@ -45,7 +45,7 @@ pub struct NewTask {
     pub max_attempts: i64,
 }
 
-pub async fn enqueue(tx: &mut Tx, new: &NewTask) -> Result<Task, sqlx::Error> {
+pub async fn enqueue(tx: &mut Tx, new: &NewTask) -> Result<Task, StoreError> {
     let now = now_ms();
     let payload = if new.payload.is_null() {
         "{}".to_string()
@@ -65,20 +65,20 @@ pub async fn enqueue(tx: &mut Tx, new: &NewTask) -> Result<Task, sqlx::Error> {
     .bind(new.max_attempts.max(1))
     .bind(now)
     .bind(now)
-    .fetch_one(&mut **tx)
-    .await
+    .fetch_one(tx.conn())
+    .await.map_err(StoreError::from)
 }
 
 /// Enqueues unless the same kind is already waiting for the same asset and image: a second
 /// `chains` of an asset, or a second `match` of a photo, would only repeat the first.
-pub async fn enqueue_once(tx: &mut Tx, new: &NewTask) -> Result<Option<Task>, sqlx::Error> {
+pub async fn enqueue_once(tx: &mut Tx, new: &NewTask) -> Result<Option<Task>, StoreError> {
     let waiting: bool = sqlx::query_scalar(
         "SELECT EXISTS (SELECT 1 FROM tasks WHERE kind = ? AND asset_id IS ? AND image_id IS ? AND status = 'enqueued')",
     )
     .bind(new.kind)
     .bind(new.asset_id)
     .bind(new.image_id)
-    .fetch_one(&mut **tx)
+    .fetch_one(tx.conn())
     .await?;
     if waiting {
         return Ok(None);
@@ -92,11 +92,11 @@ pub const SERIAL_PER_ASSET: &[&str] = &["chains"];
 /// Claims the most urgent due task of the given kinds, in one atomic statement. A kind in
 /// [`SERIAL_PER_ASSET`] is not claimed while another of its kind runs for the same asset.
 pub async fn claim(
-    pool: &SqlitePool,
+    pool: &Db,
     owner: &str,
     lease_ms: i64,
     kinds: &[&str],
-) -> Result<Option<Task>, sqlx::Error> {
+) -> Result<Option<Task>, StoreError> {
     let now = now_ms();
     let kinds = serde_json::to_string(kinds).unwrap_or_else(|_| "[]".into());
     sqlx::query_as(
@@ -116,8 +116,8 @@ pub async fn claim(
     .bind(now)
     .bind(kinds)
     .bind(serde_json::to_string(SERIAL_PER_ASSET).unwrap_or_else(|_| "[]".into()))
-    .fetch_optional(pool)
-    .await
+    .fetch_optional(&pool.pool)
+    .await.map_err(StoreError::from)
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -129,11 +129,11 @@ pub enum Lease {
 
 /// Renews the lease; tells the worker whether it still holds the task and whether to stop.
 pub async fn heartbeat(
-    pool: &SqlitePool,
+    pool: &Db,
     id: i64,
     owner: &str,
     lease_ms: i64,
-) -> Result<Lease, sqlx::Error> {
+) -> Result<Lease, StoreError> {
     let row: Option<bool> = sqlx::query_scalar(
         "UPDATE tasks SET lease_until = ? WHERE id = ? AND status = 'processing' AND lease_owner = ?
          RETURNING cancel_requested",
@@ -141,7 +141,7 @@ pub async fn heartbeat(
     .bind(now_ms() + lease_ms)
     .bind(id)
     .bind(owner)
-    .fetch_optional(pool)
+    .fetch_optional(&pool.pool)
     .await?;
     Ok(match row {
         None => Lease::Lost,
@@ -152,7 +152,7 @@ pub async fn heartbeat(
 
 /// Marks the task succeeded inside the handler's own result transaction.
 /// Returns false (and the caller must roll back) when the lease was lost or the task canceled.
-pub async fn succeed(tx: &mut Tx, id: i64, owner: &str) -> Result<bool, sqlx::Error> {
+pub async fn succeed(tx: &mut Tx, id: i64, owner: &str) -> Result<bool, StoreError> {
     let done = sqlx::query(
         "UPDATE tasks SET status = 'succeeded', finished_at = ?, lease_owner = NULL, lease_until = NULL
          WHERE id = ? AND status = 'processing' AND lease_owner = ? AND cancel_requested = 0",
@@ -160,7 +160,7 @@ pub async fn succeed(tx: &mut Tx, id: i64, owner: &str) -> Result<bool, sqlx::Er
     .bind(now_ms())
     .bind(id)
     .bind(owner)
-    .execute(&mut **tx)
+    .execute(tx.conn())
     .await?;
     Ok(done.rows_affected() > 0)
 }
@@ -173,7 +173,7 @@ pub async fn fail_attempt(
     owner: &str,
     error: &str,
     retry_in_ms: Option<i64>,
-) -> Result<Option<&'static str>, sqlx::Error> {
+) -> Result<Option<&'static str>, StoreError> {
     let now = now_ms();
     let retry = retry_in_ms.filter(|_| task.attempts < task.max_attempts);
     let status = if retry.is_some() { ENQUEUED } else { FAILED };
@@ -189,13 +189,13 @@ pub async fn fail_attempt(
     .bind(now)
     .bind(task.id)
     .bind(owner)
-    .execute(&mut **tx)
+    .execute(tx.conn())
     .await?;
     Ok((done.rows_affected() > 0).then_some(status))
 }
 
 /// Ends a task whose cancellation was requested while it ran.
-pub async fn finish_canceled(pool: &SqlitePool, id: i64, owner: &str) -> Result<(), sqlx::Error> {
+pub async fn finish_canceled(pool: &Db, id: i64, owner: &str) -> Result<(), StoreError> {
     sqlx::query(
         "UPDATE tasks SET status = 'canceled', finished_at = ?, lease_owner = NULL, lease_until = NULL
          WHERE id = ? AND status = 'processing' AND lease_owner = ?",
@@ -203,13 +203,13 @@ pub async fn finish_canceled(pool: &SqlitePool, id: i64, owner: &str) -> Result<
     .bind(now_ms())
     .bind(id)
     .bind(owner)
-    .execute(pool)
+    .execute(&pool.pool)
     .await?;
     Ok(())
 }
 
 /// Gives a task back to the queue without counting the attempt (shutdown).
-pub async fn requeue(pool: &SqlitePool, id: i64, owner: &str) -> Result<(), sqlx::Error> {
+pub async fn requeue(pool: &Db, id: i64, owner: &str) -> Result<(), StoreError> {
     sqlx::query(
         "UPDATE tasks SET status = 'enqueued', attempts = MAX(attempts - 1, 0), lease_owner = NULL,
                 lease_until = NULL, started_at = NULL
@@ -217,14 +217,14 @@ pub async fn requeue(pool: &SqlitePool, id: i64, owner: &str) -> Result<(), sqlx
     )
     .bind(id)
     .bind(owner)
-    .execute(pool)
+    .execute(&pool.pool)
     .await?;
     Ok(())
 }
 
 /// Returns to the queue every `processing` task whose lease ran out, or (at start-up of the
 /// embedded single-process service) every `processing` task: nobody else can be running it.
-pub async fn recover(pool: &SqlitePool, all: bool) -> Result<u64, sqlx::Error> {
+pub async fn recover(pool: &Db, all: bool) -> Result<u64, StoreError> {
     let done = sqlx::query(
         "UPDATE tasks SET status = CASE WHEN cancel_requested THEN 'canceled' ELSE 'enqueued' END,
                 finished_at = CASE WHEN cancel_requested THEN ?1 ELSE NULL END,
@@ -233,16 +233,17 @@ pub async fn recover(pool: &SqlitePool, all: bool) -> Result<u64, sqlx::Error> {
     )
     .bind(now_ms())
     .bind(all)
-    .execute(pool)
+    .execute(&pool.pool)
     .await?;
     Ok(done.rows_affected())
 }
 
-pub async fn get(db: impl SqliteExecutor<'_>, id: i64) -> Result<Option<Task>, sqlx::Error> {
+pub async fn get(db: impl SqliteExecutor<'_>, id: i64) -> Result<Option<Task>, StoreError> {
     sqlx::query_as("SELECT * FROM tasks WHERE id = ?")
         .bind(id)
         .fetch_optional(db)
         .await
+        .map_err(StoreError::from)
 }
 
 #[derive(Debug, Clone, Default)]
@@ -254,11 +255,11 @@ pub struct TaskFilter {
 }
 
 pub async fn list(
-    pool: &SqlitePool,
+    pool: &Db,
     filter: &TaskFilter,
     allowed_assets: Option<&[i64]>,
     page: Page,
-) -> Result<(Vec<Task>, i64), sqlx::Error> {
+) -> Result<(Vec<Task>, i64), StoreError> {
     let scope = super::assets::scope_json(allowed_assets);
     const WHERE: &str = "WHERE (?1 IS NULL OR status = ?1) AND (?2 IS NULL OR kind = ?2)
           AND (?3 IS NULL OR asset_id = ?3) AND (?4 IS NULL OR image_id = ?4)
@@ -269,7 +270,7 @@ pub async fn list(
         .bind(filter.asset_id)
         .bind(filter.image_id)
         .bind(&scope)
-        .fetch_one(pool)
+        .fetch_one(&pool.pool)
         .await?;
     let rows = sqlx::query_as(&format!(
         "SELECT * FROM tasks {WHERE} ORDER BY id DESC LIMIT ?6 OFFSET ?7"
@@ -281,7 +282,7 @@ pub async fn list(
     .bind(&scope)
     .bind(page.limit)
     .bind(page.offset)
-    .fetch_all(pool)
+    .fetch_all(&pool.pool)
     .await?;
     Ok((rows, total))
 }
@@ -296,10 +297,10 @@ pub enum CancelOutcome {
     Finished,
 }
 
-pub async fn cancel(tx: &mut Tx, id: i64) -> Result<Option<CancelOutcome>, sqlx::Error> {
+pub async fn cancel(tx: &mut Tx, id: i64) -> Result<Option<CancelOutcome>, StoreError> {
     let Some(status): Option<String> = sqlx::query_scalar("SELECT status FROM tasks WHERE id = ?")
         .bind(id)
-        .fetch_optional(&mut **tx)
+        .fetch_optional(tx.conn())
         .await?
     else {
         return Ok(None);
@@ -309,14 +310,14 @@ pub async fn cancel(tx: &mut Tx, id: i64) -> Result<Option<CancelOutcome>, sqlx:
             sqlx::query("UPDATE tasks SET status = 'canceled', finished_at = ? WHERE id = ?")
                 .bind(now_ms())
                 .bind(id)
-                .execute(&mut **tx)
+                .execute(tx.conn())
                 .await?;
             CancelOutcome::Canceled
         }
         PROCESSING => {
             sqlx::query("UPDATE tasks SET cancel_requested = 1 WHERE id = ?")
                 .bind(id)
-                .execute(&mut **tx)
+                .execute(tx.conn())
                 .await?;
             CancelOutcome::Requested
         }
@@ -334,7 +335,7 @@ pub enum Owner {
 }
 
 /// Cancels the unfinished tasks of a deleted asset, survey or image.
-pub async fn cancel_owned(tx: &mut Tx, owner: Owner) -> Result<(), sqlx::Error> {
+pub async fn cancel_owned(tx: &mut Tx, owner: Owner) -> Result<(), StoreError> {
     let (column, id) = match owner {
         Owner::Asset(id) => ("asset_id", id),
         Owner::Survey(id) => ("survey_id", id),
@@ -345,13 +346,13 @@ pub async fn cancel_owned(tx: &mut Tx, owner: Owner) -> Result<(), sqlx::Error> 
     ))
     .bind(now_ms())
     .bind(id)
-    .execute(&mut **tx)
+    .execute(tx.conn())
     .await?;
     sqlx::query(&format!(
         "UPDATE tasks SET cancel_requested = 1 WHERE {column} = ? AND status = 'processing' AND kind != 'purge'"
     ))
     .bind(id)
-    .execute(&mut **tx)
+    .execute(tx.conn())
     .await?;
     Ok(())
 }
@@ -359,13 +360,13 @@ pub async fn cancel_owned(tx: &mut Tx, owner: Owner) -> Result<(), sqlx::Error> 
 pub async fn unfinished(
     db: impl SqliteExecutor<'_>,
     asset_id: Option<i64>,
-) -> Result<i64, sqlx::Error> {
+) -> Result<i64, StoreError> {
     sqlx::query_scalar(
         "SELECT COUNT(*) FROM tasks WHERE status IN ('enqueued', 'processing') AND (?1 IS NULL OR asset_id = ?1)",
     )
     .bind(asset_id)
     .fetch_one(db)
-    .await
+    .await.map_err(StoreError::from)
 }
 
 /// The asset's unfinished tasks of any kind but `except`.
@@ -373,14 +374,14 @@ pub async fn unfinished_besides(
     db: impl SqliteExecutor<'_>,
     asset_id: i64,
     except: &str,
-) -> Result<i64, sqlx::Error> {
+) -> Result<i64, StoreError> {
     sqlx::query_scalar(
         "SELECT COUNT(*) FROM tasks WHERE status IN ('enqueued', 'processing') AND asset_id = ? AND kind != ?",
     )
     .bind(asset_id)
     .bind(except)
     .fetch_one(db)
-    .await
+    .await.map_err(StoreError::from)
 }
 
 /// The pairs (photo, other) that the asset's unfinished tasks of `kind` were given to match
@@ -389,7 +390,7 @@ pub async fn queued_pairs(
     db: impl SqliteExecutor<'_>,
     asset_id: i64,
     kind: &str,
-) -> Result<Vec<(i64, i64)>, sqlx::Error> {
+) -> Result<Vec<(i64, i64)>, StoreError> {
     sqlx::query_as(
         "SELECT t.image_id, p.value FROM tasks t, json_each(CASE WHEN json_valid(t.payload) THEN t.payload ELSE '{}' END, '$.pairs') p
          WHERE t.status IN ('enqueued', 'processing') AND t.asset_id = ? AND t.kind = ?
@@ -398,14 +399,14 @@ pub async fn queued_pairs(
     .bind(asset_id)
     .bind(kind)
     .fetch_all(db)
-    .await
+    .await.map_err(StoreError::from)
 }
 
 /// Unfinished tasks by kind and status, for the queue-depth gauge.
-pub async fn depth(pool: &SqlitePool) -> Result<Vec<(String, String, i64)>, sqlx::Error> {
+pub async fn depth(pool: &Db) -> Result<Vec<(String, String, i64)>, StoreError> {
     sqlx::query_as(
         "SELECT kind, status, COUNT(*) FROM tasks WHERE status IN ('enqueued', 'processing') GROUP BY kind, status",
     )
-    .fetch_all(pool)
-    .await
+    .fetch_all(&pool.pool)
+    .await.map_err(StoreError::from)
 }

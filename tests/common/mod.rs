@@ -990,9 +990,10 @@ impl Watch {
 /// work, and the overlap-graph closure adds work as it goes: neither is a hang). It fails on a
 /// stall ([`stuck`]), with every unfinished task and the end of the server's log.
 pub async fn wait_all_finished(remote: &Remote) -> Value {
-    let pool = trestle::store::open(&remote.data_dir.join("trestle.db"))
+    let db = trestle::store::Db::open(&remote.data_dir.join("trestle.db"))
         .await
         .unwrap();
+    let pool = db.sqlite().clone();
     let mut watch = Watch::default();
     loop {
         let look = look_at_queue(&pool).await;

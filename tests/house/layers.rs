@@ -245,3 +245,76 @@ fn no_source_file_runs_past_500_lines() {
         long.join("\n")
     );
 }
+
+/// The storage seam (docs/architecture.md): in the service, only `src/store` names the
+/// database engine's crate; everything above it sees `Db`, `Tx` and `StoreError`.
+#[test]
+fn nothing_above_the_store_names_the_database_engine() {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+    let mut files = Vec::new();
+    rust_files(&src, &mut files);
+    let mut naming = Vec::new();
+    for file in files {
+        if file.starts_with(src.join("store")) {
+            continue;
+        }
+        let text = std::fs::read_to_string(&file).unwrap();
+        for (n, line) in text.lines().enumerate() {
+            if line.contains("sqlx") && !line.trim_start().starts_with("//") {
+                naming.push(format!("{}:{}: {}", file.display(), n + 1, line.trim()));
+            }
+        }
+    }
+    assert!(
+        naming.is_empty(),
+        "sqlx above the store:\n{}",
+        naming.join("\n")
+    );
+}
+
+/// Where the service's files lie is the blob store's business: outside `src/store`, only
+/// these read or write files themselves (the store hands everything else out by name).
+const FILES_OUTSIDE_THE_STORE: &[(&str, &str)] = &[
+    (
+        "lib.rs",
+        "creates the data directory and writes the admin key file",
+    ),
+    (
+        "index/vocabulary.rs",
+        "reads and writes the vocabulary, a model file",
+    ),
+];
+
+#[test]
+fn only_the_store_reads_and_writes_the_services_files() {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+    let mut files = Vec::new();
+    rust_files(&src, &mut files);
+    let mut reaching = Vec::new();
+    for file in files {
+        let rel = file
+            .strip_prefix(&src)
+            .unwrap()
+            .to_string_lossy()
+            .to_string();
+        if rel.starts_with("store/")
+            || rel.ends_with("tests.rs")
+            || FILES_OUTSIDE_THE_STORE.iter().any(|(f, _)| *f == rel)
+        {
+            continue;
+        }
+        let text = std::fs::read_to_string(&file).unwrap();
+        for (n, line) in text.lines().enumerate() {
+            if (line.contains("std::fs") || line.contains("tokio::fs"))
+                && !line.trim_start().starts_with("//")
+            {
+                reaching.push(format!("src/{rel}:{}: {}", n + 1, line.trim()));
+            }
+        }
+    }
+    assert!(
+        reaching.is_empty(),
+        "file access outside the blob store:\n{}",
+        reaching.join("\n")
+    );
+}

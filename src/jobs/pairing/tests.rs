@@ -1,5 +1,6 @@
 use super::*;
 use crate::index::closure::Edge;
+use crate::store::blobs::LocalFile;
 use trestle_lab::simulate::camera::{Camera, View};
 use trestle_lab::simulate::render;
 use trestle_lab::simulate::surface::Scene;
@@ -23,7 +24,7 @@ fn photo(wall: &image::RgbImage, dir: &std::path::Path, id: i64, cam: &Camera) -
     PairedPhoto {
         features: features.encode(),
         defects: vec![],
-        path,
+        photo: LocalFile::at(path),
         utilities: vec![],
     }
 }
