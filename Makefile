@@ -17,8 +17,10 @@ lint:
 	./scripts/bootstrap --test
 	cargo clippy --locked --workspace --all-targets -- -D warnings
 
-# Every test binary runs (--no-fail-fast), so one failure does not hide the rest. The crash and
-# load suites hold one lock per binary, so their tests run one at a time. The load suite checks
+# Every test binary runs (--no-fail-fast), so one failure does not hide the rest: the unit
+# tests, tests/integration (one binary), then tests/slow (crash and load, whose tests hold one
+# lock, so they run one at a time and alone: cargo runs test binaries one after another). The
+# load suite checks
 # behaviour under load (no request fails), not speed, so it runs in the debug build with the
 # rest: the dependencies are optimised there too, and a release build of everything would
 # double the suite's compile time.

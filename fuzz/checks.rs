@@ -1,5 +1,5 @@
 //! What each fuzz target checks, shared by the cargo fuzz targets (fuzz_targets/) and by the
-//! corpus replay in `make test` (tests/fuzz_corpus.rs). Each function takes arbitrary bytes and
+//! corpus replay in `make test` (tests/integration/fuzz_corpus.rs). Each function takes arbitrary bytes and
 //! panics only when the service would misbehave on them.
 
 #![allow(dead_code)] // each target uses one check of the four

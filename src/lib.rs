@@ -3,9 +3,10 @@
 pub mod api;
 pub mod config;
 pub mod error;
+pub mod export;
 pub mod failpoint;
-pub mod index;
 pub mod jobs;
+pub mod overlaps;
 pub mod render;
 pub mod store;
 pub mod upload;

@@ -1,6 +1,6 @@
 """How well a placement built from a finished bench run's verified homographies predicts the true
 pairs: chained breadth first in photo-id order (the old placement) against a spanning forest of
-the most inliers first (src/index/placement.rs). Reference homographies come from a second run's
+the most inliers first (src/overlaps/placement.rs). Reference homographies come from a second run's
 database (e.g. one way); docs/evaluation.md, "The placement, along the strongest pairs".
 
     python3 scripts/lab/placement_check.py WORK/retrieval WORK/one-way WORK/sim-manual-80-2/overlaps.json

@@ -2,7 +2,7 @@
 not reported anywhere), how many of its true overlaps become candidates by the CNN descriptor
 alone, the whole photo's top k (either way) with and without each grid's windows' top z (S_zoom,
 best window against the other photo whole, either way). Chooses vision::descriptor::REGIONS and
-matching.zoom_top_k away from the reported surveys (docs/evaluation.md, "Zoomed views").
+matching.retrieval.zoom_top_k away from the reported surveys (docs/evaluation.md, "Zoomed views").
 
     cargo run --release --bin trestle-lab -- simulate --mode manual --photos 80 --seed 5 --out target/bench/hand-held-val
     /path/to/venv/bin/python scripts/lab/zoom_windows_survey.py target/bench/hand-held-val
@@ -15,7 +15,7 @@ from PIL import Image
 
 ap = argparse.ArgumentParser()
 ap.add_argument("survey")
-ap.add_argument("--top-k", type=int, default=10, help="matching.top_k")
+ap.add_argument("--top-k", type=int, default=10, help="matching.retrieval.top_k")
 ap.add_argument("--min-overlap", type=float, default=0.3)
 args = ap.parse_args()
 repo = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..")

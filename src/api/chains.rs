@@ -17,7 +17,7 @@ use super::extract::{ApiPath, ApiQuery};
 use super::AppState;
 use crate::error::{ApiError, ApiResult, ErrorCode};
 use crate::store::{chains, detections, images, matches, surveys};
-use trestle_core::coco::{CocoAnnotation, CocoCategory, CocoFile, CocoImage};
+use trestle_core::coco::CocoFile;
 
 #[derive(Debug, Serialize, ToSchema)]
 pub struct Occurrence {
@@ -385,96 +385,5 @@ pub async fn export_asset(
     ApiPath(asset_id): ApiPath<i64>,
 ) -> ApiResult<Json<CocoFile>> {
     visible(&state, &caller, asset_id).await?;
-    let pool = &state.queue.db;
-    let results = AssetResults::load(&state, asset_id).await?;
-    let chain_of: HashMap<i64, i64> = results
-        .members
-        .iter()
-        .flat_map(|(c, ds)| ds.iter().map(move |d| (*d, *c)))
-        .collect();
-    let mut categories: Vec<CocoCategory> = ["crack", "corrosion", "ruler"]
-        .iter()
-        .enumerate()
-        .map(|(i, n)| CocoCategory {
-            id: i as i64 + 1,
-            name: n.to_string(),
-        })
-        .collect();
-    let mut dets: Vec<&detections::Detection> = results.detections.values().collect();
-    dets.sort_by_key(|d| d.id);
-    for d in &dets {
-        if !categories.iter().any(|c| c.name == d.class) {
-            categories.push(CocoCategory {
-                id: categories.len() as i64 + 1,
-                name: d.class.clone(),
-            });
-        }
-    }
-    let category_id = |class: &str| {
-        categories
-            .iter()
-            .find(|c| c.name == class)
-            .map_or(0, |c| c.id)
-    };
-    let mut imgs: Vec<&images::Image> = results.images.values().collect();
-    imgs.sort_by_key(|i| i.id);
-    let coco_images = imgs
-        .iter()
-        .map(|i| {
-            let (width, height) = images::oriented_size(i);
-            CocoImage {
-                id: i.id,
-                file_name: i.file_name.clone(),
-                width,
-                height,
-            }
-        })
-        .collect();
-    let annotations = dets
-        .iter()
-        .map(|d| CocoAnnotation {
-            id: d.id,
-            image_id: d.image_id,
-            category_id: category_id(&d.class),
-            bbox: Some([
-                d.bbox_x as f64,
-                d.bbox_y as f64,
-                d.bbox_w as f64,
-                d.bbox_h as f64,
-            ]),
-            segmentation: trestle_core::coco::Segmentation::Rle {
-                size: [d.mask_height as u32, d.mask_width as u32],
-                counts: d.rle.clone(),
-            },
-            defect_id: chain_of.get(&d.id).copied(),
-            score: d.score,
-            iscrowd: u8::from(d.crowd),
-        })
-        .collect();
-    let defect_matches = matches::defect_matches(pool, asset_id)
-        .await?
-        .into_iter()
-        .map(|m| (m.detection_a, m.detection_b, m.votes as f64))
-        .collect();
-    let overlaps = matches::overlaps(
-        pool,
-        asset_id,
-        true,
-        crate::store::Page {
-            limit: i64::MAX,
-            offset: 0,
-        },
-    )
-    .await?
-    .into_iter()
-    .map(|o| (o.image_a, o.image_b))
-    .collect();
-    Ok(Json(CocoFile {
-        images: coco_images,
-        categories,
-        annotations,
-        defect_matches: Some(defect_matches),
-        defect_pairs: None,
-        overlaps: Some(overlaps),
-    }))
+    Ok(Json(crate::export::asset(&state.queue.db, asset_id).await?))
 }

@@ -4,14 +4,12 @@
 //! a deadline.
 
 use std::collections::HashMap;
-use std::time::Duration;
 
 use axum::extract::State;
 use axum::http::HeaderMap;
 use axum::response::Response;
 use opencv::prelude::*;
 use serde::Deserialize;
-use sha2::{Digest, Sha256};
 use utoipa::IntoParams;
 
 use super::assets::visible;
@@ -22,6 +20,7 @@ use super::files::send_blob;
 use super::images::{io_error, visible_image};
 use super::AppState;
 use crate::error::{ApiError, ApiResult, ErrorCode};
+use crate::render::cache::{self, key, CacheError};
 use crate::render::{self, Cell, Drawn, Encoding, Link};
 use crate::store::blobs::{Blob, LocalFile};
 use crate::store::{chains, detections, images, matches};
@@ -57,18 +56,7 @@ fn width(state: &AppState, q: &PictureQuery) -> ApiResult<Option<u32>> {
     }
 }
 
-fn key(parts: &[String]) -> String {
-    let mut h = Sha256::new();
-    for p in parts {
-        h.update(p.as_bytes());
-        h.update([0]);
-    }
-    hex::encode(h.finalize())
-}
-
-/// Serves the cached picture for `key`, drawing it first if needed from `photos` (by
-/// content hash), which `draw` gets as files on this machine, in the same order; they are
-/// fetched from the blob store only when the picture is not cached.
+/// Serves the cached picture for `key`, drawing it first if needed (`render::cache`).
 async fn picture(
     state: &AppState,
     headers: &HeaderMap,
@@ -77,55 +65,34 @@ async fn picture(
     photos: Vec<String>,
     draw: impl FnOnce(Vec<LocalFile>) -> Result<opencv::core::Mat, render::RenderError> + Send + 'static,
 ) -> ApiResult<Response> {
-    let blobs = state.queue.blobs.as_ref();
+    cache::ensure(&state.queue, &state.requests, &key, encoding, photos, draw)
+        .await
+        .map_err(|e| match e {
+            CacheError::Timeout(secs) => ApiError::new(
+                ErrorCode::RenderTimeout,
+                format!("the picture was not drawn within {secs} s; ask again later"),
+            )
+            .retry_after(5),
+            CacheError::Render(render::RenderError::Photo(m)) => {
+                ApiError::new(ErrorCode::UndecodableImage, m)
+            }
+            CacheError::Store(e) => io_error(e),
+            other => ApiError::internal(other),
+        })?;
     let cached = Blob::Picture {
         key: &key,
         extension: encoding.extension(),
     };
     let etag = format!("render-{key}");
-    if blobs.exists(cached).await.unwrap_or(false) {
-        return send_blob(blobs, cached, encoding.mime(), &etag, headers, &[]).await;
-    }
-    let mut files = Vec::with_capacity(photos.len());
-    for sha256 in &photos {
-        files.push(
-            blobs
-                .local_file(Blob::Photo(sha256))
-                .await
-                .map_err(io_error)?,
-        );
-    }
-    let limits = &state.queue.config.limits;
-    let deadline = Duration::from_secs(limits.render_timeout_secs);
-    let job = state.requests.run(move || {
-        let picture = draw(files)?;
-        render::encode(&picture, encoding)
-    });
-    let bytes = match tokio::time::timeout(deadline, job).await {
-        Err(_) => {
-            return Err(ApiError::new(
-                ErrorCode::RenderTimeout,
-                format!(
-                    "the picture was not drawn within {} s; ask again later",
-                    limits.render_timeout_secs
-                ),
-            )
-            .retry_after(5))
-        }
-        Ok(joined) => joined.map_err(ApiError::internal)?.map_err(|e| match e {
-            render::RenderError::Photo(m) => ApiError::new(ErrorCode::UndecodableImage, m),
-            other => ApiError::internal(other),
-        })?,
-    };
-    blobs.put(cached, bytes).await.map_err(io_error)?;
-    let budget = limits.render_cache_bytes;
-    let cache = state.queue.blobs.clone();
-    tokio::spawn(async move {
-        if let Err(e) = cache.trim_pictures(budget).await {
-            tracing::warn!(error = %e, "trimming the picture cache");
-        }
-    });
-    send_blob(blobs, cached, encoding.mime(), &etag, headers, &[]).await
+    send_blob(
+        state.queue.blobs.as_ref(),
+        cached,
+        encoding.mime(),
+        &etag,
+        headers,
+        &[],
+    )
+    .await
 }
 
 fn mask_of(d: &detections::Detection) -> ApiResult<Mask> {

@@ -11,7 +11,7 @@ use async_trait::async_trait;
 
 use super::{TaskContext, TaskError, TaskHandler, TaskKind, NOT_DEFECTS};
 use crate::config::MatchingConfig;
-use crate::index::closure::{self, Closure, Edge};
+use crate::overlaps::closure::{self, Closure, Edge};
 use crate::store::tasks::{self, Task};
 use crate::store::{chains, detections, images, matches, surveys, Conn, StoreError, Tx};
 use trestle_core::chains::{components, keep_ids};
@@ -93,9 +93,9 @@ impl TaskHandler for Chains {
 /// The closure's rule, from the matching config.
 pub fn closure_rule(cfg: &MatchingConfig) -> Closure {
     Closure {
-        min_overlap: cfg.transitive_min_overlap,
-        common: cfg.transitive_common,
-        defects: cfg.transitive_defects,
+        min_overlap: cfg.closure.transitive_min_overlap,
+        common: cfg.closure.transitive_common,
+        defects: cfg.closure.transitive_defects,
     }
 }
 
@@ -115,7 +115,7 @@ pub async fn verified_edges(db: impl Conn<'_>, asset_id: i64) -> Result<Vec<Edge
 
 /// The pairs still to match, within the asset's budget of matched pairs: those of the photos
 /// that verified nothing (see `isolated_pairs`), then those the closure of the overlap graph
-/// asks for (see `index::closure`; with `matching.transitive`); and, counted already, the
+/// asks for (see `overlaps::closure`; with `matching.closure.transitive`); and, counted already, the
 /// failed pairs it now predicts that were matched without a prediction.
 pub async fn pending_pairs(
     tx: &mut Tx,
@@ -139,38 +139,41 @@ pub async fn pending_pairs(
     // Pairs that failed before anything predicted where they lie, once more where the closure
     // predicts them now: matched again, they are tried guided and described from the other's
     // view (each once: a pair the closure asks for is matched knowing where it lies).
-    let retry: HashSet<(i64, i64)> =
-        if cfg.retry_predicted && cfg.transitive && cfg.guided && cfg.verify {
-            matches::failures(&mut *tx, asset_id, Known::Nothing as i64)
-                .await?
-                .into_iter()
-                .filter(|p| !queued.contains(p))
-                .collect()
-        } else {
-            HashSet::new()
-        };
+    let retry: HashSet<(i64, i64)> = if cfg.closure.retry_predicted
+        && cfg.closure.transitive
+        && cfg.closure.guided
+        && cfg.verify.geometric
+    {
+        matches::failures(&mut *tx, asset_id, Known::Nothing as i64)
+            .await?
+            .into_iter()
+            .filter(|p| !queued.contains(p))
+            .collect()
+    } else {
+        HashSet::new()
+    };
     let photos = images::for_asset(&mut *tx, asset_id).await?;
     let (sizes, defects) = shapes(tx, asset_id, &photos, cfg).await?;
     let sources = surveys::sources(&mut *tx, asset_id).await?;
     let budget: usize = photos
         .iter()
         .map(|i| match sources.get(&i.survey_id).map(String::as_str) {
-            Some("manual") => cfg.max_pairs_per_hand_held_photo,
-            _ => cfg.max_pairs_per_photo,
+            Some("manual") => cfg.closure.max_pairs_per_hand_held_photo,
+            _ => cfg.closure.max_pairs_per_photo,
         })
         .fold(0, usize::saturating_add);
     let waiting = photos.iter().filter(|i| i.matched_at.is_none()).count();
     // Photos that verified nothing come first: retrieval reaches further for them once the
     // asset is quiet, every photo matched and no match queued (until then a later photo or the
     // closure may still find them; and it is ranked a few times, not after every match).
-    let quiet = cfg.isolated_top_k > 0 && quiet(tx, asset_id, &photos).await?;
+    let quiet = cfg.retrieval.isolated_top_k > 0 && quiet(tx, asset_id, &photos).await?;
     let mut pairs = if quiet {
         isolated_pairs(tx, asset_id, &photos, &edges, &matched, cfg).await?
     } else {
         Vec::new()
     };
     let mut again = Vec::new();
-    if cfg.transitive {
+    if cfg.closure.transitive {
         for pair in closure::candidates(
             &edges,
             &matched,
@@ -195,12 +198,13 @@ pub async fn pending_pairs(
     let zoom = if zoom_surveys(&sources, cfg).is_empty() {
         0
     } else {
-        cfg.zoom_top_k
+        cfg.retrieval.zoom_top_k
     };
     let per_photo = cfg
+        .retrieval
         .top_k
-        .saturating_add(cfg.sequence_neighbours.saturating_mul(2))
-        .saturating_add(cfg.gps_nearest)
+        .saturating_add(cfg.retrieval.sequence_neighbours.saturating_mul(2))
+        .saturating_add(cfg.retrieval.gps_nearest)
         .saturating_add(zoom);
     let left = budget
         .saturating_sub(matched.len())
@@ -228,7 +232,7 @@ async fn shapes(
         .map(|i| (i.id, images::oriented_size(i)))
         .collect();
     let mut defects: HashMap<i64, Vec<closure::Region>> = HashMap::new();
-    if cfg.transitive && cfg.transitive_defects {
+    if cfg.closure.transitive && cfg.closure.transitive_defects {
         for (image, class, bbox) in detections::boxes_for_asset(&mut *tx, asset_id).await? {
             if !NOT_DEFECTS.contains(&class.as_str()) {
                 defects
@@ -252,7 +256,12 @@ pub async fn last_tries(
     asset_id: i64,
     cfg: &MatchingConfig,
 ) -> Result<Vec<(i64, i64)>, StoreError> {
-    if !(cfg.last_tries && cfg.retry_predicted && cfg.transitive && cfg.guided && cfg.verify) {
+    if !(cfg.closure.last_tries
+        && cfg.closure.retry_predicted
+        && cfg.closure.transitive
+        && cfg.closure.guided
+        && cfg.verify.geometric)
+    {
         return Ok(Vec::new());
     }
     let photos = images::for_asset(&mut *tx, asset_id).await?;

@@ -4,8 +4,8 @@
 use async_trait::async_trait;
 
 use super::{covered, regions, TaskContext, TaskError, TaskHandler, TaskKind, MASKED_OUT};
-use crate::index::bow::Bag;
-use crate::index::vocabulary::Vocabulary;
+use crate::overlaps::bow::Bag;
+use crate::overlaps::vocabulary::Vocabulary;
 use crate::store::blobs::Blob;
 use crate::store::images::{self, Stage};
 use crate::store::tasks::{self, Task};
@@ -40,7 +40,8 @@ impl TaskHandler for Index {
         let fresh = matches::utility_key(&queue.db, image_id).await?.as_deref()
             == Some(key.as_str())
             && (descriptor.is_none()
-                || matches::has_descriptor(&queue.db, image_id, cfg.zoom_top_k > 0).await?)
+                || matches::has_descriptor(&queue.db, image_id, cfg.retrieval.zoom_top_k > 0)
+                    .await?)
             && queue
                 .blobs
                 .exists(Blob::Features(image_id))
@@ -56,14 +57,15 @@ impl TaskHandler for Index {
         let (features, bag, cnn) = queue
             .cpu
             .run(move || -> Result<_, String> {
-                let masked = regions(&utilities, cfg.utility_dilate_px);
+                let masked = regions(&utilities, cfg.features.utility_dilate_px);
                 let settings = cfg.features();
                 let on_ruler = |x: f32, y: f32| covered(&masked, x, y);
                 let failed = |e: FeatureError| format!("features: {e}");
                 let features =
                     extract(photo.path(), settings, |x, y| !on_ruler(x, y)).map_err(failed)?;
-                let bag = if cfg.vocabulary.exists() {
-                    let mut vocabulary = Vocabulary::load(&cfg.vocabulary).map_err(failed)?;
+                let bag = if cfg.retrieval.vocabulary.exists() {
+                    let mut vocabulary =
+                        Vocabulary::load(&cfg.retrieval.vocabulary).map_err(failed)?;
                     Some(Bag::from_words(
                         &vocabulary.assign(&features).map_err(failed)?,
                     ))
@@ -71,7 +73,7 @@ impl TaskHandler for Index {
                     None
                 };
                 let cnn = descriptor
-                    .map(|d| d.describe(photo.path(), on_ruler, cfg.zoom_top_k > 0))
+                    .map(|d| d.describe(photo.path(), on_ruler, cfg.retrieval.zoom_top_k > 0))
                     .transpose()
                     .map_err(|e| format!("descriptor: {e}"))?;
                 Ok((features, bag, cnn))

@@ -10,8 +10,8 @@ use super::chains::verified_edges;
 use super::pairing::*;
 use super::retrieval::{self, place, Scorer, Scores};
 use super::{TaskContext, TaskError, TaskHandler, TaskKind, MASKED_OUT};
-use crate::index::placement::Placement;
-use crate::index::Photo;
+use crate::overlaps::placement::Placement;
+use crate::overlaps::Photo;
 use crate::store::blobs::Blob;
 use crate::store::detections::{self, Detection};
 use crate::store::images::{self, Stage};
@@ -41,7 +41,7 @@ impl PairedPhoto {
 }
 
 /// Retrieval: the earlier-indexed photos worth matching with `image`, with their scores. With
-/// `matching.retrieval_both_ways`, also each earlier photo that would choose `image` among all
+/// `matching.retrieval.both_ways`, also each earlier photo that would choose `image` among all
 /// the photos it can see now. Retrieval is not symmetric: of a zoomed pair, one photo may rank
 /// the other first while the other ranks it far down (uav75's DSC00553 ranks its 1.5× close-up
 /// DSC00560b first, DSC00560b ranks DSC00553 20th), and an earlier photo chose before `image`
@@ -63,7 +63,7 @@ async fn choose(
     }
     let ranking = retrieval::ranking(&queue.config.matching);
     let mut chosen = scorer.choose(image, earlier, &surveys[&image.survey_id], &ranking);
-    if queue.config.matching.retrieval_both_ways {
+    if queue.config.matching.retrieval.both_ways {
         let mut seen: Vec<images::Image> = earlier.to_vec();
         seen.push(image.clone());
         let picked: HashSet<i64> = chosen.iter().map(|s| s.image_id).collect();
@@ -145,8 +145,8 @@ pub(super) async fn match_photo(
         Partners::Given(_, false) => Known::Predicted,
         Partners::Given(_, true) => Known::Last,
     };
-    let skip = retrieved && m.skip_placed_apart && m.verify;
-    let placement = if skip || (m.guided && m.verify) {
+    let skip = retrieved && m.closure.skip_placed_apart && m.verify.geometric;
+    let placement = if skip || (m.closure.guided && m.verify.geometric) {
         let mut edges = verified_edges(&queue.db, image.asset_id).await?;
         if retrieved {
             edges.retain(|e| e.a != image_id && e.b != image_id);
@@ -183,7 +183,7 @@ pub(super) async fn match_photo(
             }
             let mut db = queue.db.read().await?;
             let scorer = Scorer::load(&mut db, image.asset_id, &queue.config.matching).await?;
-            let chosen = scorer.scores(&image, &photos, queue.config.matching.alpha);
+            let chosen = scorer.scores(&image, &photos, queue.config.matching.retrieval.alpha);
             (chosen, photos)
         }
     };

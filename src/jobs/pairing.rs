@@ -8,8 +8,8 @@ use super::chains::closure_rule;
 use super::retrieval::Scores;
 use super::{covered, regions, NOT_DEFECTS};
 use crate::config::MatchingConfig;
-use crate::index::closure::{worth_matching, Region};
-use crate::index::placement::Placement;
+use crate::overlaps::closure::{worth_matching, Region};
+use crate::overlaps::placement::Placement;
 use crate::store::detections::Detection;
 use crate::store::matches::{Known, NewOverlap, PointPair};
 use trestle_vision::features::{working_scale, FeatureError, Features, Working};
@@ -46,7 +46,7 @@ impl PairedPhoto {
         size: (u32, u32),
         cfg: &MatchingConfig,
     ) -> Result<Option<Features>, FeatureError> {
-        let masked = regions(&self.utilities, cfg.utility_dilate_px);
+        let masked = regions(&self.utilities, cfg.features.utility_dilate_px);
         let keep = |x: f32, y: f32| !covered(&masked, x, y);
         photo.features_seen_from(h, size, cfg.features(), keep)
     }
@@ -115,8 +115,8 @@ pub(super) fn boxes(dets: &[Detection]) -> Vec<Region> {
 /// placed in common frames; each pair verified here places the photo too) predicts where a
 /// candidate lies. With `skip`, candidates it places in the photo's group are matched only where
 /// the closure's rule would try them (the candidates tried first are the likeliest to verify:
-/// see `index::candidates`). A pair predicted to overlap that fails plain matching is matched
-/// again under the prediction (`matching.guided`, `matching.rectify`), and so, after the
+/// see `overlaps::candidates`). A pair predicted to overlap that fails plain matching is matched
+/// again under the prediction (`matching.closure.guided`, `matching.closure.rectify`), and so, after the
 /// others, is a pair that failed before anything predicted it, once the pairs verified after
 /// it place it. Each result says what was known of where its pair lies when it was matched, at
 /// least `known` (the closure's pairs were predicted by it): a pair that failed without a
@@ -136,13 +136,13 @@ pub(super) fn pair_all(
         image_id,
         own,
         own_boxes: boxes(&own.defects),
-        own_regions: regions(&own.defects, cfg.vote_dilate_px),
+        own_regions: regions(&own.defects, cfg.verify.vote_dilate_px),
         cfg,
         rule: closure_rule(cfg),
         settings: MatchSettings {
-            ratio: cfg.ratio,
-            min_inliers: cfg.min_inliers,
-            checks: cfg.flann_checks,
+            ratio: cfg.verify.ratio,
+            min_inliers: cfg.verify.min_inliers,
+            checks: cfg.verify.flann_checks,
             ..MatchSettings::default()
         },
         working: None,
@@ -157,12 +157,12 @@ pub(super) fn pair_all(
             continue;
         }
         let mut ib = Index::new(&fb, pairing.settings.checks).map_err(|e| e.to_string())?;
-        let tentative =
-            mutual_matches(&fa, &mut ia, &fb, &mut ib, cfg.ratio).map_err(|e| e.to_string())?;
-        let verified = if cfg.verify {
+        let tentative = mutual_matches(&fa, &mut ia, &fb, &mut ib, cfg.verify.ratio)
+            .map_err(|e| e.to_string())?;
+        let verified = if cfg.verify.geometric {
             verify(&fa, &fb, &tentative, &pairing.settings).map_err(|e| e.to_string())?
         } else {
-            unverified(&tentative, cfg.min_inliers)
+            unverified(&tentative, cfg.verify.min_inliers)
         };
         let mut t = Tried {
             tentative,
@@ -235,7 +235,7 @@ pub(super) struct Pairing<'a> {
     /// The photo's defects as masks, for the votes.
     own_regions: Vec<trestle_vision::votes::Region>,
     cfg: &'a MatchingConfig,
-    rule: crate::index::closure::Closure,
+    rule: crate::overlaps::closure::Closure,
     settings: MatchSettings,
     /// The photo's pixels, read once, when a pair is first described from the other's view.
     working: Option<Option<Working>>,
@@ -274,12 +274,13 @@ impl Pairing<'_> {
         h: &Mat3,
     ) -> Result<Option<Tried>, String> {
         let cfg = self.cfg;
-        if !(cfg.verify && cfg.guided) {
+        if !(cfg.verify.geometric && cfg.closure.guided) {
             return Ok(None);
         }
         // Keypoints are in the photo's pixels; the radius is at the working resolution.
-        let radius = cfg.guided_radius_px / working_scale(fb.width.max(fb.height), cfg.max_side);
-        let guided = guided_matches(fa, fb, h, radius, cfg.ratio);
+        let radius = cfg.closure.guided_radius_px
+            / working_scale(fb.width.max(fb.height), cfg.features.max_side);
+        let guided = guided_matches(fa, fb, h, radius, cfg.verify.ratio);
         if let Some(v) = verify(fa, fb, &guided, &self.settings).map_err(|e| e.to_string())? {
             return Ok(Some(Tried {
                 tentative: guided,
@@ -288,7 +289,7 @@ impl Pairing<'_> {
                 b: None,
             }));
         }
-        if !cfg.rectify {
+        if !cfg.closure.rectify {
             return Ok(None);
         }
         self.described(fa, fb, c, h, radius)
@@ -308,14 +309,15 @@ impl Pairing<'_> {
     ) -> Result<Option<Tried>, FeatureError> {
         let cfg = self.cfg;
         let size = |f: &Features| (f64::from(f.width), f64::from(f.height));
-        let working_px = |f: &Features| working_scale(f.width.max(f.height), cfg.max_side);
+        let working_px = |f: &Features| working_scale(f.width.max(f.height), cfg.features.max_side);
         let Some(scale) = overlap_scale(h_ab, size(fa), size(fb)) else {
             return Ok(None);
         };
         // Above 1, b's working pixels are finer than a's over the overlap: b is warped.
         let b_finer = scale * (working_px(fb) / working_px(fa)).powi(2) > 1.0;
         let described = if b_finer {
-            let (Some(h_ba), Some(photo)) = (inverse(h_ab), c.photo.working(cfg.max_side)) else {
+            let (Some(h_ba), Some(photo)) = (inverse(h_ab), c.photo.working(cfg.features.max_side))
+            else {
                 return Ok(None);
             };
             c.photo
@@ -324,7 +326,7 @@ impl Pairing<'_> {
             let own = self.own;
             let Some(photo) = self
                 .working
-                .get_or_insert_with(|| own.working(cfg.max_side))
+                .get_or_insert_with(|| own.working(cfg.features.max_side))
             else {
                 return Ok(None);
             };
@@ -334,7 +336,7 @@ impl Pairing<'_> {
             return Ok(None);
         };
         let (a, b) = if b_finer { (fa, &fr) } else { (&fr, fb) };
-        let tentative = guided_matches(a, b, h_ab, radius, cfg.ratio);
+        let tentative = guided_matches(a, b, h_ab, radius, cfg.verify.ratio);
         let Some(verified) = verify(a, b, &tentative, &self.settings)? else {
             return Ok(None);
         };
@@ -376,7 +378,7 @@ impl Pairing<'_> {
                 inliers: verified.as_ref().map_or(0, |v| v.inliers.len() as i64),
                 model: verified
                     .as_ref()
-                    .filter(|_| cfg.verify)
+                    .filter(|_| cfg.verify.geometric)
                     .map(|v| match v.model {
                         Model::Homography => "homography",
                         Model::Fundamental => "fundamental",
@@ -403,10 +405,10 @@ impl Pairing<'_> {
         };
         result.overlap.homography = stored.map(|h| serde_json::to_string(&h).unwrap_or_default());
         let ra = &self.own_regions;
-        let rb = regions(&c.photo.defects, cfg.vote_dilate_px);
+        let rb = regions(&c.photo.defects, cfg.verify.vote_dilate_px);
         for ((da, db), voters) in votes(fa, &fb, &v.inliers, ra, &rb) {
             let n = voters.len();
-            if n < cfg.min_votes {
+            if n < cfg.verify.min_votes {
                 continue;
             }
             let (a, b) = (
@@ -427,7 +429,7 @@ impl Pairing<'_> {
                 }
                 None => None,
             };
-            if agree.is_some_and(|g| g < cfg.min_agreement) {
+            if agree.is_some_and(|g| g < cfg.verify.min_agreement) {
                 continue;
             }
             result.defects.push((

@@ -1,12 +1,12 @@
 //! Retrieval: which of the asset's photos a photo is matched with. Each photo is scored against
 //! the others from the index (S_SIFT from the bags of words, S_CNN from the descriptors) and
-//! the ranking of `index::candidates` picks the ones worth matching.
+//! the ranking of `overlaps::candidates` picks the ones worth matching.
 
 use std::collections::HashMap;
 
 use crate::config::MatchingConfig;
-use crate::index::bow::{cosine, Bag, Weights};
-use crate::index::{candidates, fused, Photo, Ranking};
+use crate::overlaps::bow::{cosine, Bag, Weights};
+use crate::overlaps::{candidates, fused, Photo, Ranking};
 use crate::store::{images, matches, StoreError, Tx};
 use trestle_vision::descriptor;
 
@@ -59,7 +59,7 @@ pub struct Scorer {
     vectors: HashMap<i64, HashMap<u32, f64>>,
     cnn: HashMap<i64, descriptor::Described>,
     /// The surveys whose photos S_zoom is scored for (a pair with a photo of one): the asset's
-    /// hand-held (`manual`) surveys, or every survey with `matching.zoom_all_surveys`. A
+    /// hand-held (`manual`) surveys, or every survey with `matching.retrieval.zoom_all_surveys`. A
     /// close-up beside an overview is the hand-held case (docs/evaluation.md, "Chosen on
     /// validation surveys").
     zoom_surveys: std::collections::HashSet<i64>,
@@ -166,7 +166,7 @@ pub fn zoom_surveys(
 ) -> std::collections::HashSet<i64> {
     sources
         .iter()
-        .filter(|(_, source)| cfg.zoom_all_surveys || *source == "manual")
+        .filter(|(_, source)| cfg.retrieval.zoom_all_surveys || *source == "manual")
         .map(|(&id, _)| id)
         .collect()
 }
@@ -174,13 +174,13 @@ pub fn zoom_surveys(
 /// Retrieval's ranking, from the matching config.
 pub fn ranking(cfg: &MatchingConfig) -> Ranking {
     Ranking {
-        top_k: cfg.top_k,
-        alpha: cfg.alpha,
-        min_score: cfg.min_score,
-        sequence_neighbours: cfg.sequence_neighbours,
-        gps_radius_m: cfg.gps_radius_m,
-        gps_nearest: cfg.gps_nearest,
-        zoom_top_k: cfg.zoom_top_k,
+        top_k: cfg.retrieval.top_k,
+        alpha: cfg.retrieval.alpha,
+        min_score: cfg.retrieval.min_score,
+        sequence_neighbours: cfg.retrieval.sequence_neighbours,
+        gps_radius_m: cfg.retrieval.gps_radius_m,
+        gps_nearest: cfg.retrieval.gps_nearest,
+        zoom_top_k: cfg.retrieval.zoom_top_k,
     }
 }
 
@@ -199,7 +199,7 @@ pub fn further(
         .cloned()
         .collect();
     let ranking = Ranking {
-        top_k: cfg.isolated_top_k,
+        top_k: cfg.retrieval.isolated_top_k,
         sequence_neighbours: 0,
         gps_radius_m: 0.0,
         gps_nearest: 0,

@@ -2,6 +2,7 @@
 //! side with the keypoint matches that joined them (the paper's Fig. 1), and a verified photo
 //! pair with its inliers. Drawn with OpenCV on the CPU pool; callers bound size and time.
 
+pub mod cache;
 mod chain_view;
 mod draw;
 mod overlay;

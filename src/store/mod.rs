@@ -244,7 +244,7 @@ impl Db {
     }
 
     /// The SQLite pool underneath, for the tests that read rows the API does not show.
-    /// The service never calls it (tests/house checks that nothing outside the store names
+    /// The service never calls it (tests/integration/house checks that nothing outside the store names
     /// sqlx).
     #[doc(hidden)]
     pub fn sqlite(&self) -> &SqlitePool {

@@ -1,6 +1,5 @@
 //! Shared test helpers: an in-process app driven with `oneshot`, a real server process, and
 //! image makers (clean, broken and hostile).
-#![allow(dead_code)]
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -221,23 +220,6 @@ pub fn picture(w: u32, h: u32, seed: u32) -> image::RgbImage {
             ((x + seed) % 256) as u8,
         ])
     })
-}
-
-/// A photo unlike any other seed's: random 8 px blocks. The [`picture`] patterns of different
-/// seeds are shifted copies of one another, so every pair of them verifies.
-pub fn noise_jpeg(w: u32, h: u32, seed: u32) -> Vec<u8> {
-    use rand::{Rng, SeedableRng};
-    let mut rng = rand::rngs::StdRng::seed_from_u64(u64::from(seed));
-    let (bw, bh) = (w.div_ceil(8), h.div_ceil(8));
-    let blocks: Vec<[u8; 3]> = (0..bw * bh).map(|_| rng.gen()).collect();
-    let img = image::RgbImage::from_fn(w, h, |x, y| {
-        image::Rgb(blocks[((y / 8) * bw + x / 8) as usize])
-    });
-    let mut out = std::io::Cursor::new(Vec::new());
-    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 85)
-        .encode_image(&img)
-        .unwrap();
-    out.into_inner()
 }
 
 pub fn jpeg(w: u32, h: u32, seed: u32) -> Vec<u8> {
@@ -475,11 +457,6 @@ impl Server {
     pub fn kill9(&mut self) {
         self.child.kill().unwrap();
         self.child.wait().unwrap();
-    }
-
-    pub fn terminate(&mut self) -> std::process::ExitStatus {
-        unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
-        self.child.wait().unwrap()
     }
 }
 
@@ -1035,15 +1012,4 @@ impl Server {
         }
         None
     }
-}
-
-/// Held by each test of a slow suite (crash, load) for its whole run, so that the suite's tests
-/// run one at a time, whatever `--test-threads` says: side by side on two cores, each one's
-/// servers starve the others' (issue 24).
-pub fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
-    static SUITE: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    // A test that failed while holding it poisons it; the next one still runs.
-    SUITE
-        .lock()
-        .unwrap_or_else(std::sync::PoisonError::into_inner)
 }

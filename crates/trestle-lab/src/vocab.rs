@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
-use trestle::index::vocabulary::Vocabulary;
+use trestle::overlaps::vocabulary::Vocabulary;
 
 /// Trains `words` words on at most `max_images` photos of `input` (every n-th, by name),
 /// `per_image` descriptors each; returns the vocabulary and how many photos it saw.

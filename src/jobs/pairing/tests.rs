@@ -1,5 +1,5 @@
 use super::*;
-use crate::index::closure::Edge;
+use crate::overlaps::closure::Edge;
 use crate::store::blobs::LocalFile;
 use trestle_lab::simulate::camera::{Camera, View};
 use trestle_lab::simulate::render;
@@ -11,10 +11,9 @@ use trestle_vision::geometry::{mul, Mat3};
 /// default the 90-degree pair has enough keypoints to verify plainly, and the tries after
 /// the first would show nothing.
 fn cfg() -> MatchingConfig {
-    MatchingConfig {
-        contrast_threshold: 0.04,
-        ..MatchingConfig::default()
-    }
+    let mut cfg = MatchingConfig::default();
+    cfg.features.contrast_threshold = 0.04;
+    cfg
 }
 
 fn photo(wall: &image::RgbImage, dir: &std::path::Path, id: i64, cam: &Camera) -> PairedPhoto {
@@ -135,7 +134,8 @@ fn a_steep_pair_the_placement_predicts_is_described_from_the_other_view() {
     let dir = tempfile::tempdir().unwrap();
     let (own, _, steep, [h12, h23]) = three_views(dir.path(), 1200.0);
     let run = |rectify: bool| {
-        let cfg = MatchingConfig { rectify, ..cfg() };
+        let mut cfg = cfg();
+        cfg.closure.rectify = rectify;
         let placement = placed(&[(1, 2, h12), (2, 3, h23)]);
         let out = pair_all(
             1,

@@ -275,9 +275,9 @@ pub async fn run(opts: &BenchOptions) -> anyhow::Result<BenchResult> {
                 colmap::run(
                     &opts.input,
                     &opts.work,
-                    config.matching.max_features,
-                    config.matching.max_side,
-                    config.matching.min_inliers as i64,
+                    config.matching.features.max_features,
+                    config.matching.features.max_side,
+                    config.matching.verify.min_inliers as i64,
                 )
                 .await?,
             )

@@ -9,72 +9,72 @@ pub fn configure(base: &Config, name: &str) -> anyhow::Result<Config> {
     match name {
         "retrieval" | "load" => {}
         "exhaustive" => {
-            config.matching.top_k = usize::MAX;
-            config.matching.max_pairs_per_photo = usize::MAX;
-            config.matching.max_pairs_per_hand_held_photo = usize::MAX;
-            config.matching.skip_placed_apart = false;
+            config.matching.retrieval.top_k = usize::MAX;
+            config.matching.closure.max_pairs_per_photo = usize::MAX;
+            config.matching.closure.max_pairs_per_hand_held_photo = usize::MAX;
+            config.matching.closure.skip_placed_apart = false;
         }
-        "no-skip" => config.matching.skip_placed_apart = false,
-        "no-guided" => config.matching.guided = false,
-        "one-way" => config.matching.retrieval_both_ways = false,
-        "no-zoom" => config.matching.zoom_top_k = 0,
+        "no-skip" => config.matching.closure.skip_placed_apart = false,
+        "no-guided" => config.matching.closure.guided = false,
+        "one-way" => config.matching.retrieval.both_ways = false,
+        "no-zoom" => config.matching.retrieval.zoom_top_k = 0,
         "full-resolution" => config.detection.full_resolution = true,
         "full-precision" => config.detection.full_precision = true,
         "int8" => config.detection.full_precision = false,
-        "zoom-all" => config.matching.zoom_all_surveys = true,
-        "no-rectify" => config.matching.rectify = false,
-        "no-retry" => config.matching.retry_predicted = false,
-        "no-last-try" => config.matching.last_tries = false,
+        "zoom-all" => config.matching.retrieval.zoom_all_surveys = true,
+        "no-rectify" => config.matching.closure.rectify = false,
+        "no-retry" => config.matching.closure.retry_predicted = false,
+        "no-last-try" => config.matching.closure.last_tries = false,
         "k20" => {
-            config.matching.top_k = 20;
-            config.matching.max_pairs_per_photo = 20;
-            config.matching.max_pairs_per_hand_held_photo = 40;
+            config.matching.retrieval.top_k = 20;
+            config.matching.closure.max_pairs_per_photo = 20;
+            config.matching.closure.max_pairs_per_hand_held_photo = 40;
         }
-        "gps" => config.matching.gps_radius_m = 2.5,
-        "gps-nearest" => config.matching.gps_nearest = 8,
-        "sift" => config.matching.alpha = 1.0,
-        "cnn" => config.matching.alpha = 0.0,
-        "votes-only" => config.matching.verify = false,
-        "no-transitive" => config.matching.transitive = false,
+        "gps" => config.matching.retrieval.gps_radius_m = 2.5,
+        "gps-nearest" => config.matching.retrieval.gps_nearest = 8,
+        "sift" => config.matching.retrieval.alpha = 1.0,
+        "cnn" => config.matching.retrieval.alpha = 0.0,
+        "votes-only" => config.matching.verify.geometric = false,
+        "no-transitive" => config.matching.closure.transitive = false,
         "closure-any" => {
-            config.matching.transitive_min_overlap = 0.0;
-            config.matching.transitive_common = 1;
+            config.matching.closure.transitive_min_overlap = 0.0;
+            config.matching.closure.transitive_common = 1;
         }
         other => {
             let (key, value) = other.split_once('=').unwrap_or((other, ""));
             let number = value.parse::<f64>().ok().filter(|v| *v >= 0.0);
             match (key, number) {
-                ("alpha", Some(a)) if a <= 1.0 => config.matching.alpha = a,
+                ("alpha", Some(a)) if a <= 1.0 => config.matching.retrieval.alpha = a,
                 ("k", Some(k)) => {
-                    config.matching.top_k = k as usize;
-                    config.matching.max_pairs_per_photo = k as usize;
-                    config.matching.max_pairs_per_hand_held_photo = 2 * k as usize;
+                    config.matching.retrieval.top_k = k as usize;
+                    config.matching.closure.max_pairs_per_photo = k as usize;
+                    config.matching.closure.max_pairs_per_hand_held_photo = 2 * k as usize;
                 }
-                ("inliers", Some(n)) => config.matching.min_inliers = n as _,
+                ("inliers", Some(n)) => config.matching.verify.min_inliers = n as _,
                 ("checks", Some(n)) if n >= 1.0 => {
-                    config.matching.flann_checks = n as _
+                    config.matching.verify.flann_checks = n as _
                 }
                 ("budget", Some(n)) if n >= 0.0 => {
-                    config.matching.max_pairs_per_photo = n as usize;
-                    config.matching.max_pairs_per_hand_held_photo = n as usize;
+                    config.matching.closure.max_pairs_per_photo = n as usize;
+                    config.matching.closure.max_pairs_per_hand_held_photo = n as usize;
                 }
                 ("guided-radius", Some(r)) if r > 0.0 => {
-                    config.matching.guided_radius_px = r
+                    config.matching.closure.guided_radius_px = r
                 }
-                ("isolated", Some(n)) => config.matching.isolated_top_k = n as usize,
-                ("zoom", Some(n)) => config.matching.zoom_top_k = n as usize,
+                ("isolated", Some(n)) => config.matching.retrieval.isolated_top_k = n as usize,
+                ("zoom", Some(n)) => config.matching.retrieval.zoom_top_k = n as usize,
                 ("contrast", Some(c)) if c > 0.0 => {
-                    config.matching.contrast_threshold = c
+                    config.matching.features.contrast_threshold = c
                 }
                 ("features", Some(n)) if n >= 1.0 => {
-                    config.matching.max_features = n as _
+                    config.matching.features.max_features = n as _
                 }
                 ("closure", Some(o)) if o <= 1.0 => {
-                    config.matching.transitive_min_overlap = o
+                    config.matching.closure.transitive_min_overlap = o
                 }
                 ("closure-overlap", Some(o)) if o <= 1.0 => {
-                    config.matching.transitive_min_overlap = o;
-                    config.matching.transitive_defects = false;
+                    config.matching.closure.transitive_min_overlap = o;
+                    config.matching.closure.transitive_defects = false;
                 }
                 _ => anyhow::bail!(
                     "unknown variant {other:?} (colmap, retrieval, exhaustive, no-skip, no-guided, no-rectify, no-retry, no-last-try, k20, gps, gps-nearest, sift, cnn, alpha=A, k=K, inliers=N, checks=N, features=N, contrast=C, isolated=N, zoom=N, zoom-all, full-resolution, guided-radius=R, budget=N, closure=O, closure-overlap=O, votes-only, no-transitive, closure-any)"

@@ -3,12 +3,13 @@
 //! `processing`, all tasks finish, the database is sound and no orphan file remains.
 //! Also: SIGTERM drains gracefully.
 
-mod common;
+use crate::common;
 
 use std::collections::HashMap;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
+use super::{noise_jpeg, one_at_a_time};
 use common::*;
 use rand::Rng;
 use serde_json::Value;
@@ -19,9 +20,9 @@ const ENV: &[(&str, &str)] = &[
     ("TRESTLE_QUEUE__LEASE_SECS", "10"),
     ("TRESTLE_QUEUE__POLL_INTERVAL_MS", "50"),
     // Keep the index and match work that follows each upload small.
-    ("TRESTLE_MATCHING__MAX_FEATURES", "400"),
-    ("TRESTLE_MATCHING__TOP_K", "3"),
-    ("TRESTLE_MATCHING__SEQUENCE_NEIGHBOURS", "1"),
+    ("TRESTLE_MATCHING__FEATURES__MAX_FEATURES", "400"),
+    ("TRESTLE_MATCHING__RETRIEVAL__TOP_K", "3"),
+    ("TRESTLE_MATCHING__RETRIEVAL__SEQUENCE_NEIGHBOURS", "1"),
 ];
 
 /// Each uploader's own photos, in batches of 3; after the last batch it starts again from the

@@ -4,7 +4,7 @@
 //! and a two-part polygon. The export gives back the same masks, pixel for pixel, read by our
 //! decoder and, where `scripts/bootstrap --test` installed it, by pycocotools.
 
-mod common;
+use crate::common;
 
 use std::collections::BTreeMap;
 use std::process::Command;

@@ -2,7 +2,7 @@
 //! the Rust pre- and post-processing reproduce the model card's scores, and a photo uploaded
 //! to a `detection: model` survey comes back with crack detections that lie on its cracks.
 
-mod common;
+use crate::common;
 
 use std::path::PathBuf;
 

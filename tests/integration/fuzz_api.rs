@@ -4,7 +4,7 @@
 //! spec says (tests/fuzz/schemathesis.toml says the one allowance). `make test` runs a short
 //! form; `FUZZ_EXAMPLES=100` is the long one.
 
-mod common;
+use crate::common;
 
 use std::process::Command;
 

@@ -1,6 +1,7 @@
-//! The persistent retrieval index: a visual vocabulary, bags of words with TF-IDF weights,
-//! and the fusion that ranks candidate photo pairs. SQLite rows hold the truth; everything
-//! here is rebuilt from them.
+//! Which photos overlap, the matching policy: retrieval (a visual vocabulary, bags of words
+//! with TF-IDF weights, and the fusion that ranks candidate photo pairs), the closure of the
+//! overlap graph (`closure`) and the placement of photos by their verified homographies
+//! (`placement`). The stored rows hold the truth; everything here is rebuilt from them.
 
 pub mod bow;
 pub mod closure;

@@ -280,7 +280,7 @@ const FILES_OUTSIDE_THE_STORE: &[(&str, &str)] = &[
         "creates the data directory and writes the admin key file",
     ),
     (
-        "index/vocabulary.rs",
+        "overlaps/vocabulary.rs",
         "reads and writes the vocabulary, a model file",
     ),
 ];

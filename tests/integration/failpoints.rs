@@ -2,7 +2,7 @@
 //! the real binary: it crashes, panics or fails at exactly that moment, and what follows is
 //! checked. Nothing acknowledged is lost, nothing half-done stays, and the work finishes.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 use std::time::Duration;
@@ -14,7 +14,7 @@ use trestle::failpoint::EXIT_CODE;
 const QUICK: &[(&str, &str)] = &[
     ("TRESTLE_QUEUE__POLL_INTERVAL_MS", "50"),
     ("TRESTLE_QUEUE__BACKOFF_BASE_MS", "100"),
-    ("TRESTLE_MATCHING__MAX_FEATURES", "400"),
+    ("TRESTLE_MATCHING__FEATURES__MAX_FEATURES", "400"),
 ];
 
 fn with(failpoints: &str) -> Vec<(&str, &str)> {

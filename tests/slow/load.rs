@@ -3,8 +3,9 @@
 //! and every request is answered without error. (`scripts/bootstrap --test` installs wrk.) The figures themselves
 //! come from the bench (docs/reliability.md), never from a timed test.
 
-mod common;
+use crate::common;
 
+use super::one_at_a_time;
 use common::*;
 use trestle_lab::bench::{load::LoadOptions, BenchOptions};
 

@@ -1,7 +1,7 @@
 //! End to end: a simulated survey with its truth imported yields the truth's chains, and a
 //! later survey extends them.
 
-mod common;
+use crate::common;
 
 use common::*;
 
@@ -151,13 +151,13 @@ async fn pairs(app: &TestApp, asset: i64) -> Vec<(i64, i64, bool)> {
 async fn closing_the_overlap_graph_finds_the_pairs_retrieval_skipped() {
     // Retrieval limited to the two previous photos in the flight.
     let narrow = |c: &mut trestle::config::Config| {
-        c.matching.top_k = 0;
-        c.matching.zoom_top_k = 0;
-        c.matching.sequence_neighbours = 2;
+        c.matching.retrieval.top_k = 0;
+        c.matching.retrieval.zoom_top_k = 0;
+        c.matching.retrieval.sequence_neighbours = 2;
     };
     let open = TestApp::start_with(|c| {
         narrow(c);
-        c.matching.transitive = false;
+        c.matching.closure.transitive = false;
     })
     .await;
     let (asset, _, _sim) = simulated_asset(&open, 6, 5).await;
@@ -228,14 +228,14 @@ async fn candidates_the_verified_photos_place_apart_are_skipped() {
     // flight's photos nearly all overlap, so the rule asks for half of a footprint here, to give
     // the placement something to skip.
     let all = |c: &mut trestle::config::Config| {
-        c.matching.top_k = 1000;
-        c.matching.transitive = false;
-        c.matching.transitive_min_overlap = 0.5;
-        c.matching.transitive_defects = false;
+        c.matching.retrieval.top_k = 1000;
+        c.matching.closure.transitive = false;
+        c.matching.closure.transitive_min_overlap = 0.5;
+        c.matching.closure.transitive_defects = false;
     };
     let every = TestApp::start_with(|c| {
         all(c);
-        c.matching.skip_placed_apart = false;
+        c.matching.closure.skip_placed_apart = false;
     })
     .await;
     let every = later_pairs(&every, sim.path()).await;
@@ -276,14 +276,14 @@ async fn pairs_the_placement_predicts_are_matched_again_under_the_prediction() {
     // A strict ratio test: against the whole photo, few true matches of the wider pairs stand
     // out from the repeated concrete texture; against a neighbourhood more do. (Measured on
     // this flight: 19-20 pairs verified plain, 24 guided.)
-    let strict = |c: &mut trestle::config::Config| c.matching.ratio = 0.4;
+    let strict = |c: &mut trestle::config::Config| c.matching.verify.ratio = 0.4;
     let run = |guided: bool| {
         let names = names.clone();
         let dir = sim.path().to_path_buf();
         async move {
             let app = TestApp::start_with(|c| {
                 strict(c);
-                c.matching.guided = guided;
+                c.matching.closure.guided = guided;
             })
             .await;
             let asset = app.new_asset("bridge").await;
@@ -329,20 +329,18 @@ async fn retrieval_reaches_further_for_photos_that_verified_nothing() {
     // nothing when it is matched and nothing places it for the closure.
     let blind = |isolated_top_k: usize| {
         move |c: &mut trestle::config::Config| {
-            c.matching.top_k = 0;
-            c.matching.zoom_top_k = 0;
-            c.matching.sequence_neighbours = 0;
-            c.matching.isolated_top_k = isolated_top_k;
+            c.matching.retrieval.top_k = 0;
+            c.matching.retrieval.zoom_top_k = 0;
+            c.matching.retrieval.sequence_neighbours = 0;
+            c.matching.retrieval.isolated_top_k = isolated_top_k;
         }
     };
     let off = TestApp::start_with(blind(0)).await;
     let (asset, _, _sim) = simulated_asset(&off, 6, 5).await;
     assert!(pairs(&off, asset).await.is_empty());
     // The reach waits for a quiet asset: with a match of it still queued, it asks for nothing.
-    let reaching = trestle::config::MatchingConfig {
-        isolated_top_k: 2,
-        ..off.service.state.queue.config.matching.clone()
-    };
+    let mut reaching = off.service.state.queue.config.matching.clone();
+    reaching.retrieval.isolated_top_k = 2;
     assert!(!pending(&off, asset, &reaching).await.is_empty());
     let mut tx = off.service.state.queue.db.write().await.unwrap();
     enqueue(
@@ -391,13 +389,13 @@ async fn retrieval_reaches_further_for_photos_that_verified_nothing() {
 async fn the_closure_stops_at_the_pair_budget() {
     // Retrieval: the previous photo only (11 pairs); the closure does the rest.
     let narrow = |c: &mut trestle::config::Config| {
-        c.matching.top_k = 0;
-        c.matching.zoom_top_k = 0;
-        c.matching.sequence_neighbours = 1;
+        c.matching.retrieval.top_k = 0;
+        c.matching.retrieval.zoom_top_k = 0;
+        c.matching.retrieval.sequence_neighbours = 1;
     };
     let open = TestApp::start_with(|c| {
         narrow(c);
-        c.matching.max_pairs_per_photo = 1000;
+        c.matching.closure.max_pairs_per_photo = 1000;
     })
     .await;
     let (asset, _, _sim) = simulated_asset(&open, 12, 5).await;
@@ -406,7 +404,7 @@ async fn the_closure_stops_at_the_pair_budget() {
     let per_photo = 1;
     let capped = TestApp::start_with(|c| {
         narrow(c);
-        c.matching.max_pairs_per_photo = per_photo;
+        c.matching.closure.max_pairs_per_photo = per_photo;
     })
     .await;
     let (asset, _, _sim) = simulated_asset(&capped, 12, 5).await;
@@ -423,7 +421,7 @@ async fn the_closure_stops_at_the_pair_budget() {
     );
     // It stopped for the budget: unbounded, the closure would still ask for pairs.
     let mut uncapped = capped.service.state.queue.config.matching.clone();
-    uncapped.max_pairs_per_photo = 1000;
+    uncapped.closure.max_pairs_per_photo = 1000;
     let left = pending(&capped, asset, &uncapped).await;
     let none_left = pending(&capped, asset, &capped.service.state.queue.config.matching).await;
     assert!(
@@ -436,10 +434,10 @@ async fn the_closure_stops_at_the_pair_budget() {
 async fn pairs_already_queued_are_not_asked_again_and_count_against_the_budget() {
     // Matched up to its budget of one pair per photo, the asset still has closure candidates.
     let app = TestApp::start_with(|c| {
-        c.matching.top_k = 0;
-        c.matching.zoom_top_k = 0;
-        c.matching.sequence_neighbours = 1;
-        c.matching.max_pairs_per_photo = 1;
+        c.matching.retrieval.top_k = 0;
+        c.matching.retrieval.zoom_top_k = 0;
+        c.matching.retrieval.sequence_neighbours = 1;
+        c.matching.closure.max_pairs_per_photo = 1;
     })
     .await;
     let (asset, _, _sim) = simulated_asset(&app, 12, 5).await;
@@ -447,7 +445,7 @@ async fn pairs_already_queued_are_not_asked_again_and_count_against_the_budget()
     assert_eq!(matched.len(), 12, "matched {matched:?}");
     // Room for 12 more pairs, more than the closure has candidates.
     let mut roomy = app.service.state.queue.config.matching.clone();
-    roomy.max_pairs_per_photo = 2;
+    roomy.closure.max_pairs_per_photo = 2;
     let candidates = pending(&app, asset, &roomy).await;
     assert!(
         candidates.len() >= 6 && candidates.len() <= 12,
@@ -532,7 +530,7 @@ async fn a_failed_pair_is_matched_again_once_predicted_and_a_last_time_on_the_qu
                 .cloned()
                 .collect();
             let retry = [pair].into();
-            trestle::index::closure::candidates(
+            trestle::overlaps::closure::candidates(
                 &others,
                 &all,
                 &retry,
@@ -557,10 +555,8 @@ async fn a_failed_pair_is_matched_again_once_predicted_and_a_last_time_on_the_qu
         .unwrap();
     };
     let cfg = app.service.state.queue.config.matching.clone();
-    let off = trestle::config::MatchingConfig {
-        retry_predicted: false,
-        ..cfg.clone()
-    };
+    let mut off = cfg.clone();
+    off.closure.retry_predicted = false;
     // Failed under a prediction already: not asked again, until the asset is quiet and nothing
     // else is pending; then it has a last try (and after that, none).
     let last = |app: &TestApp, matching: trestle::config::MatchingConfig| {
@@ -575,10 +571,8 @@ async fn a_failed_pair_is_matched_again_once_predicted_and_a_last_time_on_the_qu
     fail(1).await;
     assert!(!pending(&app, asset, &cfg).await.contains(&(a, b)));
     assert!(last(&app, cfg.clone()).await.contains(&(a, b)));
-    let no_last = trestle::config::MatchingConfig {
-        last_tries: false,
-        ..cfg.clone()
-    };
+    let mut no_last = cfg.clone();
+    no_last.closure.last_tries = false;
     assert!(last(&app, no_last).await.is_empty());
     fail(2).await;
     assert!(!last(&app, cfg.clone()).await.contains(&(a, b)));

@@ -1,6 +1,6 @@
 //! Every endpoint's happy path and its errors, in process.
 
-mod common;
+use crate::common;
 
 use axum::body::Body;
 use axum::http::{header, Method, Request, StatusCode};

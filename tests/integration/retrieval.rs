@@ -2,7 +2,7 @@
 //! verified homographies) include close-ups at 1.5–3.2×. Skipped with a message where
 //! ../shared/data is absent.
 
-mod common;
+use crate::common;
 
 use common::*;
 use trestle_core::coco::CocoFile;
@@ -39,9 +39,9 @@ fn uav75_survey() -> Option<tempfile::TempDir> {
 async fn overlaps(both_ways: bool, zoom: bool) -> Option<(Pairs, usize, usize, Pairs)> {
     let sim = uav75_survey()?;
     let app = TestApp::start_with(|c| {
-        c.matching.retrieval_both_ways = both_ways;
+        c.matching.retrieval.both_ways = both_ways;
         if !zoom {
-            c.matching.zoom_top_k = 0;
+            c.matching.retrieval.zoom_top_k = 0;
         }
     })
     .await;
@@ -210,7 +210,7 @@ async fn a_close_up_at_2_5x_of_a_real_photo_is_within_its_top_k() {
         .iter()
         .map(|s| s.image_id)
         .collect();
-    let mut by_s = scorer.scores(&overview, &others, cfg.alpha);
+    let mut by_s = scorer.scores(&overview, &others, cfg.retrieval.alpha);
     let rank_by = |key: &dyn Fn(&trestle::jobs::retrieval::Scores) -> Option<f64>| {
         let mine = by_s
             .iter()
@@ -245,7 +245,7 @@ async fn a_close_up_at_2_5x_of_a_real_photo_is_within_its_top_k() {
     );
 
     // S_zoom is scored for the pair with the hand-held close-up, and by default not for two
-    // photos of the drone survey; `matching.zoom_all_surveys` scores it for those too.
+    // photos of the drone survey; `matching.retrieval.zoom_all_surveys` scores it for those too.
     let drone: Vec<_> = others
         .iter()
         .filter(|i| i.survey_id == overview.survey_id)
@@ -260,10 +260,8 @@ async fn a_close_up_at_2_5x_of_a_real_photo_is_within_its_top_k() {
     };
     assert_eq!(zoom_of(&scorer, std::slice::from_ref(&close_up)), 1);
     assert_eq!(zoom_of(&scorer, &drone), 0);
-    let every = trestle::config::MatchingConfig {
-        zoom_all_surveys: true,
-        ..cfg.clone()
-    };
+    let mut every = cfg.clone();
+    every.retrieval.zoom_all_surveys = true;
     let scorer = trestle::jobs::retrieval::Scorer::load(&mut db, asset, &every)
         .await
         .unwrap();

@@ -1,6 +1,6 @@
 //! Bad uploads each get their documented 4xx, store nothing, and the server keeps serving.
 
-mod common;
+use crate::common;
 
 use std::io::{Read, Write};
 use std::net::TcpStream;

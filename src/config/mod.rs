@@ -8,6 +8,9 @@ use serde::{Deserialize, Serialize};
 use trestle_core::machine::cores;
 pub use trestle_vision::onnx::ExecutionProvider;
 
+mod matching;
+pub use matching::*;
+
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct Config {
@@ -70,157 +73,6 @@ impl Default for DetectionConfig {
             execution_provider: ExecutionProvider::Cpu,
             full_resolution: false,
             full_precision: trestle_vision::runtime::FULL_PRECISION_BY_DEFAULT,
-        }
-    }
-}
-
-/// Features, retrieval and defect matching.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-#[serde(default, deny_unknown_fields)]
-pub struct MatchingConfig {
-    /// Photos are shrunk to this long side before SIFT.
-    pub max_side: u32,
-    pub max_features: i32,
-    /// SIFT's contrast threshold (OpenCV's default is 0.04): the lower 0.02 keeps the keypoints
-    /// of dim, washed-out or low-texture photos. Applies to photos indexed after a change.
-    pub contrast_threshold: f64,
-    /// Lowe's ratio test.
-    pub ratio: f32,
-    /// FLANN's search effort: k-d tree leaves examined per descriptor (OpenCV's default is 32).
-    pub flann_checks: i32,
-    /// A photo pair needs this many geometric inliers to count as overlapping.
-    pub min_inliers: usize,
-    /// Also match the pairs that share a verified partner (A~B and B~C: try A~C), until no such
-    /// pair is left: the overlap graph is closed, whatever the retrieval missed …
-    pub transitive: bool,
-    /// … where the homographies through the partner predict at least this overlap (of the
-    /// smaller footprint) …
-    pub transitive_min_overlap: f64,
-    /// … or, with no homography to predict from, with this many verified partners in common.
-    pub transitive_common: usize,
-    /// … or with a smaller predicted overlap that carries a defect of one photo onto a defect
-    /// of the same class in the other (where defect matches come from).
-    pub transitive_defects: bool,
-    /// The closure stops once the asset has matched this many pairs per drone photo (a little
-    /// over `top_k`: at exactly k·N the closure waits for the last photos and loses recall) …
-    pub max_pairs_per_photo: usize,
-    /// … and per hand-held photo (these cluster on the defects, many views of one crack, and
-    /// need more pairs); the likeliest pairs (most verified partners in common) come first.
-    pub max_pairs_per_hand_held_photo: usize,
-    /// Skip retrieval's candidates that the verified homographies already place apart (by
-    /// the closure's rule above): the photo is placed by the pairs it verifies, in order.
-    pub skip_placed_apart: bool,
-    /// A pair the verified photos place overlapping that fails plain matching is matched again
-    /// guided by that placement: each keypoint is compared only with the other photo's keypoints
-    /// within `guided_radius_px` of where the placement puts it (working-resolution pixels).
-    pub guided: bool,
-    pub guided_radius_px: f64,
-    /// Retrieval in both directions: a photo is also matched with each earlier photo that
-    /// would now rank it among its own candidates (of a zoomed pair, one photo may rank the
-    /// other first while the other ranks it far down).
-    pub retrieval_both_ways: bool,
-    /// A predicted pair that guided matching does not verify either is matched a third time:
-    /// the photo is warped into the other's view by the prediction and described there, so a
-    /// strong change of viewpoint or scale no longer changes the descriptors (then guided and
-    /// verified as usual). Costs one SIFT run per such pair.
-    pub rectify: bool,
-    /// A pair that failed while nothing predicted where it lies (its photos not placed yet) is
-    /// matched once more, guided and described as above, when the closure comes to predict it
-    /// worth matching (through a verified partner the two share).
-    pub retry_predicted: bool,
-    /// Once the asset is quiet and the closure asks for nothing more, a pair that failed under
-    /// a prediction is matched a last time where the closure predicts it from everything
-    /// verified by then (needs `retry_predicted`).
-    pub last_tries: bool,
-    /// Geometric verification (MAGSAC homography / fundamental matrix) and mask agreement.
-    /// Off is the paper's rule, kept for comparison: every ratio-test match votes.
-    pub verify: bool,
-    /// Keypoints within this many pixels of a ruler are dropped.
-    pub utility_dilate_px: i64,
-    /// Keypoint matches within this many pixels of a detection vote for it (thin cracks).
-    pub vote_dilate_px: i64,
-    /// A detection pair needs this many votes to be a defect match.
-    pub min_votes: usize,
-    /// Under a homography, this fraction of one mask must land on the other.
-    pub min_agreement: f64,
-    /// The visual vocabulary (see models/VOCABULARY.md); without it every pair is matched.
-    pub vocabulary: PathBuf,
-    /// Candidates per photo: the `top_k` best by S = alpha·S_SIFT + (1 - alpha)·S_CNN …
-    pub top_k: usize,
-    pub alpha: f64,
-    /// … with at least this S …
-    pub min_score: f64,
-    /// … plus this many capture-sequence neighbours on each side …
-    pub sequence_neighbours: usize,
-    /// … plus photos taken within this many metres (EXIF GPS) …
-    pub gps_radius_m: f64,
-    /// … plus this many photos taken nearest (EXIF GPS) …
-    pub gps_nearest: usize,
-    /// … plus the best this many by S_zoom: S_CNN of each of four windows of one photo
-    /// (`vision::descriptor::REGIONS`) against the other whole, either way, for pairs with a
-    /// photo of a hand-held (`manual`) survey. A close-up showing
-    /// a part of another photo at 1.5–3× shares too few visual words with it, and too little of
-    /// its whole descriptor, to rank in the top k. 0 turns it off, and the windows are then not
-    /// described at index time (four more runs of the descriptor model per photo).
-    pub zoom_top_k: usize,
-    /// S_zoom for every pair, not only pairs with a photo of a hand-held survey (drone
-    /// surveys with close-ups). Off by default: a drone survey's candidates are then exactly
-    /// those without windows (docs/evaluation.md, "Chosen on validation surveys").
-    pub zoom_all_surveys: bool,
-    /// A photo that verified no pair at all is matched, once no photo waits for retrieval, with
-    /// its best this many by S among every photo of the asset (retrieval ranked only those
-    /// indexed before it, and nothing places it for the closure). 0 turns it off.
-    pub isolated_top_k: usize,
-}
-
-impl MatchingConfig {
-    /// How the photos' SIFT features are computed.
-    pub fn features(&self) -> trestle_vision::features::Settings {
-        trestle_vision::features::Settings {
-            max_side: self.max_side,
-            max_features: self.max_features,
-            contrast: self.contrast_threshold,
-        }
-    }
-}
-
-impl Default for MatchingConfig {
-    fn default() -> Self {
-        Self {
-            max_side: 2000,
-            max_features: 6000,
-            contrast_threshold: 0.02,
-            ratio: 0.8,
-            flann_checks: 32,
-            guided: true,
-            guided_radius_px: 50.0,
-            retrieval_both_ways: true,
-            rectify: true,
-            retry_predicted: true,
-            last_tries: true,
-            min_inliers: 15,
-            verify: true,
-            transitive: true,
-            max_pairs_per_photo: 12,
-            max_pairs_per_hand_held_photo: 20,
-            transitive_min_overlap: 0.15,
-            transitive_common: 3,
-            transitive_defects: true,
-            skip_placed_apart: true,
-            utility_dilate_px: 8,
-            vote_dilate_px: 10,
-            min_votes: 3,
-            min_agreement: 0.5,
-            vocabulary: PathBuf::from("models/vocabulary.bin"),
-            top_k: 10,
-            alpha: 0.5,
-            min_score: 0.0,
-            sequence_neighbours: 2,
-            gps_radius_m: 0.0,
-            gps_nearest: 0,
-            zoom_top_k: 3,
-            zoom_all_surveys: false,
-            isolated_top_k: 30,
         }
     }
 }
@@ -423,6 +275,32 @@ mod tests {
         figment::Jail::expect_with(|jail| {
             jail.create_file("t.toml", "lisen = \"x\"\n")?;
             assert!(Config::load(Some(Path::new("t.toml")), serde_json::json!({})).is_err());
+            Ok(())
+        });
+    }
+
+    #[test]
+    fn matching_is_set_by_stage_and_a_flat_key_is_refused_by_name() {
+        figment::Jail::expect_with(|jail| {
+            jail.create_file(
+                "t.toml",
+                "[matching.retrieval]\ntop_k = 7\n[matching.closure]\nguided = false\n",
+            )?;
+            jail.set_env("TRESTLE_MATCHING__VERIFY__MIN_INLIERS", "21");
+            jail.set_env("TRESTLE_MATCHING__FEATURES__MAX_SIDE", "1500");
+            let cfg =
+                Config::load(Some(Path::new("t.toml")), serde_json::json!({})).map_err(|e| *e)?;
+            assert_eq!(cfg.matching.retrieval.top_k, 7);
+            assert!(!cfg.matching.closure.guided);
+            assert_eq!(cfg.matching.verify.min_inliers, 21);
+            assert_eq!(cfg.matching.features.max_side, 1500);
+            assert_eq!(cfg.matching.features().max_side, 1500);
+            assert!(cfg.matching.verify.geometric && cfg.matching.retrieval.both_ways);
+
+            jail.create_file("old.toml", "[matching]\ntop_k = 7\n")?;
+            let err = Config::load(Some(Path::new("old.toml")), serde_json::json!({}))
+                .expect_err("a key of the flat [matching] table");
+            assert!(err.to_string().contains("top_k"), "{err}");
             Ok(())
         });
     }

@@ -2,7 +2,7 @@
 //! the drawing where the detection is and the photo untouched elsewhere; they are cached by
 //! content; bad parameters get 4xx. Also the viewer's static files.
 
-mod common;
+use crate::common;
 
 use axum::http::{header, Method, StatusCode};
 use common::*;

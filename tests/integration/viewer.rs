@@ -3,7 +3,7 @@
 //! see each chain once, open the largest chain and its view, open one of its photos and its
 //! overlay. Screenshots land in target/test-artifacts/.
 
-mod common;
+use crate::common;
 
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -436,7 +436,7 @@ async fn a_real_photos_overlay_reads_in_the_browser() {
         eprintln!("skipping: {} is absent", data.display());
         return;
     }
-    // The bundled model on a real photo of one long crack (tests/detection.rs checks that it
+    // The bundled model on a real photo of one long crack (tests/integration/detection.rs checks that it
     // comes back as one detection); the screenshot stays in target/test-artifacts, because
     // the photo's licence keeps it out of the repository.
     let app = TestApp::start().await;

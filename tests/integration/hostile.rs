@@ -3,7 +3,7 @@
 //! thousands of parts, NUL bytes in names, a full disk, a slow trickle. Nothing is stored
 //! half-way and the service keeps serving. (Bad image files are in bad_input.rs.)
 
-mod common;
+use crate::common;
 
 use std::io::Write;
 use std::net::TcpStream;

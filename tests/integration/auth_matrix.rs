@@ -1,7 +1,7 @@
 //! The authorization matrix, generated from the route table (the OpenAPI document): every
 //! route × {no key, malformed key, revoked key, expired key, wrong scope, another asset's key}.
 
-mod common;
+use crate::common;
 
 use std::time::Duration;
 

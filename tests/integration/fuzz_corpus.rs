@@ -3,7 +3,7 @@
 //! parser bug that fuzzing once found cannot come back. Fuzzing itself is `cargo fuzz run`
 //! (docs/reliability.md); this runs in `make test`.
 
-#[path = "../fuzz/checks.rs"]
+#[path = "../../fuzz/checks.rs"]
 mod checks;
 
 use std::path::PathBuf;
