@@ -5,6 +5,7 @@ pub mod config;
 pub mod error;
 pub mod export;
 pub mod failpoint;
+pub mod import;
 pub mod jobs;
 pub mod overlaps;
 pub mod render;

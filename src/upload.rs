@@ -50,6 +50,25 @@ pub enum IntakeError {
     Store(#[from] StoreError),
 }
 
+/// The name as uploaded, minus any directories and control characters, at most 255 bytes.
+pub fn clean_file_name(raw: Option<&str>) -> String {
+    let base = raw
+        .unwrap_or_default()
+        .rsplit(['/', '\\'])
+        .next()
+        .unwrap_or_default();
+    let mut name: String = base.chars().filter(|c| !c.is_control()).collect();
+    name = name.trim().to_string();
+    while name.len() > 255 {
+        name.pop();
+    }
+    if name.is_empty() || name == "." || name == ".." {
+        "unnamed".into()
+    } else {
+        name
+    }
+}
+
 /// The checks every file passes before it is stored: type by magic bytes, the name agrees
 /// with it, the header's pixel count is under the cap, and the whole image decodes.
 fn check(

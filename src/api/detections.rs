@@ -1,7 +1,5 @@
 //! Detections: import (COCO, for surveys with `detection: external`) and listing.
 
-use std::collections::HashMap;
-
 use axum::extract::State;
 use axum::http::StatusCode;
 use axum::Json;
@@ -15,11 +13,11 @@ use super::images::visible_image;
 use super::surveys::visible_survey;
 use super::AppState;
 use crate::error::{ApiError, ApiResult, ErrorCode};
-use crate::jobs::TaskKind;
-use crate::store::detections::{self, NewDetection};
-use crate::store::images::{self, Image};
-use crate::store::{chains, tasks, Tx};
-use trestle_core::coco::{CocoFile, Mask, Segmentation};
+pub use crate::import::ImportedAnnotation;
+use crate::import::{self, ImportError};
+use crate::store::chains;
+use crate::store::detections;
+use trestle_core::coco::{CocoFile, Segmentation};
 
 /// One detection with its COCO RLE mask.
 #[derive(Debug, Clone, Serialize, ToSchema)]
@@ -70,20 +68,6 @@ pub struct ImageDetections {
     pub annotations: Vec<ImportedAnnotation>,
 }
 
-#[derive(Debug, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct ImportedAnnotation {
-    /// Kept as the detection's `external_id`.
-    pub id: Option<i64>,
-    /// `crack`, `corrosion`, `ruler`, …
-    pub category: String,
-    pub segmentation: Segmentation,
-    pub score: Option<f64>,
-    /// COCO's crowd flag, 0 or 1: kept, and given back by the export.
-    #[serde(default)]
-    pub iscrowd: u8,
-}
-
 #[derive(Debug, Serialize, ToSchema)]
 pub struct ImportResult {
     pub images_updated: usize,
@@ -127,95 +111,13 @@ pub fn to_dto(d: detections::Detection, chain_id: Option<i64>) -> Detection {
     }
 }
 
-fn check_class(name: &str) -> ApiResult<String> {
-    let name = name.trim();
-    let ok = !name.is_empty()
-        && name.len() <= 64
-        && name
-            .chars()
-            .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
-    if !ok {
-        return Err(ApiError::new(
-            ErrorCode::InvalidParameter,
-            format!("{name:?} is not a class name (letters, digits, _ and -)"),
-        ));
+fn import_error(e: ImportError) -> ApiError {
+    match e {
+        ImportError::InvalidParameter(m) => ApiError::new(ErrorCode::InvalidParameter, m),
+        ImportError::InvalidMask(m) => ApiError::new(ErrorCode::InvalidMask, m),
+        ImportError::NotExternal(m) => ApiError::new(ErrorCode::SurveyNotExternal, m),
+        ImportError::Store(e) => e.into(),
     }
-    Ok(name.to_ascii_lowercase())
-}
-
-/// Decodes one annotation against the photo's size; a mask that does not fit is refused.
-fn detection(
-    image: &Image,
-    class: &str,
-    seg: &Segmentation,
-    score: Option<f64>,
-    external_id: Option<i64>,
-    iscrowd: u8,
-) -> ApiResult<Option<NewDetection>> {
-    if iscrowd > 1 {
-        return Err(ApiError::new(
-            ErrorCode::InvalidParameter,
-            format!("annotation {external_id:?}: `iscrowd` is 0 or 1, not {iscrowd}"),
-        ));
-    }
-    let (w, h) = images::oriented_size(image);
-    let mask = Mask::from_segmentation(seg, w, h).map_err(|e| {
-        ApiError::new(
-            ErrorCode::InvalidMask,
-            format!("annotation {external_id:?} on {:?}: {e}", image.file_name),
-        )
-    })?;
-    if score.is_some_and(|s| !(0.0..=1.0).contains(&s)) {
-        return Err(ApiError::new(
-            ErrorCode::InvalidParameter,
-            "`score` must be between 0 and 1",
-        ));
-    }
-    let Some(bbox) = mask.bbox() else {
-        return Ok(None);
-    };
-    Ok(Some(NewDetection {
-        class: class.to_string(),
-        score,
-        bbox,
-        area: mask.area(),
-        length_px: mask.approx_length(),
-        rle: mask.to_rle(),
-        mask_width: w,
-        mask_height: h,
-        external_id,
-        model: None,
-        width_px: None,
-        polygons: None,
-        mm_per_px: None,
-        crowd: iscrowd == 1,
-    }))
-}
-
-/// Replaces the photo's imported detections and queues its re-index (then matching, chains).
-async fn store(
-    state: &AppState,
-    tx: &mut Tx,
-    image: &Image,
-    new: &[NewDetection],
-) -> ApiResult<tasks::Task> {
-    detections::replace(tx, image.id, image.asset_id, "external", new).await?;
-    images::set_stage(tx, image.id, images::Stage::Detected).await?;
-    let mut task = state.queue.new_task(TaskKind::Index);
-    task.asset_id = Some(image.asset_id);
-    task.survey_id = Some(image.survey_id);
-    task.image_id = Some(image.id);
-    Ok(tasks::enqueue(tx, &task).await?)
-}
-
-fn external_only(survey: &crate::store::surveys::Survey) -> ApiResult<()> {
-    if survey.detection != "external" {
-        return Err(ApiError::new(
-            ErrorCode::SurveyNotExternal,
-            format!("survey {} has `detection: model`; imports go to surveys with `detection: external`", survey.id),
-        ));
-    }
-    Ok(())
 }
 
 #[utoipa::path(post, path = "/v1/surveys/{survey_id}/detections", tag = "detections", request_body = CocoFile,
@@ -233,105 +135,17 @@ pub async fn import_survey_detections(
     ApiJson(coco): ApiJson<CocoFile>,
 ) -> ApiResult<(StatusCode, Json<ImportResult>)> {
     let survey = visible_survey(&state, &caller, survey_id).await?;
-    external_only(&survey)?;
-    let survey_photos = images::for_survey(&state.queue.db, survey_id).await?;
-    // Uploaded names are base names already (`clean_file_name`); two photos may share one.
-    let mut by_name: HashMap<&str, Vec<&Image>> = HashMap::new();
-    for i in &survey_photos {
-        by_name.entry(i.file_name.as_str()).or_default().push(i);
-    }
-    let categories: HashMap<i64, String> = coco
-        .categories
-        .iter()
-        .map(|c| Ok((c.id, check_class(&c.name)?)))
-        .collect::<ApiResult<_>>()?;
-    let mut by_image: HashMap<i64, (&Image, Vec<NewDetection>)> = HashMap::new();
-    let mut unmatched = Vec::new();
-    let mut ambiguous = Vec::new();
-    let mut coco_image: HashMap<i64, &Image> = HashMap::new();
-    for img in &coco.images {
-        // The exact name first; failing that, its base name (tools export `images/p.jpg`).
-        let candidates = by_name
-            .get(img.file_name.as_str())
-            .or_else(|| {
-                let in_folder = img.file_name.contains(['/', '\\']);
-                let base = super::images::clean_file_name(Some(&img.file_name));
-                in_folder.then(|| by_name.get(base.as_str())).flatten()
-            })
-            .map_or(&[][..], Vec::as_slice);
-        let found = match candidates {
-            [photo] => Some(*photo),
-            [] => None,
-            _ => {
-                ambiguous.push(img.file_name.clone());
-                continue;
-            }
-        };
-        match found {
-            Some(photo) => {
-                let (w, h) = images::oriented_size(photo);
-                if (img.width, img.height) != (w, h) {
-                    return Err(ApiError::new(
-                        ErrorCode::InvalidMask,
-                        format!(
-                            "{:?} is {w}x{h}, the COCO file says {}x{}",
-                            img.file_name, img.width, img.height
-                        ),
-                    ));
-                }
-                coco_image.insert(img.id, photo);
-                by_image.entry(photo.id).or_insert((photo, vec![]));
-            }
-            None => unmatched.push(img.file_name.clone()),
-        }
-    }
-    for a in &coco.annotations {
-        let Some(photo) = coco_image.get(&a.image_id) else {
-            continue;
-        };
-        let class = categories.get(&a.category_id).ok_or_else(|| {
-            ApiError::new(
-                ErrorCode::InvalidParameter,
-                format!(
-                    "annotation {} has an unknown category_id {}",
-                    a.id, a.category_id
-                ),
-            )
-        })?;
-        if let Some(d) = detection(
-            photo,
-            class,
-            &a.segmentation,
-            a.score,
-            Some(a.id),
-            a.iscrowd,
-        )? {
-            by_image
-                .get_mut(&photo.id)
-                .expect("every mapped image has an entry")
-                .1
-                .push(d);
-        }
-    }
-    let mut tx = state.queue.db.write().await?;
-    let mut summaries = Vec::new();
-    let mut count = 0;
-    for (photo, dets) in by_image.values() {
-        count += dets.len();
-        summaries.push(TaskSummary::from(
-            &store(&state, &mut tx, photo, dets).await?,
-        ));
-    }
-    tx.commit().await?;
-    state.queue.wake_workers();
+    let imported = import::into_survey(&state.queue, &survey, &coco)
+        .await
+        .map_err(import_error)?;
     Ok((
         StatusCode::ACCEPTED,
         Json(ImportResult {
-            images_updated: summaries.len(),
-            detections: count,
-            unmatched_file_names: unmatched,
-            ambiguous_file_names: ambiguous,
-            tasks: summaries,
+            images_updated: imported.tasks.len(),
+            detections: imported.detections,
+            unmatched_file_names: imported.unmatched_file_names,
+            ambiguous_file_names: imported.ambiguous_file_names,
+            tasks: imported.tasks.iter().map(TaskSummary::from).collect(),
         }),
     ))
 }
@@ -352,24 +166,9 @@ pub async fn put_image_detections(
 ) -> ApiResult<(StatusCode, Json<TaskSummary>)> {
     let image = visible_image(&state, &caller, image_id).await?;
     let survey = visible_survey(&state, &caller, image.survey_id).await?;
-    external_only(&survey)?;
-    let mut new = Vec::with_capacity(body.annotations.len());
-    for a in &body.annotations {
-        if let Some(d) = detection(
-            &image,
-            &check_class(&a.category)?,
-            &a.segmentation,
-            a.score,
-            a.id,
-            a.iscrowd,
-        )? {
-            new.push(d);
-        }
-    }
-    let mut tx = state.queue.db.write().await?;
-    let task = store(&state, &mut tx, &image, &new).await?;
-    tx.commit().await?;
-    state.queue.wake_workers();
+    let task = import::onto_image(&state.queue, &survey, &image, &body.annotations)
+        .await
+        .map_err(import_error)?;
     Ok((StatusCode::ACCEPTED, Json((&task).into())))
 }
 

@@ -17,7 +17,7 @@ use super::surveys::visible_survey;
 use super::AppState;
 use crate::error::{ApiError, ApiResult, ErrorCode};
 use crate::store::{images, is_storage_full, tasks};
-use crate::upload::{self, Incoming, IntakeError, Outcome, Rejection};
+use crate::upload::{self, clean_file_name, Incoming, IntakeError, Outcome, Rejection};
 
 #[derive(Debug, Serialize, ToSchema)]
 pub struct Gps {
@@ -171,25 +171,6 @@ pub async fn visible_image(state: &AppState, caller: &Caller, id: i64) -> ApiRes
         .ok_or_else(|| not_found(id))?;
     caller.check_asset(image.asset_id, not_found(id))?;
     Ok(image)
-}
-
-/// The name as uploaded, minus any directories and control characters, at most 255 bytes.
-pub fn clean_file_name(raw: Option<&str>) -> String {
-    let base = raw
-        .unwrap_or_default()
-        .rsplit(['/', '\\'])
-        .next()
-        .unwrap_or_default();
-    let mut name: String = base.chars().filter(|c| !c.is_control()).collect();
-    name = name.trim().to_string();
-    while name.len() > 255 {
-        name.pop();
-    }
-    if name.is_empty() || name == "." || name == ".." {
-        "unnamed".into()
-    } else {
-        name
-    }
 }
 
 fn multipart_error(e: MultipartError) -> ApiError {

@@ -1,4 +1,4 @@
-use super::clean_file_name;
+use crate::upload::clean_file_name;
 
 #[test]
 fn file_names_lose_directories_and_control_characters() {
