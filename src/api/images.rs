@@ -16,7 +16,7 @@ use super::extract::{ApiPath, ApiQuery};
 use super::surveys::visible_survey;
 use super::AppState;
 use crate::error::{ApiError, ApiResult, ErrorCode};
-use crate::store::{images, is_storage_full, tasks};
+use crate::store::{images, tasks, StoreError};
 use crate::upload::{self, clean_file_name, Incoming, IntakeError, Outcome, Rejection};
 
 #[derive(Debug, Serialize, ToSchema)]
@@ -187,15 +187,9 @@ fn multipart_error(e: MultipartError) -> ApiError {
     }
 }
 
+/// A file-system error, classified as the store classifies it (a full disk is 507).
 pub(super) fn io_error(e: std::io::Error) -> ApiError {
-    if is_storage_full(&e) {
-        ApiError::new(
-            ErrorCode::InsufficientStorage,
-            "the server is out of storage",
-        )
-    } else {
-        ApiError::internal(e)
-    }
+    StoreError::from(e).into()
 }
 
 fn intake_error(e: IntakeError, limits: &crate::config::Limits) -> ApiError {

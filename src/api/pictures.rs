@@ -20,9 +20,9 @@ use super::files::send_blob;
 use super::images::{io_error, visible_image};
 use super::AppState;
 use crate::error::{ApiError, ApiResult, ErrorCode};
-use crate::render::cache::{self, key, CacheError};
+use crate::render::cache::{self, CacheError};
 use crate::render::{self, Cell, Drawn, Encoding, Link};
-use crate::store::blobs::{Blob, LocalFile};
+use crate::store::blobs::LocalFile;
 use crate::store::{chains, detections, images, matches};
 use trestle_core::coco::Mask;
 use trestle_vision::geometry::{inverse, Mat3};
@@ -56,16 +56,17 @@ fn width(state: &AppState, q: &PictureQuery) -> ApiResult<Option<u32>> {
     }
 }
 
-/// Serves the cached picture for `key`, drawing it first if needed (`render::cache`).
+/// Serves the cached picture of `parts` (everything drawn in it), drawing it first if needed
+/// (`render::cache`).
 async fn picture(
     state: &AppState,
     headers: &HeaderMap,
-    key: String,
+    parts: &[String],
     encoding: Encoding,
     photos: Vec<String>,
     draw: impl FnOnce(Vec<LocalFile>) -> Result<opencv::core::Mat, render::RenderError> + Send + 'static,
 ) -> ApiResult<Response> {
-    cache::ensure(&state.queue, &state.requests, &key, encoding, photos, draw)
+    let key = cache::ensure(&state.queue, &state.requests, parts, encoding, photos, draw)
         .await
         .map_err(|e| match e {
             CacheError::Timeout(secs) => ApiError::new(
@@ -79,14 +80,10 @@ async fn picture(
             CacheError::Store(e) => io_error(e),
             other => ApiError::internal(other),
         })?;
-    let cached = Blob::Picture {
-        key: &key,
-        extension: encoding.extension(),
-    };
     let etag = format!("render-{key}");
     send_blob(
         state.queue.blobs.as_ref(),
-        cached,
+        cache::blob(&key, encoding),
         encoding.mime(),
         &etag,
         headers,
@@ -167,18 +164,11 @@ async fn overlay(
     let orientation = image.orientation.map(|o| o as u16);
     let max_pixels = state.queue.config.limits.max_pixels;
     let photos = vec![image.sha256.clone()];
-    picture(
-        &state,
-        &headers,
-        key(&parts),
-        encoding,
-        photos,
-        move |files| {
-            let photo = render::photo(files[0].path(), orientation, max_pixels)?;
-            let width = w.map(|w| w.min(photo.cols() as u32 * 4));
-            render::overlay(&photo, &drawn, width)
-        },
-    )
+    picture(&state, &headers, &parts, encoding, photos, move |files| {
+        let photo = render::photo(files[0].path(), orientation, max_pixels)?;
+        let width = w.map(|w| w.min(photo.cols() as u32 * 4));
+        render::overlay(&photo, &drawn, width)
+    })
     .await
 }
 
@@ -331,7 +321,7 @@ pub async fn chain_view(
     picture(
         &state,
         &headers,
-        key(&parts),
+        &parts,
         Encoding::Png,
         photos,
         move |files| {
@@ -385,7 +375,7 @@ pub async fn chain_thumbnail(
     picture(
         &state,
         &headers,
-        key(&parts),
+        &parts,
         Encoding::Jpeg,
         photos,
         move |files| {
@@ -467,7 +457,7 @@ pub async fn overlap_view(
     picture(
         &state,
         &headers,
-        key(&parts),
+        &parts,
         Encoding::Png,
         photos,
         move |files| {

@@ -4,7 +4,7 @@ use std::path::Path;
 
 use async_trait::async_trait;
 
-use super::{TaskContext, TaskError, TaskHandler, TaskKind};
+use super::{stored_file_error, TaskContext, TaskError, TaskHandler, TaskKind};
 use crate::store::blobs::Blob;
 use crate::store::images;
 use crate::store::tasks::Task;
@@ -38,7 +38,7 @@ impl TaskHandler for Ingest {
             .await
             .map_err(|e| TaskError::Transient(format!("ingest worker: {e}")))?
             .map_err(|e| match e {
-                decode::DecodeError::Io(e) => io_error(e),
+                decode::DecodeError::Io(e) => stored_file_error(e),
                 other => TaskError::Input(other.to_string()),
             })?;
         queue
@@ -83,12 +83,4 @@ pub fn make_thumbnail(
     side: u32,
 ) -> Result<Vec<u8>, decode::DecodeError> {
     examine(path, max_pixels, side).map(|(_, thumb)| thumb)
-}
-
-fn io_error(e: std::io::Error) -> TaskError {
-    if e.kind() == std::io::ErrorKind::NotFound {
-        TaskError::Input("the stored file is missing".into())
-    } else {
-        TaskError::Transient(format!("reading the stored file: {e}"))
-    }
 }

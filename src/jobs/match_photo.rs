@@ -34,7 +34,7 @@ impl PairedPhoto {
         Ok(Self {
             features,
             defects: defects_of(all),
-            photo: queue.photo_file(&image.sha256).await?,
+            photo: queue.blobs.local_file(Blob::Photo(&image.sha256)).await,
             utilities,
         })
     }

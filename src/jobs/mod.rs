@@ -77,6 +77,16 @@ impl From<StoreError> for TaskError {
     }
 }
 
+/// A stored file that cannot be read: missing, the task fails at once (no retry brings it
+/// back); anything else is retried.
+pub fn stored_file_error(e: std::io::Error) -> TaskError {
+    if e.kind() == std::io::ErrorKind::NotFound {
+        TaskError::Input("the stored file is missing".into())
+    } else {
+        TaskError::Transient(format!("reading the stored file: {e}"))
+    }
+}
+
 /// Work for the CPU runs here: `spawn_blocking` bounded by a semaphore, so the async runtime
 /// stays responsive and the cores are not oversubscribed.
 #[derive(Clone)]
@@ -150,13 +160,7 @@ impl Queue {
         self.blobs
             .local_file(Blob::Photo(sha256))
             .await
-            .map_err(|e| {
-                if e.kind() == std::io::ErrorKind::NotFound {
-                    TaskError::Input("the stored file is missing".into())
-                } else {
-                    TaskError::Transient(format!("reading the stored file: {e}"))
-                }
-            })
+            .map_err(stored_file_error)
     }
 
     /// Refuses new work when the backlog is at its bound.

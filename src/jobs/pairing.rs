@@ -24,7 +24,8 @@ use trestle_vision::votes::{agreement, votes};
 pub(super) struct PairedPhoto {
     pub(super) features: Vec<u8>,
     pub(super) defects: Vec<Detection>,
-    pub(super) photo: crate::store::blobs::LocalFile,
+    /// The photo as a file on this machine; an error skips the third try (with a warning).
+    pub(super) photo: std::io::Result<crate::store::blobs::LocalFile>,
     /// Rulers and gauges, turned into masks only when the photo is described again.
     pub(super) utilities: Vec<Detection>,
 }
@@ -32,8 +33,13 @@ pub(super) struct PairedPhoto {
 impl PairedPhoto {
     /// None (and a warning) when the photo cannot be read: the third try is then skipped.
     pub(super) fn working(&self, max_side: u32) -> Option<Working> {
-        Working::load(self.photo.path(), max_side)
-            .map_err(|e| tracing::warn!(path = %self.photo.path().display(), "photo not read for rectified matching: {e}"))
+        let file = self
+            .photo
+            .as_ref()
+            .map_err(|e| tracing::warn!("photo not read for rectified matching: {e}"))
+            .ok()?;
+        Working::load(file.path(), max_side)
+            .map_err(|e| tracing::warn!(path = %file.path().display(), "photo not read for rectified matching: {e}"))
             .ok()
     }
 

@@ -13,7 +13,7 @@ use crate::jobs::{CpuPool, Queue};
 use crate::store::blobs::{Blob, LocalFile};
 
 /// A picture's name in the cache: the hash of everything drawn in it.
-pub fn key(parts: &[String]) -> String {
+fn key(parts: &[String]) -> String {
     let mut h = Sha256::new();
     for p in parts {
         h.update(p.as_bytes());
@@ -34,23 +34,30 @@ pub enum CacheError {
     Worker(String),
 }
 
-/// Makes sure the picture `key` is in the cache, drawing it first if needed from `photos` (by
-/// content hash), which `draw` gets as files on this machine, in the same order.
+/// Where the picture of `key` is kept.
+pub fn blob(key: &str, encoding: Encoding) -> Blob<'_> {
+    Blob::Picture {
+        key,
+        extension: encoding.extension(),
+    }
+}
+
+/// Makes sure the picture of `parts` (everything drawn in it) is in the cache, drawing it first
+/// if needed from `photos` (by content hash), which `draw` gets as files on this machine, in
+/// the same order; its key.
 pub async fn ensure(
     queue: &Queue,
     pool: &CpuPool,
-    key: &str,
+    parts: &[String],
     encoding: Encoding,
     photos: Vec<String>,
     draw: impl FnOnce(Vec<LocalFile>) -> Result<Mat, RenderError> + Send + 'static,
-) -> Result<(), CacheError> {
+) -> Result<String, CacheError> {
     let blobs = queue.blobs.as_ref();
-    let cached = Blob::Picture {
-        key,
-        extension: encoding.extension(),
-    };
+    let key = key(parts);
+    let cached = blob(&key, encoding);
     if blobs.exists(cached).await.unwrap_or(false) {
-        return Ok(());
+        return Ok(key);
     }
     let mut files = Vec::with_capacity(photos.len());
     for sha256 in &photos {
@@ -71,5 +78,5 @@ pub async fn ensure(
             tracing::warn!(error = %e, "trimming the picture cache");
         }
     });
-    Ok(())
+    Ok(key)
 }

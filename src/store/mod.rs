@@ -100,99 +100,64 @@ impl<'c, T: sqlx::Executor<'c, Database = Sqlite>> Conn<'c> for T {}
 // A store function runs its queries on the repository itself (`&Db`, each query on a
 // connection of its own) or on one open unit of work (`&mut Tx`): both are executors, for the
 // store's functions only, since neither type shows its engine outside this module.
-impl<'p> sqlx::Executor<'p> for &'_ Db {
-    type Database = Sqlite;
+/// Each executor method of `$ty` runs on `$target` (`$this` being the value itself).
+macro_rules! executor_on {
+    ($lt:lifetime, $ty:ty, $this:ident => $target:expr) => {
+        impl<$lt> sqlx::Executor<$lt> for $ty {
+            type Database = Sqlite;
 
-    fn fetch_many<'e, 'q: 'e, E>(
-        self,
-        query: E,
-    ) -> BoxStream<'e, Result<sqlx::Either<SqliteQueryResult, SqliteRow>, sqlx::Error>>
-    where
-        'p: 'e,
-        E: 'q + sqlx::Execute<'q, Sqlite>,
-    {
-        (&self.pool).fetch_many(query)
-    }
+            fn fetch_many<'e, 'q: 'e, E>(
+                self,
+                query: E,
+            ) -> BoxStream<'e, Result<sqlx::Either<SqliteQueryResult, SqliteRow>, sqlx::Error>>
+            where
+                $lt: 'e,
+                E: 'q + sqlx::Execute<'q, Sqlite>,
+            {
+                let $this = self;
+                $target.fetch_many(query)
+            }
 
-    fn fetch_optional<'e, 'q: 'e, E>(
-        self,
-        query: E,
-    ) -> BoxFuture<'e, Result<Option<SqliteRow>, sqlx::Error>>
-    where
-        'p: 'e,
-        E: 'q + sqlx::Execute<'q, Sqlite>,
-    {
-        (&self.pool).fetch_optional(query)
-    }
+            fn fetch_optional<'e, 'q: 'e, E>(
+                self,
+                query: E,
+            ) -> BoxFuture<'e, Result<Option<SqliteRow>, sqlx::Error>>
+            where
+                $lt: 'e,
+                E: 'q + sqlx::Execute<'q, Sqlite>,
+            {
+                let $this = self;
+                $target.fetch_optional(query)
+            }
 
-    fn prepare_with<'e, 'q: 'e>(
-        self,
-        sql: &'q str,
-        parameters: &'e [SqliteTypeInfo],
-    ) -> BoxFuture<'e, Result<SqliteStatement<'q>, sqlx::Error>>
-    where
-        'p: 'e,
-    {
-        (&self.pool).prepare_with(sql, parameters)
-    }
+            fn prepare_with<'e, 'q: 'e>(
+                self,
+                sql: &'q str,
+                parameters: &'e [SqliteTypeInfo],
+            ) -> BoxFuture<'e, Result<SqliteStatement<'q>, sqlx::Error>>
+            where
+                $lt: 'e,
+            {
+                let $this = self;
+                $target.prepare_with(sql, parameters)
+            }
 
-    fn describe<'e, 'q: 'e>(
-        self,
-        sql: &'q str,
-    ) -> BoxFuture<'e, Result<sqlx::Describe<Sqlite>, sqlx::Error>>
-    where
-        'p: 'e,
-    {
-        (&self.pool).describe(sql)
-    }
+            fn describe<'e, 'q: 'e>(
+                self,
+                sql: &'q str,
+            ) -> BoxFuture<'e, Result<sqlx::Describe<Sqlite>, sqlx::Error>>
+            where
+                $lt: 'e,
+            {
+                let $this = self;
+                $target.describe(sql)
+            }
+        }
+    };
 }
 
-impl<'c> sqlx::Executor<'c> for &'c mut Tx {
-    type Database = Sqlite;
-
-    fn fetch_many<'e, 'q: 'e, E>(
-        self,
-        query: E,
-    ) -> BoxStream<'e, Result<sqlx::Either<SqliteQueryResult, SqliteRow>, sqlx::Error>>
-    where
-        'c: 'e,
-        E: 'q + sqlx::Execute<'q, Sqlite>,
-    {
-        self.conn().fetch_many(query)
-    }
-
-    fn fetch_optional<'e, 'q: 'e, E>(
-        self,
-        query: E,
-    ) -> BoxFuture<'e, Result<Option<SqliteRow>, sqlx::Error>>
-    where
-        'c: 'e,
-        E: 'q + sqlx::Execute<'q, Sqlite>,
-    {
-        self.conn().fetch_optional(query)
-    }
-
-    fn prepare_with<'e, 'q: 'e>(
-        self,
-        sql: &'q str,
-        parameters: &'e [SqliteTypeInfo],
-    ) -> BoxFuture<'e, Result<SqliteStatement<'q>, sqlx::Error>>
-    where
-        'c: 'e,
-    {
-        self.conn().prepare_with(sql, parameters)
-    }
-
-    fn describe<'e, 'q: 'e>(
-        self,
-        sql: &'q str,
-    ) -> BoxFuture<'e, Result<sqlx::Describe<Sqlite>, sqlx::Error>>
-    where
-        'c: 'e,
-    {
-        self.conn().describe(sql)
-    }
-}
+executor_on!('p, &'_ Db, db => (&db.pool));
+executor_on!('c, &'c mut Tx, tx => tx.conn());
 
 impl Db {
     /// Opens (creating if needed) the database and brings its schema up to date.

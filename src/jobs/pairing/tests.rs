@@ -23,7 +23,7 @@ fn photo(wall: &image::RgbImage, dir: &std::path::Path, id: i64, cam: &Camera) -
     PairedPhoto {
         features: features.encode(),
         defects: vec![],
-        photo: LocalFile::at(path),
+        photo: Ok(LocalFile::at(path)),
         utilities: vec![],
     }
 }
