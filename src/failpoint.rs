@@ -25,8 +25,8 @@ pub const CPU_JOB: &str = "cpu.job";
 /// During an index save: the features file is written, the index rows are not yet.
 pub const INDEX_AFTER_FEATURES: &str = "index.after_features";
 
-/// In a chains task, after it read the asset's defect matches, while it plans the next pairs.
-pub const CHAINS_PLANNING: &str = "chains.planning";
+/// In a close_graph task, inside its read transaction, before it plans the next pairs.
+pub const CLOSE_GRAPH_PLANNING: &str = "close_graph.planning";
 
 /// Every failure point, for the parser's check and the docs.
 pub const ALL: &[&str] = &[
@@ -35,7 +35,7 @@ pub const ALL: &[&str] = &[
     TASK_RUN,
     CPU_JOB,
     INDEX_AFTER_FEATURES,
-    CHAINS_PLANNING,
+    CLOSE_GRAPH_PLANNING,
 ];
 
 /// The status an `exit` action ends the process with.
@@ -210,7 +210,7 @@ mod tests {
             .contains("unknown action"));
         assert!(parse("task.run=x*exit").unwrap_err().contains("bad count"));
         assert_eq!(
-            parse("chains.planning=1*sleep250").unwrap()[0].1,
+            parse("close_graph.planning=1*sleep250").unwrap()[0].1,
             Point {
                 action: Action::Sleep(250),
                 remaining: Some(1)

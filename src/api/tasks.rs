@@ -16,7 +16,7 @@ use crate::store::tasks::{self, CancelOutcome, TaskFilter};
 #[derive(Debug, Serialize, ToSchema)]
 pub struct Task {
     pub task_id: i64,
-    /// `ingest`, `purge`, …
+    /// `ingest`, `detect`, `index`, `match`, `match_pairs`, `chains`, `close_graph` or `purge`
     pub kind: String,
     /// `enqueued | processing | succeeded | failed | canceled`
     pub status: String,

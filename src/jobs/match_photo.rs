@@ -6,7 +6,7 @@ use std::collections::{HashMap, HashSet};
 
 use async_trait::async_trait;
 
-use super::chains::verified_edges;
+use super::close_graph::verified_edges;
 use super::pairing::*;
 use super::retrieval::{self, place, Scorer, Scores};
 use super::{TaskContext, TaskError, TaskHandler, TaskKind, MASKED_OUT};
@@ -16,7 +16,7 @@ use crate::store::blobs::Blob;
 use crate::store::detections::{self, Detection};
 use crate::store::images::{self, Stage};
 use crate::store::matches::{self, Known};
-use crate::store::tasks::{self, Task};
+use crate::store::tasks::Task;
 
 pub struct Match;
 
@@ -218,8 +218,6 @@ pub(super) async fn match_photo(
         }
     }
     images::set_stage(&mut tx, image_id, Stage::Matched).await?;
-    let mut chains = queue.new_task(TaskKind::Chains);
-    chains.asset_id = Some(image.asset_id);
-    tasks::enqueue_once(&mut tx, &chains).await?;
+    super::after_matches(&mut tx, queue, image.asset_id).await?;
     ctx.succeed(tx, task).await
 }

@@ -3,6 +3,7 @@
 //! the only glue between stored rows and computation: one file per task kind.
 
 pub mod chains;
+pub mod close_graph;
 pub mod detect;
 pub mod index;
 pub mod ingest;
@@ -55,6 +56,17 @@ pub fn covered(regions: &[trestle_vision::votes::Region], x: f32, y: f32) -> boo
     regions
         .iter()
         .any(|r| r.dilated.contains(f64::from(x), f64::from(y)))
+}
+
+/// After an asset's matches changed: its chains are joined again and what is still to match
+/// is planned again (each queued once).
+pub async fn after_matches(tx: &mut Tx, queue: &Queue, asset_id: i64) -> Result<(), StoreError> {
+    for kind in [TaskKind::Chains, TaskKind::CloseGraph] {
+        let mut next = queue.new_task(kind);
+        next.asset_id = Some(asset_id);
+        tasks::enqueue_once(tx, &next).await?;
+    }
+    Ok(())
 }
 
 /// Why an attempt failed, which decides what happens next.
@@ -208,6 +220,7 @@ pub fn handlers() -> Vec<Arc<dyn TaskHandler>> {
         Arc::new(match_photo::Match),
         Arc::new(match_pairs::MatchPairs),
         Arc::new(chains::Chains),
+        Arc::new(close_graph::CloseGraph),
         Arc::new(purge::Purge),
     ]
 }

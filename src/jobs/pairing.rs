@@ -4,7 +4,7 @@
 //! into defect matches. The `match` and `match_pairs` tasks (`match_photo.rs`) load what it
 //! needs and store what it finds.
 
-use super::chains::closure_rule;
+use super::close_graph::closure_rule;
 use super::retrieval::Scores;
 use super::{covered, regions, NOT_DEFECTS};
 use crate::config::MatchingConfig;

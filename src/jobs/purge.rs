@@ -6,8 +6,8 @@ use serde::{Deserialize, Serialize};
 
 use super::{TaskContext, TaskError, TaskHandler, TaskKind};
 use crate::store::blobs::Blob;
+use crate::store::images;
 use crate::store::tasks::Task;
-use crate::store::{images, tasks};
 
 #[derive(Debug, Serialize, Deserialize)]
 pub struct PurgePayload {
@@ -46,15 +46,13 @@ impl TaskHandler for Purge {
             .await
             .map_err(|e| TaskError::Transient(format!("removing features: {e}")))?;
         let mut tx = ctx.begin().await?;
-        // The asset's chains lose the deleted photos' detections.
+        // The asset's chains lose the deleted photos' detections, and its plan their pairs.
         if let Some(asset_id) = task.asset_id {
             if crate::store::assets::get(&mut tx, asset_id)
                 .await?
                 .is_some()
             {
-                let mut chains = ctx.queue.new_task(TaskKind::Chains);
-                chains.asset_id = Some(asset_id);
-                tasks::enqueue_once(&mut tx, &chains).await?;
+                super::after_matches(&mut tx, &ctx.queue, asset_id).await?;
             }
         }
         ctx.succeed(tx, task).await

@@ -87,7 +87,7 @@ pub async fn enqueue_once(tx: &mut Tx, new: &NewTask) -> Result<Option<Task>, St
 }
 
 /// Kinds that run one at a time per asset.
-pub const SERIAL_PER_ASSET: &[&str] = &["chains"];
+pub const SERIAL_PER_ASSET: &[&str] = &["chains", "close_graph"];
 
 /// Claims the most urgent due task of the given kinds, in one atomic statement. A kind in
 /// [`SERIAL_PER_ASSET`] is not claimed while another of its kind runs for the same asset.
@@ -369,19 +369,22 @@ pub async fn unfinished(
     .await.map_err(StoreError::from)
 }
 
-/// The asset's unfinished tasks of any kind but `except`.
+/// The asset's unfinished tasks of any kind not in `except`.
 pub async fn unfinished_besides(
     db: impl SqliteExecutor<'_>,
     asset_id: i64,
-    except: &str,
+    except: &[&str],
 ) -> Result<i64, StoreError> {
+    let except = serde_json::to_string(except).unwrap_or_else(|_| "[]".into());
     sqlx::query_scalar(
-        "SELECT COUNT(*) FROM tasks WHERE status IN ('enqueued', 'processing') AND asset_id = ? AND kind != ?",
+        "SELECT COUNT(*) FROM tasks WHERE status IN ('enqueued', 'processing') AND asset_id = ?
+           AND kind NOT IN (SELECT value FROM json_each(?))",
     )
     .bind(asset_id)
     .bind(except)
     .fetch_one(db)
-    .await.map_err(StoreError::from)
+    .await
+    .map_err(StoreError::from)
 }
 
 /// The pairs (photo, other) that the asset's unfinished tasks of `kind` were given to match

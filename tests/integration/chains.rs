@@ -106,7 +106,7 @@ async fn pending(
     matching: &trestle::config::MatchingConfig,
 ) -> Vec<(i64, i64)> {
     let mut tx = app.service.state.queue.db.write().await.unwrap();
-    trestle::jobs::chains::pending_pairs(&mut tx, asset, matching)
+    trestle::jobs::close_graph::pending_pairs(&mut tx, asset, matching)
         .await
         .unwrap()
 }
@@ -352,7 +352,7 @@ async fn retrieval_reaches_further_for_photos_that_verified_nothing() {
         serde_json::json!({}),
     )
     .await;
-    let busy = trestle::jobs::chains::pending_pairs(&mut tx, asset, &reaching)
+    let busy = trestle::jobs::close_graph::pending_pairs(&mut tx, asset, &reaching)
         .await
         .unwrap();
     assert!(
@@ -483,7 +483,7 @@ async fn pairs_already_queued_are_not_asked_again_and_count_against_the_budget()
         )
         .await;
     }
-    let next = trestle::jobs::chains::pending_pairs(&mut tx, asset, &roomy)
+    let next = trestle::jobs::close_graph::pending_pairs(&mut tx, asset, &roomy)
         .await
         .unwrap();
     drop(tx);
@@ -506,7 +506,7 @@ async fn a_failed_pair_is_matched_again_once_predicted_and_a_last_time_on_the_qu
     let pool = app.service.state.queue.db.sqlite();
     // A verified pair the closure would predict worth matching, were it not verified: through
     // a verified partner in common, homographies on both sides.
-    let edges = trestle::jobs::chains::verified_edges(pool, asset)
+    let edges = trestle::jobs::close_graph::verified_edges(pool, asset)
         .await
         .unwrap();
     let sizes: std::collections::HashMap<i64, (u32, u32)> =
@@ -516,7 +516,7 @@ async fn a_failed_pair_is_matched_again_once_predicted_and_a_last_time_on_the_qu
             .iter()
             .map(|i| (i.id, trestle::store::images::oriented_size(i)))
             .collect();
-    let rule = trestle::jobs::chains::closure_rule(&app.service.state.queue.config.matching);
+    let rule = trestle::jobs::close_graph::closure_rule(&app.service.state.queue.config.matching);
     let all: std::collections::HashSet<(i64, i64)> =
         edges.iter().map(|e| (e.a.min(e.b), e.a.max(e.b))).collect();
     let (a, b) = edges
@@ -563,7 +563,7 @@ async fn a_failed_pair_is_matched_again_once_predicted_and_a_last_time_on_the_qu
         let db = app.service.state.queue.db.clone();
         async move {
             let mut tx = db.write().await.unwrap();
-            trestle::jobs::chains::last_tries(&mut tx, asset, &matching)
+            trestle::jobs::close_graph::last_tries(&mut tx, asset, &matching)
                 .await
                 .unwrap()
         }
@@ -581,12 +581,12 @@ async fn a_failed_pair_is_matched_again_once_predicted_and_a_last_time_on_the_qu
     fail(0).await;
     assert!(pending(&app, asset, &cfg).await.contains(&(a, b)));
     assert!(!pending(&app, asset, &off).await.contains(&(a, b)));
-    // The chains task asks for it; matched again it verifies, and is not asked for again.
+    // The close_graph task asks for it; matched again it verifies, and is not asked for again.
     let mut tx = app.service.state.queue.db.write().await.unwrap();
     enqueue(
         &app,
         &mut tx,
-        trestle::jobs::TaskKind::Chains,
+        trestle::jobs::TaskKind::CloseGraph,
         asset,
         None,
         serde_json::json!({}),

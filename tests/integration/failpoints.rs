@@ -248,29 +248,30 @@ fn a_crash_during_an_index_save_is_redone_on_restart() {
     assert_eq!(rt.block_on(integrity(&db)), "ok");
 }
 
-/// A chains task that plans for longer than SQLite's busy timeout (10 s) holds no write lock
+/// A close_graph task that plans for longer than SQLite's busy timeout (10 s) holds no write lock
 /// meanwhile: an upload is answered at once, and the task's own heartbeat and the others' claims
 /// go through. Planning under the write lock made every writer wait and, past the busy timeout,
 /// fail with "database is locked" (issue 24: the crash test's stalls and its refused import).
 #[test]
-fn a_slow_chains_plan_blocks_no_writer() {
+fn a_slow_closure_plan_blocks_no_writer() {
     let dir = tempfile::tempdir().unwrap();
     let db = dir.path().join("trestle.db");
     let rt = tokio::runtime::Runtime::new().unwrap();
     let sim = tempfile::tempdir().unwrap();
     simulate_uav(sim.path(), 4, 3);
-    let server = Server::start(dir.path(), &with("chains.planning=1*sleep12000"));
+    let server = Server::start(dir.path(), &with("close_graph.planning=1*sleep12000"));
     rt.block_on(import_survey(&server, sim.path()));
-    let planning = "SELECT COUNT(*) FROM tasks WHERE kind = 'chains' AND status = 'processing'";
+    let planning =
+        "SELECT COUNT(*) FROM tasks WHERE kind = 'close_graph' AND status = 'processing'";
     let started = std::time::Instant::now();
     while rt.block_on(scalar(&db, planning)) == 0 {
         assert!(
             started.elapsed() < scaled(Duration::from_secs(120)),
-            "no chains task started"
+            "no close_graph task started"
         );
         std::thread::sleep(Duration::from_millis(50));
     }
-    // The chains task is asleep in its plan now (its first hit sleeps 12 s).
+    // The close_graph task is asleep in its plan now (its first hit sleeps 12 s).
     let survey = rt.block_on(server.new_survey());
     let photo = jpeg(640, 480, 77);
     let asked = std::time::Instant::now();
@@ -281,7 +282,7 @@ fn a_slow_chains_plan_blocks_no_writer() {
     assert_eq!(answer.status().as_u16(), 201, "{}", server.log_tail());
     assert!(
         waited < Duration::from_secs(6),
-        "the upload waited {waited:?} behind the chains task's plan"
+        "the upload waited {waited:?} behind the close_graph task's plan"
     );
     assert!(
         rt.block_on(scalar(&db, planning)) == 1,

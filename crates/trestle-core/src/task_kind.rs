@@ -14,15 +14,17 @@ pub enum TaskKind {
     Match,
     /// Matches given pairs: those the overlap graph's closure asks for.
     MatchPairs,
-    /// Joins an asset's defect matches into chains and plans the pairs still to match.
+    /// Joins an asset's defect matches into chains.
     Chains,
+    /// Plans the pairs of an asset still to match: the closure of its overlap graph.
+    CloseGraph,
     /// Deletes what a deleted asset, survey or photo left behind.
     Purge,
 }
 
 impl TaskKind {
     /// The name it is stored and reported by.
-    pub fn as_str(self) -> &'static str {
+    pub const fn as_str(self) -> &'static str {
         match self {
             TaskKind::Ingest => "ingest",
             TaskKind::Detect => "detect",
@@ -30,13 +32,15 @@ impl TaskKind {
             TaskKind::Match => "match",
             TaskKind::MatchPairs => "match_pairs",
             TaskKind::Chains => "chains",
+            TaskKind::CloseGraph => "close_graph",
             TaskKind::Purge => "purge",
         }
     }
 
     /// Higher runs first: deletions free storage before anything else, a new upload is
     /// checked before older photos are worked on, and a photo goes through detection and the
-    /// index before matching, which comes before the pairs the closure asks for and the chains.
+    /// index before matching, which comes before the pairs the closure asks for, the chains and
+    /// the plan of what is still to match.
     pub fn priority(self) -> i64 {
         match self {
             TaskKind::Purge => 20,
@@ -44,7 +48,7 @@ impl TaskKind {
             TaskKind::Detect | TaskKind::Index => 8,
             TaskKind::Match => 5,
             TaskKind::MatchPairs => 4,
-            TaskKind::Chains => 0,
+            TaskKind::Chains | TaskKind::CloseGraph => 0,
         }
     }
 }

@@ -193,6 +193,7 @@ async fn run_variant(
         "match",
         "match_pairs",
         "chains",
+        "close_graph",
     ] {
         let mut ms: Vec<f64> = rows
             .iter()
