@@ -110,6 +110,9 @@ pub struct DefectMatch {
     pub detection_b: i64,
     pub image_a: i64,
     pub image_b: i64,
+    /// Verified keypoint matches that fall on both detections. Fewer than
+    /// `matching.verify.min_votes` (even none) where the match stands on its masks'
+    /// agreement alone (`matching.verify.agreement_alone`).
     pub votes: i64,
     /// Under a homography: the share of one mask that lands on the other.
     pub agreement: Option<f64>,

@@ -191,6 +191,10 @@ pub struct VerifyConfig {
     pub min_votes: usize,
     /// Under a homography, this fraction of one mask must land on the other.
     pub min_agreement: f64,
+    /// Under a homography, a same-class detection pair with fewer than `min_votes` votes is
+    /// still a defect match where this fraction of one mask lands on the other: a thin or
+    /// partly drawn crack holds few keypoints. Above 1: votes only.
+    pub agreement_alone: f64,
 }
 
 impl Default for VerifyConfig {
@@ -203,6 +207,7 @@ impl Default for VerifyConfig {
             vote_dilate_px: 10,
             min_votes: 3,
             min_agreement: 0.5,
+            agreement_alone: 0.8,
         }
     }
 }

@@ -70,6 +70,15 @@ pub fn closure_rule(cfg: &MatchingConfig) -> Closure {
     }
 }
 
+/// Whether failed pairs are matched again once predicted: the closure predicts them, and a
+/// prediction is used (guided, under geometric verification).
+fn retries(cfg: &MatchingConfig) -> bool {
+    cfg.closure.retry_predicted
+        && cfg.closure.transitive
+        && cfg.closure.guided
+        && cfg.verify.geometric
+}
+
 /// The asset's verified pairs, with the homography (a to b) where one explained the pair.
 pub async fn verified_edges(db: impl Conn<'_>, asset_id: i64) -> Result<Vec<Edge>, StoreError> {
     Ok(matches::verified_pairs(db, asset_id)
@@ -110,11 +119,7 @@ pub async fn pending_pairs(
     // Pairs that failed before anything predicted where they lie, once more where the closure
     // predicts them now: matched again, they are tried guided and described from the other's
     // view (each once: a pair the closure asks for is matched knowing where it lies).
-    let retry: HashSet<(i64, i64)> = if cfg.closure.retry_predicted
-        && cfg.closure.transitive
-        && cfg.closure.guided
-        && cfg.verify.geometric
-    {
+    let retry: HashSet<(i64, i64)> = if retries(cfg) {
         matches::failures(&mut *tx, asset_id, Known::Nothing as i64)
             .await?
             .into_iter()
@@ -231,12 +236,7 @@ pub async fn last_tries(
     asset_id: i64,
     cfg: &MatchingConfig,
 ) -> Result<Vec<(i64, i64)>, StoreError> {
-    if !(cfg.closure.last_tries
-        && cfg.closure.retry_predicted
-        && cfg.closure.transitive
-        && cfg.closure.guided
-        && cfg.verify.geometric)
-    {
+    if !(cfg.closure.last_tries && retries(cfg)) {
         return Ok(Vec::new());
     }
     let photos = images::for_asset(&mut *tx, asset_id).await?;

@@ -17,7 +17,7 @@ use trestle_vision::geometry::{inverse, overlap_scale, Mat3};
 use trestle_vision::matching::{
     guided_matches, mutual_matches, verify, Index, MatchSettings, Model, Verified,
 };
-use trestle_vision::votes::{agreement, votes};
+use trestle_vision::votes::{agreement, boxes_meet, votes};
 
 /// One end of a pair: its stored features and defects, and what a third try needs to
 /// describe it again from the other end's view (its pixels, its rulers to leave out).
@@ -412,30 +412,46 @@ impl Pairing<'_> {
         result.overlap.homography = stored.map(|h| serde_json::to_string(&h).unwrap_or_default());
         let ra = &self.own_regions;
         let rb = regions(&c.photo.defects, cfg.verify.vote_dilate_px);
-        for ((da, db), voters) in votes(fa, &fb, &v.inliers, ra, &rb) {
-            let n = voters.len();
-            if n < cfg.verify.min_votes {
-                continue;
+        let agreement_of = |a: &trestle_vision::votes::Region,
+                            b: &trestle_vision::votes::Region| {
+            let h = h_ab.as_ref()?;
+            let forward = agreement(h, a, b, fb.width, fb.height);
+            let back = inverse(h).and_then(|hi| agreement(&hi, b, a, fa.width, fa.height));
+            match (forward, back) {
+                (None, None) => None,
+                (f, b) => Some(f.unwrap_or(0.0).max(b.unwrap_or(0.0))),
             }
-            let (a, b) = (
+        };
+        let mut voted = votes(fa, &fb, &v.inliers, ra, &rb);
+        // A thin or partly drawn crack holds few keypoints: under a homography, masks that
+        // land on each other are a match without them (`verify.agreement_alone`).
+        if let Some(h) = h_ab.as_ref().filter(|_| cfg.verify.agreement_alone <= 1.0) {
+            for a in ra {
+                for b in rb
+                    .iter()
+                    .filter(|b| b.class == a.class && boxes_meet(h, a, b))
+                {
+                    voted.entry((a.id, b.id)).or_default();
+                }
+            }
+        }
+        for ((da, db), voters) in voted {
+            let (Some(a), Some(b)) = (
                 ra.iter().find(|r| r.id == da),
                 rb.iter().find(|r| r.id == db),
-            );
-            let (Some(a), Some(b)) = (a, b) else { continue };
+            ) else {
+                continue;
+            };
             // Where a homography holds, the masks must land on each other too: repetitive
             // formwork joints give confident homographies between unrelated photos.
-            let agree = match &h_ab {
-                Some(h) => {
-                    let forward = agreement(h, a, b, fb.width, fb.height);
-                    let back = inverse(h).and_then(|hi| agreement(&hi, b, a, fa.width, fa.height));
-                    match (forward, back) {
-                        (None, None) => None,
-                        (f, b) => Some(f.unwrap_or(0.0).max(b.unwrap_or(0.0))),
-                    }
-                }
-                None => None,
+            let agree = agreement_of(a, b);
+            let n = voters.len();
+            let stands = if n >= cfg.verify.min_votes {
+                !agree.is_some_and(|g| g < cfg.verify.min_agreement)
+            } else {
+                agree.is_some_and(|g| g >= cfg.verify.agreement_alone)
             };
-            if agree.is_some_and(|g| g < cfg.verify.min_agreement) {
+            if !stands {
                 continue;
             }
             result.defects.push((

@@ -108,6 +108,8 @@ enum Command {
         /// verified homographies place apart), closure=O (the overlap the closure needs predicted), closure-overlap=O (the same, without
         /// also trying pairs predicted to bring defects together),
         /// votes-only (the paper's rule: votes from ratio-test matches, no geometric check),
+        /// no-alone (a defect match needs min_votes keypoint votes, whatever its masks' agreement),
+        /// alone=A (agreement_alone: the agreement under a homography that stands without votes),
         /// no-transitive (without closing the overlap graph), closure-any (closing it through
         /// every shared partner, predicted overlap or not), load (the defaults, with wrk on the
         /// read endpoints while the survey processes; needs `apt-get install wrk`).

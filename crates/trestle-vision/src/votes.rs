@@ -14,6 +14,8 @@ pub struct Region {
     pub class: String,
     pub dilated: MaskCrop,
     pub mask: Mask,
+    /// The mask's bounding box, x, y, w, h.
+    pub bbox: [u32; 4],
 }
 
 impl Region {
@@ -22,6 +24,7 @@ impl Region {
             id,
             class,
             dilated: MaskCrop::dilated(&mask, dilate_px)?,
+            bbox: mask.bbox()?,
             mask,
         })
     }
@@ -56,13 +59,17 @@ pub fn votes(
 }
 
 /// Of the mask pixels of `a` that land inside photo b under `h`, the fraction that fall on
-/// b's dilated mask. None when too little of `a` lands in b to judge.
+/// b's dilated mask. None when too little of `a` lands in b to judge. The pixels are sampled
+/// on a grid of the whole photo (about 4000 of them), read inside the mask's box only.
 pub fn agreement(h: &Mat3, a: &Region, b: &Region, width_b: u32, height_b: u32) -> Option<f64> {
     let (mut inside, mut hits) = (0usize, 0usize);
     let m = &a.mask;
     let step = ((m.area() as f64 / 4000.0).sqrt().floor() as usize).max(1);
-    for y in (0..m.height).step_by(step) {
-        for x in (0..m.width).step_by(step) {
+    let [bx, by, bw, bh] = a.bbox;
+    let first = |v: u32| (v as usize).div_ceil(step) * step;
+    for y in (first(by)..(by + bh) as usize).step_by(step) {
+        for x in (first(bx)..(bx + bw) as usize).step_by(step) {
+            let (x, y) = (x as u32, y as u32);
             if !m.get(x, y) {
                 continue;
             }
@@ -77,4 +84,24 @@ pub fn agreement(h: &Mat3, a: &Region, b: &Region, width_b: u32, height_b: u32) 
         }
     }
     (inside >= 10).then(|| hits as f64 / inside as f64)
+}
+
+/// Whether `a`'s box, carried by `h`, meets `b`'s dilated box: the pairs worth an
+/// [`agreement`] when no keypoint voted for them.
+pub fn boxes_meet(h: &Mat3, a: &Region, b: &Region) -> bool {
+    let [x, y, w, hh] = a.bbox.map(f64::from);
+    let corners = [(x, y), (x + w, y), (x, y + hh), (x + w, y + hh)];
+    let mut landed = corners.iter().filter_map(|&(cx, cy)| apply(h, cx, cy));
+    let Some((u0, v0)) = landed.next() else {
+        return false;
+    };
+    let (mut lo, mut hi) = ((u0, v0), (u0, v0));
+    for (u, v) in landed {
+        lo = (lo.0.min(u), lo.1.min(v));
+        hi = (hi.0.max(u), hi.1.max(v));
+    }
+    let d = &b.dilated;
+    let (bx0, by0) = (d.x0 as f64, d.y0 as f64);
+    let (bx1, by1) = (bx0 + d.w as f64, by0 + d.h as f64);
+    lo.0 < bx1 && hi.0 > bx0 && lo.1 < by1 && hi.1 > by0
 }

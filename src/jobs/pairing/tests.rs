@@ -5,7 +5,7 @@ use trestle_lab::simulate::camera::{Camera, View};
 use trestle_lab::simulate::render;
 use trestle_lab::simulate::surface::Scene;
 use trestle_vision::features::extract;
-use trestle_vision::geometry::{mul, Mat3};
+use trestle_vision::geometry::{apply, mul, Mat3};
 
 /// These photos are described at OpenCV's contrast threshold: at the service's lower
 /// default the 90-degree pair has enough keypoints to verify plainly, and the tries after
@@ -178,4 +178,107 @@ fn a_steep_pair_the_placement_predicts_is_described_from_the_other_view() {
         "described from photo 3's view, photo 1 does not verify"
     );
     assert!(from_3 >= 15);
+}
+
+/// A thin crack mask: a line `width_px` wide from `from` to `to`, on a photo of `size`.
+fn crack(id: i64, image_id: i64, size: (u32, u32), from: (f64, f64), to: (f64, f64)) -> Detection {
+    let mut mask = trestle_core::coco::Mask::new(size.0, size.1).unwrap();
+    let steps = ((to.0 - from.0).hypot(to.1 - from.1)).ceil() as usize;
+    for i in 0..=steps {
+        let t = i as f64 / steps as f64;
+        let (x, y) = (from.0 + t * (to.0 - from.0), from.1 + t * (to.1 - from.1));
+        for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+            let (px, py) = (x as i64 + dx, y as i64 + dy);
+            if px >= 0 && py >= 0 && (px as u32) < size.0 && (py as u32) < size.1 {
+                mask.set(px as u32, py as u32);
+            }
+        }
+    }
+    let [bx, by, bw, bh] = mask.bbox().unwrap();
+    Detection {
+        id,
+        image_id,
+        asset_id: 1,
+        class: "crack".into(),
+        score: Some(0.9),
+        bbox_x: bx.into(),
+        bbox_y: by.into(),
+        bbox_w: bw.into(),
+        bbox_h: bh.into(),
+        area: mask.area() as i64,
+        rle: mask.to_rle(),
+        mask_width: size.0.into(),
+        mask_height: size.1.into(),
+        source: "model".into(),
+        external_id: None,
+        created_at: 0,
+        length_px: 0.0,
+        model: None,
+        width_px: None,
+        polygons: None,
+        mm_per_px: None,
+        crowd: false,
+    }
+}
+
+#[test]
+fn a_thin_crack_with_too_few_votes_is_matched_where_its_masks_land_on_each_other() {
+    // Two overlapping head-on views. Photo 1 has a thin crack; photo 2 has the same crack
+    // where the views' homography carries it, and a second one 80 px below it. No pair has
+    // enough keypoint votes (min_votes is out of reach), so only the masks can match them.
+    let dir = tempfile::tempdir().unwrap();
+    let wall = Scene::generate(3000, 2000, 4, 1, 5).render(0);
+    let view = |x: f64| {
+        Camera::look_at(
+            800,
+            600,
+            1000.0,
+            View {
+                target: (x, 1000.0),
+                distance: 1000.0,
+                tilt: 0.0,
+                azimuth: 0.0,
+                roll: 0.0,
+            },
+        )
+    };
+    let cams = [view(1500.0), view(1700.0)];
+    let h12 = mul(&cams[1].surface_to_photo(), &cams[0].photo_to_surface());
+    let carried = |p: (f64, f64)| apply(&h12, p.0, p.1).unwrap();
+    let (from, to) = ((350.0, 250.0), (600.0, 330.0));
+    let mut own = photo(&wall, dir.path(), 1, &cams[0]);
+    own.defects = vec![crack(11, 1, (800, 600), from, to)];
+    let mut other = candidate(2, photo(&wall, dir.path(), 2, &cams[1]));
+    let below = |p: (f64, f64)| (p.0, p.1 + 80.0);
+    other.photo.defects = vec![
+        crack(21, 2, (800, 600), carried(from), carried(to)),
+        crack(22, 2, (800, 600), below(carried(from)), below(carried(to))),
+    ];
+    let run = |agreement_alone: f64| {
+        let mut cfg = cfg();
+        cfg.verify.min_votes = usize::MAX;
+        cfg.verify.agreement_alone = agreement_alone;
+        let out = pair_all(
+            1,
+            &own,
+            std::slice::from_ref(&other),
+            &cfg,
+            None,
+            false,
+            Known::Nothing,
+        )
+        .unwrap();
+        assert!(verdict(&out, 2).0, "the overlapping views do not verify");
+        let found: Vec<(i64, i64)> = out[0].defects.iter().map(|f| (f.0 .0, f.1 .0)).collect();
+        found
+    };
+    assert_eq!(
+        run(0.8),
+        vec![(11, 21)],
+        "the masks that land on each other are one defect"
+    );
+    assert!(
+        run(2.0).is_empty(),
+        "above 1, a match still needs its votes"
+    );
 }

@@ -35,6 +35,7 @@ pub fn configure(base: &Config, name: &str) -> anyhow::Result<Config> {
         "sift" => config.matching.retrieval.alpha = 1.0,
         "cnn" => config.matching.retrieval.alpha = 0.0,
         "votes-only" => config.matching.verify.geometric = false,
+        "no-alone" => config.matching.verify.agreement_alone = 2.0,
         "no-transitive" => config.matching.closure.transitive = false,
         "closure-any" => {
             config.matching.closure.transitive_min_overlap = 0.0;
@@ -51,6 +52,7 @@ pub fn configure(base: &Config, name: &str) -> anyhow::Result<Config> {
                     config.matching.closure.max_pairs_per_hand_held_photo = 2 * k as usize;
                 }
                 ("inliers", Some(n)) => config.matching.verify.min_inliers = n as _,
+                ("alone", Some(a)) => config.matching.verify.agreement_alone = a,
                 ("checks", Some(n)) if n >= 1.0 => {
                     config.matching.verify.flann_checks = n as _
                 }
@@ -77,7 +79,7 @@ pub fn configure(base: &Config, name: &str) -> anyhow::Result<Config> {
                     config.matching.closure.transitive_defects = false;
                 }
                 _ => anyhow::bail!(
-                    "unknown variant {other:?} (colmap, retrieval, exhaustive, no-skip, no-guided, no-rectify, no-retry, no-last-try, k20, gps, gps-nearest, sift, cnn, alpha=A, k=K, inliers=N, checks=N, features=N, contrast=C, isolated=N, zoom=N, zoom-all, full-resolution, guided-radius=R, budget=N, closure=O, closure-overlap=O, votes-only, no-transitive, closure-any)"
+                    "unknown variant {other:?} (colmap, retrieval, exhaustive, no-skip, no-guided, no-rectify, no-retry, no-last-try, k20, gps, gps-nearest, sift, cnn, alpha=A, k=K, inliers=N, checks=N, features=N, contrast=C, isolated=N, zoom=N, zoom-all, full-resolution, guided-radius=R, budget=N, closure=O, closure-overlap=O, votes-only, no-alone, alone=A, no-transitive, closure-any)"
                 ),
             }
         }
