@@ -442,10 +442,13 @@ impl Pairing<'_> {
             ) else {
                 continue;
             };
+            let n = voters.len();
+            if n < cfg.verify.min_votes && cfg.verify.agreement_alone > 1.0 {
+                continue;
+            }
             // Where a homography holds, the masks must land on each other too: repetitive
             // formwork joints give confident homographies between unrelated photos.
             let agree = agreement_of(a, b);
-            let n = voters.len();
             let stands = if n >= cfg.verify.min_votes {
                 !agree.is_some_and(|g| g < cfg.verify.min_agreement)
             } else {

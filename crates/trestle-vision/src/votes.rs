@@ -20,11 +20,12 @@ pub struct Region {
 
 impl Region {
     pub fn new(id: i64, class: String, mask: Mask, dilate_px: i64) -> Option<Self> {
+        let bbox = mask.bbox()?;
         Some(Self {
             id,
             class,
-            dilated: MaskCrop::dilated(&mask, dilate_px)?,
-            bbox: mask.bbox()?,
+            dilated: MaskCrop::dilated_in(&mask, bbox, dilate_px),
+            bbox,
             mask,
         })
     }

@@ -252,7 +252,11 @@ pub struct MaskCrop {
 
 impl MaskCrop {
     pub fn dilated(mask: &Mask, r: i64) -> Option<Self> {
-        let [bx, by, bw, bh] = mask.bbox()?;
+        Some(Self::dilated_in(mask, mask.bbox()?, r))
+    }
+
+    /// [`MaskCrop::dilated`] for a mask whose bounding box (x, y, w, h) is known already.
+    pub fn dilated_in(mask: &Mask, [bx, by, bw, bh]: [u32; 4], r: i64) -> Self {
         let (mw, mh) = (i64::from(mask.width), i64::from(mask.height));
         let x0 = (i64::from(bx) - r).max(0);
         let y0 = (i64::from(by) - r).max(0);
@@ -283,14 +287,14 @@ impl MaskCrop {
             }
         }
         let area = data.iter().map(|&v| u64::from(v)).sum();
-        Some(Self {
+        Self {
             x0,
             y0,
             w,
             h,
             data,
             area,
-        })
+        }
     }
 
     /// Whether the point (full-image pixels) falls on the dilated mask.

@@ -186,15 +186,18 @@ async fn run_variant(
         .fetch_all(pool)
         .await?;
     let mut stages = Vec::new();
+    use trestle_core::TaskKind;
     for kind in [
-        "ingest",
-        "detect",
-        "index",
-        "match",
-        "match_pairs",
-        "chains",
-        "close_graph",
-    ] {
+        TaskKind::Ingest,
+        TaskKind::Detect,
+        TaskKind::Index,
+        TaskKind::Match,
+        TaskKind::MatchPairs,
+        TaskKind::Chains,
+        TaskKind::CloseGraph,
+    ]
+    .map(TaskKind::as_str)
+    {
         let mut ms: Vec<f64> = rows
             .iter()
             .filter(|(k, _)| k == kind)
