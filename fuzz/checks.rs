@@ -114,7 +114,7 @@ impl Http {
             rt,
             router,
             key,
-            data_dir: service.state.queue.config.data_dir.clone(),
+            data_dir: service.state.app.config.data_dir.clone(),
             upload_survey: 0,
             import_survey: 0,
         };

@@ -10,7 +10,7 @@ use std::collections::HashMap;
 use serde::Deserialize;
 use utoipa::ToSchema;
 
-use crate::jobs::{Queue, TaskKind};
+use crate::jobs::{App, TaskKind};
 use crate::store::detections::{self, NewDetection};
 use crate::store::images::{self, Image};
 use crate::store::surveys::Survey;
@@ -58,12 +58,12 @@ pub struct Imported {
 
 /// Imports a COCO file's annotations onto the survey's photos.
 pub async fn into_survey(
-    queue: &Queue,
+    app: &App,
     survey: &Survey,
     coco: &CocoFile,
 ) -> Result<Imported, ImportError> {
     external_only(survey)?;
-    let survey_photos = images::for_survey(&queue.db, survey.id).await?;
+    let survey_photos = images::for_survey(&app.db, survey.id).await?;
     // Uploaded names are base names already (`clean_file_name`); two photos may share one.
     let mut by_name: HashMap<&str, Vec<&Image>> = HashMap::new();
     for i in &survey_photos {
@@ -136,15 +136,15 @@ pub async fn into_survey(
                 .push(d);
         }
     }
-    let mut tx = queue.db.write().await?;
+    let mut tx = app.db.write().await?;
     let mut tasks = Vec::new();
     let mut count = 0;
     for (photo, dets) in by_image.values() {
         count += dets.len();
-        tasks.push(store(queue, &mut tx, photo, dets).await?);
+        tasks.push(store(app, &mut tx, photo, dets).await?);
     }
     tx.commit().await?;
-    queue.wake_workers();
+    app.wake_workers();
     Ok(Imported {
         tasks,
         detections: count,
@@ -155,7 +155,7 @@ pub async fn into_survey(
 
 /// Replaces one photo's imported detections with `annotations`.
 pub async fn onto_image(
-    queue: &Queue,
+    app: &App,
     survey: &Survey,
     image: &Image,
     annotations: &[ImportedAnnotation],
@@ -174,10 +174,10 @@ pub async fn onto_image(
             new.push(d);
         }
     }
-    let mut tx = queue.db.write().await?;
-    let task = store(queue, &mut tx, image, &new).await?;
+    let mut tx = app.db.write().await?;
+    let task = store(app, &mut tx, image, &new).await?;
     tx.commit().await?;
-    queue.wake_workers();
+    app.wake_workers();
     Ok(task)
 }
 
@@ -245,14 +245,14 @@ fn detection(
 
 /// Replaces the photo's imported detections and queues its re-index (then matching, chains).
 async fn store(
-    queue: &Queue,
+    app: &App,
     tx: &mut Tx,
     image: &Image,
     new: &[NewDetection],
 ) -> Result<Task, StoreError> {
     detections::replace(tx, image.id, image.asset_id, "external", new).await?;
     images::set_stage(tx, image.id, images::Stage::Detected).await?;
-    let mut task = queue.new_task(TaskKind::Index);
+    let mut task = app.new_task(TaskKind::Index);
     task.asset_id = Some(image.asset_id);
     task.survey_id = Some(image.survey_id);
     task.image_id = Some(image.id);

@@ -2,12 +2,15 @@
 
 pub mod api;
 pub mod config;
+pub mod defects;
 pub mod error;
 pub mod export;
 pub mod failpoint;
 pub mod import;
 pub mod jobs;
+pub mod keys;
 pub mod overlaps;
+pub mod pictures;
 pub mod render;
 pub mod store;
 pub mod upload;
@@ -20,12 +23,12 @@ use std::time::Duration;
 use axum::Router;
 use tokio::sync::Notify;
 
-use crate::api::auth::{generate_key, hash_key, key_prefix, RateLimiter, Scope};
+use crate::api::auth::RateLimiter;
 use crate::api::AppState;
 use crate::config::Config;
-use crate::jobs::{CpuPool, Queue, Workers};
+use crate::jobs::{App, CpuPool, Workers};
 use crate::store::blobs::LocalFolder;
-use crate::store::{keys, tasks};
+use crate::store::tasks;
 
 /// A started service: state for the router, and the workers behind it.
 pub struct Service {
@@ -49,7 +52,7 @@ impl Service {
             trestle_vision::runtime::load(&runtime_dir, &library, options)
         })
         .await?;
-        let queue = Queue {
+        let app = App {
             db: db.clone(),
             blobs,
             cpu: CpuPool::new(config.queue.cpu_threads),
@@ -68,9 +71,9 @@ impl Service {
                 "requeued tasks left processing by the last run"
             );
         }
-        jobs::sweep_orphans(&queue, Duration::ZERO).await?;
+        jobs::sweep_orphans(&app, Duration::ZERO).await?;
 
-        let new_admin_key = ensure_admin_key(&queue).await?;
+        let new_admin_key = ensure_admin_key(&app).await?;
         match &runtime.onnxruntime {
             Ok(info) => {
                 tracing::info!(onnxruntime = %info, models = runtime.models.len(), "models loaded")
@@ -85,13 +88,13 @@ impl Service {
 
         let handlers = jobs::handlers();
         let task_kinds = Arc::new(handlers.iter().map(|h| h.kind().as_str()).collect());
-        let workers = jobs::start_workers(queue.clone(), handlers);
+        let workers = jobs::start_workers(app.clone(), handlers);
         let state = AppState {
             limiter: Arc::new(RateLimiter::new(
                 config.rate_limit.per_second,
                 config.rate_limit.burst,
             )),
-            queue,
+            app,
             runtime: Arc::new(runtime),
             metrics: api::metrics_handle(),
             task_kinds,
@@ -111,26 +114,12 @@ impl Service {
 }
 
 /// On the first start, creates an admin key (scope `*`) and writes it to `<data-dir>/admin.key` (mode 0600).
-async fn ensure_admin_key(queue: &Queue) -> anyhow::Result<Option<String>> {
-    let mut tx = queue.db.write().await?;
-    if keys::count(&mut tx).await? > 0 {
+async fn ensure_admin_key(app: &App) -> anyhow::Result<Option<String>> {
+    let mut tx = app.db.write().await?;
+    let Some(secret) = keys::first_admin(&mut tx).await? else {
         return Ok(None);
-    }
-    let secret = generate_key();
-    let scopes = vec![Scope::All.as_str().to_string()];
-    keys::create(
-        &mut tx,
-        &keys::NewKey {
-            name: "admin",
-            prefix: &key_prefix(&secret),
-            key_hash: &hash_key(&secret),
-            scopes: &scopes,
-            asset_ids: None,
-            expires_at: None,
-        },
-    )
-    .await?;
-    let path = queue.config.data_dir.join("admin.key");
+    };
+    let path = app.config.data_dir.join("admin.key");
     let mut file = std::fs::OpenOptions::new()
         .write(true)
         .create(true)

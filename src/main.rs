@@ -82,7 +82,7 @@ async fn serve(config: Config) -> anyhow::Result<()> {
             "admin API key (shown once; also in {}): {key}",
             service
                 .state
-                .queue
+                .app
                 .config
                 .data_dir
                 .join("admin.key")
@@ -102,7 +102,7 @@ async fn serve(config: Config) -> anyhow::Result<()> {
         })
         .await?;
     service.workers.shutdown().await;
-    service.state.queue.db.close().await;
+    service.state.app.db.close().await;
     tracing::info!("stopped");
     Ok(())
 }

@@ -2,7 +2,7 @@
 //! ones into the blob store, then insert images and their ingest tasks in one transaction.
 //! An upload is all-or-nothing: one bad file refuses the whole request and stores nothing.
 
-use crate::jobs::{CpuPool, Queue, TaskKind};
+use crate::jobs::{App, CpuPool, TaskKind};
 use crate::store::blobs::WrittenBlob;
 use crate::store::images::{self, Image, NewImage};
 use crate::store::surveys::Survey;
@@ -103,12 +103,12 @@ fn check(
 /// Checks and stores an upload's files, all or none. The checks run on `cpu`, the pool of the
 /// work a client waits on, not behind the queue's tasks.
 pub async fn accept(
-    queue: &Queue,
+    app: &App,
     cpu: &CpuPool,
     survey: &Survey,
     files: Vec<Incoming>,
 ) -> Result<Vec<Accepted>, IntakeError> {
-    let max_pixels = queue.config.limits.max_pixels;
+    let max_pixels = app.config.limits.max_pixels;
     let mut checked = Vec::with_capacity(files.len());
     for (index, file) in files.into_iter().enumerate() {
         let (name, blob) = (file.file_name, file.blob);
@@ -127,17 +127,17 @@ pub async fn accept(
             }
         }
     }
-    if !queue.has_room().await? {
+    if !app.has_room().await? {
         return Err(IntakeError::QueueFull);
     }
 
-    let _uploading = queue.blobs.upload_guard().await;
+    let _uploading = app.blobs.upload_guard().await;
     for (_, blob, ..) in &checked {
-        queue.blobs.persist(blob).await.map_err(StoreError::from)?;
+        app.blobs.persist(blob).await.map_err(StoreError::from)?;
     }
     crate::failpoint::hit(crate::failpoint::BLOB_AFTER_RENAME)
         .map_err(|e| StoreError::from(std::io::Error::from(e)))?;
-    let mut tx = queue.db.write().await?;
+    let mut tx = app.db.write().await?;
     let mut accepted = Vec::with_capacity(checked.len());
     for (file_name, blob, format, width, height) in checked {
         if let Some(image) = images::find_by_hash(&mut tx, survey.asset_id, &blob.sha256).await? {
@@ -162,7 +162,7 @@ pub async fn accept(
             },
         )
         .await?;
-        let mut task = queue.new_task(TaskKind::Ingest);
+        let mut task = app.new_task(TaskKind::Ingest);
         task.asset_id = Some(image.asset_id);
         task.survey_id = Some(image.survey_id);
         task.image_id = Some(image.id);
@@ -175,6 +175,6 @@ pub async fn accept(
     }
     tx.commit().await?;
     drop(_uploading);
-    queue.wake_workers();
+    app.wake_workers();
     Ok(accepted)
 }

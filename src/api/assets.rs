@@ -12,8 +12,7 @@ use super::dto::{double_option, list_type, text, ts, PageQuery, TaskSummary};
 use super::extract::{ApiJson, ApiPath, ApiQuery};
 use super::AppState;
 use crate::error::{ApiError, ApiResult, ErrorCode};
-use crate::jobs::purge::PurgePayload;
-use crate::jobs::TaskKind;
+use crate::jobs::purge;
 use crate::store::{assets, images, tasks};
 
 #[derive(Debug, Serialize, ToSchema)]
@@ -97,7 +96,7 @@ fn not_found(id: i64) -> ApiError {
 /// The asset, if it exists and the caller may see it.
 pub async fn visible(state: &AppState, caller: &Caller, id: i64) -> ApiResult<assets::Asset> {
     caller.check_asset(id, not_found(id))?;
-    assets::get(&state.queue.db, id)
+    assets::get(&state.app.db, id)
         .await?
         .ok_or_else(|| not_found(id))
 }
@@ -122,7 +121,7 @@ pub async fn create_asset(
         .as_deref()
         .map(|d| text("description", d, DESCRIPTION_MAX))
         .transpose()?;
-    let mut tx = state.queue.db.write().await?;
+    let mut tx = state.app.db.write().await?;
     let asset = assets::create(&mut tx, &name, description.as_deref()).await?;
     tx.commit().await?;
     Ok((StatusCode::CREATED, Json(asset.into())))
@@ -137,7 +136,7 @@ pub async fn list_assets(
     ApiQuery(query): ApiQuery<PageQuery>,
 ) -> ApiResult<Json<AssetList>> {
     let page = query.page()?;
-    let (rows, total) = assets::list(&state.queue.db, caller.allowed_assets(), page).await?;
+    let (rows, total) = assets::list(&state.app.db, caller.allowed_assets(), page).await?;
     Ok(Json(AssetList::new(
         rows.into_iter().map(Into::into).collect(),
         total,
@@ -178,7 +177,7 @@ pub async fn update_asset(
         Some(None) => Some(None),
         Some(Some(d)) => Some(Some(text("description", d, DESCRIPTION_MAX)?)),
     };
-    let mut tx = state.queue.db.write().await?;
+    let mut tx = state.app.db.write().await?;
     let asset = assets::update(
         &mut tx,
         id,
@@ -201,28 +200,10 @@ pub async fn delete_asset(
     ApiPath(id): ApiPath<i64>,
 ) -> ApiResult<(StatusCode, Json<TaskSummary>)> {
     caller.check_asset(id, not_found(id))?;
-    let mut tx = state.queue.db.write().await?;
-    tasks::cancel_owned(&mut tx, tasks::Owner::Asset(id)).await?;
-    let hashes = assets::delete(&mut tx, id)
+    let task = purge::delete(&state.app, tasks::Owner::Asset(id))
         .await?
         .ok_or_else(|| not_found(id))?;
-    let task = purge_task(&state, &mut tx, Some(id), hashes).await?;
-    tx.commit().await?;
-    state.queue.wake_workers();
     Ok((StatusCode::ACCEPTED, Json((&task).into())))
-}
-
-/// Queues the removal of files that deleted images held, in the deleting transaction.
-pub async fn purge_task(
-    state: &AppState,
-    tx: &mut crate::store::Tx,
-    asset_id: Option<i64>,
-    sha256: Vec<String>,
-) -> ApiResult<tasks::Task> {
-    let mut new = state.queue.new_task(TaskKind::Purge);
-    new.asset_id = asset_id;
-    new.payload = serde_json::to_value(PurgePayload { sha256 }).map_err(ApiError::internal)?;
-    Ok(tasks::enqueue(tx, &new).await?)
 }
 
 #[utoipa::path(get, path = "/v1/assets/{asset_id}/progress", tag = "assets",
@@ -235,8 +216,8 @@ pub async fn asset_progress(
     ApiPath(id): ApiPath<i64>,
 ) -> ApiResult<Json<Progress>> {
     visible(&state, &caller, id).await?;
-    let p = images::progress(&state.queue.db, id).await?;
-    let pending = tasks::unfinished(&state.queue.db, Some(id)).await?;
+    let p = images::progress(&state.app.db, id).await?;
+    let pending = tasks::unfinished(&state.app.db, Some(id)).await?;
     Ok(Json(Progress {
         asset_id: id,
         images_total: p.images_total,

@@ -1,8 +1,6 @@
 //! Results of an asset: chains (one physical defect each), matched photo pairs, defect
 //! matches, and the COCO export with defect ids.
 
-use std::collections::{BTreeMap, HashMap};
-
 use axum::extract::State;
 use axum::Json;
 use chrono::{DateTime, Utc};
@@ -15,8 +13,9 @@ use super::detections::{to_dto, Detection};
 use super::dto::{list_type, ts, PageQuery};
 use super::extract::{ApiPath, ApiQuery};
 use super::AppState;
+use crate::defects::{self, AssetDefects, Defect};
 use crate::error::{ApiError, ApiResult, ErrorCode};
-use crate::store::{chains, detections, images, matches, surveys};
+use crate::store::{chains, matches};
 use trestle_core::coco::CocoFile;
 
 #[derive(Debug, Serialize, ToSchema)]
@@ -28,16 +27,7 @@ pub struct Occurrence {
     pub detection: Detection,
 }
 
-#[derive(Debug, Serialize, ToSchema)]
-pub struct SurveySize {
-    pub survey_id: i64,
-    pub captured_on: String,
-    /// Largest occurrence in that survey, photo pixels.
-    pub area_px: i64,
-    pub length_px: f64,
-    /// The longest occurrence in that survey in mm, where a ruler in its photo gave the scale.
-    pub length_mm: Option<f64>,
-}
+pub use crate::defects::SurveySize;
 
 #[derive(Debug, Serialize, ToSchema)]
 pub struct Chain {
@@ -124,124 +114,33 @@ pub struct DefectMatchList {
     pub total: i64,
 }
 
-/// Everything needed to describe an asset's chains, loaded once.
-pub(super) struct AssetResults {
-    chains: Vec<chains::Chain>,
-    members: HashMap<i64, Vec<i64>>,
-    pub(super) detections: HashMap<i64, detections::Detection>,
-    pub(super) images: HashMap<i64, images::Image>,
-    surveys: HashMap<i64, surveys::Survey>,
+fn occurrence(o: defects::Occurrence<'_>, chain_id: i64) -> Occurrence {
+    Occurrence {
+        image_id: o.image.id,
+        file_name: o.image.file_name.clone(),
+        survey_id: o.survey.id,
+        captured_on: o.survey.captured_on.clone(),
+        detection: to_dto(o.detection.clone(), Some(chain_id)),
+    }
 }
 
-impl AssetResults {
-    pub(super) async fn load(state: &AppState, asset_id: i64) -> ApiResult<Self> {
-        let pool = &state.queue.db;
-        let (survey_rows, _) = surveys::list(
-            pool,
-            asset_id,
-            crate::store::Page {
-                limit: i64::MAX,
-                offset: 0,
-            },
-        )
-        .await?;
-        Ok(Self {
-            chains: chains::list(pool, asset_id).await?,
-            members: chains::members(pool, asset_id).await?,
-            detections: detections::for_asset(pool, asset_id)
-                .await?
-                .into_iter()
-                .map(|d| (d.id, d))
-                .collect(),
-            images: images::for_asset(pool, asset_id)
-                .await?
-                .into_iter()
-                .map(|i| (i.id, i))
-                .collect(),
-            surveys: survey_rows.into_iter().map(|s| (s.id, s)).collect(),
-        })
-    }
-
-    /// The chain's occurrences, oldest survey first.
-    pub(super) fn occurrences(&self, chain_id: i64) -> Vec<Occurrence> {
-        let mut out: Vec<Occurrence> = self
-            .members
-            .get(&chain_id)
-            .into_iter()
-            .flatten()
-            .filter_map(|d| {
-                let det = self.detections.get(d)?.clone();
-                let image = self.images.get(&det.image_id)?;
-                let survey = self.surveys.get(&image.survey_id)?;
-                Some(Occurrence {
-                    image_id: image.id,
-                    file_name: image.file_name.clone(),
-                    survey_id: survey.id,
-                    captured_on: survey.captured_on.clone(),
-                    detection: to_dto(det, Some(chain_id)),
-                })
-            })
-            .collect();
-        out.sort_by(|a, b| {
-            a.captured_on
-                .cmp(&b.captured_on)
-                .then(a.image_id.cmp(&b.image_id))
-        });
-        out
-    }
-
-    fn describe(&self, chain: &chains::Chain, with_occurrences: bool) -> Chain {
-        let occ = self.occurrences(chain.id);
-        let mut growth: BTreeMap<(String, i64), SurveySize> = BTreeMap::new();
-        for o in &occ {
-            let g = growth
-                .entry((o.captured_on.clone(), o.survey_id))
-                .or_insert(SurveySize {
-                    survey_id: o.survey_id,
-                    captured_on: o.captured_on.clone(),
-                    area_px: 0,
-                    length_px: 0.0,
-                    length_mm: None,
-                });
-            g.area_px = g.area_px.max(o.detection.area);
-            g.length_px = g.length_px.max(o.detection.length_px);
-            if let Some(mm) = o.detection.length_mm {
-                g.length_mm = Some(g.length_mm.map_or(mm, |l: f64| l.max(mm)));
-            }
-        }
-        let mut images: Vec<i64> = occ.iter().map(|o| o.image_id).collect();
-        images.dedup();
-        let representative = occ
-            .iter()
-            .max_by_key(|o| o.detection.area)
-            .map(|o| Occurrence {
-                image_id: o.image_id,
-                file_name: o.file_name.clone(),
-                survey_id: o.survey_id,
-                captured_on: o.captured_on.clone(),
-                detection: o.detection.clone(),
-            });
-        Chain {
-            id: chain.id,
-            asset_id: chain.asset_id,
-            class: chain.class.clone(),
-            size: occ.len(),
-            images: images.len(),
-            survey_ids: growth.values().map(|g| g.survey_id).collect(),
-            first_seen: occ
-                .first()
-                .map(|o| o.captured_on.clone())
-                .unwrap_or_default(),
-            last_seen: occ
-                .last()
-                .map(|o| o.captured_on.clone())
-                .unwrap_or_default(),
-            representative,
-            growth: growth.into_values().collect(),
-            created_at: ts(chain.created_at),
-            updated_at: ts(chain.updated_at),
-            occurrences: with_occurrences.then_some(occ),
-        }
+fn chain_dto(d: Defect<'_>, with_occurrences: bool) -> Chain {
+    let id = d.chain.id;
+    Chain {
+        id,
+        asset_id: d.chain.asset_id,
+        class: d.chain.class.clone(),
+        size: d.occurrences.len(),
+        images: d.images,
+        survey_ids: d.survey_ids(),
+        first_seen: d.first_seen().unwrap_or_default().to_string(),
+        last_seen: d.last_seen().unwrap_or_default().to_string(),
+        representative: d.representative().map(|o| occurrence(o, id)),
+        created_at: ts(d.chain.created_at),
+        updated_at: ts(d.chain.updated_at),
+        occurrences: with_occurrences
+            .then(|| d.occurrences.iter().map(|o| occurrence(*o, id)).collect()),
+        growth: d.growth,
     }
 }
 
@@ -261,11 +160,11 @@ pub async fn list_chains(
     }
     .page()?;
     visible(&state, &caller, asset_id).await?;
-    let results = AssetResults::load(&state, asset_id).await?;
-    let mut all: Vec<Chain> = results
-        .chains
+    let defects = AssetDefects::load(&state.app.db, asset_id).await?;
+    let mut all: Vec<Chain> = defects
+        .chains()
         .iter()
-        .map(|c| results.describe(c, false))
+        .map(|c| chain_dto(defects.describe(c), false))
         .filter(|c| q.class.as_deref().is_none_or(|k| c.class == k))
         .filter(|c| q.survey.is_none_or(|s| c.survey_ids.contains(&s)))
         .filter(|c| q.min_size.is_none_or(|m| c.size >= m))
@@ -290,8 +189,8 @@ pub async fn get_chain(
     ApiPath(id): ApiPath<i64>,
 ) -> ApiResult<Json<Chain>> {
     let chain = visible_chain(&state, &caller, id).await?;
-    let results = AssetResults::load(&state, chain.asset_id).await?;
-    Ok(Json(results.describe(&chain, true)))
+    let defects = AssetDefects::load(&state.app.db, chain.asset_id).await?;
+    Ok(Json(chain_dto(defects.describe(&chain), true)))
 }
 
 pub(super) fn chain_not_found(id: i64) -> ApiError {
@@ -307,7 +206,7 @@ pub(super) async fn visible_chain(
     caller: &super::auth::Caller,
     id: i64,
 ) -> ApiResult<chains::Chain> {
-    let chain = chains::get(&state.queue.db, id)
+    let chain = chains::get(&state.app.db, id)
         .await?
         .ok_or_else(|| chain_not_found(id))?;
     caller.check_asset(chain.asset_id, chain_not_found(id))?;
@@ -331,8 +230,8 @@ pub async fn list_overlaps(
     .page()?;
     visible(&state, &caller, asset_id).await?;
     let verified = q.verified.unwrap_or(false);
-    let rows = matches::overlaps(&state.queue.db, asset_id, verified, page).await?;
-    let total = matches::count_overlaps(&state.queue.db, asset_id, verified).await?;
+    let rows = matches::overlaps(&state.app.db, asset_id, verified, page).await?;
+    let total = matches::count_overlaps(&state.app.db, asset_id, verified).await?;
     let items = rows
         .into_iter()
         .map(|o| Overlap {
@@ -360,7 +259,7 @@ pub async fn list_matches(
     ApiPath(asset_id): ApiPath<i64>,
 ) -> ApiResult<Json<DefectMatchList>> {
     visible(&state, &caller, asset_id).await?;
-    let items: Vec<DefectMatch> = matches::defect_matches(&state.queue.db, asset_id)
+    let items: Vec<DefectMatch> = matches::defect_matches(&state.app.db, asset_id)
         .await?
         .into_iter()
         .map(|m| DefectMatch {
@@ -388,5 +287,5 @@ pub async fn export_asset(
     ApiPath(asset_id): ApiPath<i64>,
 ) -> ApiResult<Json<CocoFile>> {
     visible(&state, &caller, asset_id).await?;
-    Ok(Json(crate::export::asset(&state.queue.db, asset_id).await?))
+    Ok(Json(crate::export::asset(&state.app.db, asset_id).await?))
 }

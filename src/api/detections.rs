@@ -83,6 +83,7 @@ pub struct ImportResult {
 }
 
 pub fn to_dto(d: detections::Detection, chain_id: Option<i64>) -> Detection {
+    let (length_mm, max_width_mm) = (d.length_mm(), d.max_width_mm());
     Detection {
         id: d.id,
         image_id: d.image_id,
@@ -102,8 +103,8 @@ pub fn to_dto(d: detections::Detection, chain_id: Option<i64>) -> Detection {
             .polygons
             .as_deref()
             .and_then(|p| serde_json::from_str(p).ok()),
-        length_mm: d.mm_per_px.map(|s| d.length_px * s),
-        max_width_mm: d.mm_per_px.zip(d.width_px).map(|(s, w)| w * s),
+        length_mm,
+        max_width_mm,
         max_width_px: d.width_px,
         mm_per_px: d.mm_per_px,
         model: d.model,
@@ -135,7 +136,7 @@ pub async fn import_survey_detections(
     ApiJson(coco): ApiJson<CocoFile>,
 ) -> ApiResult<(StatusCode, Json<ImportResult>)> {
     let survey = visible_survey(&state, &caller, survey_id).await?;
-    let imported = import::into_survey(&state.queue, &survey, &coco)
+    let imported = import::into_survey(&state.app, &survey, &coco)
         .await
         .map_err(import_error)?;
     Ok((
@@ -166,7 +167,7 @@ pub async fn put_image_detections(
 ) -> ApiResult<(StatusCode, Json<TaskSummary>)> {
     let image = visible_image(&state, &caller, image_id).await?;
     let survey = visible_survey(&state, &caller, image.survey_id).await?;
-    let task = import::onto_image(&state.queue, &survey, &image, &body.annotations)
+    let task = import::onto_image(&state.app, &survey, &image, &body.annotations)
         .await
         .map_err(import_error)?;
     Ok((StatusCode::ACCEPTED, Json((&task).into())))
@@ -182,8 +183,8 @@ pub async fn list_image_detections(
     ApiPath(image_id): ApiPath<i64>,
 ) -> ApiResult<Json<DetectionList>> {
     let image = visible_image(&state, &caller, image_id).await?;
-    let chain_of = chains::memberships(&state.queue.db, image.asset_id).await?;
-    let items: Vec<Detection> = detections::for_image(&state.queue.db, image_id)
+    let chain_of = chains::memberships(&state.app.db, image.asset_id).await?;
+    let items: Vec<Detection> = detections::for_image(&state.app.db, image_id)
         .await?
         .into_iter()
         .map(|d| {

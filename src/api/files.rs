@@ -84,7 +84,7 @@ pub async fn get_image_file(
         .collect();
     let disposition = format!("attachment; filename=\"{ascii}\"");
     send_blob(
-        state.queue.blobs.as_ref(),
+        state.app.blobs.as_ref(),
         Blob::Photo(&image.sha256),
         &image.content_type,
         &image.sha256,
@@ -105,7 +105,7 @@ pub async fn get_image_thumbnail(
     headers: HeaderMap,
 ) -> ApiResult<Response> {
     let image = visible_image(&state, &caller, id).await?;
-    let blobs = state.queue.blobs.as_ref();
+    let blobs = state.app.blobs.as_ref();
     let thumbnail = Blob::Thumbnail(&image.sha256);
     if !blobs.exists(thumbnail).await.unwrap_or(false) {
         // Not ingested yet: make it now rather than make the viewer wait.
@@ -113,9 +113,9 @@ pub async fn get_image_thumbnail(
             .local_file(Blob::Photo(&image.sha256))
             .await
             .map_err(io_error)?;
-        let max_pixels = state.queue.config.limits.max_pixels;
+        let max_pixels = state.app.config.limits.max_pixels;
         let jpeg = state
-            .queue
+            .app
             .cpu
             .run(move || {
                 crate::jobs::ingest::make_thumbnail(source.path(), max_pixels, THUMBNAIL_SIDE)

@@ -9,13 +9,13 @@ use chrono::{DateTime, Utc};
 use serde::Serialize;
 use utoipa::ToSchema;
 
-use super::assets::purge_task;
 use super::auth::{scope, Authorized, Caller};
 use super::dto::{list_type, ts, ts_opt, PageQuery, TaskSummary};
 use super::extract::{ApiPath, ApiQuery};
 use super::surveys::visible_survey;
 use super::AppState;
 use crate::error::{ApiError, ApiResult, ErrorCode};
+use crate::jobs::purge;
 use crate::store::{images, tasks, StoreError};
 use crate::upload::{self, clean_file_name, Incoming, IntakeError, Outcome, Rejection};
 
@@ -166,7 +166,7 @@ fn not_found(id: i64) -> ApiError {
 
 /// The image, if it exists and the caller may see its asset.
 pub async fn visible_image(state: &AppState, caller: &Caller, id: i64) -> ApiResult<images::Image> {
-    let image = images::get(&state.queue.db, id)
+    let image = images::get(&state.app.db, id)
         .await?
         .ok_or_else(|| not_found(id))?;
     caller.check_asset(image.asset_id, not_found(id))?;
@@ -271,8 +271,8 @@ pub async fn upload_images(
             format!("expected a multipart/form-data body: {}", e.body_text()),
         )
     })?;
-    let limits = &state.queue.config.limits;
-    let free = state.queue.blobs.spool_free_bytes().map_err(io_error)?;
+    let limits = &state.app.config.limits;
+    let free = state.app.blobs.spool_free_bytes().map_err(io_error)?;
     let declared = content_length.unwrap_or(0);
     if free < limits.min_free_disk_bytes.saturating_add(declared) {
         return Err(ApiError::new(
@@ -303,7 +303,7 @@ pub async fn upload_images(
             ));
         }
         let file_name = clean_file_name(field.file_name());
-        let mut blob = state.queue.blobs.begin().await.map_err(io_error)?;
+        let mut blob = state.app.blobs.begin().await.map_err(io_error)?;
         while let Some(chunk) = field.chunk().await.map_err(multipart_error)? {
             if blob.size + chunk.len() as u64 > limits.max_file_bytes {
                 return Err(ApiError::new(
@@ -328,7 +328,7 @@ pub async fn upload_images(
             "the form holds no `file` part",
         ));
     }
-    let accepted = upload::accept(&state.queue, &state.requests, &survey, incoming)
+    let accepted = upload::accept(&state.app, &state.requests, &survey, incoming)
         .await
         .map_err(|e| intake_error(e, limits))?;
     let created = accepted
@@ -371,8 +371,8 @@ pub async fn list_images(
 ) -> ApiResult<Json<ImageList>> {
     let page = query.page()?;
     visible_survey(&state, &caller, survey_id).await?;
-    let (rows, total) = images::list_by_survey(&state.queue.db, survey_id, page).await?;
-    let defects = crate::store::detections::defects_per_image(&state.queue.db, survey_id).await?;
+    let (rows, total) = images::list_by_survey(&state.app.db, survey_id, page).await?;
+    let defects = crate::store::detections::defects_per_image(&state.app.db, survey_id).await?;
     Ok(Json(ImageList::new(
         rows.into_iter()
             .map(|i| {
@@ -409,15 +409,10 @@ pub async fn delete_image(
     Authorized(caller, _): Authorized<scope::AssetsWrite>,
     ApiPath(id): ApiPath<i64>,
 ) -> ApiResult<(StatusCode, Json<TaskSummary>)> {
-    let image = visible_image(&state, &caller, id).await?;
-    let mut tx = state.queue.db.write().await?;
-    tasks::cancel_owned(&mut tx, tasks::Owner::Image(id)).await?;
-    let sha = images::delete(&mut tx, id)
+    visible_image(&state, &caller, id).await?;
+    let task = purge::delete(&state.app, tasks::Owner::Image(id))
         .await?
         .ok_or_else(|| not_found(id))?;
-    let task = purge_task(&state, &mut tx, Some(image.asset_id), vec![sha]).await?;
-    tx.commit().await?;
-    state.queue.wake_workers();
     Ok((StatusCode::ACCEPTED, Json((&task).into())))
 }
 

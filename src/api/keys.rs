@@ -7,12 +7,13 @@ use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use super::auth::{generate_key, hash_key, key_prefix, scope, Authorized, Caller, Scope};
+use super::auth::{scope, Authorized, Scope};
 use super::dto::{text, ts, ts_opt};
 use super::extract::{ApiJson, ApiPath};
 use super::AppState;
 use crate::error::{ApiError, ApiResult, ErrorCode};
-use crate::store::{assets, keys, now_ms};
+use crate::keys::{self, KeyError, KeyRequest};
+use crate::store::keys as stored;
 
 #[derive(Debug, Serialize, ToSchema)]
 pub struct ApiKey {
@@ -28,8 +29,8 @@ pub struct ApiKey {
     pub revoked_at: Option<DateTime<Utc>>,
 }
 
-impl From<keys::ApiKey> for ApiKey {
-    fn from(k: keys::ApiKey) -> Self {
+impl From<stored::ApiKey> for ApiKey {
+    fn from(k: stored::ApiKey) -> Self {
         Self {
             id: k.id,
             scopes: k.scope_list(),
@@ -74,19 +75,14 @@ pub struct CreateKey {
     pub expires_at: Option<DateTime<Utc>>,
 }
 
-fn not_found(id: i64) -> ApiError {
-    ApiError::new(
-        ErrorCode::KeyNotFound,
-        format!("API key {id} does not exist"),
-    )
-}
-
-/// A restricted admin manages only keys within its own assets.
-fn manages(caller: &Caller, key: &keys::ApiKey) -> bool {
-    match (&caller.assets, key.asset_list()) {
-        (None, _) => true,
-        (Some(_), None) => false,
-        (Some(mine), Some(theirs)) => theirs.iter().all(|a| mine.contains(a)),
+fn key_error(e: KeyError) -> ApiError {
+    match e {
+        KeyError::InvalidParameter(m) => ApiError::new(ErrorCode::InvalidParameter, m),
+        KeyError::InsufficientScope(m) => ApiError::new(ErrorCode::InsufficientScope, m),
+        KeyError::AssetRestricted(m) => ApiError::new(ErrorCode::AssetRestricted, m),
+        e @ KeyError::AssetNotFound(_) => ApiError::new(ErrorCode::AssetNotFound, e.to_string()),
+        e @ KeyError::NotFound(_) => ApiError::new(ErrorCode::KeyNotFound, e.to_string()),
+        KeyError::Store(e) => e.into(),
     }
 }
 
@@ -98,75 +94,15 @@ pub async fn create_key(
     Authorized(caller, _): Authorized<scope::KeysAdmin>,
     ApiJson(body): ApiJson<CreateKey>,
 ) -> ApiResult<(StatusCode, Json<CreatedKey>)> {
-    let name = text("name", &body.name, 200)?;
-    if body.scopes.is_empty() {
-        return Err(ApiError::new(
-            ErrorCode::InvalidParameter,
-            "`scopes` must name at least one scope",
-        ));
-    }
-    if let Some(scope) = body.scopes.iter().find(|s| !caller.has(**s)) {
-        return Err(ApiError::new(
-            ErrorCode::InsufficientScope,
-            format!(
-                "a key cannot grant `{}`, which it lacks itself",
-                scope.as_str()
-            ),
-        ));
-    }
-    if body
-        .expires_at
-        .is_some_and(|t| t.timestamp_millis() <= now_ms())
-    {
-        return Err(ApiError::new(
-            ErrorCode::InvalidParameter,
-            "`expires_at` is in the past",
-        ));
-    }
-    let asset_ids = match (&caller.assets, body.asset_ids) {
-        (Some(_), None) => {
-            return Err(ApiError::new(
-                ErrorCode::AssetRestricted,
-                "a restricted key can only create keys restricted to its assets",
-            ));
-        }
-        (_, Some(ids)) if ids.is_empty() || ids.len() > 1000 => {
-            return Err(ApiError::new(
-                ErrorCode::InvalidParameter,
-                "`asset_ids` must list 1 to 1000 assets",
-            ));
-        }
-        (_, Some(mut ids)) => {
-            ids.sort_unstable();
-            ids.dedup();
-            for id in &ids {
-                if !caller.can_see(*id) || assets::get(&state.queue.db, *id).await?.is_none() {
-                    return Err(ApiError::new(
-                        ErrorCode::AssetNotFound,
-                        format!("asset {id} does not exist"),
-                    ));
-                }
-            }
-            Some(ids)
-        }
-        (None, None) => None,
+    let ask = KeyRequest {
+        name: text("name", &body.name, 200)?,
+        scopes: body.scopes,
+        asset_ids: body.asset_ids,
+        expires_at: body.expires_at.map(|t| t.timestamp_millis()),
     };
-    let secret = generate_key();
-    let scopes: Vec<String> = body.scopes.iter().map(|s| s.as_str().to_string()).collect();
-    let mut tx = state.queue.db.write().await?;
-    let key = keys::create(
-        &mut tx,
-        &keys::NewKey {
-            name: &name,
-            prefix: &key_prefix(&secret),
-            key_hash: &hash_key(&secret),
-            scopes: &scopes,
-            asset_ids: asset_ids.as_deref(),
-            expires_at: body.expires_at.map(|t| t.timestamp_millis()),
-        },
-    )
-    .await?;
-    tx.commit().await?;
+    let (secret, key) = keys::create(&state.app.db, &caller, ask)
+        .await
+        .map_err(key_error)?;
     Ok((
         StatusCode::CREATED,
         Json(CreatedKey {
@@ -183,10 +119,10 @@ pub async fn list_keys(
     State(state): State<AppState>,
     Authorized(caller, _): Authorized<scope::KeysAdmin>,
 ) -> ApiResult<Json<KeyList>> {
-    let items: Vec<ApiKey> = keys::list(&state.queue.db)
-        .await?
+    let items: Vec<ApiKey> = keys::managed(&state.app.db, &caller)
+        .await
+        .map_err(key_error)?
         .into_iter()
-        .filter(|k| manages(&caller, k))
         .map(Into::into)
         .collect();
     Ok(Json(KeyList {
@@ -204,14 +140,8 @@ pub async fn delete_key(
     Authorized(caller, _): Authorized<scope::KeysAdmin>,
     ApiPath(id): ApiPath<i64>,
 ) -> ApiResult<StatusCode> {
-    let key = keys::get(&state.queue.db, id)
-        .await?
-        .ok_or_else(|| not_found(id))?;
-    if !manages(&caller, &key) {
-        return Err(not_found(id));
-    }
-    let mut tx = state.queue.db.write().await?;
-    keys::revoke(&mut tx, id).await?;
-    tx.commit().await?;
+    keys::revoke(&state.app.db, &caller, id)
+        .await
+        .map_err(key_error)?;
     Ok(StatusCode::NO_CONTENT)
 }

@@ -35,12 +35,12 @@ use utoipa_axum::routes;
 use utoipa_swagger_ui::SwaggerUi;
 
 use crate::error::{ApiError, ErrorCode};
-use crate::jobs::Queue;
+use crate::jobs::App;
 use trestle_vision::runtime::RuntimeStatus;
 
 #[derive(Clone)]
 pub struct AppState {
-    pub queue: Queue,
+    pub app: App,
     pub runtime: Arc<RuntimeStatus>,
     pub metrics: PrometheusHandle,
     pub limiter: Arc<auth::RateLimiter>,
@@ -265,7 +265,7 @@ fn body_limit(limits: &crate::config::Limits, request: &Request, upload: bool) -
 /// 413, and an upload's own checks bound every file of it.
 async fn refuse_oversized(State(state): State<AppState>, request: Request, next: Next) -> Response {
     let upload = is_upload(&request);
-    let limit = body_limit(&state.queue.config.limits, &request, upload);
+    let limit = body_limit(&state.app.config.limits, &request, upload);
     let declared = request
         .headers()
         .get(header::CONTENT_LENGTH)
@@ -295,7 +295,7 @@ const JSON_BODY_LIMIT: u64 = 2 << 20;
 
 /// Every request has a deadline; uploads have their own, longer one.
 async fn deadline(State(state): State<AppState>, request: Request, next: Next) -> Response {
-    let limits = &state.queue.config.limits;
+    let limits = &state.app.config.limits;
     let secs = if is_upload(&request) {
         limits.upload_timeout_secs
     } else {

@@ -52,7 +52,7 @@ pub async fn healthz() -> Json<Health> {
         (status = 503, description = "Not ready; the body says what is missing", body = Readiness),
     ))]
 pub async fn readyz(State(state): State<AppState>) -> (StatusCode, Json<Readiness>) {
-    let database = match state.queue.db.ping().await {
+    let database = match state.app.db.ping().await {
         Ok(_) => "ok".to_string(),
         Err(e) => format!("error: {e}"),
     };
@@ -90,7 +90,7 @@ pub async fn readyz(State(state): State<AppState>) -> (StatusCode, Json<Readines
     responses((status = 200, description = "Prometheus text format", content_type = "text/plain", body = String)))]
 pub async fn metrics(State(state): State<AppState>) -> impl IntoResponse {
     let mut depth = std::collections::HashMap::new();
-    if let Ok(rows) = tasks::depth(&state.queue.db).await {
+    if let Ok(rows) = tasks::depth(&state.app.db).await {
         for (kind, status, n) in rows {
             depth.insert((kind, status), n);
         }

@@ -7,12 +7,13 @@ use chrono::{DateTime, NaiveDate, Utc};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use super::assets::{purge_task, visible};
+use super::assets::visible;
 use super::auth::{scope, Authorized, Caller};
 use super::dto::{list_type, text, ts, PageQuery, TaskSummary};
 use super::extract::{ApiJson, ApiPath, ApiQuery};
 use super::AppState;
 use crate::error::{ApiError, ApiResult, ErrorCode};
+use crate::jobs::purge;
 use crate::store::{surveys, tasks, StoreError};
 
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, ToSchema, PartialEq, Eq)]
@@ -119,7 +120,7 @@ pub async fn visible_survey(
     caller: &Caller,
     id: i64,
 ) -> ApiResult<surveys::Survey> {
-    let survey = surveys::get(&state.queue.db, id)
+    let survey = surveys::get(&state.app.db, id)
         .await?
         .ok_or_else(|| not_found(id))?;
     caller.check_asset(survey.asset_id, not_found(id))?;
@@ -139,7 +140,7 @@ pub async fn create_survey(
     visible(&state, &caller, asset_id).await?;
     let name = text("name", &body.name, 200)?;
     let captured_on = body.captured_on.format("%Y-%m-%d").to_string();
-    let mut tx = state.queue.db.write().await?;
+    let mut tx = state.app.db.write().await?;
     let survey = surveys::create(
         &mut tx,
         &surveys::NewSurvey {
@@ -174,7 +175,7 @@ pub async fn list_surveys(
 ) -> ApiResult<Json<SurveyList>> {
     let page = query.page()?;
     visible(&state, &caller, asset_id).await?;
-    let (rows, total) = surveys::list(&state.queue.db, asset_id, page).await?;
+    let (rows, total) = surveys::list(&state.app.db, asset_id, page).await?;
     Ok(Json(SurveyList::new(
         rows.into_iter().map(Into::into).collect(),
         total,
@@ -203,14 +204,9 @@ pub async fn delete_survey(
     Authorized(caller, _): Authorized<scope::AssetsWrite>,
     ApiPath(id): ApiPath<i64>,
 ) -> ApiResult<(StatusCode, Json<TaskSummary>)> {
-    let survey = visible_survey(&state, &caller, id).await?;
-    let mut tx = state.queue.db.write().await?;
-    tasks::cancel_owned(&mut tx, tasks::Owner::Survey(id)).await?;
-    let hashes = surveys::delete(&mut tx, id)
+    visible_survey(&state, &caller, id).await?;
+    let task = purge::delete(&state.app, tasks::Owner::Survey(id))
         .await?
         .ok_or_else(|| not_found(id))?;
-    let task = purge_task(&state, &mut tx, Some(survey.asset_id), hashes).await?;
-    tx.commit().await?;
-    state.queue.wake_workers();
     Ok((StatusCode::ACCEPTED, Json((&task).into())))
 }

@@ -122,8 +122,7 @@ pub async fn list_tasks(
     if filter.asset_id.is_some_and(|a| !caller.can_see(a)) {
         return Ok(Json(TaskList::new(vec![], 0, page)));
     }
-    let (rows, total) =
-        tasks::list(&state.queue.db, &filter, caller.allowed_assets(), page).await?;
+    let (rows, total) = tasks::list(&state.app.db, &filter, caller.allowed_assets(), page).await?;
     Ok(Json(TaskList::new(
         rows.into_iter().map(Into::into).collect(),
         total,
@@ -140,7 +139,7 @@ pub async fn get_task(
     Authorized(caller, _): Authorized<scope::TasksRead>,
     ApiPath(id): ApiPath<i64>,
 ) -> ApiResult<Json<Task>> {
-    let task = tasks::get(&state.queue.db, id)
+    let task = tasks::get(&state.app.db, id)
         .await?
         .ok_or_else(|| not_found(id))?;
     check_task(&caller, &task)?;
@@ -159,11 +158,11 @@ pub async fn cancel_task(
     Authorized(caller, _): Authorized<scope::TasksCancel>,
     ApiPath(id): ApiPath<i64>,
 ) -> ApiResult<Json<Task>> {
-    let task = tasks::get(&state.queue.db, id)
+    let task = tasks::get(&state.app.db, id)
         .await?
         .ok_or_else(|| not_found(id))?;
     check_task(&caller, &task)?;
-    let mut tx = state.queue.db.write().await?;
+    let mut tx = state.app.db.write().await?;
     let outcome = tasks::cancel(&mut tx, id)
         .await?
         .ok_or_else(|| not_found(id))?;

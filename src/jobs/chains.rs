@@ -25,7 +25,7 @@ impl TaskHandler for Chains {
         // Read in a read transaction (one snapshot, without SQLite's write lock), written in a
         // short one. Only this task writes chains, and it runs one at a time per asset; a match
         // that commits meanwhile enqueues the next chains task, which sees it.
-        let mut read = ctx.queue.db.read().await?;
+        let mut read = ctx.app.db.read().await?;
         let edges: Vec<(i64, i64)> = matches::defect_matches(&mut read, asset_id)
             .await?
             .into_iter()

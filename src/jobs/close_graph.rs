@@ -35,10 +35,10 @@ impl TaskHandler for CloseGraph {
         // busy timeout, so heartbeats, claims and uploads failed with "database is locked"
         // (issue 24). It runs one at a time per asset; a match that commits meanwhile enqueues
         // the next one, which sees it.
-        let mut read = ctx.queue.db.read().await?;
+        let mut read = ctx.app.db.read().await?;
         crate::failpoint::hit(crate::failpoint::CLOSE_GRAPH_PLANNING)
             .map_err(|e| TaskError::Transient(e.to_string()))?;
-        let cfg = &ctx.queue.config.matching;
+        let cfg = &ctx.app.config.matching;
         let mut pending = pending_pairs(&mut read, asset_id, cfg).await?;
         let last = pending.is_empty();
         if last {
@@ -51,7 +51,7 @@ impl TaskHandler for CloseGraph {
         }
         let mut tx = ctx.begin().await?;
         for (image, others) in by_photo {
-            let mut next = ctx.queue.new_task(TaskKind::MatchPairs);
+            let mut next = ctx.app.new_task(TaskKind::MatchPairs);
             next.asset_id = Some(asset_id);
             next.image_id = Some(image);
             next.payload = serde_json::json!({ "pairs": others, "last": last });

@@ -19,22 +19,22 @@ impl TaskHandler for Detect {
     }
 
     async fn run(&self, ctx: &TaskContext, task: &Task) -> Result<(), TaskError> {
-        let queue = &ctx.queue;
+        let app = &ctx.app;
         let image_id = task
             .image_id
             .ok_or_else(|| TaskError::Input("detect task without an image".into()))?;
-        let Some(image) = images::get(&queue.db, image_id).await? else {
+        let Some(image) = images::get(&app.db, image_id).await? else {
             let tx = ctx.begin().await?;
             return ctx.succeed(tx, task).await;
         };
-        let photo = queue.photo_file(&image.sha256).await?;
-        let segmenters = queue.segmenters.clone();
+        let photo = app.photo_file(&image.sha256).await?;
+        let segmenters = app.segmenters.clone();
         let tiling = Tiling {
-            tile: queue.config.detection.tile,
-            overlap: queue.config.detection.overlap,
-            full_resolution: queue.config.detection.full_resolution,
+            tile: app.config.detection.tile,
+            overlap: app.config.detection.overlap,
+            full_resolution: app.config.detection.full_resolution,
         };
-        let found = queue
+        let found = app
             .cpu
             .run(move || -> Result<Vec<NewDetection>, DetectError> {
                 let bgr = trestle_vision::detect::read_upright(photo.path())?;
@@ -84,7 +84,7 @@ impl TaskHandler for Detect {
         let mut tx = ctx.begin().await?;
         detections::replace(&mut tx, image.id, image.asset_id, "model", &found).await?;
         images::set_stage(&mut tx, image.id, Stage::Detected).await?;
-        let mut next = queue.new_task(TaskKind::Index);
+        let mut next = app.new_task(TaskKind::Index);
         next.asset_id = Some(image.asset_id);
         next.survey_id = Some(image.survey_id);
         next.image_id = Some(image.id);

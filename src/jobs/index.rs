@@ -21,28 +21,27 @@ impl TaskHandler for Index {
     }
 
     async fn run(&self, ctx: &TaskContext, task: &Task) -> Result<(), TaskError> {
-        let queue = &ctx.queue;
+        let app = &ctx.app;
         let image_id = task
             .image_id
             .ok_or_else(|| TaskError::Input("index task without an image".into()))?;
-        let Some(image) = images::get(&queue.db, image_id).await? else {
+        let Some(image) = images::get(&app.db, image_id).await? else {
             let tx = ctx.begin().await?;
             return ctx.succeed(tx, task).await;
         };
-        let cfg = queue.config.matching.clone();
-        let dets = detections::for_image(&queue.db, image_id).await?;
+        let cfg = app.config.matching.clone();
+        let dets = detections::for_image(&app.db, image_id).await?;
         let utilities: Vec<_> = dets
             .into_iter()
             .filter(|d| MASKED_OUT.contains(&d.class.as_str()))
             .collect();
         let key = utility_key(&utilities);
-        let descriptor = queue.descriptor.clone();
-        let fresh = matches::utility_key(&queue.db, image_id).await?.as_deref()
-            == Some(key.as_str())
+        let descriptor = app.descriptor.clone();
+        let fresh = matches::utility_key(&app.db, image_id).await?.as_deref() == Some(key.as_str())
             && (descriptor.is_none()
-                || matches::has_descriptor(&queue.db, image_id, cfg.retrieval.zoom_top_k > 0)
+                || matches::has_descriptor(&app.db, image_id, cfg.retrieval.zoom_top_k > 0)
                     .await?)
-            && queue
+            && app
                 .blobs
                 .exists(Blob::Features(image_id))
                 .await
@@ -53,8 +52,8 @@ impl TaskHandler for Index {
             enqueue_match(ctx, &mut tx, &image).await?;
             return ctx.succeed(tx, task).await;
         }
-        let photo = queue.photo_file(&image.sha256).await?;
-        let (features, bag, cnn) = queue
+        let photo = app.photo_file(&image.sha256).await?;
+        let (features, bag, cnn) = app
             .cpu
             .run(move || -> Result<_, String> {
                 let masked = regions(&utilities, cfg.features.utility_dilate_px);
@@ -81,8 +80,7 @@ impl TaskHandler for Index {
             .await
             .map_err(|e| TaskError::Transient(format!("index worker: {e}")))?
             .map_err(TaskError::Input)?;
-        queue
-            .blobs
+        app.blobs
             .put(Blob::Features(image_id), features.encode())
             .await
             .map_err(|e| TaskError::Transient(format!("writing features: {e}")))?;
@@ -121,7 +119,7 @@ async fn enqueue_match(
     if survey.is_some_and(|s| s.detection == "external") && image.detected_at.is_none() {
         return Ok(());
     }
-    let mut next = ctx.queue.new_task(TaskKind::Match);
+    let mut next = ctx.app.new_task(TaskKind::Match);
     next.asset_id = Some(image.asset_id);
     next.survey_id = Some(image.survey_id);
     next.image_id = Some(image.id);

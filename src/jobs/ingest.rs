@@ -21,18 +21,18 @@ impl TaskHandler for Ingest {
     }
 
     async fn run(&self, ctx: &TaskContext, task: &Task) -> Result<(), TaskError> {
-        let queue = &ctx.queue;
+        let app = &ctx.app;
         let image_id = task
             .image_id
             .ok_or_else(|| TaskError::Input("ingest task without an image".into()))?;
-        let Some(image) = images::get(&queue.db, image_id).await? else {
+        let Some(image) = images::get(&app.db, image_id).await? else {
             // Deleted since it was queued: nothing left to do.
             let tx = ctx.begin().await?;
             return ctx.succeed(tx, task).await;
         };
-        let photo = queue.photo_file(&image.sha256).await?;
-        let max_pixels = queue.config.limits.max_pixels;
-        let (meta, thumb) = queue
+        let photo = app.photo_file(&image.sha256).await?;
+        let max_pixels = app.config.limits.max_pixels;
+        let (meta, thumb) = app
             .cpu
             .run(move || examine(photo.path(), max_pixels, THUMBNAIL_SIDE))
             .await
@@ -41,8 +41,7 @@ impl TaskHandler for Ingest {
                 decode::DecodeError::Io(e) => stored_file_error(e),
                 other => TaskError::Input(other.to_string()),
             })?;
-        queue
-            .blobs
+        app.blobs
             .put(Blob::Thumbnail(&image.sha256), thumb)
             .await
             .map_err(|e| TaskError::Transient(format!("writing thumbnail: {e}")))?;
@@ -50,8 +49,8 @@ impl TaskHandler for Ingest {
         images::set_ingested(&mut tx, image.id, &meta).await?;
         // Photos of a `detection: model` survey are detected first (the index masks rulers).
         let survey = crate::store::surveys::get(&mut tx, image.survey_id).await?;
-        let detect = !queue.segmenters.is_empty() && survey.is_some_and(|s| s.detection == "model");
-        let mut next = queue.new_task(if detect {
+        let detect = !app.segmenters.is_empty() && survey.is_some_and(|s| s.detection == "model");
+        let mut next = app.new_task(if detect {
             TaskKind::Detect
         } else {
             TaskKind::Index

@@ -22,19 +22,19 @@ pub struct Match;
 
 impl PairedPhoto {
     async fn load(
-        queue: &crate::jobs::Queue,
+        app: &crate::jobs::App,
         image: &images::Image,
         features: Vec<u8>,
     ) -> Result<Self, TaskError> {
         let (utilities, all): (Vec<Detection>, Vec<Detection>) =
-            detections::for_image(&queue.db, image.id)
+            detections::for_image(&app.db, image.id)
                 .await?
                 .into_iter()
                 .partition(|d| MASKED_OUT.contains(&d.class.as_str()));
         Ok(Self {
             features,
             defects: defects_of(all),
-            photo: queue.blobs.local_file(Blob::Photo(&image.sha256)).await,
+            photo: app.blobs.local_file(Blob::Photo(&image.sha256)).await,
             utilities,
         })
     }
@@ -47,12 +47,12 @@ impl PairedPhoto {
 /// DSC00560b first, DSC00560b ranks DSC00553 20th), and an earlier photo chose before `image`
 /// existed.
 async fn choose(
-    queue: &crate::jobs::Queue,
+    app: &crate::jobs::App,
     image: &images::Image,
     earlier: &[images::Image],
 ) -> Result<Vec<Scores>, TaskError> {
-    let mut db = queue.db.read().await?;
-    let scorer = Scorer::load(&mut db, image.asset_id, &queue.config.matching).await?;
+    let mut db = app.db.read().await?;
+    let scorer = Scorer::load(&mut db, image.asset_id, &app.config.matching).await?;
     // Scores only for the photos that can be chosen; the survey gives the capture sequence.
     let mut surveys: HashMap<i64, Vec<Photo>> = HashMap::new();
     for survey in earlier.iter().chain([image]).map(|i| i.survey_id) {
@@ -61,9 +61,9 @@ async fn choose(
             e.insert(photos.iter().map(place).collect());
         }
     }
-    let ranking = retrieval::ranking(&queue.config.matching);
+    let ranking = retrieval::ranking(&app.config.matching);
     let mut chosen = scorer.choose(image, earlier, &surveys[&image.survey_id], &ranking);
-    if queue.config.matching.retrieval.both_ways {
+    if app.config.matching.retrieval.both_ways {
         let mut seen: Vec<images::Image> = earlier.to_vec();
         seen.push(image.clone());
         let picked: HashSet<i64> = chosen.iter().map(|s| s.image_id).collect();
@@ -109,11 +109,11 @@ pub(super) async fn match_photo(
     task: &Task,
     partners: Partners,
 ) -> Result<(), TaskError> {
-    let queue = &ctx.queue;
+    let app = &ctx.app;
     let image_id = task
         .image_id
         .ok_or_else(|| TaskError::Input("match task without an image".into()))?;
-    let Some(image) = images::get(&queue.db, image_id).await? else {
+    let Some(image) = images::get(&app.db, image_id).await? else {
         let tx = ctx.begin().await?;
         return ctx.succeed(tx, task).await;
     };
@@ -121,7 +121,7 @@ pub(super) async fn match_photo(
         return Err(TaskError::Transient("the photo is not indexed yet".into()));
     }
     let read = |id: i64| async move {
-        match queue.blobs.read(Blob::Features(id)).await? {
+        match app.blobs.read(Blob::Features(id)).await? {
             Some(reading) => reading.bytes().await,
             None => Err(std::io::Error::new(
                 std::io::ErrorKind::NotFound,
@@ -132,8 +132,8 @@ pub(super) async fn match_photo(
     let own = read(image_id)
         .await
         .map_err(|e| TaskError::Transient(format!("reading features: {e}")))?;
-    let own = PairedPhoto::load(queue, &image, own).await?;
-    let m = &queue.config.matching;
+    let own = PairedPhoto::load(app, &image, own).await?;
+    let m = &app.config.matching;
     // Where the verified photos place each other: retrieval's candidates are checked against
     // it (the closure's pairs were chosen that way already), and pairs it predicts to overlap
     // are matched again under the prediction when plain matching fails. Retrieval re-matches
@@ -147,7 +147,7 @@ pub(super) async fn match_photo(
     };
     let skip = retrieved && m.closure.skip_placed_apart && m.verify.geometric;
     let placement = if skip || (m.closure.guided && m.verify.geometric) {
-        let mut edges = verified_edges(&queue.db, image.asset_id).await?;
+        let mut edges = verified_edges(&app.db, image.asset_id).await?;
         if retrieved {
             edges.retain(|e| e.a != image_id && e.b != image_id);
         }
@@ -158,9 +158,9 @@ pub(super) async fn match_photo(
     // The chosen photos, and the rows they were chosen from (for their files and detections).
     let (chosen, rows): (Vec<Scores>, Vec<images::Image>) = match partners {
         Partners::Retrieved => {
-            let older = images::changed_before(&queue.db, &image).await?;
-            let mut chosen = choose(queue, &image, &older).await?;
-            for other in matches::paired_with(&queue.db, image_id).await? {
+            let older = images::changed_before(&app.db, &image).await?;
+            let mut chosen = choose(app, &image, &older).await?;
+            for other in matches::paired_with(&app.db, image_id).await? {
                 if older.iter().any(|o| o.id == other)
                     && !chosen.iter().any(|c| c.image_id == other)
                 {
@@ -172,7 +172,7 @@ pub(super) async fn match_photo(
         Partners::Given(ids, _) => {
             let mut photos = Vec::new();
             for id in ids {
-                if let Some(other) = images::get(&queue.db, id).await? {
+                if let Some(other) = images::get(&app.db, id).await? {
                     if other.asset_id == image.asset_id
                         && other.indexed_at.is_some()
                         && id != image_id
@@ -181,9 +181,9 @@ pub(super) async fn match_photo(
                     }
                 }
             }
-            let mut db = queue.db.read().await?;
-            let scorer = Scorer::load(&mut db, image.asset_id, &queue.config.matching).await?;
-            let chosen = scorer.scores(&image, &photos, queue.config.matching.retrieval.alpha);
+            let mut db = app.db.read().await?;
+            let scorer = Scorer::load(&mut db, image.asset_id, &app.config.matching).await?;
+            let chosen = scorer.scores(&image, &photos, app.config.matching.retrieval.alpha);
             (chosen, photos)
         }
     };
@@ -196,12 +196,12 @@ pub(super) async fn match_photo(
         let Some(other) = rows.get(&scores.image_id) else {
             continue;
         };
-        let photo = PairedPhoto::load(queue, other, features).await?;
+        let photo = PairedPhoto::load(app, other, features).await?;
         candidates.push(Candidate { scores, photo });
     }
     let others: Vec<i64> = candidates.iter().map(|c| c.scores.image_id).collect();
-    let cfg = queue.config.matching.clone();
-    let results = queue
+    let cfg = app.config.matching.clone();
+    let results = app
         .cpu
         .run(move || pair_all(image_id, &own, &candidates, &cfg, placement, skip, known))
         .await
@@ -218,6 +218,6 @@ pub(super) async fn match_photo(
         }
     }
     images::set_stage(&mut tx, image_id, Stage::Matched).await?;
-    super::after_matches(&mut tx, queue, image.asset_id).await?;
+    super::after_matches(&mut tx, app, image.asset_id).await?;
     ctx.succeed(tx, task).await
 }

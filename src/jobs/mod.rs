@@ -60,9 +60,9 @@ pub fn covered(regions: &[trestle_vision::votes::Region], x: f32, y: f32) -> boo
 
 /// After an asset's matches changed: its chains are joined again and what is still to match
 /// is planned again (each queued once).
-pub async fn after_matches(tx: &mut Tx, queue: &Queue, asset_id: i64) -> Result<(), StoreError> {
+pub async fn after_matches(tx: &mut Tx, app: &App, asset_id: i64) -> Result<(), StoreError> {
     for kind in [TaskKind::Chains, TaskKind::CloseGraph] {
-        let mut next = queue.new_task(kind);
+        let mut next = app.new_task(kind);
         next.asset_id = Some(asset_id);
         tasks::enqueue_once(tx, &next).await?;
     }
@@ -136,9 +136,10 @@ impl CpuPool {
     }
 }
 
-/// What the API and the handlers share to reach the queue.
+/// The application: the repository, the blob store, the configuration, the CPU pool and the
+/// loaded models, shared by the API's handlers and the task handlers (one clone each).
 #[derive(Clone)]
-pub struct Queue {
+pub struct App {
     pub db: Db,
     pub blobs: Arc<dyn BlobStore>,
     pub config: Arc<Config>,
@@ -150,7 +151,7 @@ pub struct Queue {
     pub segmenters: Vec<Arc<trestle_vision::detect::Segmenter>>,
 }
 
-impl Queue {
+impl App {
     /// Tells idle workers that new work was committed.
     pub fn wake_workers(&self) {
         self.wake.notify_waiters();
@@ -183,13 +184,13 @@ impl Queue {
 
 /// One running attempt: the handler's view of the queue.
 pub struct TaskContext {
-    pub queue: Queue,
+    pub app: App,
     pub owner: String,
 }
 
 impl TaskContext {
     pub async fn begin(&self) -> Result<Tx, TaskError> {
-        Ok(self.queue.db.write().await?)
+        Ok(self.app.db.write().await?)
     }
 
     /// Marks the task succeeded in the same transaction as its result, then commits both.

@@ -9,7 +9,7 @@ use futures_util::FutureExt;
 use tokio::task::JoinSet;
 use tokio_util::sync::CancellationToken;
 
-use super::{Queue, TaskContext, TaskError, TaskHandler};
+use super::{App, TaskContext, TaskError, TaskHandler};
 use crate::failpoint;
 use crate::store::tasks::{self, Lease, Task};
 use crate::store::{images, StoreError};
@@ -45,7 +45,7 @@ enum Outcome {
     Shutdown,
 }
 
-pub fn start_workers(queue: Queue, handlers: Vec<Arc<dyn TaskHandler>>) -> Workers {
+pub fn start_workers(app: App, handlers: Vec<Arc<dyn TaskHandler>>) -> Workers {
     let stop_claiming = CancellationToken::new();
     let abort_running = CancellationToken::new();
     let handlers: Arc<HashMap<&'static str, Arc<dyn TaskHandler>>> = Arc::new(
@@ -56,9 +56,9 @@ pub fn start_workers(queue: Queue, handlers: Vec<Arc<dyn TaskHandler>>) -> Worke
     );
     let mut set = JoinSet::new();
     let instance = uuid::Uuid::new_v4().simple().to_string();
-    for n in 0..queue.config.queue.workers {
+    for n in 0..app.config.queue.workers {
         let ctx = TaskContext {
-            queue: queue.clone(),
+            app: app.clone(),
             owner: format!("{}-{n}", &instance[..12]),
         };
         set.spawn(worker_loop(
@@ -68,12 +68,12 @@ pub fn start_workers(queue: Queue, handlers: Vec<Arc<dyn TaskHandler>>) -> Worke
             abort_running.clone(),
         ));
     }
-    set.spawn(maintenance_loop(queue.clone(), stop_claiming.clone()));
+    set.spawn(maintenance_loop(app.clone(), stop_claiming.clone()));
     Workers {
         stop_claiming,
         abort_running,
         set,
-        grace: Duration::from_secs(queue.config.queue.shutdown_grace_secs),
+        grace: Duration::from_secs(app.config.queue.shutdown_grace_secs),
     }
 }
 
@@ -84,12 +84,12 @@ async fn worker_loop(
     abort: CancellationToken,
 ) {
     let kinds: Vec<&str> = handlers.keys().copied().collect();
-    let cfg = &ctx.queue.config.queue;
+    let cfg = &ctx.app.config.queue;
     let lease_ms = (cfg.lease_secs * 1000) as i64;
     let poll = Duration::from_millis(cfg.poll_interval_ms);
     while !stop.is_cancelled() {
-        let wake = ctx.queue.wake.notified();
-        match tasks::claim(&ctx.queue.db, &ctx.owner, lease_ms, &kinds).await {
+        let wake = ctx.app.wake.notified();
+        match tasks::claim(&ctx.app.db, &ctx.owner, lease_ms, &kinds).await {
             Ok(Some(task)) => {
                 let handler = handlers[task.kind.as_str()].clone();
                 run_one(&ctx, handler.as_ref(), task, &abort).await;
@@ -115,7 +115,7 @@ async fn run_one(
     task: Task,
     abort: &CancellationToken,
 ) {
-    let cfg = &ctx.queue.config.queue;
+    let cfg = &ctx.app.config.queue;
     let lease_ms = (cfg.lease_secs * 1000) as i64;
     let span =
         tracing::info_span!("task", task_id = task.id, kind = %task.kind, attempt = task.attempts);
@@ -136,7 +136,7 @@ async fn run_one(
                 result = &mut work => break Outcome::Finished(result.unwrap_or_else(|panic| {
                     Err(TaskError::Transient(format!("the handler panicked: {}", panic_message(panic.as_ref()))))
                 })),
-                _ = beat.tick() => match tasks::heartbeat(&ctx.queue.db, task.id, &ctx.owner, lease_ms).await {
+                _ = beat.tick() => match tasks::heartbeat(&ctx.app.db, task.id, &ctx.owner, lease_ms).await {
                     Ok(Lease::Held) => {}
                     Ok(Lease::CancelRequested) => break Outcome::Canceled,
                     Ok(Lease::Lost) => break Outcome::LeaseLost,
@@ -174,8 +174,8 @@ async fn run_one(
             tracing::warn!(parent: &span, "lease lost: result discarded");
             Ok(())
         }
-        Outcome::Canceled => tasks::finish_canceled(&ctx.queue.db, task.id, &ctx.owner).await,
-        Outcome::Shutdown => tasks::requeue(&ctx.queue.db, task.id, &ctx.owner).await,
+        Outcome::Canceled => tasks::finish_canceled(&ctx.app.db, task.id, &ctx.owner).await,
+        Outcome::Shutdown => tasks::requeue(&ctx.app.db, task.id, &ctx.owner).await,
     };
     if let Err(e) = result {
         // The lease runs out and recovery requeues the task.
@@ -197,7 +197,7 @@ async fn record_failure(
     error: &str,
     retry_in_ms: Option<i64>,
 ) -> Result<(), StoreError> {
-    let mut tx = ctx.queue.db.write().await?;
+    let mut tx = ctx.app.db.write().await?;
     let status = tasks::fail_attempt(&mut tx, task, &ctx.owner, error, retry_in_ms).await?;
     if status == Some(tasks::FAILED) {
         if let Some(image_id) = task.image_id {
@@ -211,21 +211,21 @@ async fn record_failure(
 }
 
 /// Requeues tasks whose lease ran out and sweeps orphaned blobs, until shutdown.
-async fn maintenance_loop(queue: Queue, stop: CancellationToken) {
-    let cfg = &queue.config.queue;
+async fn maintenance_loop(app: App, stop: CancellationToken) {
+    let cfg = &app.config.queue;
     let mut reap = tokio::time::interval(Duration::from_secs((cfg.lease_secs / 2).max(1)));
     let mut sweep = tokio::time::interval(Duration::from_secs(cfg.orphan_grace_secs.clamp(1, 600)));
     let grace = Duration::from_secs(cfg.orphan_grace_secs);
     loop {
         tokio::select! {
             _ = stop.cancelled() => return,
-            _ = reap.tick() => match tasks::recover(&queue.db, false).await {
+            _ = reap.tick() => match tasks::recover(&app.db, false).await {
                 Ok(0) => {}
-                Ok(n) => { tracing::warn!(tasks = n, "requeued tasks whose lease ran out"); queue.wake_workers(); }
+                Ok(n) => { tracing::warn!(tasks = n, "requeued tasks whose lease ran out"); app.wake_workers(); }
                 Err(e) => tracing::warn!(error = %e, "lease recovery failed"),
             },
             _ = sweep.tick() => {
-                if let Err(e) = sweep_orphans(&queue, grace).await {
+                if let Err(e) = sweep_orphans(&app, grace).await {
                     tracing::warn!(error = %e, "orphan sweep failed");
                 }
             }
@@ -234,15 +234,14 @@ async fn maintenance_loop(queue: Queue, stop: CancellationToken) {
 }
 
 pub async fn sweep_orphans(
-    queue: &Queue,
+    app: &App,
     grace: Duration,
 ) -> Result<crate::store::blobs::SweepReport, crate::store::StoreError> {
-    let _gc = queue.blobs.gc_guard().await;
-    let referenced = images::all_hashes(&queue.db).await?;
-    let report = queue.blobs.sweep(&referenced, grace).await?;
-    queue
-        .blobs
-        .sweep_features(&images::all_ids(&queue.db).await?)
+    let _gc = app.blobs.gc_guard().await;
+    let referenced = images::all_hashes(&app.db).await?;
+    let report = app.blobs.sweep(&referenced, grace).await?;
+    app.blobs
+        .sweep_features(&images::all_ids(&app.db).await?)
         .await?;
     if report.orphan_blobs + report.temp_files > 0 {
         tracing::info!(

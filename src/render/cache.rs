@@ -9,7 +9,7 @@ use opencv::core::Mat;
 use sha2::{Digest, Sha256};
 
 use super::{encode, Encoding, RenderError};
-use crate::jobs::{CpuPool, Queue};
+use crate::jobs::{App, CpuPool};
 use crate::store::blobs::{Blob, LocalFile};
 
 /// A picture's name in the cache: the hash of everything drawn in it.
@@ -46,14 +46,14 @@ pub fn blob(key: &str, encoding: Encoding) -> Blob<'_> {
 /// if needed from `photos` (by content hash), which `draw` gets as files on this machine, in
 /// the same order; its key.
 pub async fn ensure(
-    queue: &Queue,
+    app: &App,
     pool: &CpuPool,
     parts: &[String],
     encoding: Encoding,
     photos: Vec<String>,
     draw: impl FnOnce(Vec<LocalFile>) -> Result<Mat, RenderError> + Send + 'static,
 ) -> Result<String, CacheError> {
-    let blobs = queue.blobs.as_ref();
+    let blobs = app.blobs.as_ref();
     let key = key(parts);
     let cached = blob(&key, encoding);
     if blobs.exists(cached).await.unwrap_or(false) {
@@ -63,7 +63,7 @@ pub async fn ensure(
     for sha256 in &photos {
         files.push(blobs.local_file(Blob::Photo(sha256)).await?);
     }
-    let limits = &queue.config.limits;
+    let limits = &app.config.limits;
     let deadline = Duration::from_secs(limits.render_timeout_secs);
     let job = pool.run(move || encode(&draw(files)?, encoding));
     let bytes = match tokio::time::timeout(deadline, job).await {
@@ -72,7 +72,7 @@ pub async fn ensure(
     };
     blobs.put(cached, bytes).await?;
     let budget = limits.render_cache_bytes;
-    let cache = queue.blobs.clone();
+    let cache = app.blobs.clone();
     tokio::spawn(async move {
         if let Err(e) = cache.trim_pictures(budget).await {
             tracing::warn!(error = %e, "trimming the picture cache");

@@ -35,6 +35,18 @@ pub struct Detection {
     pub crowd: bool,
 }
 
+impl Detection {
+    /// `length_px` in millimetres, where the photo's scale is known.
+    pub fn length_mm(&self) -> Option<f64> {
+        self.mm_per_px.map(|s| self.length_px * s)
+    }
+
+    /// The widest point in millimetres, where the photo's scale is known.
+    pub fn max_width_mm(&self) -> Option<f64> {
+        self.mm_per_px.zip(self.width_px).map(|(s, w)| w * s)
+    }
+}
+
 pub struct NewDetection {
     pub class: String,
     pub score: Option<f64>,

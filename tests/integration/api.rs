@@ -454,7 +454,7 @@ async fn uploads_are_not_queued_behind_background_work() {
     let (_, survey) = app.asset_with_survey("Bridge").await;
     let (started, running) = tokio::sync::oneshot::channel();
     let (release, held) = std::sync::mpsc::channel::<()>();
-    let cpu = app.service.state.queue.cpu.clone();
+    let cpu = app.service.state.app.cpu.clone();
     let background = tokio::spawn(async move {
         cpu.run(move || {
             let _ = started.send(());

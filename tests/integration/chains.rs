@@ -105,7 +105,7 @@ async fn pending(
     asset: i64,
     matching: &trestle::config::MatchingConfig,
 ) -> Vec<(i64, i64)> {
-    let mut tx = app.service.state.queue.db.write().await.unwrap();
+    let mut tx = app.service.state.app.db.write().await.unwrap();
     trestle::jobs::close_graph::pending_pairs(&mut tx, asset, matching)
         .await
         .unwrap()
@@ -120,7 +120,7 @@ async fn enqueue(
     image: Option<i64>,
     payload: serde_json::Value,
 ) {
-    let mut task = app.service.state.queue.new_task(kind);
+    let mut task = app.service.state.app.new_task(kind);
     task.asset_id = Some(asset);
     task.image_id = image;
     task.payload = payload;
@@ -173,7 +173,7 @@ async fn closing_the_overlap_graph_finds_the_pairs_retrieval_skipped() {
         "no verified pair beyond the sequence neighbours: {with:?}"
     );
     // The closure is complete: no two photos with a verified partner in common are unmatched.
-    let left = pending(&closed, asset, &closed.service.state.queue.config.matching).await;
+    let left = pending(&closed, asset, &closed.service.state.app.config.matching).await;
     assert!(left.is_empty(), "{left:?}");
     // Every consecutive pair is still there, with the same verdict.
     for p in &without {
@@ -339,10 +339,10 @@ async fn retrieval_reaches_further_for_photos_that_verified_nothing() {
     let (asset, _, _sim) = simulated_asset(&off, 6, 5).await;
     assert!(pairs(&off, asset).await.is_empty());
     // The reach waits for a quiet asset: with a match of it still queued, it asks for nothing.
-    let mut reaching = off.service.state.queue.config.matching.clone();
+    let mut reaching = off.service.state.app.config.matching.clone();
     reaching.retrieval.isolated_top_k = 2;
     assert!(!pending(&off, asset, &reaching).await.is_empty());
-    let mut tx = off.service.state.queue.db.write().await.unwrap();
+    let mut tx = off.service.state.app.db.write().await.unwrap();
     enqueue(
         &off,
         &mut tx,
@@ -376,7 +376,7 @@ async fn retrieval_reaches_further_for_photos_that_verified_nothing() {
         "{matched:?}"
     );
     // Once every photo is placed, nothing more is asked: the reach does not repeat.
-    let cfg = &on.service.state.queue.config.matching;
+    let cfg = &on.service.state.app.config.matching;
     let placed: std::collections::HashSet<i64> = verified.iter().flat_map(|p| [p.0, p.1]).collect();
     let left = pending(&on, asset, cfg).await;
     assert!(
@@ -420,10 +420,10 @@ async fn the_closure_stops_at_the_pair_budget() {
         per_photo * 12
     );
     // It stopped for the budget: unbounded, the closure would still ask for pairs.
-    let mut uncapped = capped.service.state.queue.config.matching.clone();
+    let mut uncapped = capped.service.state.app.config.matching.clone();
     uncapped.closure.max_pairs_per_photo = 1000;
     let left = pending(&capped, asset, &uncapped).await;
-    let none_left = pending(&capped, asset, &capped.service.state.queue.config.matching).await;
+    let none_left = pending(&capped, asset, &capped.service.state.app.config.matching).await;
     assert!(
         !left.is_empty() && none_left.is_empty(),
         "left {left:?}, within budget {none_left:?}"
@@ -444,7 +444,7 @@ async fn pairs_already_queued_are_not_asked_again_and_count_against_the_budget()
     let matched = pairs(&app, asset).await;
     assert_eq!(matched.len(), 12, "matched {matched:?}");
     // Room for 12 more pairs, more than the closure has candidates.
-    let mut roomy = app.service.state.queue.config.matching.clone();
+    let mut roomy = app.service.state.app.config.matching.clone();
     roomy.closure.max_pairs_per_photo = 2;
     let candidates = pending(&app, asset, &roomy).await;
     assert!(
@@ -470,7 +470,7 @@ async fn pairs_already_queued_are_not_asked_again_and_count_against_the_budget()
         .collect();
     assert_eq!(others.len(), 4, "photos {photos:?}");
     let (asked_c, asked_a) = candidates[0];
-    let mut tx = app.service.state.queue.db.write().await.unwrap();
+    let mut tx = app.service.state.app.db.write().await.unwrap();
     for (photo, with) in [(asked_c, vec![asked_a]), (first, others)] {
         let payload = serde_json::json!({ "pairs": with });
         enqueue(
@@ -503,7 +503,7 @@ async fn pairs_already_queued_are_not_asked_again_and_count_against_the_budget()
 async fn a_failed_pair_is_matched_again_once_predicted_and_a_last_time_on_the_quiet_asset() {
     let app = TestApp::start().await;
     let (asset, _, _sim) = simulated_asset(&app, 8, 5).await;
-    let pool = app.service.state.queue.db.sqlite();
+    let pool = app.service.state.app.db.sqlite();
     // A verified pair the closure would predict worth matching, were it not verified: through
     // a verified partner in common, homographies on both sides.
     let edges = trestle::jobs::close_graph::verified_edges(pool, asset)
@@ -516,7 +516,7 @@ async fn a_failed_pair_is_matched_again_once_predicted_and_a_last_time_on_the_qu
             .iter()
             .map(|i| (i.id, trestle::store::images::oriented_size(i)))
             .collect();
-    let rule = trestle::jobs::close_graph::closure_rule(&app.service.state.queue.config.matching);
+    let rule = trestle::jobs::close_graph::closure_rule(&app.service.state.app.config.matching);
     let all: std::collections::HashSet<(i64, i64)> =
         edges.iter().map(|e| (e.a.min(e.b), e.a.max(e.b))).collect();
     let (a, b) = edges
@@ -554,13 +554,13 @@ async fn a_failed_pair_is_matched_again_once_predicted_and_a_last_time_on_the_qu
         .await
         .unwrap();
     };
-    let cfg = app.service.state.queue.config.matching.clone();
+    let cfg = app.service.state.app.config.matching.clone();
     let mut off = cfg.clone();
     off.closure.retry_predicted = false;
     // Failed under a prediction already: not asked again, until the asset is quiet and nothing
     // else is pending; then it has a last try (and after that, none).
     let last = |app: &TestApp, matching: trestle::config::MatchingConfig| {
-        let db = app.service.state.queue.db.clone();
+        let db = app.service.state.app.db.clone();
         async move {
             let mut tx = db.write().await.unwrap();
             trestle::jobs::close_graph::last_tries(&mut tx, asset, &matching)
@@ -582,7 +582,7 @@ async fn a_failed_pair_is_matched_again_once_predicted_and_a_last_time_on_the_qu
     assert!(pending(&app, asset, &cfg).await.contains(&(a, b)));
     assert!(!pending(&app, asset, &off).await.contains(&(a, b)));
     // The close_graph task asks for it; matched again it verifies, and is not asked for again.
-    let mut tx = app.service.state.queue.db.write().await.unwrap();
+    let mut tx = app.service.state.app.db.write().await.unwrap();
     enqueue(
         &app,
         &mut tx,

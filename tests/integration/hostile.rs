@@ -76,7 +76,7 @@ async fn raw_json(app: &TestApp, method: Method, uri: &str, body: String) -> Rep
 }
 
 async fn counts(app: &TestApp) -> (i64, i64, i64) {
-    let pool = app.service.state.queue.db.sqlite();
+    let pool = app.service.state.app.db.sqlite();
     let q = |sql: &'static str| async move {
         sqlx::query_scalar::<_, i64>(sql)
             .fetch_one(pool)
@@ -402,7 +402,7 @@ async fn a_full_file_system_answers_507_and_keeps_the_database_sound() {
         progress["images_total"], 1,
         "the first photo is kept, the second not"
     );
-    let db = &app.service.state.queue.db;
+    let db = &app.service.state.app.db;
     assert_eq!(db.integrity_check().await.unwrap(), "ok");
     let left: Vec<_> = std::fs::read_dir(data.join("blobs/tmp"))
         .unwrap()

@@ -180,7 +180,7 @@ async fn chain_and_pair_views_are_cached_and_refuse_bad_requests() {
         sqlx::query_scalar("SELECT points FROM overlaps WHERE image_a = ? AND image_b = ?")
             .bind(a)
             .bind(b)
-            .fetch_one(app.service.state.queue.db.sqlite())
+            .fetch_one(app.service.state.app.db.sqlite())
             .await
             .unwrap();
     let inliers = overlaps["items"][0]["inliers"].as_u64().unwrap() as usize;
@@ -191,7 +191,7 @@ async fn chain_and_pair_views_are_cached_and_refuse_bad_requests() {
     );
     let voted: i64 =
         sqlx::query_scalar("SELECT COUNT(*) FROM defect_matches WHERE length(points) = 16 * votes")
-            .fetch_one(app.service.state.queue.db.sqlite())
+            .fetch_one(app.service.state.app.db.sqlite())
             .await
             .unwrap();
     assert!(voted > 0, "defect matches keep the keypoints that voted");

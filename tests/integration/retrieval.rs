@@ -82,7 +82,7 @@ async fn overlaps(both_ways: bool, zoom: bool) -> Option<(Pairs, usize, usize, P
     let rows: Vec<(i64, i64)> =
         sqlx::query_as("SELECT image_a, image_b FROM overlaps WHERE asset_id = ?")
             .bind(asset)
-            .fetch_all(app.service.state.queue.db.sqlite())
+            .fetch_all(app.service.state.app.db.sqlite())
             .await
             .unwrap();
     let tried = rows
@@ -180,14 +180,14 @@ async fn a_close_up_at_2_5x_of_a_real_photo_is_within_its_top_k() {
     )
     .await;
 
-    let pool = app.service.state.queue.db.sqlite();
+    let pool = app.service.state.app.db.sqlite();
     let photos = trestle::store::images::for_asset(pool, asset)
         .await
         .unwrap();
     let of = |n: &str| photos.iter().find(|i| i.file_name == n).unwrap().clone();
     let (overview, close_up) = (of(overview), of(&name));
-    let mut db = app.service.state.queue.db.read().await.unwrap();
-    let cfg = &app.service.state.queue.config.matching;
+    let mut db = app.service.state.app.db.read().await.unwrap();
+    let cfg = &app.service.state.app.config.matching;
     let scorer = trestle::jobs::retrieval::Scorer::load(&mut db, asset, cfg)
         .await
         .unwrap();

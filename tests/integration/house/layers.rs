@@ -318,3 +318,27 @@ fn only_the_store_reads_and_writes_the_services_files() {
         reaching.join("\n")
     );
 }
+
+/// Thin handlers (docs/architecture.md): `src/api` parses, authorises, calls a service and maps
+/// its errors. What a picture shows is assembled in `src/pictures.rs` and drawn by `render`,
+/// so no handler names OpenCV.
+#[test]
+fn no_handler_draws_a_picture_itself() {
+    let api = Path::new(env!("CARGO_MANIFEST_DIR")).join("src/api");
+    let mut files = Vec::new();
+    rust_files(&api, &mut files);
+    let mut drawing = Vec::new();
+    for file in files {
+        let text = std::fs::read_to_string(&file).unwrap();
+        for (n, line) in text.lines().enumerate() {
+            if line.contains("opencv") && !line.trim_start().starts_with("//") {
+                drawing.push(format!("{}:{}: {}", file.display(), n + 1, line.trim()));
+            }
+        }
+    }
+    assert!(
+        drawing.is_empty(),
+        "OpenCV in the handlers:\n{}",
+        drawing.join("\n")
+    );
+}

@@ -180,7 +180,7 @@ async fn run_variant(
     let wall = started.elapsed().as_secs_f64();
     let report = score(&running.client, asset, input, &truth).await?;
     let service = &running.service;
-    let pool = service.state.queue.db.sqlite();
+    let pool = service.state.app.db.sqlite();
     let rows: Vec<(String, i64)> = sqlx::query_as("SELECT kind, finished_at - started_at FROM tasks WHERE asset_id = ? AND status = 'succeeded' AND started_at IS NOT NULL")
         .bind(asset)
         .fetch_all(pool)
