@@ -59,9 +59,13 @@ error_table! {
     RequestTimeout      => REQUEST_TIMEOUT,        Limit,          "request_timeout";
     TaskNotCancelable   => CONFLICT,               InvalidRequest, "task_not_cancelable";
     SurveyNotExternal   => CONFLICT,               InvalidRequest, "survey_not_external";
+    InvalidIdempotencyKey => BAD_REQUEST,          InvalidRequest, "invalid_idempotency_key";
+    IdempotencyKeyReused=> CONFLICT,               InvalidRequest, "idempotency_key_reused";
+    IdempotencyKeyInUse => CONFLICT,               InvalidRequest, "idempotency_key_in_use";
     ChainNotFound       => NOT_FOUND,              NotFound,       "chain_not_found";
     OverlapNotFound     => NOT_FOUND,              NotFound,       "overlap_not_found";
     InvalidMask         => UNPROCESSABLE_ENTITY,   InvalidRequest, "invalid_mask";
+    PreconditionFailed  => PRECONDITION_FAILED,    InvalidRequest, "precondition_failed";
     PayloadTooLarge     => PAYLOAD_TOO_LARGE,      Limit,          "payload_too_large";
     TooManyFiles        => PAYLOAD_TOO_LARGE,      Limit,          "too_many_files";
     UnsupportedMediaType=> UNSUPPORTED_MEDIA_TYPE, InvalidRequest, "unsupported_media_type";

@@ -41,6 +41,7 @@ pub struct Service {
 impl Service {
     /// Opens the store, recovers what a crash left behind, loads the models and starts the workers.
     pub async fn start(config: Config) -> anyhow::Result<Self> {
+        api::cors_layer(&config.cors).map_err(|e| anyhow::anyhow!(e))?;
         let config = Arc::new(config);
         std::fs::create_dir_all(&config.data_dir)?;
         let db = store::Db::open(&config.db_path()).await?;

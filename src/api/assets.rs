@@ -1,7 +1,8 @@
 //! `/v1/assets`: the structures under inspection, and their progress.
 
 use axum::extract::State;
-use axum::http::StatusCode;
+use axum::http::{header, HeaderMap, StatusCode};
+use axum::response::{IntoResponse, Response};
 use axum::Json;
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
@@ -9,6 +10,7 @@ use utoipa::ToSchema;
 
 use super::auth::{scope, Authorized, Caller};
 use super::dto::{double_option, list_type, text, ts, PageQuery, TaskSummary};
+use super::etag;
 use super::extract::{ApiJson, ApiPath, ApiQuery};
 use super::AppState;
 use crate::error::{ApiError, ApiResult, ErrorCode};
@@ -40,6 +42,7 @@ list_type!(AssetList, Asset);
 
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
+#[schema(example = json!({"name": "Bridge 17", "description": "Three-span concrete girder bridge, river crossing"}))]
 pub struct CreateAsset {
     /// E.g. "Bridge 17, north pier".
     #[schema(
@@ -56,6 +59,7 @@ pub struct CreateAsset {
 
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
+#[schema(example = json!({"description": "Piers 2 and 3 re-inspected after the flood"}))]
 pub struct UpdateAsset {
     #[schema(
         pattern = r"^[^\x00-\x08\x0b-\x1f\x7f-\x9f]*[^\s\x00-\x1f\x7f-\x9f][^\x00-\x08\x0b-\x1f\x7f-\x9f]*$",
@@ -101,6 +105,9 @@ pub async fn visible(state: &AppState, caller: &Caller, id: i64) -> ApiResult<as
         .ok_or_else(|| not_found(id))
 }
 
+/// Create an asset
+///
+/// A structure under inspection: a bridge, a pier, a wall. Its surveys, photos, detections and chains hang under it.
 #[utoipa::path(post, path = "/v1/assets", tag = "assets", request_body = CreateAsset,
     responses((status = 201, description = "The new asset", body = Asset)),
     security(("api_key" = ["assets.write"])))]
@@ -127,6 +134,9 @@ pub async fn create_asset(
     Ok((StatusCode::CREATED, Json(asset.into())))
 }
 
+/// List assets
+///
+/// The assets this key may see, oldest first, a page at a time.
 #[utoipa::path(get, path = "/v1/assets", tag = "assets", params(PageQuery),
     responses((status = 200, description = "The assets this key may see", body = AssetList)),
     security(("api_key" = ["assets.read"])))]
@@ -144,28 +154,51 @@ pub async fn list_assets(
     )))
 }
 
+/// Get an asset
+///
+/// One asset: its name and description, with an ETag for `If-None-Match` and for a PATCH's
+/// `If-Match`.
 #[utoipa::path(get, path = "/v1/assets/{asset_id}", tag = "assets",
-    params(("asset_id" = i64, Path, description = "Asset id")),
-    responses((status = 200, body = Asset)),
+    params(("asset_id" = i64, Path, description = "Asset id"),
+           ("If-None-Match" = Option<String>, Header, description = "An ETag the client holds: 304 if it is still current")),
+    responses(
+        (status = 200, body = Asset, headers(("ETag" = String, description = "The asset's version: send it as `If-Match` with a PATCH"))),
+        (status = 304, description = "Not modified: `If-None-Match` holds the current ETag"),
+    ),
     security(("api_key" = ["assets.read"])))]
 pub async fn get_asset(
     State(state): State<AppState>,
     Authorized(caller, _): Authorized<scope::AssetsRead>,
     ApiPath(id): ApiPath<i64>,
-) -> ApiResult<Json<Asset>> {
-    Ok(Json(visible(&state, &caller, id).await?.into()))
+    headers: HeaderMap,
+) -> ApiResult<Response> {
+    let asset: Asset = visible(&state, &caller, id).await?.into();
+    let tag = etag::of_json(&asset);
+    if etag::listed(headers.get(header::IF_NONE_MATCH), &tag) {
+        return Ok((StatusCode::NOT_MODIFIED, [(header::ETAG, tag)]).into_response());
+    }
+    Ok(([(header::ETAG, tag)], Json(asset)).into_response())
 }
 
+/// Rename or describe an asset
+///
+/// Only the fields sent change; `description: null` clears it. With `If-Match`, only if the
+/// asset is still the version of that ETag (412 otherwise: someone changed it meanwhile).
 #[utoipa::path(patch, path = "/v1/assets/{asset_id}", tag = "assets", request_body = UpdateAsset,
-    params(("asset_id" = i64, Path, description = "Asset id")),
-    responses((status = 200, body = Asset)),
+    params(("asset_id" = i64, Path, description = "Asset id"),
+           ("If-Match" = Option<String>, Header, description = "The ETag of the version this change is made to (from GET), or `*`")),
+    responses(
+        (status = 200, body = Asset, headers(("ETag" = String, description = "The new version"))),
+        (status = 412, description = "`precondition_failed`: the asset changed since that ETag; nothing was changed", body = crate::error::ErrorBody),
+    ),
     security(("api_key" = ["assets.write"])))]
 pub async fn update_asset(
     State(state): State<AppState>,
     Authorized(caller, _): Authorized<scope::AssetsWrite>,
     ApiPath(id): ApiPath<i64>,
+    headers: HeaderMap,
     ApiJson(body): ApiJson<UpdateAsset>,
-) -> ApiResult<Json<Asset>> {
+) -> ApiResult<Response> {
     caller.check_asset(id, not_found(id))?;
     let name = body
         .name
@@ -178,18 +211,36 @@ pub async fn update_asset(
         Some(Some(d)) => Some(Some(text("description", d, DESCRIPTION_MAX)?)),
     };
     let mut tx = state.app.db.write().await?;
-    let asset = assets::update(
+    // Compared inside the write: nothing can change the asset between the check and the change.
+    if let Some(wanted) = headers.get(header::IF_MATCH) {
+        let current: Asset = assets::get(&mut tx, id)
+            .await?
+            .ok_or_else(|| not_found(id))?
+            .into();
+        if !etag::listed(Some(wanted), &etag::of_json(&current)) {
+            return Err(ApiError::new(
+                ErrorCode::PreconditionFailed,
+                format!("asset {id} changed since that ETag: GET it again"),
+            ));
+        }
+    }
+    let asset: Asset = assets::update(
         &mut tx,
         id,
         name.as_deref(),
         description.as_ref().map(|d| d.as_deref()),
     )
     .await?
-    .ok_or_else(|| not_found(id))?;
+    .ok_or_else(|| not_found(id))?
+    .into();
     tx.commit().await?;
-    Ok(Json(asset.into()))
+    let tag = etag::of_json(&asset);
+    Ok(([(header::ETAG, tag)], Json(asset)).into_response())
 }
 
+/// Delete an asset
+///
+/// Its rows go at once, with everything under it; a `purge` task removes the files no other asset refers to.
 #[utoipa::path(delete, path = "/v1/assets/{asset_id}", tag = "assets",
     params(("asset_id" = i64, Path, description = "Asset id")),
     responses((status = 202, description = "Deleted; the task removes its files", body = TaskSummary)),
@@ -206,6 +257,9 @@ pub async fn delete_asset(
     Ok((StatusCode::ACCEPTED, Json((&task).into())))
 }
 
+/// How far an asset's work has come
+///
+/// Photos ingested, detected, indexed and matched, tasks pending, and whether its chains are up to date: poll this after an upload.
 #[utoipa::path(get, path = "/v1/assets/{asset_id}/progress", tag = "assets",
     params(("asset_id" = i64, Path, description = "Asset id")),
     responses((status = 200, body = Progress)),

@@ -144,6 +144,9 @@ fn chain_dto(d: Defect<'_>, with_occurrences: bool) -> Chain {
     }
 }
 
+/// List an asset's defects
+///
+/// Each physical defect once (a chain of its occurrences across photos and surveys), largest first, with its largest occurrence and its growth per survey.
 #[utoipa::path(get, path = "/v1/assets/{asset_id}/chains", tag = "chains",
     params(("asset_id" = i64, Path, description = "Asset id"), ChainQuery),
     responses((status = 200, description = "The asset's defects, each once, largest first", body = ChainList)),
@@ -179,6 +182,9 @@ pub async fn list_chains(
     Ok(Json(ChainList::new(items, total, page)))
 }
 
+/// Get one defect
+///
+/// A chain with every occurrence: the photo, the survey date and the detection, oldest survey first.
 #[utoipa::path(get, path = "/v1/chains/{chain_id}", tag = "chains",
     params(("chain_id" = i64, Path, description = "Chain id")),
     responses((status = 200, description = "One defect with every photo it appears in", body = Chain)),
@@ -213,6 +219,9 @@ pub(super) async fn visible_chain(
     Ok(chain)
 }
 
+/// List matched photo pairs
+///
+/// The photo pairs matching tried, with their retrieval scores, inliers and whether a homography or fundamental matrix verified them.
 #[utoipa::path(get, path = "/v1/assets/{asset_id}/overlaps", tag = "chains",
     params(("asset_id" = i64, Path, description = "Asset id"), OverlapQuery),
     responses((status = 200, description = "Photo pairs that were matched, with their scores", body = OverlapList)),
@@ -249,6 +258,9 @@ pub async fn list_overlaps(
     Ok(Json(OverlapList::new(items, total, page)))
 }
 
+/// List defect matches
+///
+/// The detection pairs judged the same defect, with their votes and mask agreement: the edges the chains are made of.
 #[utoipa::path(get, path = "/v1/assets/{asset_id}/matches", tag = "chains",
     params(("asset_id" = i64, Path, description = "Asset id")),
     responses((status = 200, description = "Defect matches: detection pairs judged the same defect", body = DefectMatchList)),
@@ -277,6 +289,9 @@ pub async fn list_matches(
     }))
 }
 
+/// Export an asset as COCO
+///
+/// Every photo and detection, `defect_id` the chain, with the defect matches and verified overlaps: the same shape as a truth file, for `trestle eval`.
 #[utoipa::path(get, path = "/v1/assets/{asset_id}/export", tag = "chains",
     params(("asset_id" = i64, Path, description = "Asset id")),
     responses((status = 200, description = "COCO with defect_id = chain, defect_matches and verified overlaps: the truth format", body = CocoFile)),

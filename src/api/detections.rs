@@ -64,6 +64,7 @@ pub struct DetectionList {
 /// `PUT /v1/images/{id}/detections`: the photo's annotations, classes by name.
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
+#[schema(example = json!({"annotations": [{"id": 1, "category": "crack", "segmentation": [[120.0, 80.0, 410.0, 96.0, 412.0, 104.0, 121.0, 90.0]], "score": 0.93}]}))]
 pub struct ImageDetections {
     pub annotations: Vec<ImportedAnnotation>,
 }
@@ -121,6 +122,9 @@ fn import_error(e: ImportError) -> ApiError {
     }
 }
 
+/// Import detections for a survey
+///
+/// A COCO file from a labelling tool, matched to the survey's photos by file name; all or nothing. Only for surveys with `detection: external`.
 #[utoipa::path(post, path = "/v1/surveys/{survey_id}/detections", tag = "detections", request_body = CocoFile,
     params(("survey_id" = i64, Path, description = "Survey id")),
     responses(
@@ -151,6 +155,9 @@ pub async fn import_survey_detections(
     ))
 }
 
+/// Replace one photo's detections
+///
+/// The photo's imported detections are replaced by these annotations, and it is matched again. Only for surveys with `detection: external`.
 #[utoipa::path(put, path = "/v1/images/{image_id}/detections", tag = "detections", request_body = ImageDetections,
     params(("image_id" = i64, Path, description = "Image id")),
     responses(
@@ -173,6 +180,9 @@ pub async fn put_image_detections(
     Ok((StatusCode::ACCEPTED, Json((&task).into())))
 }
 
+/// List one photo's detections
+///
+/// Each with its mask (COCO RLE), outlines, measurements and the chain it belongs to.
 #[utoipa::path(get, path = "/v1/images/{image_id}/detections", tag = "detections",
     params(("image_id" = i64, Path, description = "Image id")),
     responses((status = 200, body = DetectionList)),

@@ -24,11 +24,7 @@ pub(super) async fn send_blob(
     extra: &[(header::HeaderName, String)],
 ) -> ApiResult<Response> {
     let etag = format!("\"{etag}\"");
-    if headers
-        .get(header::IF_NONE_MATCH)
-        .and_then(|v| v.to_str().ok())
-        == Some(etag.as_str())
-    {
+    if super::etag::listed(headers.get(header::IF_NONE_MATCH), &etag) {
         return Ok((StatusCode::NOT_MODIFIED, [(header::ETAG, etag)]).into_response());
     }
     let reading = blobs
@@ -60,6 +56,9 @@ pub(super) async fn send_blob(
     Ok(response)
 }
 
+/// Download a photo
+///
+/// The original bytes as uploaded, with its content type and an ETag.
 #[utoipa::path(get, path = "/v1/images/{image_id}/file", tag = "images",
     params(("image_id" = i64, Path, description = "Image id")),
     responses((status = 200, description = "The original bytes, as uploaded", content_type = "image/*", body = Vec<u8>)),
@@ -94,6 +93,9 @@ pub async fn get_image_file(
     .await
 }
 
+/// Get a photo's thumbnail
+///
+/// A JPEG at most 320 px on its long side, EXIF orientation applied.
 #[utoipa::path(get, path = "/v1/images/{image_id}/thumbnail", tag = "images",
     params(("image_id" = i64, Path, description = "Image id")),
     responses((status = 200, description = "An upright JPEG, long side 320 px", content_type = "image/jpeg", body = Vec<u8>)),

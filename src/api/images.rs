@@ -240,6 +240,9 @@ fn intake_error(e: IntakeError, limits: &crate::config::Limits) -> ApiError {
     }
 }
 
+/// Upload photos to a survey
+///
+/// A multipart form of up to `limits.max_files_per_request` files (JPEG, PNG or TIFF), all checked before any is stored: all or nothing. Each stored photo is ingested, detected, indexed and matched by tasks.
 #[utoipa::path(post, path = "/v1/surveys/{survey_id}/images", tag = "images",
     params(("survey_id" = i64, Path, description = "Survey id")),
     request_body(content = UploadForm, content_type = "multipart/form-data",
@@ -359,6 +362,9 @@ pub async fn upload_images(
     Ok((status, Json(result)).into_response())
 }
 
+/// List a survey's photos
+///
+/// With each photo's EXIF, size and where its pipeline stands.
 #[utoipa::path(get, path = "/v1/surveys/{survey_id}/images", tag = "images",
     params(("survey_id" = i64, Path, description = "Survey id"), PageQuery),
     responses((status = 200, body = ImageList)),
@@ -388,6 +394,9 @@ pub async fn list_images(
     )))
 }
 
+/// Get a photo's record
+///
+/// Its EXIF (time, GPS, gimbal), size, hash and pipeline stages.
 #[utoipa::path(get, path = "/v1/images/{image_id}", tag = "images",
     params(("image_id" = i64, Path, description = "Image id")),
     responses((status = 200, body = Image)),
@@ -400,6 +409,9 @@ pub async fn get_image(
     Ok(Json(visible_image(&state, &caller, id).await?.into()))
 }
 
+/// Delete a photo
+///
+/// Its rows and detections go at once; a `purge` task removes its file if no other photo has the same bytes, and the asset's chains are rebuilt.
 #[utoipa::path(delete, path = "/v1/images/{image_id}", tag = "images",
     params(("image_id" = i64, Path, description = "Image id")),
     responses((status = 202, description = "Deleted; the task removes its files", body = TaskSummary)),

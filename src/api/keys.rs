@@ -60,6 +60,7 @@ pub struct KeyList {
 
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
+#[schema(example = json!({"name": "tablet 3, bridge 17", "scopes": ["images.upload", "assets.read"], "asset_ids": [17], "expires_at": "2026-12-31T23:59:59Z"}))]
 pub struct CreateKey {
     /// E.g. "tablet 3, bridge 17".
     #[schema(
@@ -86,6 +87,9 @@ fn key_error(e: KeyError) -> ApiError {
     }
 }
 
+/// Create an API key
+///
+/// With scopes no wider than the caller's own, optionally restricted to some assets and given an expiry. The secret is in this answer only.
 #[utoipa::path(post, path = "/v1/keys", tag = "keys", request_body = CreateKey,
     responses((status = 201, description = "The new key, with its secret shown once", body = CreatedKey)),
     security(("api_key" = ["keys.admin"])))]
@@ -112,6 +116,9 @@ pub async fn create_key(
     ))
 }
 
+/// List API keys
+///
+/// The keys this key manages, without their secrets.
 #[utoipa::path(get, path = "/v1/keys", tag = "keys",
     responses((status = 200, description = "Keys this key manages, without their secrets", body = KeyList)),
     security(("api_key" = ["keys.admin"])))]
@@ -131,6 +138,9 @@ pub async fn list_keys(
     }))
 }
 
+/// Revoke an API key
+///
+/// It stops authenticating at once.
 #[utoipa::path(delete, path = "/v1/keys/{key_id}", tag = "keys",
     params(("key_id" = i64, Path, description = "Key id")),
     responses((status = 204, description = "Revoked: the key no longer authenticates")),

@@ -1,15 +1,19 @@
-//! HTTP only: routers per resource, extractors, DTOs, middleware and the OpenAPI document.
+//! HTTP only: routers per resource, extractors, DTOs and middleware; the OpenAPI document's
+//! header and finishing touches are `openapi.rs`.
 
 pub mod assets;
 pub mod auth;
 pub mod chains;
 pub mod detections;
 pub mod dto;
+pub mod etag;
 pub mod extract;
 pub mod files;
+pub mod idempotency;
 pub mod images;
 pub mod keys;
 pub mod models;
+mod openapi;
 pub mod ops;
 pub mod pictures;
 pub mod request_id;
@@ -27,9 +31,8 @@ use axum::middleware::{from_fn, from_fn_with_state, Next};
 use axum::response::{IntoResponse, Response};
 use axum::Router;
 use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
-use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::openapi::OpenApi as OpenApiDoc;
-use utoipa::{Modify, OpenApi};
+use utoipa::OpenApi;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 use utoipa_swagger_ui::SwaggerUi;
@@ -79,101 +82,9 @@ pub fn metrics_handle() -> PrometheusHandle {
         .clone()
 }
 
-#[derive(OpenApi)]
-#[openapi(
-    info(
-        title = "Trestle",
-        description = "Bridge and structure inspection: photos in, every physical defect out once, with every photo it appears in.\n\nEvery `/v1` route needs `Authorization: Bearer <key>`; the scope each requires is listed under its security requirement. Errors are always `{\"error\": {\"code\", \"message\", \"type\", \"request_id\"}}`.",
-    ),
-    modifiers(&SecurityAndErrors),
-    tags(
-        (name = "assets", description = "Structures under inspection"),
-        (name = "surveys", description = "Inspections of an asset"),
-        (name = "images", description = "Photos"),
-        (name = "detections", description = "Defects and utilities found in photos"),
-        (name = "chains", description = "One physical defect each, with every photo it appears in; matched pairs; the COCO export"),
-        (name = "pictures", description = "Overlays and views to look at: detections drawn on a photo, a chain across its photos, a matched pair"),
-        (name = "tasks", description = "Queued work"),
-        (name = "keys", description = "API keys"),
-        (name = "ops", description = "Health, readiness and metrics"),
-    ),
-    components(schemas(crate::error::ErrorBody))
-)]
-struct ApiDoc;
-
-/// Adds the bearer scheme, and to every authenticated operation the errors it can return.
-struct SecurityAndErrors;
-
-impl Modify for SecurityAndErrors {
-    fn modify(&self, openapi: &mut OpenApiDoc) {
-        use utoipa::openapi::{ContentBuilder, RefOr, ResponseBuilder};
-        let components = openapi.components.get_or_insert_with(Default::default);
-        components.add_security_scheme(
-            "api_key",
-            SecurityScheme::Http(
-                HttpBuilder::new()
-                    .scheme(HttpAuthScheme::Bearer)
-                    .bearer_format("trk_…")
-                    .build(),
-            ),
-        );
-        let error = |description: &str| -> RefOr<utoipa::openapi::Response> {
-            RefOr::T(
-                ResponseBuilder::new()
-                    .description(description)
-                    .content(
-                        "application/json",
-                        ContentBuilder::new()
-                            .schema(Some(utoipa::openapi::Ref::from_schema_name("ErrorBody")))
-                            .build(),
-                    )
-                    .build(),
-            )
-        };
-        let common = [
-            ("400", "Bad request: malformed JSON, parameter or form"),
-            ("401", "Missing, unknown, revoked or expired API key"),
-            (
-                "403",
-                "The key lacks the scope, or is restricted to other assets",
-            ),
-            ("404", "Not found (or on an asset the key may not see)"),
-            ("408", "The request ran past its deadline"),
-            ("413", "The body is over its limit"),
-            ("415", "Wrong content type"),
-            ("429", "Rate limited; see Retry-After"),
-            ("500", "Internal error"),
-            ("503", "Queue full or shutting down; see Retry-After"),
-            ("507", "Out of storage"),
-        ];
-        for item in openapi.paths.paths.values_mut() {
-            for op in [
-                &mut item.get,
-                &mut item.post,
-                &mut item.put,
-                &mut item.patch,
-                &mut item.delete,
-            ]
-            .into_iter()
-            .flatten()
-            {
-                if op.security.is_none() {
-                    continue;
-                }
-                for (code, description) in common {
-                    op.responses
-                        .responses
-                        .entry(code.to_string())
-                        .or_insert_with(|| error(description));
-                }
-            }
-        }
-    }
-}
-
 /// The v1 routes and their OpenAPI document.
 pub fn api_router() -> (Router<AppState>, OpenApiDoc) {
-    let parts = OpenApiRouter::with_openapi(ApiDoc::openapi())
+    let parts = OpenApiRouter::with_openapi(openapi::ApiDoc::openapi())
         .routes(routes!(assets::create_asset, assets::list_assets))
         .routes(routes!(
             assets::get_asset,
@@ -212,9 +123,9 @@ pub fn api_router() -> (Router<AppState>, OpenApiDoc) {
         .routes(routes!(ops::readyz))
         .routes(routes!(ops::metrics))
         .split_for_parts();
-    // The routes join the document after ApiDoc's modifiers ran: add their errors now.
+    // The routes join the document after ApiDoc's modifiers ran: finish it now.
     let (router, mut doc) = parts;
-    SecurityAndErrors.modify(&mut doc);
+    openapi::finish(&mut doc);
     (router, doc)
 }
 
@@ -224,17 +135,85 @@ pub fn openapi() -> OpenApiDoc {
 
 pub fn router(state: AppState) -> Router {
     let (api, doc) = api_router();
-    api.merge(SwaggerUi::new("/docs").url("/openapi.json", doc))
+    let router = api
+        .merge(SwaggerUi::new("/docs").url("/openapi.json", doc))
         .merge(ui::router())
         .fallback(|| async { ApiError::new(ErrorCode::RouteNotFound, "no such route") })
         .layer(DefaultBodyLimit::disable())
+        .layer(from_fn_with_state(state.clone(), idempotency::layer))
         .layer(from_fn_with_state(state.clone(), deadline))
         .layer(from_fn_with_state(state.clone(), refuse_oversized))
         .layer(tower_http::catch_panic::CatchPanicLayer::new())
         .layer(from_fn(normalize_errors))
         .layer(from_fn(record_metrics))
-        .layer(from_fn(request_id::layer))
-        .with_state(state)
+        .layer(from_fn(request_id::layer));
+    // Outermost: a preflight is answered before anything else looks at it.
+    match cors_layer(&state.app.config.cors) {
+        Ok(Some(cors)) => router.layer(cors),
+        _ => router,
+    }
+    .with_state(state)
+}
+
+/// Headers a browser page on an allowed origin may send, and read from the answers.
+const CORS_REQUEST_HEADERS: [&str; 6] = [
+    "authorization",
+    "content-type",
+    "if-none-match",
+    idempotency::HEADER,
+    request_id::HEADER,
+    "last-event-id",
+];
+const CORS_EXPOSED_HEADERS: [&str; 6] = [
+    "etag",
+    "retry-after",
+    "content-disposition",
+    request_id::HEADER,
+    idempotency::REPLAYED,
+    "link",
+];
+
+/// CORS for the configured origins (`cors.allowed_origins`); none configured, none at all. An
+/// origin that is not a valid header value is refused with its name.
+pub fn cors_layer(
+    cfg: &crate::config::CorsConfig,
+) -> Result<Option<tower_http::cors::CorsLayer>, String> {
+    use tower_http::cors::{AllowOrigin, CorsLayer};
+    if cfg.allowed_origins.is_empty() {
+        return Ok(None);
+    }
+    let origin = if cfg.allowed_origins.iter().any(|o| o == "*") {
+        AllowOrigin::any()
+    } else {
+        let mut list = Vec::new();
+        for o in &cfg.allowed_origins {
+            let trimmed = o.trim_end_matches('/');
+            if !(trimmed.starts_with("http://") || trimmed.starts_with("https://")) {
+                return Err(format!(
+                    "cors.allowed_origins: `{o}` is not an origin (scheme://host[:port]) or `*`"
+                ));
+            }
+            list.push(
+                header::HeaderValue::from_str(trimmed)
+                    .map_err(|_| format!("cors.allowed_origins: `{o}` is not a valid origin"))?,
+            );
+        }
+        AllowOrigin::list(list)
+    };
+    Ok(Some(
+        CorsLayer::new()
+            .allow_origin(origin)
+            .allow_methods([
+                Method::GET,
+                Method::POST,
+                Method::PUT,
+                Method::PATCH,
+                Method::DELETE,
+            ])
+            .allow_headers(CORS_REQUEST_HEADERS.map(header::HeaderName::from_static))
+            .expose_headers(CORS_EXPOSED_HEADERS.map(header::HeaderName::from_static))
+            .max_age(Duration::from_secs(cfg.max_age_secs)),
+    ))
 }
 
 fn is_upload(request: &Request) -> bool {

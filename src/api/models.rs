@@ -49,6 +49,9 @@ pub struct ModelList {
     pub classes: Vec<ClassCoverage>,
 }
 
+/// List the detection models
+///
+/// Each model of `models/models.toml`, whether it loaded, and which classes a model covers.
 #[utoipa::path(get, path = "/v1/models", tag = "ops",
     responses((status = 200, body = ModelList)),
     security(("api_key" = ["assets.read"])))]

@@ -38,6 +38,9 @@ pub struct Readiness {
     pub models: Vec<ModelReadiness>,
 }
 
+/// Liveness
+///
+/// The process answers.
 #[utoipa::path(get, path = "/healthz", tag = "ops",
     responses((status = 200, description = "The process is alive", body = Health)))]
 pub async fn healthz() -> Json<Health> {
@@ -46,6 +49,9 @@ pub async fn healthz() -> Json<Health> {
     })
 }
 
+/// Readiness
+///
+/// The database answers and the models loaded; 503 otherwise, with the reason.
 #[utoipa::path(get, path = "/readyz", tag = "ops",
     responses(
         (status = 200, description = "Database and models are ready", body = Readiness),
@@ -86,6 +92,9 @@ pub async fn readyz(State(state): State<AppState>) -> (StatusCode, Json<Readines
     (status, Json(body))
 }
 
+/// Prometheus metrics
+///
+/// Requests, tasks and their durations, in the Prometheus text format.
 #[utoipa::path(get, path = "/metrics", tag = "ops",
     responses((status = 200, description = "Prometheus text format", content_type = "text/plain", body = String)))]
 pub async fn metrics(State(state): State<AppState>) -> impl IntoResponse {

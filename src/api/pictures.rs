@@ -93,6 +93,9 @@ async fn overlay(
     .await
 }
 
+/// A photo with its detections drawn (PNG)
+///
+/// Outlines and fills per class, each detection numbered, with a legend strip below the photo.
 #[utoipa::path(get, path = "/v1/images/{image_id}/overlay.png", tag = "pictures",
     params(("image_id" = i64, Path, description = "Image id"), PictureQuery),
     responses((status = 200, description = "The photo with its detections drawn: per-class colours, outlines and translucent fills, each detection numbered beside one of its ends where no detection lies; below the photo, a legend strip lists each number with its class, score and crack length (the photo keeps its coordinates: the strip only adds rows at the bottom)", content_type = "image/png", body = Vec<u8>)),
@@ -107,6 +110,9 @@ pub async fn image_overlay_png(
     overlay(state, caller, id, q, headers, Encoding::Png).await
 }
 
+/// A photo with its detections drawn (JPEG)
+///
+/// The same overlay as the PNG, smaller.
 #[utoipa::path(get, path = "/v1/images/{image_id}/overlay.jpg", tag = "pictures",
     params(("image_id" = i64, Path, description = "Image id"), PictureQuery),
     responses((status = 200, description = "The same overlay as a JPEG", content_type = "image/jpeg", body = Vec<u8>)),
@@ -121,6 +127,9 @@ pub async fn image_overlay_jpg(
     overlay(state, caller, id, q, headers, Encoding::Jpeg).await
 }
 
+/// A defect across its photos (PNG)
+///
+/// The chain's occurrences side by side, oldest survey first, with the keypoint matches that joined them.
 #[utoipa::path(get, path = "/v1/chains/{chain_id}/view.png", tag = "pictures",
     params(("chain_id" = i64, Path, description = "Chain id"), PictureQuery),
     responses((status = 200, description = "The defect in every photo it appears in: crops side by side (oldest survey first), the defect outlined, lines joining the keypoint matches that voted, captions with survey date and file name", content_type = "image/png", body = Vec<u8>)),
@@ -138,6 +147,9 @@ pub async fn chain_view(
     send(&state, &headers, drawn, || chain_not_found(id)).await
 }
 
+/// A defect's thumbnail (JPEG)
+///
+/// Its largest occurrence, the photo cropped around it.
 #[utoipa::path(get, path = "/v1/chains/{chain_id}/thumbnail.jpg", tag = "pictures",
     params(("chain_id" = i64, Path, description = "Chain id"), PictureQuery),
     responses((status = 200, description = "The chain's representative occurrence (its largest): its photo cropped around the defect, the defect outlined; a square 200 px wide unless `width` says otherwise", content_type = "image/jpeg", body = Vec<u8>)),
@@ -155,6 +167,9 @@ pub async fn chain_thumbnail(
     send(&state, &headers, drawn, || chain_not_found(id)).await
 }
 
+/// A matched photo pair (PNG)
+///
+/// The two photos side by side with their inlier matches.
 #[utoipa::path(get, path = "/v1/assets/{asset_id}/overlaps/{image_a}/{image_b}/view.png", tag = "pictures",
     params(("asset_id" = i64, Path, description = "Asset id"),
            ("image_a" = i64, Path, description = "Image drawn on the left"),

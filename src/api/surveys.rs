@@ -94,6 +94,7 @@ list_type!(SurveyList, Survey);
 
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
+#[schema(example = json!({"name": "Spring flight 2025", "captured_on": "2025-05-01", "source": "uav", "detection": "model"}))]
 pub struct CreateSurvey {
     #[schema(
         pattern = r"^[^\x00-\x08\x0b-\x1f\x7f-\x9f]*[^\s\x00-\x1f\x7f-\x9f][^\x00-\x08\x0b-\x1f\x7f-\x9f]*$",
@@ -127,6 +128,9 @@ pub async fn visible_survey(
     Ok(survey)
 }
 
+/// Create a survey
+///
+/// One inspection of the asset: a date, a source (`uav` or `manual`) and where detections come from (`model` or `external`).
 #[utoipa::path(post, path = "/v1/assets/{asset_id}/surveys", tag = "surveys", request_body = CreateSurvey,
     params(("asset_id" = i64, Path, description = "Asset id")),
     responses((status = 201, body = Survey)),
@@ -163,6 +167,9 @@ pub async fn create_survey(
     Ok((StatusCode::CREATED, Json(survey.into())))
 }
 
+/// List an asset's surveys
+///
+/// By capture date, with their photo counts.
 #[utoipa::path(get, path = "/v1/assets/{asset_id}/surveys", tag = "surveys",
     params(("asset_id" = i64, Path, description = "Asset id"), PageQuery),
     responses((status = 200, body = SurveyList)),
@@ -183,6 +190,9 @@ pub async fn list_surveys(
     )))
 }
 
+/// Get a survey
+///
+/// Its date, source, detection mode and photo count.
 #[utoipa::path(get, path = "/v1/surveys/{survey_id}", tag = "surveys",
     params(("survey_id" = i64, Path, description = "Survey id")),
     responses((status = 200, body = Survey)),
@@ -195,6 +205,9 @@ pub async fn get_survey(
     Ok(Json(visible_survey(&state, &caller, id).await?.into()))
 }
 
+/// Delete a survey
+///
+/// Its photos and detections go at once; a `purge` task removes the files, and the asset's chains are rebuilt.
 #[utoipa::path(delete, path = "/v1/surveys/{survey_id}", tag = "surveys",
     params(("survey_id" = i64, Path, description = "Survey id")),
     responses((status = 202, description = "Deleted with its images; the task removes their files", body = TaskSummary)),

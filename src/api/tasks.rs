@@ -1,6 +1,8 @@
 //! `/v1/tasks`: the queue's work, as users see it.
 
 use axum::extract::State;
+use axum::http::header;
+use axum::response::{IntoResponse, Response};
 use axum::Json;
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
@@ -77,6 +79,24 @@ pub struct TaskQuery {
     pub limit: Option<i64>,
     #[param(minimum = 0, maximum = 2147483647)]
     pub offset: Option<i64>,
+    /// The page after this task (a cursor: tasks older than it, newest first). A list that
+    /// grows while it is read is paged without repeats or gaps this way; the answer's
+    /// `Link: <…>; rel="next"` holds the next page's URL. Not with `offset`.
+    #[param(minimum = 1)]
+    pub after: Option<i64>,
+}
+
+/// A query value as a URL carries it: unreserved characters as they are, the rest as `%XX`.
+fn percent_encoded(value: &str) -> String {
+    value
+        .bytes()
+        .map(|b| match b {
+            b'A'..=b'Z' | b'a'..=b'z' | b'0'..=b'9' | b'-' | b'_' | b'.' | b'~' => {
+                (b as char).to_string()
+            }
+            _ => format!("%{b:02X}"),
+        })
+        .collect()
 }
 
 fn not_found(id: i64) -> ApiError {
@@ -92,14 +112,30 @@ fn check_task(caller: &Caller, task: &tasks::Task) -> ApiResult<()> {
     }
 }
 
+/// List tasks
+///
+/// Queued and finished work, newest first, filtered by asset, status or kind.
 #[utoipa::path(get, path = "/v1/tasks", tag = "tasks", params(TaskQuery),
-    responses((status = 200, body = TaskList)),
+    responses((status = 200, body = TaskList,
+        headers(("Link" = String, description = "`<url>; rel=\"next\"`: the next page by cursor, when this page is full")))),
     security(("api_key" = ["tasks.read"])))]
 pub async fn list_tasks(
     State(state): State<AppState>,
     Authorized(caller, _): Authorized<scope::TasksRead>,
     ApiQuery(query): ApiQuery<TaskQuery>,
-) -> ApiResult<Json<TaskList>> {
+) -> ApiResult<Response> {
+    if query.after.is_some() && query.offset.is_some() {
+        return Err(ApiError::new(
+            ErrorCode::InvalidParameter,
+            "`after` and `offset` cannot be used together",
+        ));
+    }
+    if query.after.is_some_and(|a| a < 1) {
+        return Err(ApiError::new(
+            ErrorCode::InvalidParameter,
+            "`after` must be a task id",
+        ));
+    }
     let page = super::dto::PageQuery {
         limit: query.limit,
         offset: query.offset,
@@ -118,18 +154,46 @@ pub async fn list_tasks(
         kind: query.kind,
         asset_id: query.asset,
         image_id: query.image,
+        before_id: query.after,
     };
     if filter.asset_id.is_some_and(|a| !caller.can_see(a)) {
-        return Ok(Json(TaskList::new(vec![], 0, page)));
+        return Ok(Json(TaskList::new(vec![], 0, page)).into_response());
     }
     let (rows, total) = tasks::list(&state.app.db, &filter, caller.allowed_assets(), page).await?;
-    Ok(Json(TaskList::new(
+    // A full page has a next one by cursor: the same filters, after its last task.
+    let next = (rows.len() as i64 == page.limit)
+        .then(|| rows.last().map(|t| t.id))
+        .flatten()
+        .map(|last| {
+            let mut q = vec![format!("after={last}"), format!("limit={}", page.limit)];
+            if let Some(s) = &filter.status {
+                q.push(format!("status={}", percent_encoded(s)));
+            }
+            if let Some(k) = &filter.kind {
+                q.push(format!("kind={}", percent_encoded(k)));
+            }
+            if let Some(a) = filter.asset_id {
+                q.push(format!("asset={a}"));
+            }
+            if let Some(i) = filter.image_id {
+                q.push(format!("image={i}"));
+            }
+            format!("</v1/tasks?{}>; rel=\"next\"", q.join("&"))
+        });
+    let list = Json(TaskList::new(
         rows.into_iter().map(Into::into).collect(),
         total,
         page,
-    )))
+    ));
+    Ok(match next {
+        Some(link) => ([(header::LINK, link)], list).into_response(),
+        None => list.into_response(),
+    })
 }
 
+/// Get a task
+///
+/// Its kind, status, attempts, timings and last error.
 #[utoipa::path(get, path = "/v1/tasks/{task_id}", tag = "tasks",
     params(("task_id" = i64, Path, description = "Task id")),
     responses((status = 200, body = Task)),
@@ -146,6 +210,9 @@ pub async fn get_task(
     Ok(Json(task.into()))
 }
 
+/// Cancel a task
+///
+/// An enqueued task is canceled at once, a running one at its next heartbeat; a finished one answers 409.
 #[utoipa::path(post, path = "/v1/tasks/{task_id}/cancel", tag = "tasks",
     params(("task_id" = i64, Path, description = "Task id")),
     responses(

@@ -26,8 +26,29 @@ pub struct Config {
     pub limits: Limits,
     pub queue: QueueConfig,
     pub rate_limit: RateLimit,
+    pub cors: CorsConfig,
     pub matching: MatchingConfig,
     pub detection: DetectionConfig,
+}
+
+/// Cross-origin requests from browser frontends served elsewhere.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct CorsConfig {
+    /// Origins whose pages may call the API (`https://inspect.example.org`, scheme, host and
+    /// port as the browser sends them), or `*` for any. None by default: no CORS headers.
+    pub allowed_origins: Vec<String>,
+    /// How long a browser may keep a preflight's answer.
+    pub max_age_secs: u64,
+}
+
+impl Default for CorsConfig {
+    fn default() -> Self {
+        Self {
+            allowed_origins: Vec::new(),
+            max_age_secs: 600,
+        }
+    }
 }
 
 /// Running the detection models (task `detect`, surveys with `detection: model`).
@@ -114,6 +135,8 @@ pub struct Limits {
     pub render_timeout_secs: u64,
     /// The cache of drawn pictures is kept under this size, bytes.
     pub render_cache_bytes: u64,
+    /// A POST's `Idempotency-Key` and its answer are kept this long.
+    pub idempotency_hours: u64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -156,6 +179,7 @@ impl Default for Config {
             limits: Limits::default(),
             queue: QueueConfig::default(),
             rate_limit: RateLimit::default(),
+            cors: CorsConfig::default(),
             matching: MatchingConfig::default(),
             detection: DetectionConfig::default(),
         }
@@ -186,6 +210,7 @@ impl Default for Limits {
             max_render_width: 4096,
             render_timeout_secs: 20,
             render_cache_bytes: 512 << 20,
+            idempotency_hours: 24,
         }
     }
 }

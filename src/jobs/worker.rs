@@ -210,7 +210,8 @@ async fn record_failure(
     tx.commit().await
 }
 
-/// Requeues tasks whose lease ran out and sweeps orphaned blobs, until shutdown.
+/// Requeues tasks whose lease ran out, sweeps orphaned blobs and forgets expired idempotency
+/// keys, until shutdown.
 async fn maintenance_loop(app: App, stop: CancellationToken) {
     let cfg = &app.config.queue;
     let mut reap = tokio::time::interval(Duration::from_secs((cfg.lease_secs / 2).max(1)));
@@ -227,6 +228,10 @@ async fn maintenance_loop(app: App, stop: CancellationToken) {
             _ = sweep.tick() => {
                 if let Err(e) = sweep_orphans(&app, grace).await {
                     tracing::warn!(error = %e, "orphan sweep failed");
+                }
+                let kept = i64::try_from(app.config.limits.idempotency_hours.saturating_mul(3_600_000)).unwrap_or(i64::MAX);
+                if let Err(e) = crate::store::idempotency::sweep(&app.db, crate::store::now_ms().saturating_sub(kept)).await {
+                    tracing::warn!(error = %e, "forgetting old idempotency keys failed");
                 }
             }
         }

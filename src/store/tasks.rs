@@ -252,6 +252,8 @@ pub struct TaskFilter {
     pub kind: Option<String>,
     pub asset_id: Option<i64>,
     pub image_id: Option<i64>,
+    /// Only tasks older than this one (lower ids): the page after it, newest first.
+    pub before_id: Option<i64>,
 }
 
 pub async fn list(
@@ -273,7 +275,7 @@ pub async fn list(
         .fetch_one(&pool.pool)
         .await?;
     let rows = sqlx::query_as(&format!(
-        "SELECT * FROM tasks {WHERE} ORDER BY id DESC LIMIT ?6 OFFSET ?7"
+        "SELECT * FROM tasks {WHERE} AND (?8 IS NULL OR id < ?8) ORDER BY id DESC LIMIT ?6 OFFSET ?7"
     ))
     .bind(&filter.status)
     .bind(&filter.kind)
@@ -282,6 +284,7 @@ pub async fn list(
     .bind(&scope)
     .bind(page.limit)
     .bind(page.offset)
+    .bind(filter.before_id)
     .fetch_all(&pool.pool)
     .await?;
     Ok((rows, total))

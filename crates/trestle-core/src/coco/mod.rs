@@ -30,10 +30,19 @@ mod tuple_schemas {
         } else {
             Type::Array.into()
         };
+        // `items` says what every member is (client generators read it; `false`, JSON
+        // Schema's "nothing after the prefix", they refuse), the lengths say how many.
+        let common = if items.iter().all(|i| i == &items[0]) {
+            items[0].clone()
+        } else {
+            of(Type::Number)
+        };
         ArrayBuilder::new()
             .schema_type(ty)
             .prefix_items(items)
-            .items(ArrayItems::False)
+            .items(ArrayItems::RefOrSchema(Box::new(
+                utoipa::openapi::Schema::Object(common).into(),
+            )))
             .min_items(Some(n))
             .max_items(Some(n))
             .build()
@@ -79,6 +88,12 @@ mod tuple_schemas {
 
 /// COCO with defect ids: the truth format and the asset export (ARCHITECTURE.md).
 #[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq, ToSchema)]
+#[schema(example = json!({
+    "images": [{"id": 1, "file_name": "DJI_0001.JPG", "width": 4000, "height": 3000}],
+    "categories": [{"id": 1, "name": "crack"}],
+    "annotations": [{"id": 1, "image_id": 1, "category_id": 1,
+        "segmentation": [[1200.0, 800.0, 1710.0, 960.0, 1712.0, 972.0, 1201.0, 812.0]], "iscrowd": 0}]
+}))]
 pub struct CocoFile {
     pub images: Vec<CocoImage>,
     #[serde(default)]
