@@ -7,6 +7,7 @@ pub mod chains;
 pub mod detections;
 pub mod dto;
 pub mod etag;
+pub mod events;
 pub mod extract;
 pub mod files;
 pub mod idempotency;
@@ -113,6 +114,7 @@ pub fn api_router() -> (Router<AppState>, OpenApiDoc) {
         .routes(routes!(pictures::chain_view))
         .routes(routes!(pictures::chain_thumbnail))
         .routes(routes!(pictures::overlap_view))
+        .routes(routes!(events::stream_events))
         .routes(routes!(tasks::list_tasks))
         .routes(routes!(tasks::get_task))
         .routes(routes!(tasks::cancel_task))

@@ -29,6 +29,7 @@ use trestle_core::TaskKind;
         (name = "chains", description = "One physical defect each, with every photo it appears in; matched pairs; the COCO export"),
         (name = "pictures", description = "Overlays and views to look at: detections drawn on a photo, a chain across its photos, a matched pair"),
         (name = "tasks", description = "Queued work"),
+        (name = "events", description = "What changes, as it happens: a Server-Sent Events stream"),
         (name = "keys", description = "API keys"),
         (name = "ops", description = "Health, readiness and metrics"),
     ),

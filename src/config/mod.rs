@@ -27,8 +27,28 @@ pub struct Config {
     pub queue: QueueConfig,
     pub rate_limit: RateLimit,
     pub cors: CorsConfig,
+    pub events: EventsConfig,
     pub matching: MatchingConfig,
     pub detection: DetectionConfig,
+}
+
+/// The event log behind `GET /v1/events`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct EventsConfig {
+    /// Events are kept this long: a client may resume a stream that broke off within it.
+    pub keep_hours: u64,
+    /// An open stream looks for new events this often.
+    pub poll_ms: u64,
+}
+
+impl Default for EventsConfig {
+    fn default() -> Self {
+        Self {
+            keep_hours: 72,
+            poll_ms: 250,
+        }
+    }
 }
 
 /// Cross-origin requests from browser frontends served elsewhere.
@@ -180,6 +200,7 @@ impl Default for Config {
             queue: QueueConfig::default(),
             rate_limit: RateLimit::default(),
             cors: CorsConfig::default(),
+            events: EventsConfig::default(),
             matching: MatchingConfig::default(),
             detection: DetectionConfig::default(),
         }

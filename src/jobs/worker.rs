@@ -211,7 +211,7 @@ async fn record_failure(
 }
 
 /// Requeues tasks whose lease ran out, sweeps orphaned blobs and forgets expired idempotency
-/// keys, until shutdown.
+/// keys and events, until shutdown.
 async fn maintenance_loop(app: App, stop: CancellationToken) {
     let cfg = &app.config.queue;
     let mut reap = tokio::time::interval(Duration::from_secs((cfg.lease_secs / 2).max(1)));
@@ -232,6 +232,10 @@ async fn maintenance_loop(app: App, stop: CancellationToken) {
                 let kept = i64::try_from(app.config.limits.idempotency_hours.saturating_mul(3_600_000)).unwrap_or(i64::MAX);
                 if let Err(e) = crate::store::idempotency::sweep(&app.db, crate::store::now_ms().saturating_sub(kept)).await {
                     tracing::warn!(error = %e, "forgetting old idempotency keys failed");
+                }
+                let kept = i64::try_from(app.config.events.keep_hours.saturating_mul(3_600_000)).unwrap_or(i64::MAX);
+                if let Err(e) = crate::store::events::sweep(&app.db, crate::store::now_ms().saturating_sub(kept)).await {
+                    tracing::warn!(error = %e, "forgetting old events failed");
                 }
             }
         }

@@ -7,6 +7,7 @@ pub mod assets;
 pub mod blobs;
 pub mod chains;
 pub mod detections;
+pub mod events;
 pub mod idempotency;
 pub mod images;
 pub mod keys;

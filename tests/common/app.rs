@@ -22,6 +22,7 @@ pub struct TestApp {
     pub service: Service,
 }
 
+#[derive(Debug)]
 pub struct Reply {
     pub status: StatusCode,
     pub headers: axum::http::HeaderMap,
@@ -98,6 +99,12 @@ impl TestApp {
             headers,
             body,
         }
+    }
+
+    /// The answer's status and headers, its body left unread (an event stream never ends).
+    pub async fn head_of(&self, request: Request<Body>) -> (StatusCode, axum::http::HeaderMap) {
+        let response = self.router.clone().oneshot(request).await.unwrap();
+        (response.status(), response.headers().clone())
     }
 
     pub async fn call(

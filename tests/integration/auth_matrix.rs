@@ -22,6 +22,10 @@ struct Fixture {
 }
 
 fn concrete(path: &str, f: &Fixture) -> String {
+    // The event stream is asked for the fixture's asset, so that another asset's key is refused.
+    if path == "/v1/events" {
+        return format!("/v1/events?asset={}", f.asset);
+    }
     path.replace("{asset_id}", &f.asset.to_string())
         .replace("{survey_id}", &f.survey.to_string())
         .replace("{image_id}", &f.image.to_string())
@@ -226,7 +230,8 @@ async fn every_route_enforces_its_key_scope_and_asset() {
             "{chain_id}",
         ]
         .iter()
-        .any(|p| template.contains(p));
+        .any(|p| template.contains(p))
+            || template == "/v1/events";
         if owned {
             assert_eq!(
                 r.status,
@@ -262,15 +267,16 @@ async fn every_route_enforces_its_key_scope_and_asset() {
         .iter()
         .filter(|(m, t, _)| *m == Method::GET && t.starts_with("/v1/"))
     {
-        let r = app
-            .send(request(
+        // The answer's head only: the event stream's body does not end.
+        let (status, _) = app
+            .head_of(request(
                 method,
                 template,
                 &concrete(template, &f),
                 Some(&app.admin),
             ))
             .await;
-        assert!(r.status.is_success(), "{method} {template}: {}", r.status);
+        assert!(status.is_success(), "{method} {template}: {status}");
     }
     // Nothing was created by a refused request.
     assert_eq!(app.get("/v1/assets").await.json()["total"], 2);

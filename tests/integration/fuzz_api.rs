@@ -43,6 +43,9 @@ fn schemathesis_finds_no_5xx_and_no_response_off_the_spec() {
         .arg("run")
         .arg(format!("{}/openapi.json", server.base))
         .args(["--checks", "all"])
+        // The event stream does not end, so every request to it would run into the timeout;
+        // its refusals are tested in integrators.rs.
+        .args(["--exclude-path", "/v1/events"])
         .args(["--max-examples", &examples.to_string()])
         .args(["--seed", "1"])
         .args(["--report", "junit", "--report-junit-path"])

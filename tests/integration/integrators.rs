@@ -465,3 +465,218 @@ async fn tasks_are_paged_by_cursor_without_repeats_while_the_list_grows() {
         "invalid_parameter"
     );
 }
+
+/// Reads Server-Sent Events off a response body as they come.
+struct EventStream {
+    body: axum::body::BodyDataStream,
+    buffer: String,
+}
+
+#[derive(Debug, Clone)]
+struct Sse {
+    id: i64,
+    event: String,
+    data: Value,
+}
+
+impl EventStream {
+    async fn open(
+        app: &TestApp,
+        key: &str,
+        uri: &str,
+        last_id: Option<&str>,
+    ) -> Result<Self, Reply> {
+        let mut builder = Request::builder()
+            .uri(uri)
+            .header(header::AUTHORIZATION, format!("Bearer {key}"));
+        if let Some(id) = last_id {
+            builder = builder.header("last-event-id", id);
+        }
+        let request = builder.body(Body::empty()).unwrap();
+        let response = tower::ServiceExt::oneshot(app.router.clone(), request)
+            .await
+            .unwrap();
+        if response.status() != StatusCode::OK {
+            let status = response.status();
+            let headers = response.headers().clone();
+            let body = http_body_util::BodyExt::collect(response.into_body())
+                .await
+                .unwrap()
+                .to_bytes()
+                .to_vec();
+            return Err(Reply {
+                status,
+                headers,
+                body,
+            });
+        }
+        assert_eq!(
+            response.headers()[header::CONTENT_TYPE],
+            "text/event-stream"
+        );
+        Ok(Self {
+            body: response.into_body().into_data_stream(),
+            buffer: String::new(),
+        })
+    }
+
+    /// The next event, or None if none comes within `wait`.
+    async fn next(&mut self, wait: std::time::Duration) -> Option<Sse> {
+        let until = tokio::time::Instant::now() + wait;
+        loop {
+            if let Some(end) = self.buffer.find("\n\n") {
+                let frame: String = self.buffer.drain(..end + 2).collect();
+                let (mut id, mut event, mut data) = (None, None, None);
+                for line in frame.lines() {
+                    if let Some(v) = line.strip_prefix("id:") {
+                        id = v.trim().parse().ok();
+                    } else if let Some(v) = line.strip_prefix("event:") {
+                        event = Some(v.trim().to_string());
+                    } else if let Some(v) = line.strip_prefix("data:") {
+                        data = serde_json::from_str(v.trim()).ok();
+                    }
+                }
+                match (id, event, data) {
+                    (Some(id), Some(event), Some(data)) => return Some(Sse { id, event, data }),
+                    _ => continue, // a keep-alive comment
+                }
+            }
+            let chunk =
+                tokio::time::timeout_at(until, futures_util::StreamExt::next(&mut self.body))
+                    .await
+                    .ok()??
+                    .ok()?;
+            self.buffer.push_str(&String::from_utf8_lossy(&chunk));
+        }
+    }
+}
+
+#[tokio::test]
+async fn changes_stream_as_server_sent_events_and_a_broken_stream_resumes() {
+    let app = TestApp::start().await;
+    let (asset, survey) = app.asset_with_survey("Bridge 17").await;
+    let admin = app.admin.clone();
+    let uri = format!("/v1/events?asset={asset}&after=0");
+    let mut stream = EventStream::open(&app, &admin, &uri, None).await.unwrap();
+    assert!(app
+        .upload(survey, &[("a.jpg", &jpeg(64, 48, 1))])
+        .await
+        .status
+        .is_success());
+    let mut seen = Vec::new();
+    let quiet = loop {
+        let e = stream
+            .next(std::time::Duration::from_secs(240))
+            .await
+            .unwrap_or_else(|| panic!("no quiet event; saw {seen:?}"));
+        seen.push(e.clone());
+        if e.event == "asset" && e.data["change"] == "quiet" {
+            break e;
+        }
+    };
+    // When the stream says the asset is quiet, it is.
+    let progress = app
+        .get(&format!("/v1/assets/{asset}/progress"))
+        .await
+        .json();
+    assert_eq!(progress["tasks_pending"], 0, "{progress}");
+    assert_eq!(progress["chains_up_to_date"], true);
+    assert_eq!(quiet.data["asset_id"], asset);
+    assert!(seen.windows(2).all(|w| w[0].id < w[1].id), "ids grow");
+    assert!(
+        seen.iter().all(|e| e.data["asset_id"] == asset),
+        "only this asset's"
+    );
+    assert_eq!(
+        (seen[0].event.as_str(), &seen[0].data["change"]),
+        ("asset", &json!("created"))
+    );
+    assert_eq!(
+        (seen[1].event.as_str(), &seen[1].data["change"]),
+        ("survey", &json!("created"))
+    );
+    // The photo's ingest task, from enqueued to succeeded, in order.
+    let ingest: Vec<&str> = seen
+        .iter()
+        .filter(|e| e.event == "task" && e.data["kind"] == "ingest")
+        .map(|e| e.data["status"].as_str().unwrap())
+        .collect();
+    assert_eq!(ingest, ["enqueued", "processing", "succeeded"], "{seen:?}");
+    assert!(seen
+        .iter()
+        .any(|e| e.data["kind"] == "chains" && e.data["status"] == "succeeded"));
+
+    // A stream that broke off resumes after the last event it got, with nothing lost.
+    let mut resumed = EventStream::open(
+        &app,
+        &admin,
+        &format!("/v1/events?asset={asset}"),
+        Some(&seen[2].id.to_string()),
+    )
+    .await
+    .unwrap();
+    let next = resumed
+        .next(std::time::Duration::from_secs(10))
+        .await
+        .expect("the events after it");
+    assert_eq!(next.id, seen[3].id);
+    assert_eq!(next.data, seen[3].data);
+    // Without a cursor a stream starts with the next change.
+    let mut fresh = EventStream::open(&app, &admin, "/v1/events", None)
+        .await
+        .unwrap();
+    assert!(fresh
+        .next(std::time::Duration::from_millis(800))
+        .await
+        .is_none());
+    app.post("/v1/assets", json!({"name": "Bridge 18"})).await;
+    let created = fresh
+        .next(std::time::Duration::from_secs(10))
+        .await
+        .expect("the new asset");
+    assert_eq!(
+        (created.event.as_str(), &created.data["change"]),
+        ("asset", &json!("created"))
+    );
+}
+
+#[tokio::test]
+async fn a_restricted_key_hears_only_its_assets_and_a_bad_cursor_is_refused() {
+    let app = TestApp::start().await;
+    let (mine, _) = app.asset_with_survey("Bridge 17").await;
+    let (theirs, _) = app.asset_with_survey("Bridge 18").await;
+    let tablet = app.key_with(&["assets.read"], Some(vec![mine])).await;
+    let mut stream = EventStream::open(&app, &tablet, "/v1/events?after=0", None)
+        .await
+        .unwrap();
+    let mut heard = Vec::new();
+    while let Some(e) = stream.next(std::time::Duration::from_millis(800)).await {
+        heard.push(e);
+    }
+    assert!(!heard.is_empty());
+    assert!(
+        heard.iter().all(|e| e.data["asset_id"] == mine),
+        "{heard:?}"
+    );
+    let refused = EventStream::open(&app, &tablet, &format!("/v1/events?asset={theirs}"), None)
+        .await
+        .err()
+        .expect("another asset");
+    assert_eq!(refused.status, StatusCode::NOT_FOUND);
+    for bad in ["abc", "-1"] {
+        let r = EventStream::open(&app, &app.admin, "/v1/events", Some(bad))
+            .await
+            .err()
+            .expect(bad);
+        assert_eq!(
+            (r.status, r.code().as_str()),
+            (StatusCode::BAD_REQUEST, "invalid_parameter"),
+            "{bad}"
+        );
+    }
+    let r = EventStream::open(&app, &app.admin, "/v1/events?after=-5", None)
+        .await
+        .err()
+        .expect("negative");
+    assert_eq!(r.status, StatusCode::BAD_REQUEST);
+}
