@@ -66,6 +66,11 @@ error_table! {
     OverlapNotFound     => NOT_FOUND,              NotFound,       "overlap_not_found";
     InvalidMask         => UNPROCESSABLE_ENTITY,   InvalidRequest, "invalid_mask";
     PreconditionFailed  => PRECONDITION_FAILED,    InvalidRequest, "precondition_failed";
+    TusVersionUnsupported => PRECONDITION_FAILED,  InvalidRequest, "tus_version_unsupported";
+    UploadNotFound      => NOT_FOUND,              NotFound,       "upload_not_found";
+    UploadOffsetMismatch=> CONFLICT,               InvalidRequest, "upload_offset_mismatch";
+    ChecksumMismatch    => BAD_REQUEST,            InvalidRequest, "checksum_mismatch";
+    UnsupportedChecksum => BAD_REQUEST,            InvalidRequest, "unsupported_checksum_algorithm";
     PayloadTooLarge     => PAYLOAD_TOO_LARGE,      Limit,          "payload_too_large";
     TooManyFiles        => PAYLOAD_TOO_LARGE,      Limit,          "too_many_files";
     UnsupportedMediaType=> UNSUPPORTED_MEDIA_TYPE, InvalidRequest, "unsupported_media_type";

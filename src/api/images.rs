@@ -192,7 +192,7 @@ pub(super) fn io_error(e: std::io::Error) -> ApiError {
     StoreError::from(e).into()
 }
 
-fn intake_error(e: IntakeError, limits: &crate::config::Limits) -> ApiError {
+pub(super) fn intake_error(e: IntakeError, limits: &crate::config::Limits) -> ApiError {
     match e {
         IntakeError::Rejected {
             index,

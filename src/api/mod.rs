@@ -21,6 +21,7 @@ pub mod request_id;
 pub mod surveys;
 pub mod tasks;
 pub mod ui;
+pub mod uploads;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};
@@ -128,7 +129,22 @@ pub fn api_router() -> (Router<AppState>, OpenApiDoc) {
     // The routes join the document after ApiDoc's modifiers ran: finish it now.
     let (router, mut doc) = parts;
     openapi::finish(&mut doc);
-    (router, doc)
+    // The tus protocol's routes: a protocol of headers for tus clients, told in docs/api.md
+    // and left out of the document (schemathesis would call its methods undeclared).
+    let tus = Router::new()
+        .route(
+            "/v1/surveys/{survey_id}/uploads",
+            axum::routing::post(uploads::create).options(uploads::options),
+        )
+        .route(
+            "/v1/uploads/{upload_id}",
+            axum::routing::get(uploads::get_upload)
+                .patch(uploads::patch)
+                .head(uploads::head)
+                .delete(uploads::terminate)
+                .options(uploads::options),
+        );
+    (router.merge(tus), doc)
 }
 
 pub fn openapi() -> OpenApiDoc {
@@ -158,21 +174,38 @@ pub fn router(state: AppState) -> Router {
 }
 
 /// Headers a browser page on an allowed origin may send, and read from the answers.
-const CORS_REQUEST_HEADERS: [&str; 6] = [
+const CORS_REQUEST_HEADERS: [&str; 14] = [
     "authorization",
     "content-type",
     "if-none-match",
+    "if-match",
     idempotency::HEADER,
     request_id::HEADER,
     "last-event-id",
+    "tus-resumable",
+    "upload-length",
+    "upload-offset",
+    "upload-metadata",
+    "upload-checksum",
+    "upload-defer-length",
+    "x-http-method-override",
 ];
-const CORS_EXPOSED_HEADERS: [&str; 6] = [
+const CORS_EXPOSED_HEADERS: [&str; 15] = [
     "etag",
     "retry-after",
     "content-disposition",
     request_id::HEADER,
     idempotency::REPLAYED,
     "link",
+    "location",
+    "tus-resumable",
+    "tus-version",
+    "tus-extension",
+    "tus-checksum-algorithm",
+    "upload-offset",
+    "upload-length",
+    "upload-expires",
+    uploads::IMAGE_ID,
 ];
 
 /// CORS for the configured origins (`cors.allowed_origins`); none configured, none at all. An
@@ -207,6 +240,7 @@ pub fn cors_layer(
             .allow_origin(origin)
             .allow_methods([
                 Method::GET,
+                Method::HEAD,
                 Method::POST,
                 Method::PUT,
                 Method::PATCH,
@@ -218,8 +252,11 @@ pub fn cors_layer(
     ))
 }
 
+/// A photo's bytes: a multipart upload, or a resumable upload's next bytes (tus `PATCH`).
 fn is_upload(request: &Request) -> bool {
-    request.method() == Method::POST && request.uri().path().ends_with("/images")
+    let path = request.uri().path();
+    (request.method() == Method::POST && path.ends_with("/images"))
+        || (request.method() == Method::PATCH && path.starts_with("/v1/uploads/"))
 }
 
 /// A detection import: a COCO file for a survey, or one photo's detections.

@@ -157,6 +157,8 @@ pub struct Limits {
     pub render_cache_bytes: u64,
     /// A POST's `Idempotency-Key` and its answer are kept this long.
     pub idempotency_hours: u64,
+    /// A resumable (tus) upload not completed within this is dropped with its bytes.
+    pub upload_expiry_hours: u64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -232,6 +234,7 @@ impl Default for Limits {
             render_timeout_secs: 20,
             render_cache_bytes: 512 << 20,
             idempotency_hours: 24,
+            upload_expiry_hours: 24,
         }
     }
 }

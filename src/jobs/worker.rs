@@ -233,6 +233,9 @@ async fn maintenance_loop(app: App, stop: CancellationToken) {
                 if let Err(e) = crate::store::idempotency::sweep(&app.db, crate::store::now_ms().saturating_sub(kept)).await {
                     tracing::warn!(error = %e, "forgetting old idempotency keys failed");
                 }
+                if let Err(e) = sweep_uploads(&app).await {
+                    tracing::warn!(error = %e, "dropping expired uploads failed");
+                }
                 let kept = i64::try_from(app.config.events.keep_hours.saturating_mul(3_600_000)).unwrap_or(i64::MAX);
                 if let Err(e) = crate::store::events::sweep(&app.db, crate::store::now_ms().saturating_sub(kept)).await {
                     tracing::warn!(error = %e, "forgetting old events failed");
@@ -240,6 +243,21 @@ async fn maintenance_loop(app: App, stop: CancellationToken) {
             }
         }
     }
+}
+
+/// Drops the resumable uploads that expired, with their bytes, and the bytes of uploads no
+/// longer known (a deleted survey's).
+async fn sweep_uploads(app: &App) -> Result<(), crate::store::StoreError> {
+    use crate::store::uploads;
+    for id in uploads::expire(&app.db, crate::store::now_ms()).await? {
+        app.blobs
+            .remove(crate::store::blobs::Blob::Upload(&id))
+            .await?;
+    }
+    app.blobs
+        .sweep_uploads(&uploads::all_ids(&app.db).await?)
+        .await?;
+    Ok(())
 }
 
 pub async fn sweep_orphans(

@@ -14,6 +14,7 @@ pub mod keys;
 pub mod matches;
 pub mod surveys;
 pub mod tasks;
+pub mod uploads;
 
 use std::path::Path;
 use std::str::FromStr;

@@ -22,5 +22,6 @@ mod integrators;
 mod matching;
 mod openapi_drift;
 mod pictures;
+mod resumable;
 mod retrieval;
 mod viewer;

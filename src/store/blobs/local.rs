@@ -1,6 +1,7 @@
 //! The local folder under the data directory: `blobs/sha256/ab/cd/<hash>` for photos,
 //! `thumbnails/ab/<hash>.jpg`, `features/<image id>.feat`, `renders/ab/<key>.<ext>`, and
-//! `blobs/tmp` for spools and atomic writes. Spools are fsynced, then renamed into place.
+//! `blobs/tmp` for spools and atomic writes, `uploads/<id>` for resumable uploads in progress.
+//! Spools are fsynced, then renamed into place.
 
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
@@ -12,7 +13,10 @@ use futures_util::StreamExt;
 use tokio::io::AsyncWriteExt;
 use tokio::sync::{OwnedRwLockReadGuard, OwnedRwLockWriteGuard, RwLock};
 
-use super::{Blob, BlobStore, LocalFile, Reading, SweepReport, TempBlob, WrittenBlob};
+use super::{
+    written_from, Blob, BlobStore, LocalFile, Reading, SweepReport, TempBlob, UploadFile,
+    WrittenBlob,
+};
 
 #[derive(Clone)]
 pub struct LocalFolder {
@@ -21,6 +25,7 @@ pub struct LocalFolder {
     thumbnails: PathBuf,
     features: PathBuf,
     renders: PathBuf,
+    uploads: PathBuf,
     gc: Arc<RwLock<()>>,
 }
 
@@ -32,6 +37,7 @@ impl LocalFolder {
             thumbnails: data_dir.join("thumbnails"),
             features: data_dir.join("features"),
             renders: data_dir.join("renders"),
+            uploads: data_dir.join("uploads"),
             gc: Arc::new(RwLock::new(())),
         };
         for dir in [
@@ -40,6 +46,7 @@ impl LocalFolder {
             &store.thumbnails,
             &store.features,
             &store.renders,
+            &store.uploads,
         ] {
             tokio::fs::create_dir_all(dir).await?;
         }
@@ -63,6 +70,7 @@ impl LocalFolder {
                 .renders
                 .join(&key[..2])
                 .join(format!("{key}.{extension}")),
+            Blob::Upload(id) => self.uploads.join(id),
         }
     }
 
@@ -192,6 +200,52 @@ impl BlobStore for LocalFolder {
         })
         .await
         .map_err(std::io::Error::other)?
+    }
+
+    async fn extend_upload(&self, id: &str, offset: u64) -> std::io::Result<UploadFile> {
+        let path = self.place(Blob::Upload(id));
+        let file = tokio::fs::OpenOptions::new()
+            .create(offset == 0)
+            .append(true)
+            .open(&path)
+            .await?;
+        let len = file.metadata().await?.len();
+        if len != offset {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::InvalidInput,
+                format!("the upload holds {len} bytes, not {offset}"),
+            ));
+        }
+        Ok(UploadFile { file, len })
+    }
+
+    async fn upload_len(&self, id: &str) -> std::io::Result<Option<u64>> {
+        match tokio::fs::metadata(self.place(Blob::Upload(id))).await {
+            Ok(m) => Ok(Some(m.len())),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(e),
+        }
+    }
+
+    async fn complete_upload(&self, id: &str) -> std::io::Result<WrittenBlob> {
+        let spool = self.tmp.join(format!("{}.part", uuid::Uuid::new_v4()));
+        tokio::fs::rename(self.place(Blob::Upload(id)), &spool).await?;
+        written_from(spool).await
+    }
+
+    async fn sweep_uploads(&self, existing: &HashSet<String>) -> std::io::Result<usize> {
+        let mut removed = 0;
+        for path in walk_files(&self.uploads)? {
+            let id = path
+                .file_name()
+                .and_then(|s| s.to_str())
+                .unwrap_or_default();
+            if !existing.contains(id) {
+                tokio::fs::remove_file(&path).await?;
+                removed += 1;
+            }
+        }
+        Ok(removed)
     }
 
     /// Removes the features of photos that no longer exist.

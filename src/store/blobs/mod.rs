@@ -34,6 +34,8 @@ pub enum Blob<'a> {
     Features(i64),
     /// A drawn picture in the picture cache, named by the hash of everything drawn in it.
     Picture { key: &'a str, extension: &'a str },
+    /// A resumable (tus) upload's bytes so far, by the upload's id (32 hex digits).
+    Upload(&'a str),
 }
 
 /// A stored blob's bytes, as a stream of chunks.
@@ -114,6 +116,76 @@ pub trait BlobStore: Send + Sync + 'static {
     async fn trim_pictures(&self, max_bytes: u64) -> std::io::Result<usize>;
     /// Bytes free where uploads are spooled.
     fn spool_free_bytes(&self) -> std::io::Result<u64>;
+
+    /// A resumable upload, opened to add bytes at `offset`, which must be how many it holds
+    /// (`InvalidInput` otherwise); created at offset 0.
+    async fn extend_upload(&self, id: &str, offset: u64) -> std::io::Result<UploadFile>;
+    /// How many bytes a resumable upload holds; None when it has none stored.
+    async fn upload_len(&self, id: &str) -> std::io::Result<Option<u64>>;
+    /// A complete resumable upload moved out as a spool and hashed: what the upload checks
+    /// take, as they take a multipart upload's file.
+    async fn complete_upload(&self, id: &str) -> std::io::Result<WrittenBlob>;
+    /// Removes the resumable uploads whose id is not in `existing`.
+    async fn sweep_uploads(&self, existing: &HashSet<String>) -> std::io::Result<usize>;
+}
+
+/// A resumable upload open for its next bytes. What was written stays, even if the request
+/// that writes it is cut off: the client resumes from there.
+pub struct UploadFile {
+    file: tokio::fs::File,
+    /// The bytes it holds now.
+    pub len: u64,
+}
+
+impl UploadFile {
+    pub async fn write(&mut self, chunk: &[u8]) -> std::io::Result<()> {
+        self.file.write_all(chunk).await?;
+        self.len += chunk.len() as u64;
+        Ok(())
+    }
+
+    /// Cuts it back to `len` bytes: a chunk refused after it was written (its checksum, its
+    /// length) leaves nothing behind.
+    pub async fn truncate(&mut self, len: u64) -> std::io::Result<()> {
+        self.file.flush().await?;
+        self.file.set_len(len).await?;
+        self.len = len;
+        Ok(())
+    }
+
+    /// Flushes and fsyncs what was written.
+    pub async fn sync(&mut self) -> std::io::Result<()> {
+        self.file.flush().await?;
+        self.file.sync_all().await
+    }
+}
+
+/// A spooled file hashed whole: `WrittenBlob` for bytes that arrived in pieces.
+async fn written_from(spool: PathBuf) -> std::io::Result<WrittenBlob> {
+    use tokio::io::AsyncReadExt;
+    let mut file = tokio::fs::File::open(&spool).await?;
+    let mut hasher = Sha256::new();
+    let mut head = Vec::with_capacity(HEAD_LEN);
+    let mut size = 0u64;
+    let mut buf = vec![0u8; 1 << 16];
+    loop {
+        let n = file.read(&mut buf).await?;
+        if n == 0 {
+            break;
+        }
+        if head.len() < HEAD_LEN {
+            let take = (HEAD_LEN - head.len()).min(n);
+            head.extend_from_slice(&buf[..take]);
+        }
+        hasher.update(&buf[..n]);
+        size += n as u64;
+    }
+    Ok(WrittenBlob {
+        spool,
+        sha256: hex::encode(hasher.finalize()),
+        size,
+        head,
+    })
 }
 
 /// An upload being spooled: a temp file and the running hash. Dropped unfinished (a request
