@@ -68,6 +68,7 @@ error_table! {
     PreconditionFailed  => PRECONDITION_FAILED,    InvalidRequest, "precondition_failed";
     TusVersionUnsupported => PRECONDITION_FAILED,  InvalidRequest, "tus_version_unsupported";
     UploadNotFound      => NOT_FOUND,              NotFound,       "upload_not_found";
+    WebhookNotFound     => NOT_FOUND,              NotFound,       "webhook_not_found";
     UploadOffsetMismatch=> CONFLICT,               InvalidRequest, "upload_offset_mismatch";
     ChecksumMismatch    => BAD_REQUEST,            InvalidRequest, "checksum_mismatch";
     UnsupportedChecksum => BAD_REQUEST,            InvalidRequest, "unsupported_checksum_algorithm";

@@ -22,6 +22,7 @@ pub mod surveys;
 pub mod tasks;
 pub mod ui;
 pub mod uploads;
+pub mod webhooks;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};
@@ -116,6 +117,9 @@ pub fn api_router() -> (Router<AppState>, OpenApiDoc) {
         .routes(routes!(pictures::chain_thumbnail))
         .routes(routes!(pictures::overlap_view))
         .routes(routes!(events::stream_events))
+        .routes(routes!(webhooks::create_webhook, webhooks::list_webhooks))
+        .routes(routes!(webhooks::delete_webhook))
+        .routes(routes!(webhooks::list_deliveries))
         .routes(routes!(tasks::list_tasks))
         .routes(routes!(tasks::get_task))
         .routes(routes!(tasks::cancel_task))

@@ -29,7 +29,7 @@ use trestle_core::TaskKind;
         (name = "chains", description = "One physical defect each, with every photo it appears in; matched pairs; the COCO export"),
         (name = "pictures", description = "Overlays and views to look at: detections drawn on a photo, a chain across its photos, a matched pair"),
         (name = "tasks", description = "Queued work"),
-        (name = "events", description = "What changes, as it happens: a Server-Sent Events stream"),
+        (name = "events", description = "What changes, as it happens: a Server-Sent Events stream, and webhooks"),
         (name = "keys", description = "API keys"),
         (name = "ops", description = "Health, readiness and metrics"),
     ),
@@ -152,7 +152,7 @@ fn idempotent(op: &mut utoipa::openapi::path::Operation) {
 }
 
 const TASK_STATUSES: [&str; 5] = ["enqueued", "processing", "succeeded", "failed", "canceled"];
-const TASK_KINDS: [TaskKind; 8] = [
+const TASK_KINDS: [TaskKind; 9] = [
     TaskKind::Ingest,
     TaskKind::Detect,
     TaskKind::Index,
@@ -161,6 +161,7 @@ const TASK_KINDS: [TaskKind; 8] = [
     TaskKind::Chains,
     TaskKind::CloseGraph,
     TaskKind::Purge,
+    TaskKind::Deliver,
 ];
 
 /// Everything `ApiDoc`'s modifiers cannot reach: the routes join the document after them.

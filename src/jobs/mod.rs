@@ -4,6 +4,7 @@
 
 pub mod chains;
 pub mod close_graph;
+pub mod deliver;
 pub mod detect;
 pub mod index;
 pub mod ingest;
@@ -223,5 +224,6 @@ pub fn handlers() -> Vec<Arc<dyn TaskHandler>> {
         Arc::new(chains::Chains),
         Arc::new(close_graph::CloseGraph),
         Arc::new(purge::Purge),
+        Arc::new(deliver::Deliver),
     ]
 }

@@ -69,6 +69,13 @@ pub fn start_workers(app: App, handlers: Vec<Arc<dyn TaskHandler>>) -> Workers {
         ));
     }
     set.spawn(maintenance_loop(app.clone(), stop_claiming.clone()));
+    // A process that runs tasks also queues the webhooks' deliveries.
+    if app.config.queue.workers > 0 {
+        set.spawn(super::deliver::fan_out_loop(
+            app.clone(),
+            stop_claiming.clone(),
+        ));
+    }
     Workers {
         stop_claiming,
         abort_running,

@@ -15,6 +15,7 @@ pub mod matches;
 pub mod surveys;
 pub mod tasks;
 pub mod uploads;
+pub mod webhooks;
 
 use std::path::Path;
 use std::str::FromStr;

@@ -19,6 +19,8 @@ struct Fixture {
     key: i64,
     /// A matched photo pair of the asset.
     pair: (i64, i64),
+    /// A webhook the admin key registered.
+    webhook: i64,
 }
 
 fn concrete(path: &str, f: &Fixture) -> String {
@@ -34,6 +36,7 @@ fn concrete(path: &str, f: &Fixture) -> String {
         .replace("{chain_id}", &f.chain.to_string())
         .replace("{image_a}", &f.pair.0.to_string())
         .replace("{image_b}", &f.pair.1.to_string())
+        .replace("{webhook_id}", &f.webhook.to_string())
 }
 
 fn request(method: &Method, template: &str, path: &str, key: Option<&str>) -> Request<Body> {
@@ -48,6 +51,7 @@ fn request(method: &Method, template: &str, path: &str, key: Option<&str>) -> Re
             Some(json!({"name": "s", "captured_on": "2026-01-01", "source": "uav"}))
         }
         ("POST", "/v1/keys") => Some(json!({"name": "k", "scopes": ["assets.read"]})),
+        ("POST", "/v1/webhooks") => Some(json!({"url": "http://127.0.0.1:9/matrix"})),
         ("POST", "/v1/surveys/{survey_id}/detections") => Some(json!({"images": []})),
         ("PUT", "/v1/images/{image_id}/detections") => Some(json!({"annotations": []})),
         _ => None,
@@ -124,7 +128,14 @@ async fn every_route_enforces_its_key_scope_and_asset() {
             .expect("a matched pair"),
         overlaps["items"][0]["image_b"].as_i64().unwrap(),
     );
+    let webhook = app
+        .post("/v1/webhooks", json!({"url": "http://127.0.0.1:9/hook"}))
+        .await
+        .json()["id"]
+        .as_i64()
+        .expect("a webhook");
     let f = Fixture {
+        webhook,
         chain,
         asset,
         survey,
@@ -228,6 +239,7 @@ async fn every_route_enforces_its_key_scope_and_asset() {
             "{task_id}",
             "{key_id}",
             "{chain_id}",
+            "{webhook_id}",
         ]
         .iter()
         .any(|p| template.contains(p))

@@ -25,3 +25,4 @@ mod pictures;
 mod resumable;
 mod retrieval;
 mod viewer;
+mod webhooks;

@@ -20,6 +20,8 @@ pub enum TaskKind {
     CloseGraph,
     /// Deletes what a deleted asset, survey or photo left behind.
     Purge,
+    /// Delivers one event to one webhook.
+    Deliver,
 }
 
 impl TaskKind {
@@ -34,16 +36,19 @@ impl TaskKind {
             TaskKind::Chains => "chains",
             TaskKind::CloseGraph => "close_graph",
             TaskKind::Purge => "purge",
+            TaskKind::Deliver => "deliver",
         }
     }
 
     /// Higher runs first: deletions free storage before anything else, a new upload is
-    /// checked before older photos are worked on, and a photo goes through detection and the
+    /// checked before older photos are worked on, webhooks hear of changes without waiting
+    /// behind the work, and a photo goes through detection and the
     /// index before matching, which comes before the pairs the closure asks for, the chains and
     /// the plan of what is still to match.
     pub fn priority(self) -> i64 {
         match self {
             TaskKind::Purge => 20,
+            TaskKind::Deliver => 9,
             TaskKind::Ingest => 10,
             TaskKind::Detect | TaskKind::Index => 8,
             TaskKind::Match => 5,
