@@ -144,6 +144,15 @@ pub async fn authenticate(db: &Db, secret: &str) -> Result<Caller, Refusal> {
     let key = stored::find_by_hash(db, &hash_key(secret))
         .await?
         .ok_or(Refusal::Unknown)?;
+    live(key)
+}
+
+/// The key of this id as a caller, if it is still live: what a webhook it registered hears.
+pub async fn live_by_id(db: &Db, key_id: i64) -> Result<Caller, Refusal> {
+    live(stored::get(db, key_id).await?.ok_or(Refusal::Unknown)?)
+}
+
+fn live(key: ApiKey) -> Result<Caller, Refusal> {
     if key.revoked_at.is_some() {
         return Err(Refusal::Revoked);
     }

@@ -48,14 +48,20 @@ impl<S: RequiredScope + Send + Sync> FromRequestParts<AppState> for Authorized<S
     }
 }
 
-async fn authenticate(parts: &Parts, state: &AppState) -> ApiResult<Caller> {
-    let header = parts.headers.get(AUTHORIZATION).ok_or_else(|| {
+/// A key a layer before the handler already authenticated (`api::idempotency`), so the
+/// extractor does not look it up again.
+#[derive(Clone)]
+pub struct Authenticated(pub Caller);
+
+/// The bearer token of a request's `Authorization` header.
+pub fn bearer(headers: &axum::http::HeaderMap) -> ApiResult<&str> {
+    let header = headers.get(AUTHORIZATION).ok_or_else(|| {
         ApiError::new(
             ErrorCode::MissingApiKey,
             "send an API key as `Authorization: Bearer <key>`",
         )
     })?;
-    let token = header
+    header
         .to_str()
         .ok()
         .and_then(|h| {
@@ -69,13 +75,19 @@ async fn authenticate(parts: &Parts, state: &AppState) -> ApiResult<Caller> {
                 ErrorCode::InvalidApiKey,
                 "the Authorization header is not `Bearer <key>`",
             )
-        })?;
-    let caller = keys::authenticate(&state.app.db, token)
-        .await
-        .map_err(|e| match e {
-            Refusal::Store(e) => e.into(),
-            refused => ApiError::new(ErrorCode::InvalidApiKey, refused.to_string()),
-        })?;
+        })
+}
+
+async fn authenticate(parts: &Parts, state: &AppState) -> ApiResult<Caller> {
+    let caller = match parts.extensions.get::<Authenticated>() {
+        Some(Authenticated(caller)) => caller.clone(),
+        None => keys::authenticate(&state.app.db, bearer(&parts.headers)?)
+            .await
+            .map_err(|e| match e {
+                Refusal::Store(e) => e.into(),
+                refused => ApiError::new(ErrorCode::InvalidApiKey, refused.to_string()),
+            })?,
+    };
     if let Err(wait) = state.limiter.check(caller.key_id) {
         return Err(
             ApiError::new(ErrorCode::RateLimited, "too many requests for this API key")

@@ -7,7 +7,7 @@
 
 use axum::body::Body;
 use axum::extract::{Request, State};
-use axum::http::header::{AUTHORIZATION, CONTENT_TYPE};
+use axum::http::header::CONTENT_TYPE;
 use axum::http::{HeaderValue, Method, StatusCode};
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
@@ -25,16 +25,6 @@ const MAX_LEN: usize = 255;
 
 fn acceptable(key: &str) -> bool {
     !key.is_empty() && key.len() <= MAX_LEN && key.bytes().all(|b| (0x21..=0x7e).contains(&b))
-}
-
-/// The bearer token, if the request has one.
-fn token(request: &Request) -> Option<&str> {
-    let h = request.headers().get(AUTHORIZATION)?.to_str().ok()?;
-    let t = h
-        .strip_prefix("Bearer ")
-        .or_else(|| h.strip_prefix("bearer "))?
-        .trim();
-    (!t.is_empty() && t.len() <= 256).then_some(t)
 }
 
 /// What identifies a request for its key: method, path and query, content type and body.
@@ -116,14 +106,18 @@ pub async fn layer(State(state): State<AppState>, request: Request, next: Next) 
     };
     // Only a live key's requests are kept; the handler answers any other.
     let db = state.app.db.clone();
-    let caller = match token(&request) {
-        Some(t) => crate::keys::authenticate(&db, t).await.ok(),
-        None => None,
+    let caller = match super::auth::bearer(request.headers()) {
+        Ok(t) => crate::keys::authenticate(&db, t).await.ok(),
+        Err(_) => None,
     };
     let Some(caller) = caller else {
         return next.run(request).await;
     };
-    let (parts, body) = request.into_parts();
+    let (mut parts, body) = request.into_parts();
+    // The handler's extractor takes the key from here instead of looking it up again.
+    parts
+        .extensions
+        .insert(super::auth::Authenticated(caller.clone()));
     let bytes = match axum::body::to_bytes(body, usize::MAX).await {
         Ok(bytes) => bytes,
         Err(e) => {
@@ -140,8 +134,7 @@ pub async fn layer(State(state): State<AppState>, request: Request, next: Next) 
     let hash = request_hash(&parts, &bytes);
     let limits = &state.app.config.limits;
     let now = now_ms();
-    let kept_ms =
-        i64::try_from(limits.idempotency_hours.saturating_mul(3_600_000)).unwrap_or(i64::MAX);
+    let kept_ms = crate::store::hours_ms(limits.idempotency_hours);
     let deadline_ms = i64::try_from((limits.request_timeout_secs + 60) * 1000).unwrap_or(i64::MAX);
     let claim = idempotency::claim(
         &db,

@@ -42,7 +42,6 @@ struct SecurityAndErrors;
 
 impl Modify for SecurityAndErrors {
     fn modify(&self, openapi: &mut OpenApiDoc) {
-        use utoipa::openapi::{ContentBuilder, RefOr, ResponseBuilder};
         let components = openapi.components.get_or_insert_with(Default::default);
         components.add_security_scheme(
             "api_key",
@@ -53,19 +52,6 @@ impl Modify for SecurityAndErrors {
                     .build(),
             ),
         );
-        let error = |description: &str| -> RefOr<utoipa::openapi::Response> {
-            RefOr::T(
-                ResponseBuilder::new()
-                    .description(description)
-                    .content(
-                        "application/json",
-                        ContentBuilder::new()
-                            .schema(Some(utoipa::openapi::Ref::from_schema_name("ErrorBody")))
-                            .build(),
-                    )
-                    .build(),
-            )
-        };
         let common = [
             ("400", "Bad request: malformed JSON, parameter or form"),
             ("401", "Missing, unknown, revoked or expired API key"),
@@ -88,16 +74,7 @@ impl Modify for SecurityAndErrors {
                     idempotent(op);
                 }
             }
-            for op in [
-                &mut item.get,
-                &mut item.post,
-                &mut item.put,
-                &mut item.patch,
-                &mut item.delete,
-            ]
-            .into_iter()
-            .flatten()
-            {
+            for op in operations_mut(item) {
                 if op.security.is_none() {
                     continue;
                 }
@@ -105,18 +82,48 @@ impl Modify for SecurityAndErrors {
                     op.responses
                         .responses
                         .entry(code.to_string())
-                        .or_insert_with(|| error(description));
+                        .or_insert_with(|| error_response(description));
                 }
             }
         }
     }
 }
 
+/// The operations of a path, whatever their method.
+fn operations_mut(
+    item: &mut utoipa::openapi::PathItem,
+) -> impl Iterator<Item = &mut utoipa::openapi::path::Operation> {
+    [
+        &mut item.get,
+        &mut item.post,
+        &mut item.put,
+        &mut item.patch,
+        &mut item.delete,
+    ]
+    .into_iter()
+    .flatten()
+}
+
+/// An error answer: the error table's body.
+fn error_response(description: &str) -> RefOr<utoipa::openapi::Response> {
+    RefOr::T(
+        utoipa::openapi::ResponseBuilder::new()
+            .description(description)
+            .content(
+                "application/json",
+                utoipa::openapi::ContentBuilder::new()
+                    .schema(Some(utoipa::openapi::Ref::from_schema_name("ErrorBody")))
+                    .build(),
+            )
+            .build(),
+    )
+}
+
 /// A POST that takes an `Idempotency-Key` (`api::idempotency`): the header and its 409s.
 fn idempotent(op: &mut utoipa::openapi::path::Operation) {
     use utoipa::openapi::path::{ParameterBuilder, ParameterIn};
     use utoipa::openapi::schema::{ObjectBuilder, Type};
-    use utoipa::openapi::{Required, ResponseBuilder};
+    use utoipa::openapi::Required;
     let header = ParameterBuilder::new()
         .name("Idempotency-Key")
         .parameter_in(ParameterIn::Header)
@@ -137,32 +144,9 @@ fn idempotent(op: &mut utoipa::openapi::path::Operation) {
         .responses
         .entry("409".to_string())
         .or_insert_with(|| {
-            utoipa::openapi::RefOr::T(
-                ResponseBuilder::new()
-                    .description("`idempotency_key_reused` (the key was sent with another request) or `idempotency_key_in_use` (its first request still runs; see Retry-After)")
-                    .content(
-                        "application/json",
-                        utoipa::openapi::ContentBuilder::new()
-                            .schema(Some(utoipa::openapi::Ref::from_schema_name("ErrorBody")))
-                            .build(),
-                    )
-                    .build(),
-            )
+            error_response("`idempotency_key_reused` (the key was sent with another request) or `idempotency_key_in_use` (its first request still runs; see Retry-After)")
         });
 }
-
-const TASK_STATUSES: [&str; 5] = ["enqueued", "processing", "succeeded", "failed", "canceled"];
-const TASK_KINDS: [TaskKind; 9] = [
-    TaskKind::Ingest,
-    TaskKind::Detect,
-    TaskKind::Index,
-    TaskKind::Match,
-    TaskKind::MatchPairs,
-    TaskKind::Chains,
-    TaskKind::CloseGraph,
-    TaskKind::Purge,
-    TaskKind::Deliver,
-];
 
 /// Everything `ApiDoc`'s modifiers cannot reach: the routes join the document after them.
 pub fn finish(doc: &mut OpenApiDoc) {
@@ -170,12 +154,12 @@ pub fn finish(doc: &mut OpenApiDoc) {
     binary_bodies(doc);
     response_headers(doc);
     let codes: Vec<&str> = ErrorCode::ALL.iter().map(|c| c.as_str()).collect();
-    let kinds: Vec<&str> = TASK_KINDS.iter().map(|k| k.as_str()).collect();
+    let kinds: Vec<&str> = TaskKind::ALL.iter().map(|k| k.as_str()).collect();
     for (schema, property, values) in [
         ("ErrorDetail", "code", &codes[..]),
-        ("Task", "status", &TASK_STATUSES[..]),
+        ("Task", "status", crate::store::tasks::STATUSES),
         ("Task", "kind", &kinds[..]),
-        ("TaskSummary", "status", &TASK_STATUSES[..]),
+        ("TaskSummary", "status", crate::store::tasks::STATUSES),
         ("TaskSummary", "kind", &kinds[..]),
     ] {
         enumerate(doc, schema, property, values);
@@ -185,16 +169,7 @@ pub fn finish(doc: &mut OpenApiDoc) {
 /// A photo, a thumbnail, a picture or the metrics text: a string of bytes, not JSON.
 fn binary_bodies(doc: &mut OpenApiDoc) {
     for item in doc.paths.paths.values_mut() {
-        for op in [
-            &mut item.get,
-            &mut item.post,
-            &mut item.put,
-            &mut item.patch,
-            &mut item.delete,
-        ]
-        .into_iter()
-        .flatten()
-        {
+        for op in operations_mut(item) {
             for response in op.responses.responses.values_mut() {
                 let RefOr::T(response) = response else {
                     continue;
@@ -236,16 +211,7 @@ fn response_headers(doc: &mut OpenApiDoc) {
             || path.ends_with("/thumbnail")
             || path.ends_with(".png")
             || path.ends_with(".jpg");
-        for op in [
-            &mut item.get,
-            &mut item.post,
-            &mut item.put,
-            &mut item.patch,
-            &mut item.delete,
-        ]
-        .into_iter()
-        .flatten()
-        {
+        for op in operations_mut(item) {
             if cached {
                 op.responses
                     .responses

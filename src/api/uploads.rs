@@ -191,7 +191,6 @@ pub async fn create(
     }
     let file_name = file_name(&headers)?;
     let id = uuid::Uuid::new_v4().simple().to_string();
-    let hours = i64::try_from(limits.upload_expiry_hours).unwrap_or(i64::MAX / 3_600_000);
     let upload = uploads::create(
         &state.app.db,
         &NewUpload {
@@ -200,7 +199,8 @@ pub async fn create(
             key_id: caller.key_id,
             length: length as i64,
             file_name: &file_name,
-            expires_at: crate::store::now_ms().saturating_add(hours.saturating_mul(3_600_000)),
+            expires_at: crate::store::now_ms()
+                .saturating_add(crate::store::hours_ms(limits.upload_expiry_hours)),
         },
     )
     .await?;

@@ -22,7 +22,7 @@ use super::{App, TaskContext, TaskError, TaskHandler, TaskKind};
 use crate::store::events::{self, Event};
 use crate::store::tasks::{self, Task};
 use crate::store::webhooks::{self, Attempt};
-use crate::store::{keys, now_ms, StoreError};
+use crate::store::{now_ms, StoreError};
 
 /// The header that carries a delivery's signature: `t=<unix seconds>,v1=<hex HMAC-SHA256 of
 /// "<t>.<body>" under the webhook's secret>`.
@@ -74,18 +74,16 @@ pub async fn fan_out(app: &App) -> Result<usize, StoreError> {
     let mut queued = 0;
     for hook in webhooks::list(&app.db).await? {
         // The webhook hears what its key may see, while the key is live.
-        let Some(key) = keys::get(&app.db, hook.key_id).await? else {
-            continue;
+        let key = match crate::keys::live_by_id(&app.db, hook.key_id).await {
+            Ok(key) => key,
+            Err(crate::keys::Refusal::Store(e)) => return Err(e),
+            Err(_) => continue,
         };
-        if key.revoked_at.is_some() || key.expires_at.is_some_and(|t| t <= now_ms()) {
-            continue;
-        }
-        let allowed = key.asset_list();
         let batch = events::after(
             &app.db,
             hook.cursor,
             hook.asset_id,
-            allowed.as_deref(),
+            key.allowed_assets(),
             BATCH,
         )
         .await?;
@@ -171,7 +169,7 @@ impl TaskHandler for Deliver {
         // A webhook deleted, or an event forgotten, meanwhile: nothing left to deliver.
         let (Some(hook), Some(event)) = (
             webhooks::get(db, payload.webhook_id).await?,
-            webhooks::event(db, payload.event_id).await?,
+            events::get(db, payload.event_id).await?,
         ) else {
             return ctx.succeed(ctx.begin().await?, task).await;
         };

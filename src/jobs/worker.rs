@@ -236,14 +236,14 @@ async fn maintenance_loop(app: App, stop: CancellationToken) {
                 if let Err(e) = sweep_orphans(&app, grace).await {
                     tracing::warn!(error = %e, "orphan sweep failed");
                 }
-                let kept = i64::try_from(app.config.limits.idempotency_hours.saturating_mul(3_600_000)).unwrap_or(i64::MAX);
+                let kept = crate::store::hours_ms(app.config.limits.idempotency_hours);
                 if let Err(e) = crate::store::idempotency::sweep(&app.db, crate::store::now_ms().saturating_sub(kept)).await {
                     tracing::warn!(error = %e, "forgetting old idempotency keys failed");
                 }
                 if let Err(e) = sweep_uploads(&app).await {
                     tracing::warn!(error = %e, "dropping expired uploads failed");
                 }
-                let kept = i64::try_from(app.config.events.keep_hours.saturating_mul(3_600_000)).unwrap_or(i64::MAX);
+                let kept = crate::store::hours_ms(app.config.events.keep_hours);
                 if let Err(e) = crate::store::events::sweep(&app.db, crate::store::now_ms().saturating_sub(kept)).await {
                     tracing::warn!(error = %e, "forgetting old events failed");
                 }

@@ -39,6 +39,14 @@ pub async fn after(
     .await?)
 }
 
+/// One event by id.
+pub async fn get(db: &Db, id: i64) -> Result<Option<Event>, StoreError> {
+    Ok(sqlx::query_as("SELECT * FROM events WHERE id = ?")
+        .bind(id)
+        .fetch_optional(&db.pool)
+        .await?)
+}
+
 /// The newest event's id (0 when there is none): where a stream without a cursor starts.
 pub async fn last_id(db: impl SqliteExecutor<'_>) -> Result<i64, StoreError> {
     Ok(

@@ -239,6 +239,11 @@ pub fn now_ms() -> i64 {
     chrono::Utc::now().timestamp_millis()
 }
 
+/// `hours` in milliseconds, as the store keeps times (saturating).
+pub fn hours_ms(hours: u64) -> i64 {
+    i64::try_from(hours.saturating_mul(3_600_000)).unwrap_or(i64::MAX)
+}
+
 /// A page of a list: `limit` rows from `offset`, out of `total`.
 #[derive(Debug, Clone, Copy)]
 pub struct Page {

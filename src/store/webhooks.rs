@@ -144,11 +144,3 @@ pub async fn deliveries(db: &Db, webhook_id: i64, limit: i64) -> Result<Vec<Deli
     .fetch_all(&db.pool)
     .await?)
 }
-
-/// One event by id.
-pub async fn event(db: &Db, id: i64) -> Result<Option<super::events::Event>, StoreError> {
-    Ok(sqlx::query_as("SELECT * FROM events WHERE id = ?")
-        .bind(id)
-        .fetch_optional(&db.pool)
-        .await?)
-}

@@ -25,6 +25,19 @@ pub enum TaskKind {
 }
 
 impl TaskKind {
+    /// Every kind, in the order the API lists them.
+    pub const ALL: [TaskKind; 9] = [
+        TaskKind::Ingest,
+        TaskKind::Detect,
+        TaskKind::Index,
+        TaskKind::Match,
+        TaskKind::MatchPairs,
+        TaskKind::Chains,
+        TaskKind::CloseGraph,
+        TaskKind::Purge,
+        TaskKind::Deliver,
+    ];
+
     /// The name it is stored and reported by.
     pub const fn as_str(self) -> &'static str {
         match self {
