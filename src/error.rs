@@ -70,6 +70,7 @@ error_table! {
     UploadNotFound      => NOT_FOUND,              NotFound,       "upload_not_found";
     WebhookNotFound     => NOT_FOUND,              NotFound,       "webhook_not_found";
     UploadOffsetMismatch=> CONFLICT,               InvalidRequest, "upload_offset_mismatch";
+    UploadInUse         => CONFLICT,               InvalidRequest, "upload_in_use";
     ChecksumMismatch    => BAD_REQUEST,            InvalidRequest, "checksum_mismatch";
     UnsupportedChecksum => BAD_REQUEST,            InvalidRequest, "unsupported_checksum_algorithm";
     PayloadTooLarge     => PAYLOAD_TOO_LARGE,      Limit,          "payload_too_large";

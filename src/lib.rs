@@ -101,6 +101,7 @@ impl Service {
             task_kinds,
             shutting_down: Arc::new(AtomicBool::new(false)),
             requests: CpuPool::new(trestle_core::machine::cores().div_ceil(2)),
+            upload_writers: Default::default(),
         };
         Ok(Self {
             state,

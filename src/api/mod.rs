@@ -56,6 +56,8 @@ pub struct AppState {
     /// small pool, so a request is not queued behind the background tasks (detection,
     /// indexing, matching) that hold the queue's.
     pub requests: crate::jobs::CpuPool,
+    /// Which request writes which resumable upload now.
+    pub upload_writers: uploads::Writers,
 }
 
 impl AppState {

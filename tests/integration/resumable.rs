@@ -334,6 +334,143 @@ async fn every_refusal_of_a_resumable_upload_is_a_4xx_that_stores_nothing() {
     assert!(!app.dir.path().join("uploads").join(&id).exists());
 }
 
+/// A PATCH whose body comes from `rx` chunk by chunk, on its own task: a tablet on a link
+/// that may hang. An `Err` ends the body as a dropped connection would.
+fn streaming_patch(
+    app: &TestApp,
+    key: &str,
+    url: &str,
+    offset: usize,
+    length: usize,
+    checksum: Option<String>,
+) -> (
+    tokio::sync::mpsc::UnboundedSender<Result<Vec<u8>, std::io::Error>>,
+    tokio::task::JoinHandle<axum::response::Response>,
+) {
+    use tower::ServiceExt;
+    let (tx, rx) = tokio::sync::mpsc::unbounded_channel();
+    let body = futures_util::stream::unfold(rx, |mut rx| async move {
+        rx.recv().await.map(|chunk| (chunk, rx))
+    });
+    let mut b = tus(Method::PATCH, url, key)
+        .header("upload-offset", offset.to_string())
+        .header(header::CONTENT_LENGTH, length.to_string())
+        .header(header::CONTENT_TYPE, "application/offset+octet-stream");
+    if let Some(c) = checksum {
+        b = b.header("upload-checksum", c);
+    }
+    let request = b.body(Body::from_stream(body)).unwrap();
+    let router = app.router.clone();
+    (
+        tx,
+        tokio::spawn(async move { router.oneshot(request).await.unwrap() }),
+    )
+}
+
+async fn until_offset(app: &TestApp, key: &str, url: &str, want: usize) {
+    for _ in 0..200 {
+        let len = std::fs::metadata(
+            app.dir
+                .path()
+                .join("uploads")
+                .join(url.rsplit('/').next().unwrap()),
+        )
+        .map(|m| m.len() as usize)
+        .unwrap_or(0);
+        if len == want {
+            return;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+    }
+    panic!(
+        "the upload never held {want} bytes: {:?}",
+        offset(app, key, url).await.headers
+    );
+}
+
+#[tokio::test]
+async fn a_request_on_a_hung_link_lets_go_of_its_upload_when_the_tablet_comes_back() {
+    let app = TestApp::start_with(|c| c.queue.workers = 0).await;
+    let (_, survey) = app.asset_with_survey("Bridge 17").await;
+    let key = app.admin.clone();
+    let photo = jpeg(640, 480, 5);
+    let url = create(&app, &key, survey, photo.len(), "IMG_0007.jpg")
+        .await
+        .headers[header::LOCATION]
+        .to_str()
+        .unwrap()
+        .to_string();
+
+    // The tablet sends 7 000 bytes of the whole photo, then its link hangs: the server still
+    // waits on the rest.
+    let (old_link, old) = streaming_patch(&app, &key, &url, 0, photo.len(), None);
+    old_link.send(Ok(photo[..7000].to_vec())).unwrap();
+    until_offset(&app, &key, &url, 7000).await;
+
+    // Back on a new connection it asks where to resume: the hung request lets go of the upload
+    // first, keeping what arrived, so the offset told is the one the next PATCH must use.
+    let head = offset(&app, &key, &url).await;
+    assert_eq!(head.status, StatusCode::OK);
+    assert_eq!(head.headers["upload-offset"], "7000");
+    let old = tokio::time::timeout(std::time::Duration::from_secs(10), old)
+        .await
+        .expect("the hung request ended")
+        .unwrap();
+    assert_eq!(old.status(), StatusCode::CONFLICT);
+    // Bytes that still trickle in on the old link are not appended.
+    let _ = old_link.send(Ok(photo[7000..9000].to_vec()));
+    let rest = patch(&app, &key, &url, 7000, &photo[7000..], None).await;
+    assert_eq!(rest.status, StatusCode::NO_CONTENT, "{:?}", rest.json());
+    let image: i64 = rest.headers["trestle-image-id"]
+        .to_str()
+        .unwrap()
+        .parse()
+        .unwrap();
+    let stored = app.get(&format!("/v1/images/{image}/file")).await;
+    assert_eq!(stored.status, StatusCode::OK);
+    assert_eq!(
+        sha2::Sha256::digest(&stored.body),
+        sha2::Sha256::digest(&photo)
+    );
+
+    // Two PATCHes at one offset never both append: the second takes the upload over, and the
+    // first, still streaming, stops.
+    let url = create(&app, &key, survey, 30_000, "IMG_0008.jpg")
+        .await
+        .headers[header::LOCATION]
+        .to_str()
+        .unwrap()
+        .to_string();
+    let (first_link, first) = streaming_patch(&app, &key, &url, 0, 30_000, None);
+    first_link.send(Ok(vec![1u8; 1000])).unwrap();
+    until_offset(&app, &key, &url, 1000).await;
+    let (second_link, second) = streaming_patch(&app, &key, &url, 1000, 29_000, None);
+    let first = first.await.unwrap();
+    assert_eq!(first.status(), StatusCode::CONFLICT);
+    let _ = first_link.send(Ok(vec![1u8; 1000]));
+    second_link.send(Ok(vec![2u8; 500])).unwrap();
+    until_offset(&app, &key, &url, 1500).await;
+    drop(second_link);
+    assert_eq!(second.await.unwrap().status(), StatusCode::NO_CONTENT);
+    assert_eq!(
+        offset(&app, &key, &url).await.headers["upload-offset"],
+        "1500"
+    );
+
+    // A chunk sent with a checksum and cut off part way cannot be checked: none of it is kept.
+    let (cut_link, cut) =
+        streaming_patch(&app, &key, &url, 1500, 2000, Some(sha1_of(&[3u8; 2000])));
+    cut_link.send(Ok(vec![3u8; 800])).unwrap();
+    cut_link
+        .send(Err(std::io::Error::other("the link dropped")))
+        .unwrap();
+    assert_eq!(cut.await.unwrap().status(), StatusCode::BAD_REQUEST);
+    assert_eq!(
+        offset(&app, &key, &url).await.headers["upload-offset"],
+        "1500"
+    );
+}
+
 #[test]
 fn a_real_tus_client_resumes_an_upload_cut_off_mid_file() {
     let python = repo().join(".deps/clientgen/bin/python");

@@ -13,7 +13,6 @@ use axum::Json;
 use base64::Engine;
 use futures_util::StreamExt;
 use serde::Serialize;
-use sha2::Digest;
 
 use super::auth::{scope, Authorized, Caller};
 use super::dto::ts;
@@ -26,9 +25,13 @@ use crate::store::blobs::Blob;
 use crate::store::uploads::{self, NewUpload, Upload};
 use crate::upload::{accept, clean_file_name, Incoming, Outcome};
 
+mod checksum;
+mod writers;
+use checksum::{checksum, CHECKSUMS};
+pub use writers::{Writer, Writers};
+
 const TUS_VERSION: &str = "1.0.0";
 const EXTENSIONS: &str = "creation,checksum,termination";
-const CHECKSUMS: &str = "sha1,sha256";
 /// On the answer that completes an upload, and on `HEAD` after it: the photo it became.
 pub const IMAGE_ID: &str = "trestle-image-id";
 
@@ -123,6 +126,33 @@ async fn own_upload(state: &AppState, caller: &Caller, id: &str) -> ApiResult<Up
         return Err(not_found());
     }
     Ok(upload)
+}
+
+/// How long a request waits for the one writing its upload to let go: a request that hangs
+/// on a dead link lets go at once; one completing its photo takes a few seconds.
+const TAKE_OVER_WAIT: std::time::Duration = std::time::Duration::from_secs(30);
+
+/// Holds the caller's upload `id` for this request (see `writers`), then reads it: what the
+/// previous holder wrote is settled.
+async fn hold_own_upload(
+    state: &AppState,
+    caller: &Caller,
+    id: &str,
+) -> ApiResult<(Writer, Upload)> {
+    // Only the owner may make its writer let go.
+    own_upload(state, caller, id).await?;
+    let writer = state
+        .upload_writers
+        .hold(id, TAKE_OVER_WAIT)
+        .await
+        .ok_or_else(|| {
+            ApiError::new(
+                ErrorCode::UploadInUse,
+                "another request is writing this upload; try again shortly",
+            )
+            .retry_after(5)
+        })?;
+    Ok((writer, own_upload(state, caller, id).await?))
 }
 
 /// Bytes an upload holds: all of them once it became a photo.
@@ -221,8 +251,9 @@ pub async fn head(
     headers: HeaderMap,
 ) -> ApiResult<Response> {
     check_version(&headers)?;
-    let upload = own_upload(&state, &caller, &id).await?;
+    let (writer, upload) = hold_own_upload(&state, &caller, &id).await?;
     let offset = offset_of(&state, &upload).await?;
+    drop(writer);
     let mut out = vec![
         ("upload-offset", offset.to_string()),
         ("upload-length", upload.length.to_string()),
@@ -234,35 +265,10 @@ pub async fn head(
     Ok(with(StatusCode::OK.into_response(), &out))
 }
 
-/// What `Upload-Checksum` asks a chunk to hash to.
-enum Checksum {
-    Sha1(sha1::Sha1, Vec<u8>),
-    Sha256(sha2::Sha256, Vec<u8>),
-}
-
-fn checksum(headers: &HeaderMap) -> ApiResult<Option<Checksum>> {
-    let Some(raw) = headers.get("upload-checksum") else {
-        return Ok(None);
-    };
-    let bad = || {
-        ApiError::new(
-            ErrorCode::InvalidParameter,
-            "`Upload-Checksum` is not `<algorithm> <base64>`",
-        )
-    };
-    let raw = raw.to_str().map_err(|_| bad())?;
-    let (algorithm, value) = raw.trim().split_once(' ').ok_or_else(bad)?;
-    let expected = base64::engine::general_purpose::STANDARD
-        .decode(value.trim())
-        .map_err(|_| bad())?;
-    match algorithm {
-        "sha1" => Ok(Some(Checksum::Sha1(sha1::Sha1::new(), expected))),
-        "sha256" => Ok(Some(Checksum::Sha256(sha2::Sha256::new(), expected))),
-        other => Err(ApiError::new(
-            ErrorCode::UnsupportedChecksum,
-            format!("checksum algorithm `{other}` is not one of {CHECKSUMS}"),
-        )),
-    }
+/// Why a PATCH's body ended before its end.
+enum Cut {
+    Dropped(String),
+    TakenOver,
 }
 
 /// `PATCH /v1/uploads/{id}`: the next bytes, at `Upload-Offset`. The bytes that complete the
@@ -276,7 +282,7 @@ pub async fn patch(
     body: Body,
 ) -> ApiResult<Response> {
     check_version(&headers)?;
-    let upload = own_upload(&state, &caller, &id).await?;
+    let (writer, upload) = hold_own_upload(&state, &caller, &id).await?;
     if headers
         .get(header::CONTENT_TYPE)
         .and_then(|v| v.to_str().ok())
@@ -320,12 +326,21 @@ pub async fn patch(
     };
     let mut stream = body.into_data_stream();
     let mut cut = None;
-    while let Some(chunk) = stream.next().await {
-        let chunk = match chunk {
-            Ok(c) => c,
+    loop {
+        let next = tokio::select! {
+            next = stream.next() => next,
+            // A new request for the upload: this one's client has gone, or given up on it.
+            () = writer.asked_to_let_go() => {
+                cut = Some(Cut::TakenOver);
+                break;
+            }
+        };
+        let chunk = match next {
+            None => break,
+            Some(Ok(c)) => c,
             // The connection dropped: what arrived is kept, and the client resumes there.
-            Err(e) => {
-                cut = Some(e.to_string());
+            Some(Err(e)) => {
+                cut = Some(Cut::Dropped(e.to_string()));
                 break;
             }
         };
@@ -336,20 +351,16 @@ pub async fn patch(
                 format!("the bytes run past `Upload-Length` ({length}): none of them was kept"),
             ));
         }
-        match &mut sum {
-            Some(Checksum::Sha1(h, _)) => h.update(&chunk),
-            Some(Checksum::Sha256(h, _)) => h.update(&chunk),
-            None => {}
+        if let Some(sum) = &mut sum {
+            sum.update(&chunk);
         }
         file.write(&chunk).await.map_err(io_error)?;
     }
-    if cut.is_none() {
-        let matches = match sum {
-            Some(Checksum::Sha1(h, expected)) => h.finalize().as_slice() == expected.as_slice(),
-            Some(Checksum::Sha256(h, expected)) => h.finalize().as_slice() == expected.as_slice(),
-            None => true,
-        };
-        if !matches {
+    if let Some(sum) = sum {
+        if cut.is_some() {
+            // Part of a chunk cannot be checked against the chunk's checksum: none of it is kept.
+            file.truncate(offset).await.map_err(io_error)?;
+        } else if !sum.matches() {
             file.truncate(offset).await.map_err(io_error)?;
             let mut refused = ApiError::new(
                 ErrorCode::ChecksumMismatch,
@@ -363,12 +374,22 @@ pub async fn patch(
     file.sync().await.map_err(io_error)?;
     let now = file.len;
     drop(file);
-    if let Some(e) = cut {
-        tracing::info!(upload = %id, offset = now, error = %e, "an upload's connection dropped; kept what arrived");
-        return Err(ApiError::new(
-            ErrorCode::BadRequest,
-            "the body was cut off; resume from `HEAD`'s offset",
-        ));
+    match cut {
+        Some(Cut::Dropped(e)) => {
+            tracing::info!(upload = %id, offset = now, error = %e, "an upload's connection dropped; kept what arrived");
+            return Err(ApiError::new(
+                ErrorCode::BadRequest,
+                "the body was cut off; resume from `HEAD`'s offset",
+            ));
+        }
+        Some(Cut::TakenOver) => {
+            tracing::info!(upload = %id, offset = now, "an upload was taken over by a new request; kept what arrived");
+            return Err(ApiError::new(
+                ErrorCode::UploadInUse,
+                "a new request took this upload over; what arrived before it was kept",
+            ));
+        }
+        None => {}
     }
     let mut out = vec![
         ("upload-offset", now.to_string()),
@@ -425,7 +446,7 @@ pub async fn terminate(
     headers: HeaderMap,
 ) -> ApiResult<Response> {
     check_version(&headers)?;
-    let upload = own_upload(&state, &caller, &id).await?;
+    let (_writer, upload) = hold_own_upload(&state, &caller, &id).await?;
     uploads::delete(&state.app.db, &upload.id).await?;
     state
         .app
@@ -460,8 +481,9 @@ pub async fn get_upload(
     Authorized(caller, _): Authorized<scope::ImagesUpload>,
     ApiPath(id): ApiPath<String>,
 ) -> ApiResult<Json<ResumableUpload>> {
-    let upload = own_upload(&state, &caller, &id).await?;
+    let (writer, upload) = hold_own_upload(&state, &caller, &id).await?;
     let offset = offset_of(&state, &upload).await?;
+    drop(writer);
     Ok(Json(ResumableUpload {
         offset,
         expires_at: ts(upload.expires_at),
