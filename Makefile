@@ -2,7 +2,7 @@
 LISTEN ?= 127.0.0.1:8080
 DATA_DIR ?= ./data
 
-.PHONY: run test bootstrap build lint openapi demo
+.PHONY: run test bootstrap build lint openapi demo image-check
 
 bootstrap:
 	./scripts/bootstrap
@@ -34,3 +34,8 @@ demo: build
 # Rewrites the committed spec after an API change (the drift test compares against it).
 openapi:
 	cargo run --locked --quiet -- openapi > openapi/openapi.json
+
+# Builds docker/Dockerfile with podman on bases made with debootstrap, starts the image with
+# chroot and checks it (libraries, user, health check, /healthz, /readyz). Slow; on demand.
+image-check:
+	./scripts/image-check

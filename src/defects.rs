@@ -81,11 +81,7 @@ impl Defect<'_> {
 
 impl AssetDefects {
     pub async fn load(db: &Db, asset_id: i64) -> Result<Self, StoreError> {
-        let all = Page {
-            limit: i64::MAX,
-            offset: 0,
-        };
-        let (survey_rows, _) = surveys::list(db, asset_id, all).await?;
+        let (survey_rows, _) = surveys::list(db, asset_id, Page::ALL).await?;
         Ok(Self {
             chains: chains::list(db, asset_id).await?,
             members: chains::members(db, asset_id).await?,

@@ -11,12 +11,6 @@ use trestle_core::coco::{CocoAnnotation, CocoCategory, CocoFile, CocoImage, Segm
 /// their first detection was stored.
 const CATEGORIES: [&str; 3] = ["crack", "corrosion", "ruler"];
 
-/// Every row of a list at once.
-const ALL: Page = Page {
-    limit: i64::MAX,
-    offset: 0,
-};
-
 pub async fn asset(db: &Db, asset_id: i64) -> Result<CocoFile, StoreError> {
     let chain_of: HashMap<i64, i64> = chains::members(db, asset_id)
         .await?
@@ -86,7 +80,7 @@ pub async fn asset(db: &Db, asset_id: i64) -> Result<CocoFile, StoreError> {
         .into_iter()
         .map(|m| (m.detection_a, m.detection_b, m.votes as f64))
         .collect();
-    let overlaps = matches::overlaps(db, asset_id, true, ALL)
+    let overlaps = matches::overlaps(db, asset_id, true, Page::ALL)
         .await?
         .into_iter()
         .map(|o| (o.image_a, o.image_b))

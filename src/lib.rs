@@ -6,6 +6,7 @@ pub mod defects;
 pub mod error;
 pub mod export;
 pub mod failpoint;
+pub mod healthcheck;
 pub mod import;
 pub mod jobs;
 pub mod keys;
@@ -27,7 +28,6 @@ use crate::api::auth::RateLimiter;
 use crate::api::AppState;
 use crate::config::Config;
 use crate::jobs::{App, CpuPool, Workers};
-use crate::store::blobs::LocalFolder;
 use crate::store::tasks;
 
 /// A started service: state for the router, and the workers behind it.
@@ -45,7 +45,12 @@ impl Service {
         let config = Arc::new(config);
         std::fs::create_dir_all(&config.data_dir)?;
         let db = store::Db::open(&config.db_path()).await?;
-        let blobs = Arc::new(LocalFolder::open(&config.data_dir).await?);
+        let blobs = store::blobs::open(
+            config.blobs.url.as_deref(),
+            &config.data_dir,
+            config.blobs.cache_bytes,
+        )
+        .await?;
         let runtime_dir = config.models.dir.clone();
         let library = config.models.onnxruntime.clone();
         let options = config.detection.load_options(config.queue.cpu_threads);

@@ -35,6 +35,16 @@ enum Command {
     },
     /// Print the OpenAPI document.
     Openapi,
+    /// Exit 0 if the service at the configured listen address answers `GET /healthz` with 200
+    /// (a container's health check; no shell needed).
+    Healthcheck {
+        /// Address to ask, e.g. 127.0.0.1:8080; defaults to the configured `listen`.
+        #[arg(long)]
+        addr: Option<String>,
+        /// Seconds to wait for the answer.
+        #[arg(long, default_value_t = 5)]
+        timeout: u64,
+    },
 }
 
 fn main() -> anyhow::Result<()> {
@@ -45,6 +55,16 @@ fn main() -> anyhow::Result<()> {
                 "{}",
                 serde_json::to_string_pretty(&trestle::api::openapi())?
             );
+            Ok(())
+        }
+        Command::Healthcheck { addr, timeout } => {
+            let listen = match addr {
+                Some(a) => a,
+                None => Config::load(cli.config.as_deref(), serde_json::json!({}))?.listen,
+            };
+            let target = trestle::healthcheck::target(&listen)?;
+            trestle::healthcheck::check(target, std::time::Duration::from_secs(timeout))?;
+            println!("healthy: {target}");
             Ok(())
         }
         Command::Serve {

@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use super::auth::{scope, Authorized, Caller};
-use super::dto::{double_option, list_type, text, ts, PageQuery, TaskSummary};
+use super::dto::{double_option, list_type, paged, text, ts, PageQuery, TaskSummary};
 use super::etag;
 use super::extract::{ApiJson, ApiPath, ApiQuery};
 use super::AppState;
@@ -138,20 +138,19 @@ pub async fn create_asset(
 ///
 /// The assets this key may see, oldest first, a page at a time.
 #[utoipa::path(get, path = "/v1/assets", tag = "assets", params(PageQuery),
-    responses((status = 200, description = "The assets this key may see", body = AssetList)),
+    responses((status = 200, description = "The assets this key may see", body = AssetList,
+        headers(("Link" = String, description = "`<url>; rel=\"next\"`: the next page by cursor, when this page is full")))),
     security(("api_key" = ["assets.read"])))]
 pub async fn list_assets(
     State(state): State<AppState>,
     Authorized(caller, _): Authorized<scope::AssetsRead>,
     ApiQuery(query): ApiQuery<PageQuery>,
-) -> ApiResult<Json<AssetList>> {
+) -> ApiResult<Response> {
     let page = query.page()?;
     let (rows, total) = assets::list(&state.app.db, caller.allowed_assets(), page).await?;
-    Ok(Json(AssetList::new(
-        rows.into_iter().map(Into::into).collect(),
-        total,
-        page,
-    )))
+    let (count, last) = (rows.len(), rows.last().map(|a| a.id));
+    let list = AssetList::new(rows.into_iter().map(Into::into).collect(), total, page);
+    Ok(paged(list, "/v1/assets", page, count, last, &[]))
 }
 
 /// Get an asset

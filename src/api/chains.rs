@@ -160,6 +160,7 @@ pub async fn list_chains(
     let page = PageQuery {
         limit: q.limit,
         offset: q.offset,
+        after: None,
     }
     .page()?;
     visible(&state, &caller, asset_id).await?;
@@ -235,6 +236,7 @@ pub async fn list_overlaps(
     let page = PageQuery {
         limit: q.limit,
         offset: q.offset,
+        after: None,
     }
     .page()?;
     visible(&state, &caller, asset_id).await?;

@@ -25,12 +25,29 @@ pub struct PageQuery {
     /// Rows to skip (default 0).
     #[param(minimum = 0, maximum = 2147483647)]
     pub offset: Option<i64>,
+    /// The page after this row: the id of the last item of the page before (a cursor). A list
+    /// that grows or shrinks while it is read is paged this way without repeats or gaps; a
+    /// full page's answer names the next one in `Link: <…>; rel="next"`. Not with `offset`.
+    #[param(minimum = 1)]
+    pub after: Option<i64>,
 }
 
 impl PageQuery {
     pub fn page(&self) -> ApiResult<Page> {
         let limit = self.limit.unwrap_or(50);
         let offset = self.offset.unwrap_or(0);
+        if self.after.is_some() && self.offset.is_some() {
+            return Err(ApiError::new(
+                ErrorCode::InvalidParameter,
+                "`after` and `offset` cannot be used together",
+            ));
+        }
+        if self.after.is_some_and(|a| a < 1) {
+            return Err(ApiError::new(
+                ErrorCode::InvalidParameter,
+                "`after` must be the id of a listed item",
+            ));
+        }
         if !(1..=1000).contains(&limit) {
             return Err(ApiError::new(
                 ErrorCode::InvalidParameter,
@@ -43,8 +60,50 @@ impl PageQuery {
                 "`offset` must be between 0 and 2147483647",
             ));
         }
-        Ok(Page { limit, offset })
+        Ok(Page {
+            limit,
+            offset,
+            after: self.after,
+        })
     }
+}
+
+/// The answer to a page of a list paged by cursor: the list, with `Link: <…>; rel="next"` when
+/// the page is full, naming the page after its last item (`last`) with the same `filters`.
+pub fn paged<T: Serialize>(
+    body: T,
+    path: &str,
+    page: Page,
+    rows: usize,
+    last: Option<i64>,
+    filters: &[(&str, String)],
+) -> axum::response::Response {
+    use axum::response::IntoResponse;
+    let list = axum::Json(body);
+    let Some(last) = last.filter(|_| rows as i64 == page.limit) else {
+        return list.into_response();
+    };
+    let mut q = vec![format!("after={last}"), format!("limit={}", page.limit)];
+    q.extend(
+        filters
+            .iter()
+            .map(|(name, value)| format!("{name}={}", percent_encoded(value))),
+    );
+    let link = format!("<{path}?{}>; rel=\"next\"", q.join("&"));
+    ([(axum::http::header::LINK, link)], list).into_response()
+}
+
+/// A query value as a URL carries it: unreserved characters as they are, the rest as `%XX`.
+fn percent_encoded(value: &str) -> String {
+    value
+        .bytes()
+        .map(|b| match b {
+            b'A'..=b'Z' | b'a'..=b'z' | b'0'..=b'9' | b'-' | b'_' | b'.' | b'~' => {
+                (b as char).to_string()
+            }
+            _ => format!("%{b:02X}"),
+        })
+        .collect()
 }
 
 /// A list response: `items` of this page, out of `total`.

@@ -10,7 +10,7 @@ use serde::Serialize;
 use utoipa::ToSchema;
 
 use super::auth::{scope, Authorized, Caller};
-use super::dto::{list_type, ts, ts_opt, PageQuery, TaskSummary};
+use super::dto::{list_type, paged, ts, ts_opt, PageQuery, TaskSummary};
 use super::extract::{ApiPath, ApiQuery};
 use super::surveys::visible_survey;
 use super::AppState;
@@ -367,19 +367,20 @@ pub async fn upload_images(
 /// With each photo's EXIF, size and where its pipeline stands.
 #[utoipa::path(get, path = "/v1/surveys/{survey_id}/images", tag = "images",
     params(("survey_id" = i64, Path, description = "Survey id"), PageQuery),
-    responses((status = 200, body = ImageList)),
+    responses((status = 200, body = ImageList, headers(("Link" = String, description = "`<url>; rel=\"next\"`: the next page by cursor, when this page is full")))),
     security(("api_key" = ["assets.read"])))]
 pub async fn list_images(
     State(state): State<AppState>,
     Authorized(caller, _): Authorized<scope::AssetsRead>,
     ApiPath(survey_id): ApiPath<i64>,
     ApiQuery(query): ApiQuery<PageQuery>,
-) -> ApiResult<Json<ImageList>> {
+) -> ApiResult<Response> {
     let page = query.page()?;
     visible_survey(&state, &caller, survey_id).await?;
     let (rows, total) = images::list_by_survey(&state.app.db, survey_id, page).await?;
     let defects = crate::store::detections::defects_per_image(&state.app.db, survey_id).await?;
-    Ok(Json(ImageList::new(
+    let (count, last) = (rows.len(), rows.last().map(|i| i.id));
+    let list = ImageList::new(
         rows.into_iter()
             .map(|i| {
                 let n = defects.get(&i.id).copied().unwrap_or(0);
@@ -391,7 +392,9 @@ pub async fn list_images(
             .collect(),
         total,
         page,
-    )))
+    );
+    let path = format!("/v1/surveys/{survey_id}/images");
+    Ok(paged(list, &path, page, count, last, &[]))
 }
 
 /// Get a photo's record

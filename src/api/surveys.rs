@@ -2,6 +2,7 @@
 
 use axum::extract::State;
 use axum::http::StatusCode;
+use axum::response::Response;
 use axum::Json;
 use chrono::{DateTime, NaiveDate, Utc};
 use serde::{Deserialize, Serialize};
@@ -9,7 +10,7 @@ use utoipa::ToSchema;
 
 use super::assets::visible;
 use super::auth::{scope, Authorized, Caller};
-use super::dto::{list_type, text, ts, PageQuery, TaskSummary};
+use super::dto::{list_type, paged, text, ts, PageQuery, TaskSummary};
 use super::extract::{ApiJson, ApiPath, ApiQuery};
 use super::AppState;
 use crate::error::{ApiError, ApiResult, ErrorCode};
@@ -172,22 +173,31 @@ pub async fn create_survey(
 /// By capture date, with their photo counts.
 #[utoipa::path(get, path = "/v1/assets/{asset_id}/surveys", tag = "surveys",
     params(("asset_id" = i64, Path, description = "Asset id"), PageQuery),
-    responses((status = 200, body = SurveyList)),
+    responses((status = 200, body = SurveyList, headers(("Link" = String, description = "`<url>; rel=\"next\"`: the next page by cursor, when this page is full")))),
     security(("api_key" = ["assets.read"])))]
 pub async fn list_surveys(
     State(state): State<AppState>,
     Authorized(caller, _): Authorized<scope::AssetsRead>,
     ApiPath(asset_id): ApiPath<i64>,
     ApiQuery(query): ApiQuery<PageQuery>,
-) -> ApiResult<Json<SurveyList>> {
+) -> ApiResult<Response> {
     let page = query.page()?;
     visible(&state, &caller, asset_id).await?;
+    // The cursor is a place in (capture date, id) order: a survey of this asset.
+    if let Some(after) = page.after {
+        let known = surveys::get(&state.app.db, after).await?;
+        if known.is_none_or(|s| s.asset_id != asset_id) {
+            return Err(ApiError::new(
+                ErrorCode::InvalidParameter,
+                format!("`after` names no survey of asset {asset_id}"),
+            ));
+        }
+    }
     let (rows, total) = surveys::list(&state.app.db, asset_id, page).await?;
-    Ok(Json(SurveyList::new(
-        rows.into_iter().map(Into::into).collect(),
-        total,
-        page,
-    )))
+    let (count, last) = (rows.len(), rows.last().map(|s| s.id));
+    let list = SurveyList::new(rows.into_iter().map(Into::into).collect(), total, page);
+    let path = format!("/v1/assets/{asset_id}/surveys");
+    Ok(paged(list, &path, page, count, last, &[]))
 }
 
 /// Get a survey

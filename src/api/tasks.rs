@@ -1,7 +1,6 @@
 //! `/v1/tasks`: the queue's work, as users see it.
 
 use axum::extract::State;
-use axum::http::header;
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 use chrono::{DateTime, Utc};
@@ -9,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use utoipa::{IntoParams, ToSchema};
 
 use super::auth::{scope, Authorized, Caller};
-use super::dto::{list_type, ts, ts_opt};
+use super::dto::{list_type, paged, ts, ts_opt};
 use super::extract::{ApiPath, ApiQuery};
 use super::AppState;
 use crate::error::{ApiError, ApiResult, ErrorCode};
@@ -86,19 +85,6 @@ pub struct TaskQuery {
     pub after: Option<i64>,
 }
 
-/// A query value as a URL carries it: unreserved characters as they are, the rest as `%XX`.
-fn percent_encoded(value: &str) -> String {
-    value
-        .bytes()
-        .map(|b| match b {
-            b'A'..=b'Z' | b'a'..=b'z' | b'0'..=b'9' | b'-' | b'_' | b'.' | b'~' => {
-                (b as char).to_string()
-            }
-            _ => format!("%{b:02X}"),
-        })
-        .collect()
-}
-
 fn not_found(id: i64) -> ApiError {
     ApiError::new(ErrorCode::TaskNotFound, format!("task {id} does not exist"))
 }
@@ -124,21 +110,10 @@ pub async fn list_tasks(
     Authorized(caller, _): Authorized<scope::TasksRead>,
     ApiQuery(query): ApiQuery<TaskQuery>,
 ) -> ApiResult<Response> {
-    if query.after.is_some() && query.offset.is_some() {
-        return Err(ApiError::new(
-            ErrorCode::InvalidParameter,
-            "`after` and `offset` cannot be used together",
-        ));
-    }
-    if query.after.is_some_and(|a| a < 1) {
-        return Err(ApiError::new(
-            ErrorCode::InvalidParameter,
-            "`after` must be a task id",
-        ));
-    }
     let page = super::dto::PageQuery {
         limit: query.limit,
         offset: query.offset,
+        after: query.after,
     }
     .page()?;
     if let Some(status) = &query.status {
@@ -154,41 +129,25 @@ pub async fn list_tasks(
         kind: query.kind,
         asset_id: query.asset,
         image_id: query.image,
-        before_id: query.after,
     };
     if filter.asset_id.is_some_and(|a| !caller.can_see(a)) {
         return Ok(Json(TaskList::new(vec![], 0, page)).into_response());
     }
     let (rows, total) = tasks::list(&state.app.db, &filter, caller.allowed_assets(), page).await?;
+    let last = rows.last().map(|t| t.id);
+    let count = rows.len();
+    let list = TaskList::new(rows.into_iter().map(Into::into).collect(), total, page);
     // A full page has a next one by cursor: the same filters, after its last task.
-    let next = (rows.len() as i64 == page.limit)
-        .then(|| rows.last().map(|t| t.id))
-        .flatten()
-        .map(|last| {
-            let mut q = vec![format!("after={last}"), format!("limit={}", page.limit)];
-            if let Some(s) = &filter.status {
-                q.push(format!("status={}", percent_encoded(s)));
-            }
-            if let Some(k) = &filter.kind {
-                q.push(format!("kind={}", percent_encoded(k)));
-            }
-            if let Some(a) = filter.asset_id {
-                q.push(format!("asset={a}"));
-            }
-            if let Some(i) = filter.image_id {
-                q.push(format!("image={i}"));
-            }
-            format!("</v1/tasks?{}>; rel=\"next\"", q.join("&"))
-        });
-    let list = Json(TaskList::new(
-        rows.into_iter().map(Into::into).collect(),
-        total,
-        page,
-    ));
-    Ok(match next {
-        Some(link) => ([(header::LINK, link)], list).into_response(),
-        None => list.into_response(),
-    })
+    let filters: Vec<(&str, String)> = [
+        ("status", filter.status.clone()),
+        ("kind", filter.kind.clone()),
+        ("asset", filter.asset_id.map(|a| a.to_string())),
+        ("image", filter.image_id.map(|i| i.to_string())),
+    ]
+    .into_iter()
+    .filter_map(|(name, value)| value.map(|v| (name, v)))
+    .collect();
+    Ok(paged(list, "/v1/tasks", page, count, last, &filters))
 }
 
 /// Get a task

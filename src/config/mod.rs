@@ -28,8 +28,30 @@ pub struct Config {
     pub rate_limit: RateLimit,
     pub cors: CorsConfig,
     pub events: EventsConfig,
+    pub blobs: BlobsConfig,
     pub matching: MatchingConfig,
     pub detection: DetectionConfig,
+}
+
+/// Where photos and what is derived from them are kept.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct BlobsConfig {
+    /// `s3://bucket/prefix?endpoint=http://host:port&region=us-east-1` for an S3-compatible
+    /// bucket that many machines share (credentials from `AWS_ACCESS_KEY_ID` and
+    /// `AWS_SECRET_ACCESS_KEY`), or `file://<folder>`. Unset: the data directory.
+    pub url: Option<String>,
+    /// With a bucket: the most bytes of photos this machine keeps as files for its decoders.
+    pub cache_bytes: u64,
+}
+
+impl Default for BlobsConfig {
+    fn default() -> Self {
+        Self {
+            url: None,
+            cache_bytes: 10 << 30,
+        }
+    }
 }
 
 /// The event log behind `GET /v1/events`.
@@ -203,6 +225,7 @@ impl Default for Config {
             rate_limit: RateLimit::default(),
             cors: CorsConfig::default(),
             events: EventsConfig::default(),
+            blobs: BlobsConfig::default(),
             matching: MatchingConfig::default(),
             detection: DetectionConfig::default(),
         }

@@ -57,11 +57,12 @@ pub async fn list(
     .await?;
     let rows = sqlx::query_as(
         "SELECT * FROM assets WHERE (?1 IS NULL OR id IN (SELECT value FROM json_each(?1)))
-         ORDER BY id LIMIT ?2 OFFSET ?3",
+         AND (?4 IS NULL OR id > ?4) ORDER BY id LIMIT ?2 OFFSET ?3",
     )
     .bind(&scope)
     .bind(page.limit)
     .bind(page.offset)
+    .bind(page.after)
     .fetch_all(&pool.pool)
     .await?;
     Ok((rows, total))

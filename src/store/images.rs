@@ -96,13 +96,16 @@ pub async fn list_by_survey(
         .bind(survey_id)
         .fetch_one(&pool.pool)
         .await?;
-    let rows =
-        sqlx::query_as("SELECT * FROM images WHERE survey_id = ? ORDER BY id LIMIT ? OFFSET ?")
-            .bind(survey_id)
-            .bind(page.limit)
-            .bind(page.offset)
-            .fetch_all(&pool.pool)
-            .await?;
+    let rows = sqlx::query_as(
+        "SELECT * FROM images WHERE survey_id = ?1 AND (?4 IS NULL OR id > ?4)
+         ORDER BY id LIMIT ?2 OFFSET ?3",
+    )
+    .bind(survey_id)
+    .bind(page.limit)
+    .bind(page.offset)
+    .bind(page.after)
+    .fetch_all(&pool.pool)
+    .await?;
     Ok((rows, total))
 }
 

@@ -244,9 +244,21 @@ pub fn hours_ms(hours: u64) -> i64 {
     i64::try_from(hours.saturating_mul(3_600_000)).unwrap_or(i64::MAX)
 }
 
-/// A page of a list: `limit` rows from `offset`, out of `total`.
+/// A page of a list: `limit` rows from `offset`, out of `total`; or, by cursor, the `limit`
+/// rows that follow the row `after` (an id) in the list's order, wherever rows were added or
+/// removed meanwhile.
 #[derive(Debug, Clone, Copy)]
 pub struct Page {
     pub limit: i64,
     pub offset: i64,
+    pub after: Option<i64>,
+}
+
+impl Page {
+    /// Every row of a list at once.
+    pub const ALL: Page = Page {
+        limit: i64::MAX,
+        offset: 0,
+        after: None,
+    };
 }

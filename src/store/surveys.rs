@@ -59,12 +59,16 @@ pub async fn list(pool: &Db, asset_id: i64, page: Page) -> Result<(Vec<Survey>, 
         .bind(asset_id)
         .fetch_one(&pool.pool)
         .await?;
+    // By cursor: the surveys after survey `after` in (capture date, id) order.
     let rows = sqlx::query_as(&format!(
-        "{SELECT} WHERE s.asset_id = ? ORDER BY s.captured_on, s.id LIMIT ? OFFSET ?"
+        "{SELECT} WHERE s.asset_id = ?1 AND (?4 IS NULL OR (s.captured_on, s.id) >
+             (SELECT captured_on, id FROM surveys WHERE id = ?4))
+         ORDER BY s.captured_on, s.id LIMIT ?2 OFFSET ?3"
     ))
     .bind(asset_id)
     .bind(page.limit)
     .bind(page.offset)
+    .bind(page.after)
     .fetch_all(&pool.pool)
     .await?;
     Ok((rows, total))

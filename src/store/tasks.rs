@@ -252,8 +252,6 @@ pub struct TaskFilter {
     pub kind: Option<String>,
     pub asset_id: Option<i64>,
     pub image_id: Option<i64>,
-    /// Only tasks older than this one (lower ids): the page after it, newest first.
-    pub before_id: Option<i64>,
 }
 
 pub async fn list(
@@ -284,7 +282,8 @@ pub async fn list(
     .bind(&scope)
     .bind(page.limit)
     .bind(page.offset)
-    .bind(filter.before_id)
+    // Newest first: the page after task `after` holds older ones.
+    .bind(page.after)
     .fetch_all(&pool.pool)
     .await?;
     Ok((rows, total))

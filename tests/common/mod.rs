@@ -4,12 +4,14 @@
 use std::path::Path;
 
 mod app;
+mod bucket;
 mod images;
 mod server;
 mod survey;
 mod wait;
 
 pub use app::*;
+pub use bucket::*;
 pub use images::*;
 pub use server::*;
 pub use survey::*;

@@ -466,6 +466,99 @@ async fn tasks_are_paged_by_cursor_without_repeats_while_the_list_grows() {
     );
 }
 
+/// Follows `Link: rel=next` from `first` to the end: the ids of every page, in order, with
+/// `between` run after the first page.
+async fn follow(app: &TestApp, first: &str, between: impl AsyncFnOnce()) -> Vec<i64> {
+    let ids = |page: &Reply| -> Vec<i64> {
+        page.json()["items"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|i| i["id"].as_i64().unwrap())
+            .collect()
+    };
+    let page = app.get(first).await;
+    assert_eq!(page.status, StatusCode::OK, "{first}");
+    let mut seen = ids(&page);
+    let mut next = next_link(&page);
+    between().await;
+    while let Some(uri) = next {
+        let page = app.get(&uri).await;
+        assert_eq!(page.status, StatusCode::OK, "{uri}");
+        seen.extend(ids(&page));
+        next = next_link(&page);
+    }
+    seen
+}
+
+#[tokio::test]
+async fn photos_surveys_and_assets_are_paged_by_cursor_while_they_change() {
+    let app = TestApp::start_with(|c| c.queue.workers = 0).await;
+    let (asset, survey) = app.asset_with_survey("Bridge").await;
+    let mut photos = Vec::new();
+    for n in 0..5 {
+        let up = app
+            .upload(survey, &[(&format!("p{n}.jpg"), &jpeg(64, 48, n))])
+            .await;
+        photos.push(up.json()["files"][0]["image_id"].as_i64().unwrap());
+    }
+    // While a frontend pages the survey, a photo it has already seen is deleted and a new one
+    // arrives: with offsets the next page would skip one; by cursor every photo comes once.
+    let uri = format!("/v1/surveys/{survey}/images?limit=2");
+    let seen = follow(&app, &uri, async || {
+        let uri = format!("/v1/images/{}", photos[0]);
+        let gone = app.call(Method::DELETE, &uri, Some(&app.admin), None).await;
+        assert_eq!(gone.status, StatusCode::ACCEPTED, "{:?}", gone.json());
+        let late = app.upload(survey, &[("late.jpg", &jpeg(64, 48, 9))]).await;
+        photos.push(late.json()["files"][0]["image_id"].as_i64().unwrap());
+    })
+    .await;
+    assert_eq!(seen, photos, "each photo once, in upload order");
+
+    // Surveys page in capture-date order; the cursor is a survey of this asset.
+    let mut surveys = vec![survey];
+    for date in ["2021-03-01", "2023-07-01"] {
+        let s = app
+            .post(
+                &format!("/v1/assets/{asset}/surveys"),
+                json!({"name": date, "captured_on": date, "source": "manual"}),
+            )
+            .await;
+        surveys.push(s.json()["id"].as_i64().unwrap());
+    }
+    let all = app
+        .get(&format!("/v1/assets/{asset}/surveys?limit=100"))
+        .await;
+    let by_date: Vec<i64> = all.json()["items"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["id"].as_i64().unwrap())
+        .collect();
+    assert!(
+        next_link(&all).is_none(),
+        "a page that is not full has no next"
+    );
+    let uri = format!("/v1/assets/{asset}/surveys?limit=1");
+    assert_eq!(follow(&app, &uri, async || {}).await, by_date);
+    let other = app.new_asset("Other").await;
+    let (_, foreign) = app.asset_with_survey("Third").await;
+    let refused = app
+        .get(&format!("/v1/assets/{other}/surveys?after={foreign}"))
+        .await;
+    assert_eq!(
+        (refused.status, refused.code().as_str()),
+        (StatusCode::BAD_REQUEST, "invalid_parameter")
+    );
+
+    let assets = follow(&app, "/v1/assets?limit=2", async || {}).await;
+    assert_eq!(assets.len(), 3, "{assets:?}");
+    assert!(assets.windows(2).all(|w| w[0] < w[1]));
+    for bad in ["/v1/assets?after=1&offset=2", "/v1/assets?after=0"] {
+        assert_eq!(app.get(bad).await.code(), "invalid_parameter", "{bad}");
+    }
+}
+
 /// Reads Server-Sent Events off a response body as they come.
 struct EventStream {
     body: axum::body::BodyDataStream,

@@ -9,6 +9,7 @@ mod common;
 mod api;
 mod auth_matrix;
 mod bad_input;
+mod bucket;
 mod chains;
 mod coco_import;
 mod detection;

@@ -5,7 +5,7 @@
 //! other: issue 24).
 
 // The slow suites use a few of the shared helpers.
-#[allow(dead_code)]
+#[allow(dead_code, unused_imports)]
 #[path = "../common/mod.rs"]
 mod common;
 

@@ -176,30 +176,9 @@ impl BlobStore for LocalFolder {
     /// Keeps the picture cache under `max_bytes`, dropping the least recently written first.
     async fn trim_pictures(&self, max_bytes: u64) -> std::io::Result<usize> {
         let dir = self.renders.clone();
-        tokio::task::spawn_blocking(move || {
-            let mut files: Vec<(std::time::SystemTime, u64, PathBuf)> = walk_files(&dir)?
-                .into_iter()
-                .filter_map(|p| {
-                    let m = std::fs::metadata(&p).ok()?;
-                    Some((m.modified().ok()?, m.len(), p))
-                })
-                .collect();
-            let mut total: u64 = files.iter().map(|f| f.1).sum();
-            files.sort();
-            let mut removed = 0;
-            for (_, len, path) in files {
-                if total <= max_bytes {
-                    break;
-                }
-                if std::fs::remove_file(&path).is_ok() {
-                    total -= len;
-                    removed += 1;
-                }
-            }
-            Ok(removed)
-        })
-        .await
-        .map_err(std::io::Error::other)?
+        tokio::task::spawn_blocking(move || trim_folder(&dir, max_bytes))
+            .await
+            .map_err(std::io::Error::other)?
     }
 
     async fn extend_upload(&self, id: &str, offset: u64) -> std::io::Result<UploadFile> {
@@ -318,6 +297,30 @@ impl BlobStore for LocalFolder {
     }
 }
 
+/// Keeps the files under `dir` under `max_bytes` in all, the least recently written first out.
+pub(super) fn trim_folder(dir: &Path, max_bytes: u64) -> std::io::Result<usize> {
+    let mut files: Vec<(SystemTime, u64, PathBuf)> = walk_files(dir)?
+        .into_iter()
+        .filter_map(|p| {
+            let m = std::fs::metadata(&p).ok()?;
+            Some((m.modified().ok()?, m.len(), p))
+        })
+        .collect();
+    let mut total: u64 = files.iter().map(|f| f.1).sum();
+    files.sort();
+    let mut removed = 0;
+    for (_, len, path) in files {
+        if total <= max_bytes {
+            break;
+        }
+        if std::fs::remove_file(&path).is_ok() {
+            total -= len;
+            removed += 1;
+        }
+    }
+    Ok(removed)
+}
+
 /// Bytes free to unprivileged writers on the file system holding `path` (statvfs).
 fn free_bytes(path: &Path) -> std::io::Result<u64> {
     use std::os::unix::ffi::OsStrExt;
@@ -331,7 +334,7 @@ fn free_bytes(path: &Path) -> std::io::Result<u64> {
     Ok(st.f_bavail.saturating_mul(st.f_frsize))
 }
 
-fn walk_files(dir: &Path) -> std::io::Result<Vec<PathBuf>> {
+pub(super) fn walk_files(dir: &Path) -> std::io::Result<Vec<PathBuf>> {
     let mut out = Vec::new();
     let mut stack = vec![dir.to_path_buf()];
     while let Some(dir) = stack.pop() {

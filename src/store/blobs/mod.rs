@@ -1,13 +1,14 @@
 //! The blob store: photos by content hash, and what the service derives from them
 //! (thumbnails, features files, drawn pictures), named by what they are, never by where they
-//! lie. `BlobStore` is the seam another backend (an object store) implements; `LocalFolder`,
-//! under the data directory, is the default.
+//! lie. `BlobStore` is the seam its backends implement: `LocalFolder`, under the data
+//! directory, the default, and `Bucket`, an S3-compatible bucket that many machines share.
 //!
 //! An upload is put from a stream in two steps, because its name is its hash: `begin` spools
 //! it on this machine while hashing (`TempBlob`), `persist` moves the finished spool
 //! (`WrittenBlob`) into the store. A blob is read back as a stream (`read`, for the API) or
 //! as a file on this machine (`local_file`, for the decoders, which read files).
 
+mod bucket;
 mod local;
 
 use std::collections::HashSet;
@@ -21,7 +22,35 @@ use tokio::io::AsyncWriteExt;
 use tokio::sync::{OwnedRwLockReadGuard, OwnedRwLockWriteGuard};
 use tokio_util::bytes::Bytes;
 
+pub use bucket::{Bucket, BucketUrl};
 pub use local::LocalFolder;
+
+/// The blob store `url` names: `s3://bucket/prefix?endpoint=…&region=…` (a shared bucket, with
+/// this machine's spools and photo cache under `data_dir`), `file://<folder>`, or, with no
+/// URL, the local folder under `data_dir`.
+pub async fn open(
+    url: Option<&str>,
+    data_dir: &Path,
+    cache_bytes: u64,
+) -> std::io::Result<std::sync::Arc<dyn BlobStore>> {
+    Ok(match url {
+        None => std::sync::Arc::new(LocalFolder::open(data_dir).await?),
+        Some(url) if url.starts_with("s3://") => {
+            std::sync::Arc::new(Bucket::open(url, data_dir, cache_bytes).await?)
+        }
+        Some(url) => match url.strip_prefix("file://") {
+            Some(folder) if !folder.is_empty() => {
+                std::sync::Arc::new(LocalFolder::open(Path::new(folder)).await?)
+            }
+            _ => {
+                return Err(std::io::Error::new(
+                    std::io::ErrorKind::InvalidInput,
+                    format!("blobs.url `{url}` is neither s3://bucket/prefix nor file://<folder>"),
+                ))
+            }
+        },
+    })
+}
 
 /// What the blob store keeps.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
