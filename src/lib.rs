@@ -28,7 +28,15 @@ use crate::api::auth::RateLimiter;
 use crate::api::AppState;
 use crate::config::Config;
 use crate::jobs::{App, CpuPool, Workers};
-use crate::store::tasks;
+
+/// What a process of the service does: `trestle serve` answers the API (and runs tasks
+/// unless `queue.workers` is 0); `trestle worker` runs tasks and answers only its health and
+/// metrics.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Role {
+    Api,
+    Worker,
+}
 
 /// A started service: state for the router, and the workers behind it.
 pub struct Service {
@@ -41,6 +49,14 @@ pub struct Service {
 impl Service {
     /// Opens the store, recovers what a crash left behind, loads the models and starts the workers.
     pub async fn start(config: Config) -> anyhow::Result<Self> {
+        Self::start_as(config, Role::Api).await
+    }
+
+    /// `start`, for a process of `role`.
+    pub async fn start_as(config: Config, role: Role) -> anyhow::Result<Self> {
+        if role == Role::Worker && config.queue.workers == 0 {
+            anyhow::bail!("a worker process with queue.workers = 0 would run nothing");
+        }
         api::cors_layer(&config.cors).map_err(|e| anyhow::anyhow!(e))?;
         let config = Arc::new(config);
         std::fs::create_dir_all(&config.data_dir)?;
@@ -68,18 +84,29 @@ impl Service {
             segmenters: runtime.segmenters.clone(),
         };
 
-        // Nothing else runs yet: every `processing` task was orphaned by the last exit, and
-        // every file no row names is left over from an interrupted upload or deletion.
-        let requeued = tasks::recover(&db, true).await?;
+        // Other processes may share the queue: only the tasks nobody can still be running go
+        // back to it (expired leases, and this machine's processes that are gone).
+        let requeued = jobs::owner::recover_at_start(&db).await?;
         if requeued > 0 {
             tracing::warn!(
                 tasks = requeued,
-                "requeued tasks left processing by the last run"
+                "requeued tasks left processing by a process that is gone"
             );
         }
-        jobs::sweep_orphans(&app, Duration::ZERO).await?;
+        // The API process on its own folder sweeps every file no row names (an interrupted
+        // upload's or deletion's); on a bucket other machines share, or in a worker beside an
+        // API, a photo not yet committed may be another process's: only past the grace.
+        let grace = if role == Role::Api && !app.blobs.shared() {
+            Duration::ZERO
+        } else {
+            Duration::from_secs(config.queue.orphan_grace_secs)
+        };
+        jobs::sweep_orphans(&app, grace).await?;
 
-        let new_admin_key = ensure_admin_key(&app).await?;
+        let new_admin_key = match role {
+            Role::Api => ensure_admin_key(&app).await?,
+            Role::Worker => None,
+        };
         match &runtime.onnxruntime {
             Ok(info) => {
                 tracing::info!(onnxruntime = %info, models = runtime.models.len(), "models loaded")
@@ -117,6 +144,11 @@ impl Service {
 
     pub fn router(&self) -> Router {
         api::router(self.state.clone())
+    }
+
+    /// A worker process's: `/healthz`, `/readyz` and `/metrics` only.
+    pub fn worker_router(&self) -> Router {
+        api::worker_router(self.state.clone())
     }
 }
 

@@ -3,7 +3,7 @@ use std::path::PathBuf;
 use clap::{Parser, Subcommand};
 
 use trestle::config::Config;
-use trestle::Service;
+use trestle::{Role, Service};
 
 #[derive(Parser)]
 #[command(
@@ -32,6 +32,26 @@ enum Command {
         /// Log as JSON lines.
         #[arg(long)]
         log_json: bool,
+        /// Task workers in this process (env TRESTLE_QUEUE__WORKERS); 0 serves the API only,
+        /// for `trestle worker` processes to run the tasks.
+        #[arg(long)]
+        workers: Option<usize>,
+    },
+    /// Run tasks from the shared queue, and serve no API: only /healthz, /readyz and /metrics
+    /// on an address of its own. Any number may run beside `trestle serve` processes.
+    Worker {
+        /// Address of its health and metrics endpoints.
+        #[arg(long, default_value = "127.0.0.1:9091")]
+        listen: String,
+        /// Where the database and files live (env TRESTLE_DATA_DIR).
+        #[arg(long)]
+        data_dir: Option<PathBuf>,
+        /// Log as JSON lines.
+        #[arg(long)]
+        log_json: bool,
+        /// Task workers in this process (env TRESTLE_QUEUE__WORKERS).
+        #[arg(long)]
+        workers: Option<usize>,
     },
     /// Print the OpenAPI document.
     Openapi,
@@ -71,32 +91,66 @@ fn main() -> anyhow::Result<()> {
             listen,
             data_dir,
             log_json,
-        } => {
-            let mut overrides = serde_json::Map::new();
-            if let Some(listen) = listen {
-                overrides.insert("listen".into(), listen.into());
-            }
-            if let Some(dir) = data_dir {
-                overrides.insert("data_dir".into(), dir.to_string_lossy().into_owned().into());
-            }
-            if log_json {
-                overrides.insert("log_json".into(), true.into());
-            }
-            let config = Config::load(cli.config.as_deref(), overrides.into())?;
-            trestle::init_logging(&config);
-            tokio::runtime::Builder::new_multi_thread()
-                .enable_all()
-                .build()?
-                .block_on(serve(config))
-        }
+            workers,
+        } => run(
+            cli.config.as_deref(),
+            listen,
+            data_dir,
+            log_json,
+            workers,
+            Role::Api,
+        ),
+        Command::Worker {
+            listen,
+            data_dir,
+            log_json,
+            workers,
+        } => run(
+            cli.config.as_deref(),
+            Some(listen),
+            data_dir,
+            log_json,
+            workers,
+            Role::Worker,
+        ),
     }
 }
 
-async fn serve(config: Config) -> anyhow::Result<()> {
+/// Loads the configuration with the flags over it and runs a process of `role`.
+fn run(
+    file: Option<&std::path::Path>,
+    listen: Option<String>,
+    data_dir: Option<PathBuf>,
+    log_json: bool,
+    workers: Option<usize>,
+    role: Role,
+) -> anyhow::Result<()> {
+    let mut overrides = serde_json::Map::new();
+    if let Some(listen) = listen {
+        overrides.insert("listen".into(), listen.into());
+    }
+    if let Some(dir) = data_dir {
+        overrides.insert("data_dir".into(), dir.to_string_lossy().into_owned().into());
+    }
+    if log_json {
+        overrides.insert("log_json".into(), true.into());
+    }
+    if let Some(workers) = workers {
+        overrides.insert("queue".into(), serde_json::json!({ "workers": workers }));
+    }
+    let config = Config::load(file, overrides.into())?;
+    trestle::init_logging(&config);
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?
+        .block_on(serve(config, role))
+}
+
+async fn serve(config: Config, role: Role) -> anyhow::Result<()> {
     trestle::failpoint::validate().map_err(|e| anyhow::anyhow!("FAILPOINTS: {e}"))?;
     tracing::info!(config = %serde_json::to_string(&config)?, "starting trestle {}", env!("CARGO_PKG_VERSION"));
     let listener = tokio::net::TcpListener::bind(&config.listen).await?;
-    let service = Service::start(config).await?;
+    let service = Service::start_as(config, role).await?;
     if let Some(key) = &service.new_admin_key {
         println!(
             "admin API key (shown once; also in {}): {key}",
@@ -112,7 +166,10 @@ async fn serve(config: Config) -> anyhow::Result<()> {
     let addr = listener.local_addr()?;
     println!("listening on http://{addr}");
     tracing::info!(%addr, "listening");
-    let app = service.router();
+    let app = match role {
+        Role::Api => service.router(),
+        Role::Worker => service.worker_router(),
+    };
     let shutting_down = service.state.shutting_down.clone();
     axum::serve(listener, app)
         .with_graceful_shutdown(async move {

@@ -179,6 +179,24 @@ pub fn router(state: AppState) -> Router {
     .with_state(state)
 }
 
+/// A worker process answers its health, readiness and metrics, and nothing else.
+pub fn worker_router(state: AppState) -> Router {
+    let (api, _) = OpenApiRouter::<AppState>::new()
+        .routes(routes!(ops::healthz))
+        .routes(routes!(ops::readyz))
+        .routes(routes!(ops::metrics))
+        .split_for_parts();
+    api.fallback(|| async {
+        ApiError::new(
+            ErrorCode::RouteNotFound,
+            "a worker process serves /healthz, /readyz and /metrics only",
+        )
+    })
+    .layer(from_fn(normalize_errors))
+    .layer(from_fn(record_metrics))
+    .with_state(state)
+}
+
 /// Headers a browser page on an allowed origin may send, and read from the answers.
 const CORS_REQUEST_HEADERS: [&str; 14] = [
     "authorization",

@@ -10,6 +10,7 @@ pub mod index;
 pub mod ingest;
 pub mod match_pairs;
 pub mod match_photo;
+pub mod owner;
 pub mod pairing;
 pub mod purge;
 pub mod retrieval;

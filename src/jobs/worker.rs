@@ -55,11 +55,11 @@ pub fn start_workers(app: App, handlers: Vec<Arc<dyn TaskHandler>>) -> Workers {
             .collect(),
     );
     let mut set = JoinSet::new();
-    let instance = uuid::Uuid::new_v4().simple().to_string();
+    let owner = super::owner::process_owner();
     for n in 0..app.config.queue.workers {
         let ctx = TaskContext {
             app: app.clone(),
-            owner: format!("{}-{n}", &instance[..12]),
+            owner: format!("{owner}-{n}"),
         };
         set.spawn(worker_loop(
             ctx,
@@ -227,7 +227,7 @@ async fn maintenance_loop(app: App, stop: CancellationToken) {
     loop {
         tokio::select! {
             _ = stop.cancelled() => return,
-            _ = reap.tick() => match tasks::recover(&app.db, false).await {
+            _ = reap.tick() => match tasks::recover(&app.db, None).await {
                 Ok(0) => {}
                 Ok(n) => { tracing::warn!(tasks = n, "requeued tasks whose lease ran out"); app.wake_workers(); }
                 Err(e) => tracing::warn!(error = %e, "lease recovery failed"),

@@ -222,20 +222,29 @@ pub async fn requeue(pool: &Db, id: i64, owner: &str) -> Result<(), StoreError> 
     Ok(())
 }
 
-/// Returns to the queue every `processing` task whose lease ran out, or (at start-up of the
-/// embedded single-process service) every `processing` task: nobody else can be running it.
-pub async fn recover(pool: &Db, all: bool) -> Result<u64, StoreError> {
+/// Returns to the queue every `processing` task whose lease ran out, or, given an owner whose
+/// process is gone, every task it held (a canceled one is finished as canceled).
+pub async fn recover(pool: &Db, gone_owner: Option<&str>) -> Result<u64, StoreError> {
     let done = sqlx::query(
         "UPDATE tasks SET status = CASE WHEN cancel_requested THEN 'canceled' ELSE 'enqueued' END,
                 finished_at = CASE WHEN cancel_requested THEN ?1 ELSE NULL END,
                 lease_owner = NULL, lease_until = NULL
-         WHERE status = 'processing' AND (?2 OR lease_until < ?1)",
+         WHERE status = 'processing' AND (lease_owner = ?2 OR (?2 IS NULL AND lease_until < ?1))",
     )
     .bind(now_ms())
-    .bind(all)
+    .bind(gone_owner)
     .execute(&pool.pool)
     .await?;
     Ok(done.rows_affected())
+}
+
+/// Who holds the tasks that are processing now (their lease owners).
+pub async fn processing_owners(pool: &Db) -> Result<Vec<String>, StoreError> {
+    Ok(sqlx::query_scalar(
+        "SELECT DISTINCT lease_owner FROM tasks WHERE status = 'processing' AND lease_owner IS NOT NULL",
+    )
+    .fetch_all(&pool.pool)
+    .await?)
 }
 
 pub async fn get(db: impl SqliteExecutor<'_>, id: i64) -> Result<Option<Task>, StoreError> {

@@ -37,9 +37,19 @@ impl std::ops::Deref for Server {
 
 impl Server {
     pub fn start(data_dir: &Path, env: &[(&str, &str)]) -> Self {
+        Self::launch("serve", data_dir, env)
+    }
+
+    /// A `trestle worker` process on `data_dir` (its health and metrics on a free port; it
+    /// has no API, and `key` is empty).
+    pub fn start_worker(data_dir: &Path, env: &[(&str, &str)]) -> Self {
+        Self::launch("worker", data_dir, env)
+    }
+
+    fn launch(subcommand: &str, data_dir: &Path, env: &[(&str, &str)]) -> Self {
         let mut command = Command::new(env!("CARGO_BIN_EXE_trestle"));
         command
-            .args(["serve", "--listen", "127.0.0.1:0", "--data-dir"])
+            .args([subcommand, "--listen", "127.0.0.1:0", "--data-dir"])
             .arg(data_dir)
             .current_dir(repo())
             .env("TRESTLE_RATE_LIMIT__PER_SECOND", "0")
@@ -76,10 +86,13 @@ impl Server {
             }
         };
         std::thread::spawn(move || for _ in lines {});
-        let key = std::fs::read_to_string(data_dir.join("admin.key"))
-            .unwrap()
-            .trim()
-            .to_string();
+        let key = match subcommand {
+            "worker" => String::new(),
+            _ => std::fs::read_to_string(data_dir.join("admin.key"))
+                .unwrap()
+                .trim()
+                .to_string(),
+        };
         Self {
             child,
             remote: Remote {

@@ -429,6 +429,10 @@ impl BlobStore for Bucket {
         self.local.spool_free_bytes()
     }
 
+    fn shared(&self) -> bool {
+        true
+    }
+
     async fn extend_upload(&self, id: &str, offset: u64) -> std::io::Result<UploadFile> {
         self.local.extend_upload(id, offset).await
     }

@@ -145,6 +145,10 @@ pub trait BlobStore: Send + Sync + 'static {
     async fn trim_pictures(&self, max_bytes: u64) -> std::io::Result<usize>;
     /// Bytes free where uploads are spooled.
     fn spool_free_bytes(&self) -> std::io::Result<u64>;
+    /// Whether other machines keep blobs here too (a photo not yet committed may be theirs).
+    fn shared(&self) -> bool {
+        false
+    }
 
     /// A resumable upload, opened to add bytes at `offset`, which must be how many it holds
     /// (`InvalidInput` otherwise); created at offset 0.
