@@ -19,6 +19,21 @@ struct Cli {
     command: Command,
 }
 
+/// What `serve` and `worker` share.
+#[derive(clap::Args)]
+struct ProcessArgs {
+    /// Where the database and files live (env TRESTLE_DATA_DIR).
+    #[arg(long)]
+    data_dir: Option<PathBuf>,
+    /// Log as JSON lines.
+    #[arg(long)]
+    log_json: bool,
+    /// Task workers in this process (env TRESTLE_QUEUE__WORKERS); `serve --workers 0`
+    /// answers the API only, for `trestle worker` processes to run the tasks.
+    #[arg(long)]
+    workers: Option<usize>,
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Run the HTTP service and its workers.
@@ -26,16 +41,8 @@ enum Command {
         /// Address to bind, e.g. 127.0.0.1:8080 (env TRESTLE_LISTEN).
         #[arg(long)]
         listen: Option<String>,
-        /// Where the database and files live (env TRESTLE_DATA_DIR).
-        #[arg(long)]
-        data_dir: Option<PathBuf>,
-        /// Log as JSON lines.
-        #[arg(long)]
-        log_json: bool,
-        /// Task workers in this process (env TRESTLE_QUEUE__WORKERS); 0 serves the API only,
-        /// for `trestle worker` processes to run the tasks.
-        #[arg(long)]
-        workers: Option<usize>,
+        #[command(flatten)]
+        process: ProcessArgs,
     },
     /// Run tasks from the shared queue, and serve no API: only /healthz, /readyz and /metrics
     /// on an address of its own. Any number may run beside `trestle serve` processes.
@@ -43,15 +50,8 @@ enum Command {
         /// Address of its health and metrics endpoints.
         #[arg(long, default_value = "127.0.0.1:9091")]
         listen: String,
-        /// Where the database and files live (env TRESTLE_DATA_DIR).
-        #[arg(long)]
-        data_dir: Option<PathBuf>,
-        /// Log as JSON lines.
-        #[arg(long)]
-        log_json: bool,
-        /// Task workers in this process (env TRESTLE_QUEUE__WORKERS).
-        #[arg(long)]
-        workers: Option<usize>,
+        #[command(flatten)]
+        process: ProcessArgs,
     },
     /// Print the OpenAPI document.
     Openapi,
@@ -87,32 +87,12 @@ fn main() -> anyhow::Result<()> {
             println!("healthy: {target}");
             Ok(())
         }
-        Command::Serve {
-            listen,
-            data_dir,
-            log_json,
-            workers,
-        } => run(
-            cli.config.as_deref(),
-            listen,
-            data_dir,
-            log_json,
-            workers,
-            Role::Api,
-        ),
-        Command::Worker {
-            listen,
-            data_dir,
-            log_json,
-            workers,
-        } => run(
-            cli.config.as_deref(),
-            Some(listen),
-            data_dir,
-            log_json,
-            workers,
-            Role::Worker,
-        ),
+        Command::Serve { listen, process } => {
+            run(cli.config.as_deref(), listen, process, Role::Api)
+        }
+        Command::Worker { listen, process } => {
+            run(cli.config.as_deref(), Some(listen), process, Role::Worker)
+        }
     }
 }
 
@@ -120,11 +100,14 @@ fn main() -> anyhow::Result<()> {
 fn run(
     file: Option<&std::path::Path>,
     listen: Option<String>,
-    data_dir: Option<PathBuf>,
-    log_json: bool,
-    workers: Option<usize>,
+    process: ProcessArgs,
     role: Role,
 ) -> anyhow::Result<()> {
+    let ProcessArgs {
+        data_dir,
+        log_json,
+        workers,
+    } = process;
     let mut overrides = serde_json::Map::new();
     if let Some(listen) = listen {
         overrides.insert("listen".into(), listen.into());

@@ -41,7 +41,8 @@ pub struct BlobsConfig {
     /// bucket that many machines share (credentials from `AWS_ACCESS_KEY_ID` and
     /// `AWS_SECRET_ACCESS_KEY`), or `file://<folder>`. Unset: the data directory.
     pub url: Option<String>,
-    /// With a bucket: the most bytes of photos this machine keeps as files for its decoders.
+    /// With a bucket: the most bytes of photos this machine keeps as files for its decoders
+    /// (trimmed to it at each orphan sweep).
     pub cache_bytes: u64,
 }
 

@@ -155,6 +155,13 @@ async fn hold_own_upload(
     Ok((writer, own_upload(state, caller, id).await?))
 }
 
+/// The caller's upload and the bytes it holds, read once whoever was writing it let go.
+async fn settled_upload(state: &AppState, caller: &Caller, id: &str) -> ApiResult<(Upload, u64)> {
+    let (_writer, upload) = hold_own_upload(state, caller, id).await?;
+    let offset = offset_of(state, &upload).await?;
+    Ok((upload, offset))
+}
+
 /// Bytes an upload holds: all of them once it became a photo.
 async fn offset_of(state: &AppState, upload: &Upload) -> ApiResult<u64> {
     if upload.image_id.is_some() {
@@ -251,9 +258,7 @@ pub async fn head(
     headers: HeaderMap,
 ) -> ApiResult<Response> {
     check_version(&headers)?;
-    let (writer, upload) = hold_own_upload(&state, &caller, &id).await?;
-    let offset = offset_of(&state, &upload).await?;
-    drop(writer);
+    let (upload, offset) = settled_upload(&state, &caller, &id).await?;
     let mut out = vec![
         ("upload-offset", offset.to_string()),
         ("upload-length", upload.length.to_string()),
@@ -481,9 +486,7 @@ pub async fn get_upload(
     Authorized(caller, _): Authorized<scope::ImagesUpload>,
     ApiPath(id): ApiPath<String>,
 ) -> ApiResult<Json<ResumableUpload>> {
-    let (writer, upload) = hold_own_upload(&state, &caller, &id).await?;
-    let offset = offset_of(&state, &upload).await?;
-    drop(writer);
+    let (upload, offset) = settled_upload(&state, &caller, &id).await?;
     Ok(Json(ResumableUpload {
         offset,
         expires_at: ts(upload.expires_at),

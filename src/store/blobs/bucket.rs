@@ -5,7 +5,7 @@
 //! in a local folder under its data directory: upload spools, resumable uploads in progress,
 //! and `cache/photos`, the photos this machine's decoders read as files. A photo is named by
 //! its hash, so a cached one is never stale; it is checked against the hash as it is fetched,
-//! and the cache is kept under `blobs.cache_bytes`, the longest held out first.
+//! and each sweep trims the cache to `blobs.cache_bytes`, the longest held out first.
 
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
@@ -217,14 +217,21 @@ impl Bucket {
         fetched
     }
 
-    /// Keeps the photo cache under its size, the longest held out first.
-    async fn trim_cache(&self) -> std::io::Result<()> {
-        let dir = self.cache.clone();
-        let max = self.cache_bytes;
-        tokio::task::spawn_blocking(move || super::local::trim_folder(&dir, max))
-            .await
-            .map_err(std::io::Error::other)?
-            .map(|_| ())
+    /// Whether an object is at `key`.
+    async fn has(&self, key: &Key) -> std::io::Result<bool> {
+        match self.store.head(key).await {
+            Ok(_) => Ok(true),
+            Err(e) if is_not_found(&e) => Ok(false),
+            Err(e) => Err(io(e)),
+        }
+    }
+
+    /// Deletes the object at `key`; one that is not there is no error.
+    async fn delete(&self, key: &Key) -> std::io::Result<()> {
+        match self.store.delete(key).await {
+            Err(e) if !is_not_found(&e) => Err(io(e)),
+            _ => Ok(()),
+        }
     }
 }
 
@@ -238,10 +245,8 @@ impl BlobStore for Bucket {
     /// that read the photo next most likely run here.
     async fn persist(&self, blob: &WrittenBlob) -> std::io::Result<()> {
         let key = self.place(Blob::Photo(&blob.sha256));
-        match self.store.head(&key).await {
-            Ok(_) => return Ok(()),
-            Err(e) if is_not_found(&e) => {}
-            Err(e) => return Err(io(e)),
+        if self.has(&key).await? {
+            return Ok(());
         }
         let upload = self.store.put_multipart(&key).await.map_err(io)?;
         let mut writer = WriteMultipart::new(upload);
@@ -300,7 +305,6 @@ impl BlobStore for Bucket {
         let path = self.cached(sha256);
         if !tokio::fs::try_exists(&path).await? {
             self.fetch(sha256, &path).await?;
-            self.trim_cache().await?;
         }
         Ok(LocalFile { path })
     }
@@ -309,11 +313,7 @@ impl BlobStore for Bucket {
         if let Blob::Upload(_) = blob {
             return self.local.exists(blob).await;
         }
-        match self.store.head(&self.place(blob)).await {
-            Ok(_) => Ok(true),
-            Err(e) if is_not_found(&e) => Ok(false),
-            Err(e) => Err(io(e)),
-        }
+        self.has(&self.place(blob)).await
     }
 
     async fn remove(&self, blob: Blob<'_>) -> std::io::Result<()> {
@@ -325,11 +325,7 @@ impl BlobStore for Bucket {
             },
             _ => {}
         }
-        match self.store.delete(&self.place(blob)).await {
-            Ok(()) => Ok(()),
-            Err(e) if is_not_found(&e) => Ok(()),
-            Err(e) => Err(io(e)),
-        }
+        self.delete(&self.place(blob)).await
     }
 
     async fn upload_guard(&self) -> OwnedRwLockReadGuard<()> {
@@ -356,17 +352,16 @@ impl BlobStore for Bucket {
                 let name = meta.location.filename().unwrap_or_default();
                 let sha = name.strip_suffix(strip).unwrap_or(name);
                 if !referenced.contains(sha) && meta.last_modified <= cutoff {
-                    match self.store.delete(&meta.location).await {
-                        Err(e) if !is_not_found(&e) => return Err(io(e)),
-                        _ => {}
-                    }
+                    self.delete(&meta.location).await?;
                     if dir == "photos" {
                         report.orphan_blobs += 1;
                     }
                 }
             }
         }
-        let cache = self.cache.clone();
+        // The photo cache: copies no row names go, and what is left is trimmed to its size
+        // here, off the path that fetches photos.
+        let (cache, max) = (self.cache.clone(), self.cache_bytes);
         let referenced = referenced.clone();
         tokio::task::spawn_blocking(move || {
             for path in super::local::walk_files(&cache)? {
@@ -378,7 +373,7 @@ impl BlobStore for Bucket {
                     let _ = std::fs::remove_file(&path);
                 }
             }
-            std::io::Result::Ok(())
+            super::local::trim_folder(&cache, max).map(|_| ())
         })
         .await
         .map_err(std::io::Error::other)??;
@@ -394,10 +389,8 @@ impl BlobStore for Bucket {
                 .and_then(|n| n.strip_suffix(".feat"))
                 .and_then(|s| s.parse::<i64>().ok());
             if id.is_none_or(|id| !existing.contains(&id)) {
-                match self.store.delete(&meta.location).await {
-                    Err(e) if !is_not_found(&e) => return Err(io(e)),
-                    _ => removed += 1,
-                }
+                self.delete(&meta.location).await?;
+                removed += 1;
             }
         }
         Ok(removed)
@@ -414,13 +407,9 @@ impl BlobStore for Bucket {
             if total <= max_bytes {
                 break;
             }
-            match self.store.delete(&meta.location).await {
-                Err(e) if !is_not_found(&e) => return Err(io(e)),
-                _ => {
-                    total = total.saturating_sub(meta.size);
-                    removed += 1;
-                }
-            }
+            self.delete(&meta.location).await?;
+            total = total.saturating_sub(meta.size);
+            removed += 1;
         }
         Ok(removed)
     }
