@@ -24,8 +24,12 @@ lint:
 # behaviour under load (no request fails), not speed, so it runs in the debug build with the
 # rest: the dependencies are optimised there too, and a release build of everything would
 # double the suite's compile time.
+# Then the API, queue, crash and matching tests once more with the rows in PostgreSQL and the
+# photos in a bucket (a throwaway cluster and a moto server per test binary; see docs/testing.md).
+PG_TESTS := api:: failpoints:: processes:: matching:: webhooks::
 test: lint
 	cargo test --locked --workspace --no-fail-fast
+	TEST_STORE=postgres+s3 cargo test --locked --test integration --no-fail-fast -- $(PG_TESTS)
 
 # A small simulated survey through the service on ./data; then `make run` and open /ui/.
 demo: build

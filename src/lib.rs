@@ -60,7 +60,7 @@ impl Service {
         api::cors_layer(&config.cors).map_err(|e| anyhow::anyhow!(e))?;
         let config = Arc::new(config);
         std::fs::create_dir_all(&config.data_dir)?;
-        let db = store::Db::open(&config.db_path()).await?;
+        let db = store::Db::connect(config.store.url.as_deref(), &config.db_path()).await?;
         let blobs = store::blobs::open(
             config.blobs.url.as_deref(),
             &config.data_dir,
@@ -93,10 +93,13 @@ impl Service {
                 "requeued tasks left processing by a process that is gone"
             );
         }
-        // The API process on its own folder sweeps every file no row names (an interrupted
-        // upload's or deletion's); on a bucket other machines share, or in a worker beside an
-        // API, a photo not yet committed may be another process's: only past the grace.
-        let grace = if role == Role::Api && !app.blobs.shared() {
+        // The API process on its own folder and its own SQLite file sweeps every file no row
+        // names (an interrupted upload's or deletion's); on a bucket other machines share, on
+        // a database other API processes share, or in a worker beside an API, a photo not
+        // yet committed may be another process's: only past the grace.
+        let alone =
+            role == Role::Api && !app.blobs.shared() && app.db.engine() == store::Engine::Sqlite;
+        let grace = if alone {
             Duration::ZERO
         } else {
             Duration::from_secs(config.queue.orphan_grace_secs)

@@ -131,7 +131,7 @@ fn run(
 
 async fn serve(config: Config, role: Role) -> anyhow::Result<()> {
     trestle::failpoint::validate().map_err(|e| anyhow::anyhow!("FAILPOINTS: {e}"))?;
-    tracing::info!(config = %serde_json::to_string(&config)?, "starting trestle {}", env!("CARGO_PKG_VERSION"));
+    tracing::info!(config = %serde_json::to_string(&config.redacted())?, "starting trestle {}", env!("CARGO_PKG_VERSION"));
     let listener = tokio::net::TcpListener::bind(&config.listen).await?;
     let service = Service::start_as(config, role).await?;
     if let Some(key) = &service.new_admin_key {

@@ -28,9 +28,20 @@ pub struct Config {
     pub rate_limit: RateLimit,
     pub cors: CorsConfig,
     pub events: EventsConfig,
+    pub store: StoreConfig,
     pub blobs: BlobsConfig,
     pub matching: MatchingConfig,
     pub detection: DetectionConfig,
+}
+
+/// Where the service's rows are kept.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct StoreConfig {
+    /// `postgres://user:password@host:port/database` for a PostgreSQL database that many
+    /// processes and machines share (its schema is made and kept up to date at start-up).
+    /// Unset: the SQLite file `trestle.db` in the data directory.
+    pub url: Option<String>,
 }
 
 /// Where photos and what is derived from them are kept.
@@ -226,6 +237,7 @@ impl Default for Config {
             rate_limit: RateLimit::default(),
             cors: CorsConfig::default(),
             events: EventsConfig::default(),
+            store: StoreConfig::default(),
             blobs: BlobsConfig::default(),
             matching: MatchingConfig::default(),
             detection: DetectionConfig::default(),
@@ -313,12 +325,50 @@ impl Config {
     pub fn db_path(&self) -> PathBuf {
         self.data_dir.join("trestle.db")
     }
+
+    /// The configuration as it may be logged: a password in `store.url` replaced by `***`.
+    pub fn redacted(&self) -> Config {
+        let mut shown = self.clone();
+        shown.store.url = shown.store.url.as_deref().map(redact_password);
+        shown
+    }
+}
+
+/// `scheme://user:password@host/...` with the password replaced by `***`.
+fn redact_password(url: &str) -> String {
+    let Some((scheme, rest)) = url.split_once("://") else {
+        return url.to_string();
+    };
+    let authority_end = rest.find('/').unwrap_or(rest.len());
+    match rest[..authority_end].rfind('@') {
+        Some(at) => {
+            let user = rest[..at].split(':').next().unwrap_or_default();
+            format!("{scheme}://{user}:***{}", &rest[at..])
+        }
+        None => url.to_string(),
+    }
 }
 
 #[cfg(test)]
 #[allow(clippy::result_large_err)] // figment::Jail's closures return its own error type
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_store_password_is_not_logged() {
+        let mut config = Config::default();
+        config.store.url = Some("postgres://trestle:s3cret@db:5432/trestle".into());
+        let shown = serde_json::to_string(&config.redacted()).unwrap();
+        assert!(!shown.contains("s3cret"), "{shown}");
+        assert!(
+            shown.contains("postgres://trestle:***@db:5432/trestle"),
+            "{shown}"
+        );
+        assert_eq!(
+            redact_password("postgres://db/trestle"),
+            "postgres://db/trestle"
+        );
+    }
 
     #[test]
     fn layers_override_in_order() {

@@ -1,6 +1,6 @@
 //! Assets: the structures under inspection.
 
-use sqlx::{FromRow, SqliteExecutor};
+use sqlx::FromRow;
 
 use super::{now_ms, Db, Page, StoreError, Tx};
 
@@ -31,11 +31,11 @@ pub async fn create(
     .bind(description)
     .bind(now)
     .bind(now)
-    .fetch_one(tx.conn())
+    .fetch_one(&mut *tx)
     .await.map_err(StoreError::from)
 }
 
-pub async fn get(db: impl SqliteExecutor<'_>, id: i64) -> Result<Option<Asset>, StoreError> {
+pub async fn get(db: impl super::Conn<'_>, id: i64) -> Result<Option<Asset>, StoreError> {
     sqlx::query_as("SELECT * FROM assets WHERE id = ?")
         .bind(id)
         .fetch_optional(db)
@@ -50,20 +50,20 @@ pub async fn list(
 ) -> Result<(Vec<Asset>, i64), StoreError> {
     let scope = scope_json(allowed);
     let total: i64 = sqlx::query_scalar(
-        "SELECT COUNT(*) FROM assets WHERE (?1 IS NULL OR id IN (SELECT value FROM json_each(?1)))",
+        "SELECT COUNT(*) FROM assets WHERE (?1 IS NULL OR id IN (SELECT CAST(value AS BIGINT) FROM json_each(?1)))",
     )
     .bind(&scope)
-    .fetch_one(&pool.pool)
+    .fetch_one(pool)
     .await?;
     let rows = sqlx::query_as(
-        "SELECT * FROM assets WHERE (?1 IS NULL OR id IN (SELECT value FROM json_each(?1)))
+        "SELECT * FROM assets WHERE (?1 IS NULL OR id IN (SELECT CAST(value AS BIGINT) FROM json_each(?1)))
          AND (?4 IS NULL OR id > ?4) ORDER BY id LIMIT ?2 OFFSET ?3",
     )
     .bind(&scope)
     .bind(page.limit)
     .bind(page.offset)
     .bind(page.after)
-    .fetch_all(&pool.pool)
+    .fetch_all(pool)
     .await?;
     Ok((rows, total))
 }
@@ -77,7 +77,7 @@ pub async fn update(
 ) -> Result<Option<Asset>, StoreError> {
     sqlx::query_as(
         "UPDATE assets SET name = COALESCE(?2, name),
-                description = CASE WHEN ?3 THEN ?4 ELSE description END,
+                description = CASE WHEN ?3 <> 0 THEN ?4 ELSE description END,
                 updated_at = ?5
          WHERE id = ?1 RETURNING *",
     )
@@ -86,7 +86,7 @@ pub async fn update(
     .bind(description.is_some())
     .bind(description.flatten())
     .bind(now_ms())
-    .fetch_optional(tx.conn())
+    .fetch_optional(&mut *tx)
     .await
     .map_err(StoreError::from)
 }
@@ -96,11 +96,11 @@ pub async fn delete(tx: &mut Tx, id: i64) -> Result<Option<Vec<String>>, StoreEr
     let hashes: Vec<String> =
         sqlx::query_scalar("SELECT DISTINCT sha256 FROM images WHERE asset_id = ?")
             .bind(id)
-            .fetch_all(tx.conn())
+            .fetch_all(&mut *tx)
             .await?;
     let done = sqlx::query("DELETE FROM assets WHERE id = ?")
         .bind(id)
-        .execute(tx.conn())
+        .execute(&mut *tx)
         .await?;
     Ok((done.rows_affected() > 0).then_some(hashes))
 }

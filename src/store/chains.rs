@@ -2,7 +2,7 @@
 
 use std::collections::HashMap;
 
-use sqlx::{FromRow, SqliteExecutor};
+use sqlx::FromRow;
 
 use super::{now_ms, StoreError, Tx};
 
@@ -17,7 +17,7 @@ pub struct Chain {
 
 /// detection id -> chain id, for the asset.
 pub async fn memberships(
-    db: impl SqliteExecutor<'_>,
+    db: impl super::Conn<'_>,
     asset_id: i64,
 ) -> Result<HashMap<i64, i64>, StoreError> {
     let rows: Vec<(i64, i64)> = sqlx::query_as(
@@ -39,17 +39,17 @@ pub async fn replace_all(
     let now = now_ms();
     let kept: Vec<i64> = chains.iter().filter_map(|c| c.0).collect();
     sqlx::query(
-        "DELETE FROM chains WHERE asset_id = ? AND id NOT IN (SELECT value FROM json_each(?))",
+        "DELETE FROM chains WHERE asset_id = ? AND id NOT IN (SELECT CAST(value AS BIGINT) FROM json_each(?))",
     )
     .bind(asset_id)
     .bind(serde_json::to_string(&kept).unwrap_or_else(|_| "[]".into()))
-    .execute(tx.conn())
+    .execute(&mut *tx)
     .await?;
     sqlx::query(
         "DELETE FROM chain_members WHERE chain_id IN (SELECT id FROM chains WHERE asset_id = ?)",
     )
     .bind(asset_id)
-    .execute(tx.conn())
+    .execute(&mut *tx)
     .await?;
     let mut ids = Vec::with_capacity(chains.len());
     for (keep, class, members) in chains {
@@ -59,7 +59,7 @@ pub async fn replace_all(
                     .bind(class)
                     .bind(now)
                     .bind(id)
-                    .execute(tx.conn())
+                    .execute(&mut *tx)
                     .await?;
                 *id
             }
@@ -69,7 +69,7 @@ pub async fn replace_all(
                     .bind(class)
                     .bind(now)
                     .bind(now)
-                    .fetch_one(tx.conn())
+                    .fetch_one(&mut *tx)
                     .await?
             }
         };
@@ -77,7 +77,7 @@ pub async fn replace_all(
             sqlx::query("INSERT INTO chain_members (detection_id, chain_id) VALUES (?, ?)")
                 .bind(d)
                 .bind(id)
-                .execute(tx.conn())
+                .execute(&mut *tx)
                 .await?;
         }
         ids.push(id);
@@ -85,7 +85,7 @@ pub async fn replace_all(
     Ok(ids)
 }
 
-pub async fn list(db: impl SqliteExecutor<'_>, asset_id: i64) -> Result<Vec<Chain>, StoreError> {
+pub async fn list(db: impl super::Conn<'_>, asset_id: i64) -> Result<Vec<Chain>, StoreError> {
     sqlx::query_as("SELECT * FROM chains WHERE asset_id = ? ORDER BY id")
         .bind(asset_id)
         .fetch_all(db)
@@ -93,7 +93,7 @@ pub async fn list(db: impl SqliteExecutor<'_>, asset_id: i64) -> Result<Vec<Chai
         .map_err(StoreError::from)
 }
 
-pub async fn get(db: impl SqliteExecutor<'_>, id: i64) -> Result<Option<Chain>, StoreError> {
+pub async fn get(db: impl super::Conn<'_>, id: i64) -> Result<Option<Chain>, StoreError> {
     sqlx::query_as("SELECT * FROM chains WHERE id = ?")
         .bind(id)
         .fetch_optional(db)
@@ -103,7 +103,7 @@ pub async fn get(db: impl SqliteExecutor<'_>, id: i64) -> Result<Option<Chain>, 
 
 /// The chain's largest member detection (by area; the lowest id among equals).
 pub async fn largest_member(
-    db: impl SqliteExecutor<'_>,
+    db: impl super::Conn<'_>,
     chain_id: i64,
 ) -> Result<Option<crate::store::detections::Detection>, StoreError> {
     sqlx::query_as(
@@ -118,7 +118,7 @@ pub async fn largest_member(
 
 /// Member detection ids per chain of the asset.
 pub async fn members(
-    db: impl SqliteExecutor<'_>,
+    db: impl super::Conn<'_>,
     asset_id: i64,
 ) -> Result<HashMap<i64, Vec<i64>>, StoreError> {
     let rows: Vec<(i64, i64)> = sqlx::query_as(

@@ -1,8 +1,8 @@
 //! Detections: regions of one photo with a class, a mask (COCO RLE) and measurements.
 
-use sqlx::{FromRow, SqliteExecutor};
+use sqlx::FromRow;
 
-use super::{now_ms, StoreError, Tx};
+use super::{now_ms, Flag, StoreError, Tx};
 
 #[derive(Debug, Clone, FromRow)]
 pub struct Detection {
@@ -32,6 +32,7 @@ pub struct Detection {
     /// The photo's scale where a ruler gave one.
     pub mm_per_px: Option<f64>,
     /// Imported with COCO `iscrowd: 1`; matched like any other, given back by the export.
+    #[sqlx(try_from = "Flag")]
     pub crowd: bool,
 }
 
@@ -77,7 +78,7 @@ pub async fn replace(
     sqlx::query("DELETE FROM detections WHERE image_id = ? AND source = ?")
         .bind(image_id)
         .bind(source)
-        .execute(tx.conn())
+        .execute(&mut *tx)
         .await?;
     let now = now_ms();
     let mut ids = Vec::with_capacity(new.len());
@@ -109,7 +110,7 @@ pub async fn replace(
         .bind(&d.polygons)
         .bind(d.mm_per_px)
         .bind(d.crowd)
-        .fetch_one(tx.conn())
+        .fetch_one(&mut *tx)
         .await?;
         ids.push(id);
     }
@@ -117,7 +118,7 @@ pub async fn replace(
 }
 
 pub async fn for_image(
-    db: impl SqliteExecutor<'_>,
+    db: impl super::Conn<'_>,
     image_id: i64,
 ) -> Result<Vec<Detection>, StoreError> {
     sqlx::query_as("SELECT * FROM detections WHERE image_id = ? ORDER BY id")
@@ -129,7 +130,7 @@ pub async fn for_image(
 
 /// Each detection's photo, class and bounding box `[x, y, w, h]`, without its mask.
 pub async fn boxes_for_asset(
-    db: impl SqliteExecutor<'_>,
+    db: impl super::Conn<'_>,
     asset_id: i64,
 ) -> Result<Vec<(i64, String, [i64; 4])>, StoreError> {
     let rows: Vec<(i64, String, i64, i64, i64, i64)> = sqlx::query_as(
@@ -147,7 +148,7 @@ pub async fn boxes_for_asset(
 /// Detections of defect classes (not rulers, gauges or columns) per photo of a survey, for
 /// the photos that have any.
 pub async fn defects_per_image(
-    db: impl SqliteExecutor<'_>,
+    db: impl super::Conn<'_>,
     survey_id: i64,
 ) -> Result<std::collections::HashMap<i64, i64>, StoreError> {
     let not_defects = serde_json::to_string(trestle_core::NOT_DEFECTS).unwrap_or_default();
@@ -164,7 +165,7 @@ pub async fn defects_per_image(
 }
 
 pub async fn for_asset(
-    db: impl SqliteExecutor<'_>,
+    db: impl super::Conn<'_>,
     asset_id: i64,
 ) -> Result<Vec<Detection>, StoreError> {
     sqlx::query_as("SELECT * FROM detections WHERE asset_id = ? ORDER BY id")

@@ -1,7 +1,7 @@
 //! The event log (`GET /v1/events`): written by the database's triggers in the transaction of
 //! each change (migration `events`), read here in order of id.
 
-use sqlx::{FromRow, SqliteExecutor};
+use sqlx::FromRow;
 
 use super::{Db, StoreError};
 
@@ -28,14 +28,14 @@ pub async fn after(
     let scope = super::assets::scope_json(allowed);
     Ok(sqlx::query_as(
         "SELECT * FROM events WHERE id > ?1 AND (?2 IS NULL OR asset_id = ?2)
-           AND (?3 IS NULL OR asset_id IN (SELECT value FROM json_each(?3)))
+           AND (?3 IS NULL OR asset_id IN (SELECT CAST(value AS BIGINT) FROM json_each(?3)))
          ORDER BY id LIMIT ?4",
     )
     .bind(after)
     .bind(asset)
     .bind(scope)
     .bind(limit)
-    .fetch_all(&db.pool)
+    .fetch_all(db)
     .await?)
 }
 
@@ -43,12 +43,12 @@ pub async fn after(
 pub async fn get(db: &Db, id: i64) -> Result<Option<Event>, StoreError> {
     Ok(sqlx::query_as("SELECT * FROM events WHERE id = ?")
         .bind(id)
-        .fetch_optional(&db.pool)
+        .fetch_optional(db)
         .await?)
 }
 
 /// The newest event's id (0 when there is none): where a stream without a cursor starts.
-pub async fn last_id(db: impl SqliteExecutor<'_>) -> Result<i64, StoreError> {
+pub async fn last_id(db: impl super::Conn<'_>) -> Result<i64, StoreError> {
     Ok(
         sqlx::query_scalar("SELECT COALESCE(MAX(id), 0) FROM events")
             .fetch_one(db)
@@ -57,7 +57,7 @@ pub async fn last_id(db: impl SqliteExecutor<'_>) -> Result<i64, StoreError> {
 }
 
 /// Forgets events older than `before` (ms); how many.
-pub async fn sweep(db: impl SqliteExecutor<'_>, before: i64) -> Result<u64, StoreError> {
+pub async fn sweep(db: impl super::Conn<'_>, before: i64) -> Result<u64, StoreError> {
     Ok(sqlx::query("DELETE FROM events WHERE created_at < ?")
         .bind(before)
         .execute(db)

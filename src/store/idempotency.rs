@@ -1,8 +1,6 @@
 //! Idempotency keys: the first answer to a POST, kept for its `Idempotency-Key` so that a
 //! retry gets it again instead of doing the work twice.
 
-use sqlx::SqliteExecutor;
-
 use super::{Db, StoreError};
 
 /// What a request with an idempotency key finds.
@@ -48,14 +46,14 @@ pub async fn claim(
     .bind(key)
     .bind(expired_before)
     .bind(abandoned_before)
-    .execute(tx.conn())
+    .execute(&mut tx)
     .await?;
     let row: Option<Kept> = sqlx::query_as(
         "SELECT request_hash, status, content_type, body FROM idempotency WHERE key_id = ? AND key = ?",
     )
     .bind(key_id)
     .bind(key)
-    .fetch_optional(tx.conn())
+    .fetch_optional(&mut tx)
     .await?;
     let claim = match row {
         None => {
@@ -66,7 +64,7 @@ pub async fn claim(
             .bind(key)
             .bind(request_hash)
             .bind(now)
-            .execute(tx.conn())
+            .execute(&mut tx)
             .await?;
             Claim::New
         }
@@ -101,7 +99,7 @@ pub async fn answer(
     .bind(body)
     .bind(key_id)
     .bind(key)
-    .execute(tx.conn())
+    .execute(&mut tx)
     .await?;
     tx.commit().await?;
     Ok(())
@@ -113,13 +111,13 @@ pub async fn release(db: &Db, key_id: i64, key: &str) -> Result<(), StoreError> 
     sqlx::query("DELETE FROM idempotency WHERE key_id = ? AND key = ? AND status IS NULL")
         .bind(key_id)
         .bind(key)
-        .execute(&db.pool)
+        .execute(db)
         .await?;
     Ok(())
 }
 
 /// Forgets every use older than `before` (ms); how many.
-pub async fn sweep(db: impl SqliteExecutor<'_>, before: i64) -> Result<u64, StoreError> {
+pub async fn sweep(db: impl super::Conn<'_>, before: i64) -> Result<u64, StoreError> {
     Ok(sqlx::query("DELETE FROM idempotency WHERE created_at < ?")
         .bind(before)
         .execute(db)

@@ -2,7 +2,7 @@
 
 use std::collections::HashSet;
 
-use sqlx::{FromRow, SqliteExecutor};
+use sqlx::FromRow;
 
 use super::{now_ms, Db, Page, StoreError, Tx};
 use trestle_vision::exif::Exif;
@@ -56,7 +56,7 @@ pub async fn find_by_hash(
     sqlx::query_as("SELECT * FROM images WHERE asset_id = ? AND sha256 = ?")
         .bind(asset_id)
         .bind(sha256)
-        .fetch_optional(tx.conn())
+        .fetch_optional(&mut *tx)
         .await
         .map_err(StoreError::from)
 }
@@ -75,11 +75,11 @@ pub async fn insert(tx: &mut Tx, new: &NewImage<'_>) -> Result<Image, StoreError
     .bind(new.width)
     .bind(new.height)
     .bind(now_ms())
-    .fetch_one(tx.conn())
+    .fetch_one(&mut *tx)
     .await.map_err(StoreError::from)
 }
 
-pub async fn get(db: impl SqliteExecutor<'_>, id: i64) -> Result<Option<Image>, StoreError> {
+pub async fn get(db: impl super::Conn<'_>, id: i64) -> Result<Option<Image>, StoreError> {
     sqlx::query_as("SELECT * FROM images WHERE id = ?")
         .bind(id)
         .fetch_optional(db)
@@ -94,7 +94,7 @@ pub async fn list_by_survey(
 ) -> Result<(Vec<Image>, i64), StoreError> {
     let total = sqlx::query_scalar("SELECT COUNT(*) FROM images WHERE survey_id = ?")
         .bind(survey_id)
-        .fetch_one(&pool.pool)
+        .fetch_one(pool)
         .await?;
     let rows = sqlx::query_as(
         "SELECT * FROM images WHERE survey_id = ?1 AND (?4 IS NULL OR id > ?4)
@@ -104,7 +104,7 @@ pub async fn list_by_survey(
     .bind(page.limit)
     .bind(page.offset)
     .bind(page.after)
-    .fetch_all(&pool.pool)
+    .fetch_all(pool)
     .await?;
     Ok((rows, total))
 }
@@ -129,7 +129,7 @@ pub async fn set_ingested(tx: &mut Tx, id: i64, exif: &Exif) -> Result<bool, Sto
     .bind(exif.gimbal.map(|g| g.roll))
     .bind(now_ms())
     .bind(id)
-    .execute(tx.conn())
+    .execute(&mut *tx)
     .await?;
     Ok(done.rows_affected() > 0)
 }
@@ -151,7 +151,7 @@ pub async fn set_stage(tx: &mut Tx, id: i64, stage: Stage) -> Result<bool, Store
     let done = sqlx::query(&format!("UPDATE images SET {column} = ? WHERE id = ?"))
         .bind(now_ms())
         .bind(id)
-        .execute(tx.conn())
+        .execute(&mut *tx)
         .await?;
     Ok(done.rows_affected() > 0)
 }
@@ -168,13 +168,14 @@ pub fn match_version(image: &Image) -> i64 {
 /// (ties broken by id). Each pair is matched by whichever of its two photos changed last, so
 /// every pair is matched once after each change.
 pub async fn changed_before(
-    db: impl SqliteExecutor<'_>,
+    db: impl super::Conn<'_>,
     image: &Image,
 ) -> Result<Vec<Image>, StoreError> {
     sqlx::query_as(
         "SELECT * FROM images WHERE asset_id = ?1 AND id != ?2 AND indexed_at IS NOT NULL
-           AND (MAX(indexed_at, COALESCE(detected_at, 0)) < ?3
-                OR (MAX(indexed_at, COALESCE(detected_at, 0)) = ?3 AND id < ?2))
+           AND (CASE WHEN indexed_at > COALESCE(detected_at, 0) THEN indexed_at ELSE COALESCE(detected_at, 0) END < ?3
+                OR (CASE WHEN indexed_at > COALESCE(detected_at, 0) THEN indexed_at ELSE COALESCE(detected_at, 0) END = ?3
+                    AND id < ?2))
          ORDER BY id",
     )
     .bind(image.asset_id)
@@ -186,7 +187,7 @@ pub async fn changed_before(
 }
 
 pub async fn for_survey(
-    db: impl SqliteExecutor<'_>,
+    db: impl super::Conn<'_>,
     survey_id: i64,
 ) -> Result<Vec<Image>, StoreError> {
     sqlx::query_as("SELECT * FROM images WHERE survey_id = ? ORDER BY id")
@@ -196,10 +197,7 @@ pub async fn for_survey(
         .map_err(StoreError::from)
 }
 
-pub async fn for_asset(
-    db: impl SqliteExecutor<'_>,
-    asset_id: i64,
-) -> Result<Vec<Image>, StoreError> {
+pub async fn for_asset(db: impl super::Conn<'_>, asset_id: i64) -> Result<Vec<Image>, StoreError> {
     sqlx::query_as("SELECT * FROM images WHERE asset_id = ? ORDER BY id")
         .bind(asset_id)
         .fetch_all(db)
@@ -222,7 +220,7 @@ pub async fn set_failed(tx: &mut Tx, id: i64, error: &str) -> Result<(), StoreEr
         .bind(now_ms())
         .bind(error)
         .bind(id)
-        .execute(tx.conn())
+        .execute(&mut *tx)
         .await?;
     Ok(())
 }
@@ -231,30 +229,31 @@ pub async fn set_failed(tx: &mut Tx, id: i64, error: &str) -> Result<(), StoreEr
 pub async fn delete(tx: &mut Tx, id: i64) -> Result<Option<String>, StoreError> {
     sqlx::query_scalar("DELETE FROM images WHERE id = ? RETURNING sha256")
         .bind(id)
-        .fetch_optional(tx.conn())
+        .fetch_optional(&mut *tx)
         .await
         .map_err(StoreError::from)
 }
 
 pub async fn hash_is_referenced(
-    db: impl SqliteExecutor<'_>,
+    db: impl super::Conn<'_>,
     sha256: &str,
 ) -> Result<bool, StoreError> {
-    sqlx::query_scalar("SELECT EXISTS (SELECT 1 FROM images WHERE sha256 = ?)")
-        .bind(sha256)
-        .fetch_one(db)
-        .await
-        .map_err(StoreError::from)
+    let super::Flag(referenced) =
+        sqlx::query_scalar("SELECT EXISTS (SELECT 1 FROM images WHERE sha256 = ?)")
+            .bind(sha256)
+            .fetch_one(db)
+            .await?;
+    Ok(referenced)
 }
 
-pub async fn all_hashes(db: impl SqliteExecutor<'_>) -> Result<HashSet<String>, StoreError> {
+pub async fn all_hashes(db: impl super::Conn<'_>) -> Result<HashSet<String>, StoreError> {
     let rows: Vec<String> = sqlx::query_scalar("SELECT DISTINCT sha256 FROM images")
         .fetch_all(db)
         .await?;
     Ok(rows.into_iter().collect())
 }
 
-pub async fn all_ids(db: impl SqliteExecutor<'_>) -> Result<HashSet<i64>, StoreError> {
+pub async fn all_ids(db: impl super::Conn<'_>) -> Result<HashSet<i64>, StoreError> {
     let rows: Vec<i64> = sqlx::query_scalar("SELECT id FROM images")
         .fetch_all(db)
         .await?;
@@ -282,7 +281,7 @@ pub async fn progress(pool: &Db, asset_id: i64) -> Result<Progress, StoreError> 
          FROM images WHERE asset_id = ?",
     )
     .bind(asset_id)
-    .fetch_one(&pool.pool)
+    .fetch_one(pool)
     .await
     .map_err(StoreError::from)
 }

@@ -1,6 +1,6 @@
 //! API keys, stored as SHA-256 hashes.
 
-use sqlx::{FromRow, SqliteExecutor};
+use sqlx::FromRow;
 
 use super::{now_ms, Db, StoreError, Tx};
 
@@ -49,7 +49,7 @@ pub async fn create(tx: &mut Tx, new: &NewKey<'_>) -> Result<ApiKey, StoreError>
     .bind(super::assets::scope_json(new.asset_ids))
     .bind(now_ms())
     .bind(new.expires_at)
-    .fetch_one(tx.conn())
+    .fetch_one(&mut *tx)
     .await
     .map_err(StoreError::from)
 }
@@ -57,12 +57,12 @@ pub async fn create(tx: &mut Tx, new: &NewKey<'_>) -> Result<ApiKey, StoreError>
 pub async fn find_by_hash(pool: &Db, key_hash: &str) -> Result<Option<ApiKey>, StoreError> {
     sqlx::query_as("SELECT * FROM api_keys WHERE key_hash = ?")
         .bind(key_hash)
-        .fetch_optional(&pool.pool)
+        .fetch_optional(pool)
         .await
         .map_err(StoreError::from)
 }
 
-pub async fn get(db: impl SqliteExecutor<'_>, id: i64) -> Result<Option<ApiKey>, StoreError> {
+pub async fn get(db: impl super::Conn<'_>, id: i64) -> Result<Option<ApiKey>, StoreError> {
     sqlx::query_as("SELECT * FROM api_keys WHERE id = ?")
         .bind(id)
         .fetch_optional(db)
@@ -72,7 +72,7 @@ pub async fn get(db: impl SqliteExecutor<'_>, id: i64) -> Result<Option<ApiKey>,
 
 pub async fn list(pool: &Db) -> Result<Vec<ApiKey>, StoreError> {
     sqlx::query_as("SELECT * FROM api_keys ORDER BY id")
-        .fetch_all(&pool.pool)
+        .fetch_all(pool)
         .await
         .map_err(StoreError::from)
 }
@@ -81,12 +81,12 @@ pub async fn revoke(tx: &mut Tx, id: i64) -> Result<bool, StoreError> {
     let done = sqlx::query("UPDATE api_keys SET revoked_at = COALESCE(revoked_at, ?) WHERE id = ?")
         .bind(now_ms())
         .bind(id)
-        .execute(tx.conn())
+        .execute(&mut *tx)
         .await?;
     Ok(done.rows_affected() > 0)
 }
 
-pub async fn count(db: impl SqliteExecutor<'_>) -> Result<i64, StoreError> {
+pub async fn count(db: impl super::Conn<'_>) -> Result<i64, StoreError> {
     sqlx::query_scalar("SELECT COUNT(*) FROM api_keys")
         .fetch_one(db)
         .await

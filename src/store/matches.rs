@@ -1,8 +1,8 @@
 //! Matched photo pairs (overlaps) and the defect matches found in them.
 
-use sqlx::{FromRow, SqliteExecutor};
+use sqlx::FromRow;
 
-use super::{now_ms, Page, StoreError, Tx};
+use super::{now_ms, Flag, Page, StoreError, Tx};
 
 #[derive(Debug, Clone, FromRow)]
 pub struct Overlap {
@@ -15,6 +15,7 @@ pub struct Overlap {
     pub tentative: i64,
     pub inliers: i64,
     pub model: Option<String>,
+    #[sqlx(try_from = "Flag")]
     pub verified: bool,
     pub homography: Option<String>,
     pub created_at: i64,
@@ -71,21 +72,23 @@ pub async fn set_index(
     cnn: Option<(&[u8], Option<&[u8]>)>,
     utility_key: &str,
 ) -> Result<(), StoreError> {
-    sqlx::query("INSERT OR REPLACE INTO image_index (image_id, asset_id, words, cnn, cnn_regions, utility_key) VALUES (?, ?, ?, ?, ?, ?)")
+    sqlx::query("INSERT INTO image_index (image_id, asset_id, words, cnn, cnn_regions, utility_key) VALUES (?, ?, ?, ?, ?, ?)
+         ON CONFLICT (image_id) DO UPDATE SET asset_id = excluded.asset_id, words = excluded.words, cnn = excluded.cnn,
+             cnn_regions = excluded.cnn_regions, utility_key = excluded.utility_key")
         .bind(image_id)
         .bind(asset_id)
         .bind(words)
         .bind(cnn.map(|c| c.0))
         .bind(cnn.and_then(|c| c.1))
         .bind(utility_key)
-        .execute(tx.conn())
+        .execute(&mut *tx)
         .await?;
     Ok(())
 }
 
 /// The ruler-mask key the photo's features were computed with, if it is indexed.
 pub async fn utility_key(
-    db: impl SqliteExecutor<'_>,
+    db: impl super::Conn<'_>,
     image_id: i64,
 ) -> Result<Option<String>, StoreError> {
     sqlx::query_scalar("SELECT utility_key FROM image_index WHERE image_id = ?")
@@ -97,7 +100,7 @@ pub async fn utility_key(
 
 /// image id -> encoded bag of words, for the asset.
 pub async fn words(
-    db: impl SqliteExecutor<'_>,
+    db: impl super::Conn<'_>,
     asset_id: i64,
 ) -> Result<Vec<(i64, Vec<u8>)>, StoreError> {
     sqlx::query_as(
@@ -111,24 +114,24 @@ pub async fn words(
 
 /// Whether the photo's CNN descriptor is in the index, with its windows' where `regions`.
 pub async fn has_descriptor(
-    db: impl SqliteExecutor<'_>,
+    db: impl super::Conn<'_>,
     image_id: i64,
     regions: bool,
 ) -> Result<bool, StoreError> {
     sqlx::query_scalar(
-        "SELECT cnn IS NOT NULL AND (cnn_regions IS NOT NULL OR NOT ?) FROM image_index WHERE image_id = ?",
+        "SELECT cnn IS NOT NULL AND (cnn_regions IS NOT NULL OR ? = 0) FROM image_index WHERE image_id = ?",
     )
         .bind(regions)
         .bind(image_id)
         .fetch_optional(db)
         .await
-        .map(|v: Option<bool>| v.unwrap_or(false))
+        .map(|v: Option<Flag>| v.is_some_and(bool::from))
         .map_err(StoreError::from)
 }
 
 /// image id -> encoded CNN descriptor and its windows' (where computed), for the asset.
 pub async fn descriptors(
-    db: impl SqliteExecutor<'_>,
+    db: impl super::Conn<'_>,
     asset_id: i64,
 ) -> Result<Vec<(i64, Vec<u8>, Option<Vec<u8>>)>, StoreError> {
     sqlx::query_as(
@@ -142,7 +145,7 @@ pub async fn descriptors(
 
 /// The asset's verified pairs, with the homography (image_a -> image_b) where one was kept.
 pub async fn verified_pairs(
-    db: impl SqliteExecutor<'_>,
+    db: impl super::Conn<'_>,
     asset_id: i64,
 ) -> Result<Vec<(i64, i64, Option<String>, i64)>, StoreError> {
     sqlx::query_as(
@@ -155,14 +158,14 @@ pub async fn verified_pairs(
 
 /// The verified pairs between the given photos, with their homographies (image_a < image_b).
 pub async fn verified_among(
-    db: impl SqliteExecutor<'_>,
+    db: impl super::Conn<'_>,
     images: &[i64],
 ) -> Result<Vec<(i64, i64, Option<String>)>, StoreError> {
     let ids = serde_json::to_string(images).unwrap_or_else(|_| "[]".into());
     sqlx::query_as(
         "SELECT image_a, image_b, homography FROM overlaps WHERE verified = 1
-            AND image_a IN (SELECT value FROM json_each(?1))
-            AND image_b IN (SELECT value FROM json_each(?1))
+            AND image_a IN (SELECT CAST(value AS BIGINT) FROM json_each(?1))
+            AND image_b IN (SELECT CAST(value AS BIGINT) FROM json_each(?1))
           ORDER BY image_a, image_b",
     )
     .bind(ids)
@@ -173,7 +176,7 @@ pub async fn verified_among(
 
 /// Every pair of the asset that was matched, verified or not (image_a < image_b).
 pub async fn matched_pairs(
-    db: impl SqliteExecutor<'_>,
+    db: impl super::Conn<'_>,
     asset_id: i64,
 ) -> Result<Vec<(i64, i64)>, StoreError> {
     sqlx::query_as("SELECT image_a, image_b FROM overlaps WHERE asset_id = ?")
@@ -186,7 +189,7 @@ pub async fn matched_pairs(
 /// The asset's pairs that failed to verify when `predicted` was what was known of where they
 /// lie (see `NewOverlap::predicted`), as (image_a, image_b).
 pub async fn failures(
-    db: impl SqliteExecutor<'_>,
+    db: impl super::Conn<'_>,
     asset_id: i64,
     predicted: i64,
 ) -> Result<Vec<(i64, i64)>, StoreError> {
@@ -200,7 +203,7 @@ pub async fn failures(
 }
 
 /// The photos `image` was matched with before.
-pub async fn paired_with(db: impl SqliteExecutor<'_>, image: i64) -> Result<Vec<i64>, StoreError> {
+pub async fn paired_with(db: impl super::Conn<'_>, image: i64) -> Result<Vec<i64>, StoreError> {
     sqlx::query_scalar("SELECT CASE WHEN image_a = ?1 THEN image_b ELSE image_a END FROM overlaps WHERE image_a = ?1 OR image_b = ?1")
         .bind(image)
         .fetch_all(db)
@@ -211,20 +214,20 @@ pub async fn paired_with(db: impl SqliteExecutor<'_>, image: i64) -> Result<Vec<
 pub async fn clear_pairs(tx: &mut Tx, image: i64, others: &[i64]) -> Result<(), StoreError> {
     let others = serde_json::to_string(others).unwrap_or_else(|_| "[]".into());
     sqlx::query(
-        "DELETE FROM overlaps WHERE (image_a = ?1 AND image_b IN (SELECT value FROM json_each(?2)))
-                                 OR (image_b = ?1 AND image_a IN (SELECT value FROM json_each(?2)))",
+        "DELETE FROM overlaps WHERE (image_a = ?1 AND image_b IN (SELECT CAST(value AS BIGINT) FROM json_each(?2)))
+                                 OR (image_b = ?1 AND image_a IN (SELECT CAST(value AS BIGINT) FROM json_each(?2)))",
     )
     .bind(image)
     .bind(&others)
-    .execute(tx.conn())
+    .execute(&mut *tx)
     .await?;
     sqlx::query(
-        "DELETE FROM defect_matches WHERE (image_a = ?1 AND image_b IN (SELECT value FROM json_each(?2)))
-                                       OR (image_b = ?1 AND image_a IN (SELECT value FROM json_each(?2)))",
+        "DELETE FROM defect_matches WHERE (image_a = ?1 AND image_b IN (SELECT CAST(value AS BIGINT) FROM json_each(?2)))
+                                       OR (image_b = ?1 AND image_a IN (SELECT CAST(value AS BIGINT) FROM json_each(?2)))",
     )
     .bind(image)
     .bind(&others)
-    .execute(tx.conn())
+    .execute(&mut *tx)
     .await?;
     Ok(())
 }
@@ -249,8 +252,12 @@ pub struct NewOverlap {
 
 pub async fn insert_overlap(tx: &mut Tx, asset_id: i64, o: &NewOverlap) -> Result<(), StoreError> {
     sqlx::query(
-        "INSERT OR REPLACE INTO overlaps (image_a, image_b, asset_id, s_sift, s_cnn, s, tentative, inliers, model, verified, homography, created_at, points, predicted)
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+        "INSERT INTO overlaps (image_a, image_b, asset_id, s_sift, s_cnn, s, tentative, inliers, model, verified, homography, created_at, points, predicted)
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
+         ON CONFLICT (image_a, image_b) DO UPDATE SET asset_id = excluded.asset_id, s_sift = excluded.s_sift,
+             s_cnn = excluded.s_cnn, s = excluded.s, tentative = excluded.tentative, inliers = excluded.inliers,
+             model = excluded.model, verified = excluded.verified, homography = excluded.homography,
+             created_at = excluded.created_at, points = excluded.points, predicted = excluded.predicted",
     )
     .bind(o.image_a.min(o.image_b))
     .bind(o.image_a.max(o.image_b))
@@ -270,7 +277,7 @@ pub async fn insert_overlap(tx: &mut Tx, asset_id: i64, o: &NewOverlap) -> Resul
         swap_points(&o.points)
     }))
     .bind(o.predicted)
-    .execute(tx.conn())
+    .execute(&mut *tx)
     .await?;
     Ok(())
 }
@@ -298,8 +305,11 @@ pub async fn insert_defect_match(
         )
     };
     sqlx::query(
-        "INSERT OR REPLACE INTO defect_matches (detection_a, detection_b, image_a, image_b, asset_id, votes, agreement, created_at, points)
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+        "INSERT INTO defect_matches (detection_a, detection_b, image_a, image_b, asset_id, votes, agreement, created_at, points)
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)
+         ON CONFLICT (detection_a, detection_b) DO UPDATE SET image_a = excluded.image_a, image_b = excluded.image_b,
+             asset_id = excluded.asset_id, votes = excluded.votes, agreement = excluded.agreement,
+             created_at = excluded.created_at, points = excluded.points",
     )
     .bind(da)
     .bind(db)
@@ -310,13 +320,13 @@ pub async fn insert_defect_match(
     .bind(agreement)
     .bind(now_ms())
     .bind(encode_points(&points))
-    .execute(tx.conn())
+    .execute(&mut *tx)
     .await?;
     Ok(())
 }
 
 pub async fn overlaps(
-    db: impl SqliteExecutor<'_>,
+    db: impl super::Conn<'_>,
     asset_id: i64,
     verified_only: bool,
     page: Page,
@@ -331,7 +341,7 @@ pub async fn overlaps(
 }
 
 pub async fn count_overlaps(
-    db: impl SqliteExecutor<'_>,
+    db: impl super::Conn<'_>,
     asset_id: i64,
     verified_only: bool,
 ) -> Result<i64, StoreError> {
@@ -346,7 +356,7 @@ pub async fn count_overlaps(
 }
 
 pub async fn defect_matches(
-    db: impl SqliteExecutor<'_>,
+    db: impl super::Conn<'_>,
     asset_id: i64,
 ) -> Result<Vec<DefectMatch>, StoreError> {
     sqlx::query_as(
@@ -360,7 +370,7 @@ pub async fn defect_matches(
 
 /// One matched pair, as stored (image_a < image_b).
 pub async fn overlap(
-    db: impl SqliteExecutor<'_>,
+    db: impl super::Conn<'_>,
     image_a: i64,
     image_b: i64,
 ) -> Result<Option<Overlap>, StoreError> {
@@ -374,7 +384,7 @@ pub async fn overlap(
 
 /// The defect matches between members of one chain.
 pub async fn within_chain(
-    db: impl SqliteExecutor<'_>,
+    db: impl super::Conn<'_>,
     chain_id: i64,
 ) -> Result<Vec<DefectMatch>, StoreError> {
     sqlx::query_as(

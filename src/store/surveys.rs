@@ -1,6 +1,6 @@
 //! Surveys: one inspection of an asset, on a date, from a source.
 
-use sqlx::{FromRow, SqliteExecutor};
+use sqlx::FromRow;
 
 use super::{now_ms, Db, Page, StoreError, Tx};
 
@@ -37,16 +37,16 @@ pub async fn create(tx: &mut Tx, new: &NewSurvey<'_>) -> Result<Survey, StoreErr
     .bind(new.source)
     .bind(new.detection)
     .bind(now_ms())
-    .fetch_one(tx.conn())
+    .fetch_one(&mut *tx)
     .await?;
     sqlx::query_as(&format!("{SELECT} WHERE s.id = ?"))
         .bind(id)
-        .fetch_one(tx.conn())
+        .fetch_one(&mut *tx)
         .await
         .map_err(StoreError::from)
 }
 
-pub async fn get(db: impl SqliteExecutor<'_>, id: i64) -> Result<Option<Survey>, StoreError> {
+pub async fn get(db: impl super::Conn<'_>, id: i64) -> Result<Option<Survey>, StoreError> {
     sqlx::query_as(&format!("{SELECT} WHERE s.id = ?"))
         .bind(id)
         .fetch_optional(db)
@@ -57,7 +57,7 @@ pub async fn get(db: impl SqliteExecutor<'_>, id: i64) -> Result<Option<Survey>,
 pub async fn list(pool: &Db, asset_id: i64, page: Page) -> Result<(Vec<Survey>, i64), StoreError> {
     let total = sqlx::query_scalar("SELECT COUNT(*) FROM surveys WHERE asset_id = ?")
         .bind(asset_id)
-        .fetch_one(&pool.pool)
+        .fetch_one(pool)
         .await?;
     // By cursor: the surveys after survey `after` in (capture date, id) order.
     let rows = sqlx::query_as(&format!(
@@ -69,14 +69,14 @@ pub async fn list(pool: &Db, asset_id: i64, page: Page) -> Result<(Vec<Survey>, 
     .bind(page.limit)
     .bind(page.offset)
     .bind(page.after)
-    .fetch_all(&pool.pool)
+    .fetch_all(pool)
     .await?;
     Ok((rows, total))
 }
 
 /// Each survey of the asset and its source (`uav` or `manual`).
 pub async fn sources(
-    db: impl SqliteExecutor<'_>,
+    db: impl super::Conn<'_>,
     asset_id: i64,
 ) -> Result<std::collections::HashMap<i64, String>, StoreError> {
     let rows: Vec<(i64, String)> =
@@ -92,11 +92,11 @@ pub async fn delete(tx: &mut Tx, id: i64) -> Result<Option<Vec<String>>, StoreEr
     let hashes: Vec<String> =
         sqlx::query_scalar("SELECT DISTINCT sha256 FROM images WHERE survey_id = ?")
             .bind(id)
-            .fetch_all(tx.conn())
+            .fetch_all(&mut *tx)
             .await?;
     let done = sqlx::query("DELETE FROM surveys WHERE id = ?")
         .bind(id)
-        .execute(tx.conn())
+        .execute(&mut *tx)
         .await?;
     Ok((done.rows_affected() > 0).then_some(hashes))
 }

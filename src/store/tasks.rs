@@ -1,9 +1,9 @@
 //! The durable task queue's rows: enqueue, claim with a lease, heartbeat, finish, recover.
 //! All task-claim logic lives here, so moving to another engine touches one file.
 
-use sqlx::{FromRow, SqliteExecutor};
+use sqlx::FromRow;
 
-use super::{now_ms, Db, Page, StoreError, Tx};
+use super::{now_ms, Db, Flag, Page, StoreError, Tx};
 
 pub const ENQUEUED: &str = "enqueued";
 pub const PROCESSING: &str = "processing";
@@ -27,6 +27,7 @@ pub struct Task {
     pub run_after: i64,
     pub lease_owner: Option<String>,
     pub lease_until: Option<i64>,
+    #[sqlx(try_from = "Flag")]
     pub cancel_requested: bool,
     pub error: Option<String>,
     pub enqueued_at: i64,
@@ -65,20 +66,21 @@ pub async fn enqueue(tx: &mut Tx, new: &NewTask) -> Result<Task, StoreError> {
     .bind(new.max_attempts.max(1))
     .bind(now)
     .bind(now)
-    .fetch_one(tx.conn())
+    .fetch_one(&mut *tx)
     .await.map_err(StoreError::from)
 }
 
 /// Enqueues unless the same kind is already waiting for the same asset and image: a second
 /// `chains` of an asset, or a second `match` of a photo, would only repeat the first.
 pub async fn enqueue_once(tx: &mut Tx, new: &NewTask) -> Result<Option<Task>, StoreError> {
-    let waiting: bool = sqlx::query_scalar(
-        "SELECT EXISTS (SELECT 1 FROM tasks WHERE kind = ? AND asset_id IS ? AND image_id IS ? AND status = 'enqueued')",
+    let Flag(waiting) = sqlx::query_scalar(
+        "SELECT EXISTS (SELECT 1 FROM tasks WHERE kind = ? AND asset_id IS NOT DISTINCT FROM ?
+                          AND image_id IS NOT DISTINCT FROM ? AND status = 'enqueued')",
     )
     .bind(new.kind)
     .bind(new.asset_id)
     .bind(new.image_id)
-    .fetch_one(tx.conn())
+    .fetch_one(&mut *tx)
     .await?;
     if waiting {
         return Ok(None);
@@ -99,7 +101,10 @@ pub async fn claim(
 ) -> Result<Option<Task>, StoreError> {
     let now = now_ms();
     let kinds = serde_json::to_string(kinds).unwrap_or_else(|_| "[]".into());
-    sqlx::query_as(
+    // A write of its own: claims take turns on every engine (the rule for SERIAL_PER_ASSET
+    // reads the other claims), and a status change writes an event.
+    let mut tx = pool.write().await?;
+    let claimed = sqlx::query_as(
         "UPDATE tasks SET status = 'processing', lease_owner = ?1, lease_until = ?2,
                 attempts = attempts + 1, started_at = ?3, error = NULL
          WHERE id = (SELECT id FROM tasks
@@ -116,8 +121,10 @@ pub async fn claim(
     .bind(now)
     .bind(kinds)
     .bind(serde_json::to_string(SERIAL_PER_ASSET).unwrap_or_else(|_| "[]".into()))
-    .fetch_optional(&pool.pool)
-    .await.map_err(StoreError::from)
+    .fetch_optional(&mut tx)
+    .await?;
+    tx.commit().await?;
+    Ok(claimed)
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -134,19 +141,19 @@ pub async fn heartbeat(
     owner: &str,
     lease_ms: i64,
 ) -> Result<Lease, StoreError> {
-    let row: Option<bool> = sqlx::query_scalar(
+    let row: Option<Flag> = sqlx::query_scalar(
         "UPDATE tasks SET lease_until = ? WHERE id = ? AND status = 'processing' AND lease_owner = ?
          RETURNING cancel_requested",
     )
     .bind(now_ms() + lease_ms)
     .bind(id)
     .bind(owner)
-    .fetch_optional(&pool.pool)
+    .fetch_optional(pool)
     .await?;
     Ok(match row {
         None => Lease::Lost,
-        Some(true) => Lease::CancelRequested,
-        Some(false) => Lease::Held,
+        Some(Flag(true)) => Lease::CancelRequested,
+        Some(Flag(false)) => Lease::Held,
     })
 }
 
@@ -160,7 +167,7 @@ pub async fn succeed(tx: &mut Tx, id: i64, owner: &str) -> Result<bool, StoreErr
     .bind(now_ms())
     .bind(id)
     .bind(owner)
-    .execute(tx.conn())
+    .execute(&mut *tx)
     .await?;
     Ok(done.rows_affected() > 0)
 }
@@ -189,13 +196,14 @@ pub async fn fail_attempt(
     .bind(now)
     .bind(task.id)
     .bind(owner)
-    .execute(tx.conn())
+    .execute(&mut *tx)
     .await?;
     Ok((done.rows_affected() > 0).then_some(status))
 }
 
 /// Ends a task whose cancellation was requested while it ran.
 pub async fn finish_canceled(pool: &Db, id: i64, owner: &str) -> Result<(), StoreError> {
+    let mut tx = pool.write().await?;
     sqlx::query(
         "UPDATE tasks SET status = 'canceled', finished_at = ?, lease_owner = NULL, lease_until = NULL
          WHERE id = ? AND status = 'processing' AND lease_owner = ?",
@@ -203,38 +211,43 @@ pub async fn finish_canceled(pool: &Db, id: i64, owner: &str) -> Result<(), Stor
     .bind(now_ms())
     .bind(id)
     .bind(owner)
-    .execute(&pool.pool)
+    .execute(&mut tx)
     .await?;
+    tx.commit().await?;
     Ok(())
 }
 
 /// Gives a task back to the queue without counting the attempt (shutdown).
 pub async fn requeue(pool: &Db, id: i64, owner: &str) -> Result<(), StoreError> {
+    let mut tx = pool.write().await?;
     sqlx::query(
-        "UPDATE tasks SET status = 'enqueued', attempts = MAX(attempts - 1, 0), lease_owner = NULL,
+        "UPDATE tasks SET status = 'enqueued', attempts = CASE WHEN attempts > 0 THEN attempts - 1 ELSE 0 END, lease_owner = NULL,
                 lease_until = NULL, started_at = NULL
          WHERE id = ? AND status = 'processing' AND lease_owner = ?",
     )
     .bind(id)
     .bind(owner)
-    .execute(&pool.pool)
+    .execute(&mut tx)
     .await?;
+    tx.commit().await?;
     Ok(())
 }
 
 /// Returns to the queue every `processing` task whose lease ran out, or, given an owner whose
 /// process is gone, every task it held (a canceled one is finished as canceled).
 pub async fn recover(pool: &Db, gone_owner: Option<&str>) -> Result<u64, StoreError> {
+    let mut tx = pool.write().await?;
     let done = sqlx::query(
-        "UPDATE tasks SET status = CASE WHEN cancel_requested THEN 'canceled' ELSE 'enqueued' END,
-                finished_at = CASE WHEN cancel_requested THEN ?1 ELSE NULL END,
+        "UPDATE tasks SET status = CASE WHEN cancel_requested <> 0 THEN 'canceled' ELSE 'enqueued' END,
+                finished_at = CASE WHEN cancel_requested <> 0 THEN ?1 ELSE NULL END,
                 lease_owner = NULL, lease_until = NULL
          WHERE status = 'processing' AND (lease_owner = ?2 OR (?2 IS NULL AND lease_until < ?1))",
     )
     .bind(now_ms())
     .bind(gone_owner)
-    .execute(&pool.pool)
+    .execute(&mut tx)
     .await?;
+    tx.commit().await?;
     Ok(done.rows_affected())
 }
 
@@ -243,11 +256,11 @@ pub async fn processing_owners(pool: &Db) -> Result<Vec<String>, StoreError> {
     Ok(sqlx::query_scalar(
         "SELECT DISTINCT lease_owner FROM tasks WHERE status = 'processing' AND lease_owner IS NOT NULL",
     )
-    .fetch_all(&pool.pool)
+    .fetch_all(pool)
     .await?)
 }
 
-pub async fn get(db: impl SqliteExecutor<'_>, id: i64) -> Result<Option<Task>, StoreError> {
+pub async fn get(db: impl super::Conn<'_>, id: i64) -> Result<Option<Task>, StoreError> {
     sqlx::query_as("SELECT * FROM tasks WHERE id = ?")
         .bind(id)
         .fetch_optional(db)
@@ -272,14 +285,14 @@ pub async fn list(
     let scope = super::assets::scope_json(allowed_assets);
     const WHERE: &str = "WHERE (?1 IS NULL OR status = ?1) AND (?2 IS NULL OR kind = ?2)
           AND (?3 IS NULL OR asset_id = ?3) AND (?4 IS NULL OR image_id = ?4)
-          AND (?5 IS NULL OR asset_id IN (SELECT value FROM json_each(?5)))";
+          AND (?5 IS NULL OR asset_id IN (SELECT CAST(value AS BIGINT) FROM json_each(?5)))";
     let total = sqlx::query_scalar(&format!("SELECT COUNT(*) FROM tasks {WHERE}"))
         .bind(&filter.status)
         .bind(&filter.kind)
         .bind(filter.asset_id)
         .bind(filter.image_id)
         .bind(&scope)
-        .fetch_one(&pool.pool)
+        .fetch_one(pool)
         .await?;
     let rows = sqlx::query_as(&format!(
         "SELECT * FROM tasks {WHERE} AND (?8 IS NULL OR id < ?8) ORDER BY id DESC LIMIT ?6 OFFSET ?7"
@@ -293,7 +306,7 @@ pub async fn list(
     .bind(page.offset)
     // Newest first: the page after task `after` holds older ones.
     .bind(page.after)
-    .fetch_all(&pool.pool)
+    .fetch_all(pool)
     .await?;
     Ok((rows, total))
 }
@@ -311,7 +324,7 @@ pub enum CancelOutcome {
 pub async fn cancel(tx: &mut Tx, id: i64) -> Result<Option<CancelOutcome>, StoreError> {
     let Some(status): Option<String> = sqlx::query_scalar("SELECT status FROM tasks WHERE id = ?")
         .bind(id)
-        .fetch_optional(tx.conn())
+        .fetch_optional(&mut *tx)
         .await?
     else {
         return Ok(None);
@@ -321,14 +334,14 @@ pub async fn cancel(tx: &mut Tx, id: i64) -> Result<Option<CancelOutcome>, Store
             sqlx::query("UPDATE tasks SET status = 'canceled', finished_at = ? WHERE id = ?")
                 .bind(now_ms())
                 .bind(id)
-                .execute(tx.conn())
+                .execute(&mut *tx)
                 .await?;
             CancelOutcome::Canceled
         }
         PROCESSING => {
             sqlx::query("UPDATE tasks SET cancel_requested = 1 WHERE id = ?")
                 .bind(id)
-                .execute(tx.conn())
+                .execute(&mut *tx)
                 .await?;
             CancelOutcome::Requested
         }
@@ -357,19 +370,19 @@ pub async fn cancel_owned(tx: &mut Tx, owner: Owner) -> Result<(), StoreError> {
     ))
     .bind(now_ms())
     .bind(id)
-    .execute(tx.conn())
+    .execute(&mut *tx)
     .await?;
     sqlx::query(&format!(
         "UPDATE tasks SET cancel_requested = 1 WHERE {column} = ? AND status = 'processing' AND kind != 'purge'"
     ))
     .bind(id)
-    .execute(tx.conn())
+    .execute(&mut *tx)
     .await?;
     Ok(())
 }
 
 pub async fn unfinished(
-    db: impl SqliteExecutor<'_>,
+    db: impl super::Conn<'_>,
     asset_id: Option<i64>,
 ) -> Result<i64, StoreError> {
     sqlx::query_scalar(
@@ -382,7 +395,7 @@ pub async fn unfinished(
 
 /// The asset's unfinished tasks of any kind not in `except`.
 pub async fn unfinished_besides(
-    db: impl SqliteExecutor<'_>,
+    db: impl super::Conn<'_>,
     asset_id: i64,
     except: &[&str],
 ) -> Result<i64, StoreError> {
@@ -401,19 +414,29 @@ pub async fn unfinished_besides(
 /// The pairs (photo, other) that the asset's unfinished tasks of `kind` were given to match
 /// (payload `{"pairs": [other, ...]}` of a photo's task): asked for, not matched yet.
 pub async fn queued_pairs(
-    db: impl SqliteExecutor<'_>,
+    db: impl super::Conn<'_>,
     asset_id: i64,
     kind: &str,
 ) -> Result<Vec<(i64, i64)>, StoreError> {
-    sqlx::query_as(
-        "SELECT t.image_id, p.value FROM tasks t, json_each(CASE WHEN json_valid(t.payload) THEN t.payload ELSE '{}' END, '$.pairs') p
-         WHERE t.status IN ('enqueued', 'processing') AND t.asset_id = ? AND t.kind = ?
-           AND t.image_id IS NOT NULL AND p.type = 'integer'",
+    let rows: Vec<(i64, String)> = sqlx::query_as(
+        "SELECT image_id, payload FROM tasks
+         WHERE status IN ('enqueued', 'processing') AND asset_id = ? AND kind = ? AND image_id IS NOT NULL",
     )
     .bind(asset_id)
     .bind(kind)
     .fetch_all(db)
-    .await.map_err(StoreError::from)
+    .await?;
+    Ok(rows
+        .into_iter()
+        .flat_map(|(image_id, payload)| {
+            let payload: serde_json::Value = serde_json::from_str(&payload).unwrap_or_default();
+            let others: Vec<i64> = payload["pairs"]
+                .as_array()
+                .map(|pairs| pairs.iter().filter_map(serde_json::Value::as_i64).collect())
+                .unwrap_or_default();
+            others.into_iter().map(move |other| (image_id, other))
+        })
+        .collect())
 }
 
 /// Unfinished tasks by kind and status, for the queue-depth gauge.
@@ -421,6 +444,6 @@ pub async fn depth(pool: &Db) -> Result<Vec<(String, String, i64)>, StoreError> 
     sqlx::query_as(
         "SELECT kind, status, COUNT(*) FROM tasks WHERE status IN ('enqueued', 'processing') GROUP BY kind, status",
     )
-    .fetch_all(&pool.pool)
+    .fetch_all(pool)
     .await.map_err(StoreError::from)
 }

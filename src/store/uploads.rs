@@ -3,7 +3,7 @@
 
 use std::collections::HashSet;
 
-use sqlx::{FromRow, SqliteExecutor};
+use sqlx::FromRow;
 
 use super::{now_ms, Db, StoreError, Tx};
 
@@ -45,11 +45,11 @@ pub async fn create(db: &Db, new: &NewUpload<'_>) -> Result<Upload, StoreError> 
     .bind(new.file_name)
     .bind(now_ms())
     .bind(new.expires_at)
-    .fetch_one(&db.pool)
+    .fetch_one(db)
     .await?)
 }
 
-pub async fn get(db: impl SqliteExecutor<'_>, id: &str) -> Result<Option<Upload>, StoreError> {
+pub async fn get(db: impl super::Conn<'_>, id: &str) -> Result<Option<Upload>, StoreError> {
     Ok(sqlx::query_as("SELECT * FROM uploads WHERE id = ?")
         .bind(id)
         .fetch_optional(db)
@@ -62,7 +62,7 @@ pub async fn finish(tx: &mut Tx, id: &str, image_id: i64, outcome: &str) -> Resu
         .bind(image_id)
         .bind(outcome)
         .bind(id)
-        .execute(tx.conn())
+        .execute(&mut *tx)
         .await?;
     Ok(())
 }
@@ -70,7 +70,7 @@ pub async fn finish(tx: &mut Tx, id: &str, image_id: i64, outcome: &str) -> Resu
 pub async fn delete(db: &Db, id: &str) -> Result<bool, StoreError> {
     Ok(sqlx::query("DELETE FROM uploads WHERE id = ?")
         .bind(id)
-        .execute(&db.pool)
+        .execute(db)
         .await?
         .rows_affected()
         > 0)
@@ -82,7 +82,7 @@ pub async fn expire(db: &Db, now: i64) -> Result<Vec<String>, StoreError> {
     let ids: Vec<(String, Option<i64>)> =
         sqlx::query_as("DELETE FROM uploads WHERE expires_at < ? RETURNING id, image_id")
             .bind(now)
-            .fetch_all(&db.pool)
+            .fetch_all(db)
             .await?;
     Ok(ids
         .into_iter()
@@ -92,7 +92,7 @@ pub async fn expire(db: &Db, now: i64) -> Result<Vec<String>, StoreError> {
 }
 
 /// Every upload still known.
-pub async fn all_ids(db: impl SqliteExecutor<'_>) -> Result<HashSet<String>, StoreError> {
+pub async fn all_ids(db: impl super::Conn<'_>) -> Result<HashSet<String>, StoreError> {
     let ids: Vec<String> = sqlx::query_scalar("SELECT id FROM uploads")
         .fetch_all(db)
         .await?;

@@ -1,6 +1,6 @@
 //! Webhooks and the log of their deliveries.
 
-use sqlx::{FromRow, SqliteExecutor};
+use sqlx::FromRow;
 
 use super::{now_ms, Db, StoreError, Tx};
 
@@ -67,18 +67,18 @@ pub async fn create(db: &Db, new: &NewWebhook<'_>) -> Result<Webhook, StoreError
     )
     .bind(new.cursor)
     .bind(now_ms())
-    .fetch_one(&db.pool)
+    .fetch_one(db)
     .await?)
 }
 
-pub async fn get(db: impl SqliteExecutor<'_>, id: i64) -> Result<Option<Webhook>, StoreError> {
+pub async fn get(db: impl super::Conn<'_>, id: i64) -> Result<Option<Webhook>, StoreError> {
     Ok(sqlx::query_as("SELECT * FROM webhooks WHERE id = ?")
         .bind(id)
         .fetch_optional(db)
         .await?)
 }
 
-pub async fn list(db: impl SqliteExecutor<'_>) -> Result<Vec<Webhook>, StoreError> {
+pub async fn list(db: impl super::Conn<'_>) -> Result<Vec<Webhook>, StoreError> {
     Ok(sqlx::query_as("SELECT * FROM webhooks ORDER BY id")
         .fetch_all(db)
         .await?)
@@ -87,7 +87,7 @@ pub async fn list(db: impl SqliteExecutor<'_>) -> Result<Vec<Webhook>, StoreErro
 pub async fn delete(db: &Db, id: i64) -> Result<bool, StoreError> {
     Ok(sqlx::query("DELETE FROM webhooks WHERE id = ?")
         .bind(id)
-        .execute(&db.pool)
+        .execute(db)
         .await?
         .rows_affected()
         > 0)
@@ -101,7 +101,7 @@ pub async fn advance(tx: &mut Tx, id: i64, from: i64, to: i64) -> Result<bool, S
             .bind(to)
             .bind(id)
             .bind(from)
-            .execute(tx.conn())
+            .execute(&mut *tx)
             .await?
             .rows_affected()
             == 1,
@@ -129,7 +129,7 @@ pub async fn log(db: &Db, a: &Attempt<'_>) -> Result<(), StoreError> {
     .bind(a.error)
     .bind(a.duration_ms)
     .bind(now_ms())
-    .execute(&db.pool)
+    .execute(db)
     .await?;
     Ok(())
 }
@@ -141,6 +141,6 @@ pub async fn deliveries(db: &Db, webhook_id: i64, limit: i64) -> Result<Vec<Deli
     )
     .bind(webhook_id)
     .bind(limit)
-    .fetch_all(&db.pool)
+    .fetch_all(db)
     .await?)
 }

@@ -53,6 +53,8 @@ pub fn test_config(dir: &Path) -> Config {
     config.rate_limit.per_second = 0.0;
     config.queue.poll_interval_ms = 50;
     config.queue.backoff_base_ms = 50;
+    config.store.url = store_url_for(dir);
+    config.blobs.url = blobs_url_for(dir);
     config
 }
 

@@ -54,6 +54,30 @@ impl S3Server {
         Some(server)
     }
 
+    /// Creates `bucket`, from code that cannot wait on a future.
+    pub fn create_bucket_blocking(&self, bucket: &str) {
+        use std::io::{Read, Write};
+        let host = self.endpoint.trim_start_matches("http://");
+        let mut stream = std::net::TcpStream::connect(host).unwrap();
+        write!(
+            stream,
+            "PUT /{bucket} HTTP/1.1\r\nHost: {host}\r\nContent-Length: 0\r\nConnection: close\r\n\r\n"
+        )
+        .unwrap();
+        let mut answer = String::new();
+        stream.read_to_string(&mut answer).unwrap();
+        assert!(
+            answer.starts_with("HTTP/1.1 200"),
+            "create bucket: {answer}"
+        );
+    }
+
+    /// Stops the server (it is also stopped when dropped).
+    pub fn kill(&self) {
+        // SAFETY: a signal to the child this value started.
+        unsafe { libc::kill(self.child.id() as i32, libc::SIGKILL) };
+    }
+
     /// Creates `bucket` and answers its `blobs.url` under `prefix`.
     pub async fn bucket(&self, bucket: &str, prefix: &str) -> String {
         let made = reqwest::Client::new()

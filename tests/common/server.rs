@@ -24,6 +24,8 @@ pub struct Remote {
     pub base: String,
     pub key: String,
     pub data_dir: PathBuf,
+    /// The server's `store.url` (`TRESTLE_STORE__URL`), None for the SQLite file in `data_dir`.
+    pub store_url: Option<String>,
     /// The server's task lease (`TRESTLE_QUEUE__LEASE_SECS`, default 60 s).
     pub lease: Duration,
 }
@@ -54,6 +56,14 @@ impl Server {
             .current_dir(repo())
             .env("TRESTLE_RATE_LIMIT__PER_SECOND", "0")
             .env("RUST_LOG", "warn")
+            .envs(store_url_for(data_dir).map(|url| ("TRESTLE_STORE__URL", url)))
+            .envs(blobs_url_for(data_dir).map(|url| ("TRESTLE_BLOBS__URL", url)))
+            .envs(
+                blobs_url_for(data_dir)
+                    .map(|_| S3_ENV)
+                    .into_iter()
+                    .flatten(),
+            )
             .stdout(Stdio::piped())
             // Warnings and errors go to <data-dir>/server.log (see `log_tail`); with
             // TEST_SERVER_LOGS=1 beside the test's own output instead.
@@ -67,8 +77,12 @@ impl Server {
                     .map_or_else(|_| Stdio::null(), Stdio::from)
             });
         let mut lease_secs = trestle::config::Config::default().queue.lease_secs;
+        let mut store_url = store_url_for(data_dir);
         for (k, v) in env {
             command.env(k, v);
+            if *k == "TRESTLE_STORE__URL" {
+                store_url = Some(v.to_string());
+            }
             if *k == "TRESTLE_QUEUE__LEASE_SECS" {
                 lease_secs = v.parse().unwrap();
             }
@@ -99,6 +113,7 @@ impl Server {
                 base,
                 key,
                 data_dir: data_dir.to_path_buf(),
+                store_url,
                 lease: Duration::from_secs(lease_secs),
             },
         }

@@ -232,3 +232,41 @@ pub async fn import_survey(server: &Server, sim: &Path) -> i64 {
     assert_eq!(r.status().as_u16(), 202);
     asset
 }
+
+/// Each chain as the set of (file name, detection bbox) it joins: comparable across runs.
+pub async fn chain_sets(server: &Server, asset: i64) -> std::collections::BTreeSet<Vec<String>> {
+    let list = server
+        .get_json(&format!("/v1/assets/{asset}/chains?limit=1000"))
+        .await;
+    let mut out = std::collections::BTreeSet::new();
+    for chain in list["items"].as_array().unwrap() {
+        let full = server
+            .get_json(&format!("/v1/chains/{}", chain["id"]))
+            .await;
+        let mut members: Vec<String> = full["occurrences"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|o| format!("{} {}", o["file_name"], o["detection"]["bbox"]))
+            .collect();
+        members.sort();
+        out.insert(members);
+    }
+    out
+}
+
+/// How many tasks a process finished, from its `/metrics`.
+pub async fn tasks_run(metrics_at: &str) -> f64 {
+    let text = client()
+        .get(format!("{metrics_at}/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    text.lines()
+        .filter(|l| l.starts_with("trestle_task_duration_seconds_count"))
+        .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
+        .sum()
+}

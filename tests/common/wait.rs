@@ -57,7 +57,7 @@ struct QueueLook {
     now_ms: i64,
 }
 
-async fn look_at_queue(pool: &sqlx::SqlitePool) -> QueueLook {
+async fn look_at_queue(pool: &trestle::store::Db) -> QueueLook {
     let pending = sqlx::query_as(
         "SELECT * FROM tasks WHERE status IN ('enqueued', 'processing') ORDER BY id",
     )
@@ -203,10 +203,12 @@ impl Watch {
 /// work, and the overlap-graph closure adds work as it goes: neither is a hang). It fails on a
 /// stall ([`stuck`]), with every unfinished task and the end of the server's log.
 pub async fn wait_all_finished(remote: &Remote) -> Value {
-    let db = trestle::store::Db::open(&remote.data_dir.join("trestle.db"))
-        .await
-        .unwrap();
-    let pool = db.sqlite().clone();
+    let pool = trestle::store::Db::connect(
+        remote.store_url.as_deref(),
+        &remote.data_dir.join("trestle.db"),
+    )
+    .await
+    .unwrap();
     let mut watch = Watch::default();
     loop {
         let look = look_at_queue(&pool).await;

@@ -241,15 +241,21 @@ async fn a_survey_through_the_service_keeps_its_photos_in_the_bucket() {
             "{kept_elsewhere} in the data directory: {local:?}"
         );
     }
+    let store_url = server.store_url.clone();
     drop(server);
 
-    // Another machine with the same database (copied here) and the same bucket draws the
-    // photo's overlay: its decoder reads the photo fetched from the bucket.
+    // Another machine with the same database (copied here, or the same PostgreSQL database)
+    // and the same bucket draws the photo's overlay: its decoder reads the photo fetched from
+    // the bucket.
     let elsewhere = tempfile::tempdir().unwrap();
     for name in ["trestle.db", "trestle.db-wal", "admin.key"] {
         if dir.path().join(name).exists() {
             std::fs::copy(dir.path().join(name), elsewhere.path().join(name)).unwrap();
         }
+    }
+    let mut env = env.clone();
+    if let Some(url) = &store_url {
+        env.push(("TRESTLE_STORE__URL", url));
     }
     let server = Server::start(elsewhere.path(), &env);
     let overlay = client()

@@ -594,7 +594,7 @@ async fn a_failed_pair_is_matched_again_once_predicted_and_a_last_time_on_the_qu
     .await;
     tx.commit().await.unwrap();
     app.wait_idle(asset).await;
-    let (verified, predicted): (bool, i64) = sqlx::query_as(
+    let (verified, predicted): (i64, i64) = sqlx::query_as(
         "SELECT verified, predicted FROM overlaps WHERE image_a = ? AND image_b = ?",
     )
     .bind(a)
@@ -603,7 +603,7 @@ async fn a_failed_pair_is_matched_again_once_predicted_and_a_last_time_on_the_qu
     .await
     .unwrap();
     assert!(
-        verified && predicted == 1,
+        verified == 1 && predicted == 1,
         "verified {verified}, predicted {predicted}"
     );
     assert!(!pending(&app, asset, &cfg).await.contains(&(a, b)));

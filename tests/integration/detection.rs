@@ -438,6 +438,7 @@ fn the_bench_scores_the_models_own_detections_on_real_cracks() {
                 seconds: 1,
                 connections: 1,
             },
+            shared: Default::default(),
         };
         tokio::runtime::Runtime::new()
             .unwrap()

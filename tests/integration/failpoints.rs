@@ -24,7 +24,7 @@ fn with(failpoints: &str) -> Vec<(&str, &str)> {
 }
 
 async fn scalar(db: &Path, sql: &str) -> i64 {
-    let db = trestle::store::Db::open(db).await.unwrap();
+    let db = open_store(db.parent().unwrap()).await;
     let n = sqlx::query_scalar(sql)
         .fetch_one(db.sqlite())
         .await
@@ -34,7 +34,7 @@ async fn scalar(db: &Path, sql: &str) -> i64 {
 }
 
 async fn integrity(db: &Path) -> String {
-    let db = trestle::store::Db::open(db).await.unwrap();
+    let db = open_store(db.parent().unwrap()).await;
     let ok = db.integrity_check().await.unwrap();
     db.close().await;
     ok
@@ -73,7 +73,14 @@ fn a_crash_after_the_blob_rename_acknowledges_nothing_and_leaves_nothing() {
     );
     assert_eq!(rt.block_on(scalar(&db, "SELECT COUNT(*) FROM images")), 0);
 
-    let server = Server::start(dir.path(), QUICK);
+    // On a database other API processes may share (PostgreSQL), the start-up sweep spares
+    // files younger than the grace, which another process may be about to commit: no grace
+    // here, so it sweeps at once there too.
+    let mut restart = QUICK.to_vec();
+    if postgres_wanted() {
+        restart.push(("TRESTLE_QUEUE__ORPHAN_GRACE_SECS", "0"));
+    }
+    let server = Server::start(dir.path(), &restart);
     assert!(
         files_under(&blobs).is_empty(),
         "start-up swept the orphan blob"

@@ -23,6 +23,7 @@ mod integrators;
 mod matching;
 mod openapi_drift;
 mod pictures;
+mod postgres;
 mod processes;
 mod resumable;
 mod retrieval;

@@ -3,50 +3,11 @@
 //! their health and metrics. A survey chains the same through them as through one process,
 //! and a process that starts never takes over a live process's task.
 
-use std::collections::BTreeSet;
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
 use crate::common::*;
-
-/// Each chain as the set of (file name, detection bbox) it joins: comparable across runs.
-async fn chain_sets(server: &Server, asset: i64) -> BTreeSet<Vec<String>> {
-    let list = server
-        .get_json(&format!("/v1/assets/{asset}/chains?limit=1000"))
-        .await;
-    let mut out = BTreeSet::new();
-    for chain in list["items"].as_array().unwrap() {
-        let full = server
-            .get_json(&format!("/v1/chains/{}", chain["id"]))
-            .await;
-        let mut members: Vec<String> = full["occurrences"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|o| format!("{} {}", o["file_name"], o["detection"]["bbox"]))
-            .collect();
-        members.sort();
-        out.insert(members);
-    }
-    out
-}
-
-/// How many tasks a process finished, from its `/metrics`.
-async fn tasks_run(metrics_at: &str) -> f64 {
-    let text = client()
-        .get(format!("{metrics_at}/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
-    text.lines()
-        .filter(|l| l.starts_with("trestle_task_duration_seconds_count"))
-        .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
-        .sum()
-}
 
 #[tokio::test]
 async fn an_api_and_two_worker_processes_chain_a_survey_as_one_process_does() {

@@ -88,7 +88,7 @@ async fn upload_until_killed(
 }
 
 async fn count_processing(db: &Path) -> i64 {
-    let db = trestle::store::Db::open(db).await.unwrap();
+    let db = open_store(db.parent().unwrap()).await;
     let pool = db.sqlite().clone();
     let n = sqlx::query_scalar("SELECT COUNT(*) FROM tasks WHERE status = 'processing'")
         .fetch_one(&pool)
@@ -247,7 +247,7 @@ fn kill_nine_while_uploading_loses_nothing_acknowledged() {
     // The database is sound, the index holds exactly the stored photos, and every file on disk
     // belongs to a row.
     let (integrity, hashes, indexed, images) = rt.block_on(async {
-        let db = trestle::store::Db::open(&db).await.unwrap();
+        let db = open_store(db.parent().unwrap()).await;
         let integrity = db.integrity_check().await.unwrap();
         let hashes = trestle::store::images::all_hashes(&db).await.unwrap();
         let ids = |sql: &'static str| {

@@ -33,6 +33,7 @@ fn wrk_drives_the_read_endpoints_while_a_survey_processes() {
             seconds: 3,
             connections: 8,
         },
+        shared: Default::default(),
     };
     let result = tokio::runtime::Runtime::new()
         .unwrap()

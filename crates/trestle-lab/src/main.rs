@@ -133,6 +133,12 @@ enum Command {
         /// Markdown report; a .json beside it holds the figures.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Variants postgres, postgres-2, postgres-kill: their PostgreSQL database (emptied).
+        #[arg(long)]
+        store_url: Option<String>,
+        /// The same variants' bucket, `s3://bucket/prefix?endpoint=...` (a prefix per run).
+        #[arg(long)]
+        blobs_url: Option<String>,
     },
     /// The detection model through the service's Rust path: the model card's test scores
     /// recomputed on its test files, time per 512×512 tile and per 12 MP photo, peak memory.
@@ -297,11 +303,10 @@ fn main() -> anyhow::Result<()> {
             load_seconds,
             load_connections,
             out,
+            store_url,
+            blobs_url,
         } => {
-            trestle::init_logging(&Config {
-                log_level: "warn".into(),
-                ..Config::default()
-            });
+            log_warnings();
             let input = trestle_lab::bench::inputs::prepare(
                 trestle_lab::bench::inputs::Given {
                     input,
@@ -326,6 +331,8 @@ fn main() -> anyhow::Result<()> {
                 let config = trestle_lab::bench::variants::configure(&base, name)?;
                 list.push((name.to_string(), config));
             }
+            let mut shared = trestle_lab::bench::processes::Shared::new(store_url, blobs_url);
+            shared.config_file = cli.config.clone();
             let options = trestle_lab::bench::BenchOptions {
                 input,
                 work,
@@ -337,18 +344,14 @@ fn main() -> anyhow::Result<()> {
                     seconds: load_seconds,
                     connections: load_connections,
                 },
+                shared,
             };
             let result = tokio::runtime::Builder::new_multi_thread()
                 .enable_all()
                 .build()?
                 .block_on(trestle_lab::bench::run(&options))?;
             trestle_lab::bench::write_report(&result.markdown(), &result, out.as_deref())?;
-            let errors: u64 = result
-                .variants
-                .iter()
-                .filter_map(|v| v.load.as_ref())
-                .map(|l| l.errors.total())
-                .sum();
+            let errors = result.load_errors();
             anyhow::ensure!(
                 errors == 0,
                 "the load run had {errors} errors (see the report)"
@@ -372,10 +375,7 @@ fn main() -> anyhow::Result<()> {
             out,
         } => {
             let config = Config::load(cli.config.as_deref(), serde_json::json!({}))?;
-            trestle::init_logging(&Config {
-                log_level: "warn".into(),
-                ..Config::default()
-            });
+            log_warnings();
             if !data.exists() {
                 anyhow::bail!(
                     "{} does not exist: the test photos live there",
@@ -434,10 +434,7 @@ fn main() -> anyhow::Result<()> {
             seed,
             work,
         } => {
-            trestle::init_logging(&Config {
-                log_level: "warn".into(),
-                ..Config::default()
-            });
+            log_warnings();
             let input = trestle_lab::bench::inputs::demo_survey(&work, photos, seed)?;
             let mut config = Config::load(cli.config.as_deref(), serde_json::json!({}))?;
             config.data_dir = data_dir.clone();
@@ -492,4 +489,12 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+/// The service's log at `warn`: an instrument's output is its report.
+fn log_warnings() {
+    trestle::init_logging(&Config {
+        log_level: "warn".into(),
+        ..Config::default()
+    });
 }

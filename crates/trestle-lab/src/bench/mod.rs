@@ -13,6 +13,7 @@ pub mod joining;
 pub mod labels;
 pub mod load;
 pub mod pairs;
+pub mod processes;
 mod report;
 pub mod variants;
 
@@ -89,6 +90,8 @@ pub struct BenchOptions {
     pub colmap: Option<Config>,
     /// For the variant named `load`: wrk on the read endpoints while the survey processes.
     pub load: load::LoadOptions,
+    /// For the variants run as processes on PostgreSQL and a bucket (`postgres`, ...).
+    pub shared: processes::Shared,
 }
 
 #[derive(Debug, Serialize)]
@@ -112,6 +115,16 @@ pub struct VariantResult {
     pub pairs_verified: i64,
     pub exhaustive_pairs: i64,
     pub stages: Vec<StageTiming>,
+    /// Tasks that succeeded, and per minute of wall time.
+    pub tasks: i64,
+    pub tasks_per_minute: f64,
+    /// SHA-256 of the chains as sets of (photo, box) members: equal across runs that chained
+    /// the same defects, whatever their ids.
+    pub chains_digest: String,
+    /// Worker processes, and how many times one was killed during the run (distributed
+    /// variants; 0 processes is the bench's own process).
+    pub worker_processes: usize,
+    pub kills: usize,
     pub report: Report,
     /// The `load` variant only.
     pub load: Option<load::LoadResult>,
@@ -125,6 +138,17 @@ pub struct BenchResult {
     pub peak_rss_mib: f64,
     pub variants: Vec<VariantResult>,
     pub colmap: Option<colmap::ColmapResult>,
+}
+
+impl BenchResult {
+    /// Requests that failed under the `load` variant's wrk, over all its runs.
+    pub fn load_errors(&self) -> u64 {
+        self.variants
+            .iter()
+            .filter_map(|v| v.load.as_ref())
+            .map(|l| l.errors.total())
+            .sum()
+    }
 }
 
 fn percentile(sorted: &[f64], q: f64) -> f64 {
@@ -146,34 +170,57 @@ pub(crate) fn peak_rss_mib() -> f64 {
         .map_or(0.0, |kb| kb / 1024.0)
 }
 
+#[allow(clippy::too_many_arguments)]
 async fn run_variant(
     input: &Path,
     work: &Path,
     label: &str,
+    run: usize,
     mut config: Config,
     load: Option<load::LoadOptions>,
     detection: Detections,
+    shared: &processes::Shared,
 ) -> anyhow::Result<VariantResult> {
     let data = work.join(label);
     if data.exists() {
         std::fs::remove_dir_all(&data)?;
     }
-    config.data_dir = data;
+    config.data_dir = data.join("api");
     config.rate_limit.per_second = 0.0;
-    let running = serve(config).await?;
+    let spec = processes::Spec::of(label);
+    config = shared.prepare(config, label, run).await?;
+    let running = serve(config.clone()).await?;
+    let mut workers = match spec {
+        Some(spec) => Some(processes::Workers::start(spec, &config, shared, &data)?),
+        None => None,
+    };
     let truth: CocoFile = serde_json::from_slice(&std::fs::read(input.join("truth.json"))?)?;
     let started = Instant::now();
     let name = format!("bench {label}");
-    let processing = process(&running.client, input, &name, &truth, detection);
+    let (finished, done) = tokio::sync::watch::channel(false);
+    let processing = async {
+        let processed = process(&running.client, input, &name, &truth, detection).await;
+        let _ = finished.send(true);
+        processed
+    };
+    let killing = async {
+        match workers.as_mut() {
+            Some(w) => w.keep_killing(Duration::from_secs(5), &done).await,
+            None => Ok(()),
+        }
+    };
     let (asset, photos, load) = match load {
         Some(opts) => {
-            let (processed, loaded) =
-                tokio::join!(processing, load::run(&running.client, work, opts));
+            let (processed, loaded, killed) =
+                tokio::join!(processing, load::run(&running.client, work, opts), killing);
+            killed?;
             let (asset, photos) = processed?;
             (asset, photos, Some(loaded?))
         }
         None => {
-            let (asset, photos) = processing.await?;
+            let (processed, killed) = tokio::join!(processing, killing);
+            killed?;
+            let (asset, photos) = processed?;
             (asset, photos, None)
         }
     };
@@ -222,11 +269,24 @@ async fn run_variant(
             .bind(asset)
             .fetch_one(pool)
             .await?;
+    let tasks: i64 = sqlx::query_scalar(
+        "SELECT COUNT(*) FROM tasks WHERE asset_id = ? AND status = 'succeeded'",
+    )
+    .bind(asset)
+    .fetch_one(pool)
+    .await?;
+    let chains_digest = chains_digest(&running.client, asset).await?;
+    let (worker_processes, kills) = workers
+        .as_ref()
+        .map_or((0, 0), |w| (spec.map_or(0, |s| s.workers), w.kills));
+    if let Some(w) = workers {
+        w.stop();
+    }
     running.stop().await;
     let n = photos as i64;
     Ok(VariantResult {
         label: label.to_string(),
-        run: 1,
+        run,
         photos,
         wall_s: wall,
         photos_per_minute: photos as f64 / wall * 60.0,
@@ -234,6 +294,11 @@ async fn run_variant(
         pairs_verified,
         exhaustive_pairs: n * (n - 1) / 2,
         stages,
+        tasks,
+        tasks_per_minute: tasks as f64 / wall * 60.0,
+        chains_digest,
+        worker_processes,
+        kills,
         report,
         load,
     })
@@ -258,16 +323,17 @@ pub async fn run(opts: &BenchOptions) -> anyhow::Result<BenchResult> {
         for (label, config) in &opts.variants {
             eprintln!("bench: running {label} (run {run} of {})", opts.runs.max(1));
             let load = (label == "load").then_some(opts.load);
-            let mut result = run_variant(
+            let result = run_variant(
                 &opts.input,
                 &opts.work,
                 label,
+                run as usize,
                 config.clone(),
                 load,
                 opts.detection,
+                &opts.shared,
             )
             .await?;
-            result.run = run;
             variants.push(result);
         }
     }
@@ -300,4 +366,36 @@ pub async fn run(opts: &BenchOptions) -> anyhow::Result<BenchResult> {
         variants,
         colmap,
     })
+}
+
+/// SHA-256 of the asset's chains, each as the sorted set of its members' (photo, box), the
+/// chains sorted: the same for two runs that joined the same detections, whatever their ids.
+async fn chains_digest(client: &Client, asset: i64) -> anyhow::Result<String> {
+    use sha2::Digest;
+    let export: CocoFile =
+        serde_json::from_value(client.get(&format!("/v1/assets/{asset}/export")).await?)?;
+    let names: std::collections::HashMap<i64, &str> = export
+        .images
+        .iter()
+        .map(|i| (i.id, i.file_name.as_str()))
+        .collect();
+    let mut chains: std::collections::BTreeMap<String, Vec<String>> = Default::default();
+    for a in &export.annotations {
+        let Some(defect) = &a.defect_id else { continue };
+        chains.entry(defect.to_string()).or_default().push(format!(
+            "{} {:?}",
+            names.get(&a.image_id).copied().unwrap_or_default(),
+            a.bbox
+        ));
+    }
+    let mut sets: Vec<Vec<String>> = chains
+        .into_values()
+        .map(|mut m| {
+            m.sort();
+            m
+        })
+        .collect();
+    sets.sort();
+    let digest = sha2::Sha256::digest(serde_json::to_vec(&sets)?);
+    Ok(digest.iter().take(8).map(|b| format!("{b:02x}")).collect())
 }

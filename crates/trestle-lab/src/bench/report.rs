@@ -106,6 +106,24 @@ impl BenchResult {
         if runs > 1 {
             out.push_str(&self.spread());
         }
+        // Where the tasks ran, and whether the chains came out the same: the chains' digest
+        // is equal where two runs joined the same detections.
+        out.push_str("\n## Tasks and chains\n\n| variant | worker processes | workers killed | tasks | tasks/min | chains digest |\n|---|---|---|---|---|---|\n");
+        for v in &self.variants {
+            out.push_str(&format!(
+                "| {} | {} | {} | {} | {:.1} | `{}` |\n",
+                v.name(runs),
+                if v.worker_processes == 0 {
+                    "none (the bench's own process)".to_string()
+                } else {
+                    v.worker_processes.to_string()
+                },
+                v.kills,
+                v.tasks,
+                v.tasks_per_minute,
+                v.chains_digest
+            ));
+        }
         // What the detections scored against the truth, per class (with the truth imported
         // these are 1.000 by construction, so only the models' are shown).
         if self.detection == Detections::Model {

@@ -7,7 +7,8 @@ use trestle::config::Config;
 pub fn configure(base: &Config, name: &str) -> anyhow::Result<Config> {
     let mut config = base.clone();
     match name {
-        "retrieval" | "load" => {}
+        // The defaults; the distributed ones run as processes (bench::processes).
+        "retrieval" | "load" | "postgres" | "postgres-2" | "postgres-kill" => {}
         "exhaustive" => {
             config.matching.retrieval.top_k = usize::MAX;
             config.matching.closure.max_pairs_per_photo = usize::MAX;
