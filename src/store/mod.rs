@@ -196,7 +196,7 @@ executor_on!('c, &'c mut Tx, tx => (tx.engine, tx.conn()));
 /// The key every write transaction on PostgreSQL holds (`pg_advisory_xact_lock`): writes take
 /// turns there as they do on SQLite, which the queue's claims, the one-chains-task-per-asset
 /// rule and the stable chain ids rely on; reads run beside them.
-const WRITE_LOCK: i64 = 0x7472_6573_746c_65; // "trestle"
+const WRITE_LOCK: i64 = 0x0074_7265_7374_6c65; // "trestle"
 
 impl Db {
     /// Opens (creating if needed) the SQLite database at `db_path` and brings its schema up to

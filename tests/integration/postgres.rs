@@ -214,6 +214,7 @@ async fn claims_from_many_connections_take_each_task_once_and_leave_an_event_log
         "the reader by cursor missed events {missed:?}"
     );
     assert_eq!(read, all);
+    assert_eq!(tasks::unfinished(&db, None).await.unwrap(), 0);
     let seen = seen.lock().unwrap();
     assert_eq!(seen.claims.len(), total, "every task was claimed");
     assert!(
@@ -225,7 +226,6 @@ async fn claims_from_many_connections_take_each_task_once_and_leave_an_event_log
         "two chains tasks of one asset ran at once: {:?}",
         seen.overlapping
     );
-    assert_eq!(tasks::unfinished(&db, None).await.unwrap(), 0);
 }
 
 #[tokio::test]

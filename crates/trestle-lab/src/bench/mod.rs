@@ -327,7 +327,7 @@ pub async fn run(opts: &BenchOptions) -> anyhow::Result<BenchResult> {
                 &opts.input,
                 &opts.work,
                 label,
-                run as usize,
+                run,
                 config.clone(),
                 load,
                 opts.detection,
