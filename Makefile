@@ -24,12 +24,13 @@ lint:
 # behaviour under load (no request fails), not speed, so it runs in the debug build with the
 # rest: the dependencies are optimised there too, and a release build of everything would
 # double the suite's compile time.
-# Then the API, queue, crash and matching tests once more with the rows in PostgreSQL and the
-# photos in a bucket (a throwaway cluster and a moto server per test binary; see docs/testing.md).
-PG_TESTS := api:: failpoints:: processes:: matching:: webhooks::
+# Then the API (with the queue's), a crash and the matching tests once more with the rows in
+# PostgreSQL (a throwaway cluster per test binary; see docs/testing.md); the processes on
+# PostgreSQL and a bucket are tests/integration/postgres.rs, in the run above.
+PG_TESTS := api:: matching:: failpoints::a_crash_before_a_task_commits_reruns_it_once
 test: lint
 	cargo test --locked --workspace --no-fail-fast
-	TEST_STORE=postgres+s3 cargo test --locked --test integration --no-fail-fast -- $(PG_TESTS)
+	TEST_STORE=postgres cargo test --locked --test integration --no-fail-fast -- $(PG_TESTS)
 
 # A small simulated survey through the service on ./data; then `make run` and open /ui/.
 demo: build

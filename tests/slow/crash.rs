@@ -25,6 +25,16 @@ const ENV: &[(&str, &str)] = &[
     ("TRESTLE_MATCHING__RETRIEVAL__SEQUENCE_NEIGHBOURS", "1"),
 ];
 
+/// `ENV`, and on a store other API processes may share (`TEST_STORE=postgres`) no grace for
+/// the start-up sweep, which otherwise spares young files another process may yet commit.
+fn env() -> Vec<(&'static str, &'static str)> {
+    let mut env = ENV.to_vec();
+    if postgres_wanted() {
+        env.push(("TRESTLE_QUEUE__ORPHAN_GRACE_SECS", "0"));
+    }
+    env
+}
+
 /// Each uploader's own photos, in batches of 3; after the last batch it starts again from the
 /// first, so later uploads are acknowledged duplicates and the work stays bounded however many
 /// cycles run (a long run's release build acknowledged 30 000 distinct photos otherwise).
@@ -120,7 +130,7 @@ fn kill_nine_while_uploading_loses_nothing_acknowledged() {
     let sim = tempfile::tempdir().unwrap();
     simulate_uav(sim.path(), 10, 4);
     let clean_dir = tempfile::tempdir().unwrap();
-    let clean = Server::start(clean_dir.path(), ENV);
+    let clean = Server::start(clean_dir.path(), &env());
     let clean_asset = rt.block_on(import_survey(&clean, sim.path()));
     rt.block_on(wait_all_finished(&clean));
     let expected = chain_partition(&rt.block_on(export(&clean, clean_asset)));
@@ -147,7 +157,7 @@ fn kill_nine_while_uploading_loses_nothing_acknowledged() {
             );
             probe.kill9();
         }
-        let mut server = Server::start(dir.path(), ENV);
+        let mut server = Server::start(dir.path(), &env());
         let s = *survey.get_or_insert_with(|| rt.block_on(server.new_survey()));
         // Half-way, when the uploads are mostly duplicates and the queue has room for it, so
         // that the later crashes fall on its matching.
@@ -194,7 +204,7 @@ fn kill_nine_while_uploading_loses_nothing_acknowledged() {
         "no crash hit a running task: the test proved nothing about recovery"
     );
 
-    let server = Server::start(dir.path(), ENV);
+    let server = Server::start(dir.path(), &env());
     let sim_asset = sim_asset.expect("imported half-way");
     let sim_left = rt.block_on(async {
         let p = server
