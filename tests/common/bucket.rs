@@ -96,6 +96,24 @@ impl S3Server {
         )
     }
 
+    /// Keeps every version of `bucket`'s objects (as compose.yaml's bucket service does, for
+    /// backups).
+    pub async fn enable_versioning(&self, bucket: &str) {
+        let url = format!("{}/{bucket}?versioning", self.endpoint);
+        let client = reqwest::Client::new();
+        let put = client
+            .put(&url)
+            .body(
+                r#"<VersioningConfiguration xmlns="http://s3.amazonaws.com/doc/2006-03-01/"><Status>Enabled</Status></VersioningConfiguration>"#,
+            )
+            .send()
+            .await
+            .unwrap();
+        assert!(put.status().is_success(), "versioning: {}", put.status());
+        let state = client.get(&url).send().await.unwrap().text().await.unwrap();
+        assert!(state.contains("<Status>Enabled</Status>"), "{state}");
+    }
+
     /// The keys stored under `prefix` in `bucket`.
     pub async fn keys(&self, bucket: &str, prefix: &str) -> Vec<String> {
         let xml = reqwest::Client::new()

@@ -5,6 +5,7 @@ use std::path::Path;
 
 mod app;
 mod bucket;
+mod compose;
 mod images;
 mod postgres;
 mod server;
@@ -13,6 +14,7 @@ mod wait;
 
 pub use app::*;
 pub use bucket::*;
+pub use compose::*;
 pub use images::*;
 pub use postgres::*;
 pub use server::*;

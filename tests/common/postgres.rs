@@ -179,6 +179,31 @@ impl Postgres {
         self.url(&name)
     }
 
+    /// A login role with a password and an empty database it owns (not a superuser), as
+    /// an operator makes for the service; the role's `store.url`.
+    pub fn owned_database(&self, user: &str, password: &str, database: &str) -> String {
+        let mut psql = as_owner(&self.bin.join("psql"));
+        psql.args([
+            "-h",
+            "127.0.0.1",
+            "-p",
+            &self.port.to_string(),
+            "-U",
+            "postgres",
+            "-v",
+            "ON_ERROR_STOP=1",
+            "-c",
+            &format!("CREATE ROLE \"{user}\" LOGIN PASSWORD '{password}'"),
+            "-c",
+            &format!("CREATE DATABASE \"{database}\" OWNER \"{user}\""),
+        ]);
+        run(psql, "psql");
+        format!(
+            "postgres://{user}:{password}@127.0.0.1:{}/{database}",
+            self.port
+        )
+    }
+
     pub fn url(&self, database: &str) -> String {
         format!("postgres://postgres@127.0.0.1:{}/{database}", self.port)
     }

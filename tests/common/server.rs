@@ -49,10 +49,20 @@ impl Server {
     }
 
     fn launch(subcommand: &str, data_dir: &Path, env: &[(&str, &str)]) -> Self {
+        let dir = data_dir.to_str().expect("a UTF-8 data dir");
+        Self::launch_with(
+            &[subcommand, "--listen", "127.0.0.1:0", "--data-dir", dir],
+            data_dir,
+            env,
+        )
+    }
+
+    /// The binary with these arguments (a subcommand first), its data in `data_dir` (which
+    /// the arguments or `env` must name), answering on the address it prints.
+    pub fn launch_with(args: &[&str], data_dir: &Path, env: &[(&str, &str)]) -> Self {
         let mut command = Command::new(env!("CARGO_BIN_EXE_trestle"));
         command
-            .args([subcommand, "--listen", "127.0.0.1:0", "--data-dir"])
-            .arg(data_dir)
+            .args(args)
             .current_dir(repo())
             .env("TRESTLE_RATE_LIMIT__PER_SECOND", "0")
             .env("RUST_LOG", "warn")
@@ -100,7 +110,7 @@ impl Server {
             }
         };
         std::thread::spawn(move || for _ in lines {});
-        let key = match subcommand {
+        let key = match args[0] {
             "worker" => String::new(),
             _ => std::fs::read_to_string(data_dir.join("admin.key"))
                 .unwrap()

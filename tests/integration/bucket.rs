@@ -8,7 +8,7 @@
 use std::collections::HashSet;
 use std::time::Duration;
 
-use trestle::store::blobs::{self, Blob, BlobStore, Bucket};
+use trestle::store::blobs::{self, Blob, BlobStore, Bucket, DOWNLOAD_SUFFIX};
 
 use crate::common::*;
 
@@ -172,6 +172,24 @@ async fn a_bucket_keeps_blobs_and_machines_share_it() {
         .await
         .unwrap();
     assert!(store.exists(Blob::Photo(&sha)).await.unwrap());
+    // A download in progress in machine two's cache (a task fetching a photo as the sweep
+    // runs) survives the sweep; one left older than the grace, by a process that died, goes.
+    let downloading = two
+        .path()
+        .join("cache/photos")
+        .join(format!("{}{DOWNLOAD_SUFFIX}", "0".repeat(32)));
+    std::fs::write(&downloading, &photo[..1000]).unwrap();
+    let file = other.local_file(Blob::Photo(&sha)).await.unwrap();
+    let named = HashSet::from([sha.clone()]);
+    other
+        .sweep(&named, Duration::from_secs(3600))
+        .await
+        .unwrap();
+    assert!(downloading.exists(), "a download in progress was swept");
+    assert!(file.path().exists(), "a cached photo a row names stays");
+    other.sweep(&named, Duration::ZERO).await.unwrap();
+    assert!(!downloading.exists(), "a cut-off download stays");
+    drop(_gc);
 
     // Damaged in the bucket: a third machine refuses it and caches nothing.
     let key = format!("trestle/test/photos/{}/{}/{sha}", &sha[..2], &sha[2..4]);

@@ -1,7 +1,8 @@
 //! The store on PostgreSQL (`store.url`), the way many machines share it: an API process and
 //! worker processes, each with a data directory of its own (nothing shared on disk), on one
-//! PostgreSQL database and one S3-compatible bucket. A survey chains there as it does in one
-//! process on SQLite, through a worker killed with SIGKILL mid-task; claims from many
+//! PostgreSQL database and one S3-compatible bucket, run as `docker/compose.yaml` runs them.
+//! A survey chains there as it does in one process on SQLite, through a worker killed with
+//! SIGKILL mid-task; claims from many
 //! connections at once take each task once, keep one chains task per asset running, and
 //! leave an event log that a reader following it by cursor reads whole.
 //!
@@ -10,6 +11,7 @@
 //! `TEST_STORE=postgres` runs the rest of the suite on PostgreSQL too.
 
 use std::collections::{BTreeMap, HashSet};
+use std::path::Path;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -18,10 +20,11 @@ use trestle::store::{events, tasks, Db};
 use crate::common::*;
 
 #[tokio::test]
-async fn machines_on_postgres_and_a_bucket_chain_a_survey_as_one_sqlite_process_does() {
+async fn the_compose_set_up_run_here_chains_a_survey_as_one_sqlite_process_does() {
     let (Some(pg), Some(s3)) = (Postgres::start(), S3Server::start()) else {
         return;
     };
+    let compose = Compose::read();
     let sim = simulated_flight(8, 5).await;
 
     // One process, SQLite and its own folder: the chains to expect.
@@ -33,45 +36,96 @@ async fn machines_on_postgres_and_a_bucket_chain_a_survey_as_one_sqlite_process_
     assert!(!expected.is_empty());
     drop(one);
 
-    // Three "machines": an API and two workers, each with a folder of its own.
-    let store = pg.database();
-    let bucket = s3.bucket("photos", "survey").await;
-    let mut env: Vec<(&str, &str)> = vec![
-        ("TRESTLE_STORE__URL", &store),
-        ("TRESTLE_BLOBS__URL", &bucket),
-        // A killed worker's task comes back when its lease runs out.
-        ("TRESTLE_QUEUE__LEASE_SECS", "4"),
-    ];
-    env.extend(S3_ENV);
+    // docker/compose.yaml's postgres and bucket services, made here as their images make
+    // them: the postgres service's user and database, and the bucket, versioned.
+    let api_env: BTreeMap<String, String> = compose.process("api").env.into_iter().collect();
+    let database = compose.environment("postgres");
+    let owned = pg.owned_database(
+        &database["POSTGRES_USER"],
+        &database["POSTGRES_PASSWORD"],
+        &database["POSTGRES_DB"],
+    );
+    let on_this_host = |value: &str, folder: &Path| -> String {
+        if value.starts_with("0.0.0.0:") {
+            // Each container has its own network; here each process takes a free port.
+            return "127.0.0.1:0".into();
+        }
+        if value == "/data" {
+            // Each container's volume: a folder of its own.
+            return folder.to_str().unwrap().into();
+        }
+        value
+            .replace("@postgres:5432/", &format!("@127.0.0.1:{}/", pg.port))
+            .replace("http://minio:9000", &s3.endpoint)
+            // The image's models and ONNX Runtime: this checkout's.
+            .replace("/app/", &format!("{}/", repo().display()))
+    };
+    assert_eq!(
+        on_this_host(&api_env["TRESTLE_STORE__URL"], Path::new("/")),
+        owned,
+        "the services' store.url is the postgres service's user, password and database"
+    );
+    let blobs = &api_env["TRESTLE_BLOBS__URL"];
+    let bucket = blobs
+        .strip_prefix("s3://")
+        .unwrap()
+        .split('/')
+        .next()
+        .unwrap();
+    s3.bucket(bucket, "").await;
+    s3.enable_versioning(bucket).await;
+    let minio = compose.environment("minio");
+    assert_eq!(api_env["AWS_ACCESS_KEY_ID"], minio["MINIO_ROOT_USER"]);
+    assert_eq!(
+        api_env["AWS_SECRET_ACCESS_KEY"],
+        minio["MINIO_ROOT_PASSWORD"]
+    );
+
+    // A container of `service` as a process of the binary on `folder`. The test's one
+    // change: a short lease, so that a killed worker's task comes back within seconds.
+    let start = |service: &str, folder: &Path| -> Server {
+        let process = compose.process(service);
+        let args: Vec<String> = process
+            .args
+            .iter()
+            .map(|a| on_this_host(a, folder))
+            .collect();
+        let mut env: Vec<(String, String)> = process
+            .env
+            .iter()
+            .map(|(k, v)| (k.clone(), on_this_host(v, folder)))
+            .collect();
+        env.push(("TRESTLE_QUEUE__LEASE_SECS".into(), "4".into()));
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let env: Vec<(&str, &str)> = env.iter().map(|(k, v)| (k.as_str(), v.as_str())).collect();
+        Server::launch_with(&args, folder, &env)
+    };
+
+    // The API and the two worker replicas, each with a folder of its own.
+    assert_eq!(compose.replicas("worker"), 2);
     let folders: Vec<tempfile::TempDir> = (0..3).map(|_| tempfile::tempdir().unwrap()).collect();
-    let api = Server::start(
-        folders[0].path(),
-        &[env.clone(), vec![("TRESTLE_QUEUE__WORKERS", "0")]].concat(),
-    );
-    let mut doomed = Server::start_worker(
-        folders[1].path(),
-        &[env.clone(), vec![("TRESTLE_QUEUE__WORKERS", "1")]].concat(),
-    );
+    let api = start("api", folders[0].path());
+    let mut first = start("worker", folders[1].path());
     let asset = import_survey(&api, sim.path()).await;
-    // The first worker is killed while it holds a task; a second worker, on another
-    // folder, finishes the survey.
-    let start = Instant::now();
+    // The first worker is killed while it holds a task; the second, and the first started
+    // again on its folder, finish the survey.
+    let waiting = Instant::now();
     loop {
         let list = api.get_json("/v1/tasks?status=processing").await;
         if !list["items"].as_array().unwrap().is_empty() {
             break;
         }
         assert!(
-            start.elapsed() < Duration::from_secs(120),
+            waiting.elapsed() < Duration::from_secs(120),
             "no task was claimed"
         );
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
-    doomed.kill9();
-    let _survivor = Server::start_worker(
-        folders[2].path(),
-        &[env.clone(), vec![("TRESTLE_QUEUE__WORKERS", "2")]].concat(),
-    );
+    first.kill9();
+    let workers = [
+        start("worker", folders[2].path()),
+        start("worker", folders[1].path()),
+    ];
     let tasks = wait_all_finished(&api).await;
     assert_eq!(
         chain_sets(&api, asset).await,
@@ -94,6 +148,23 @@ async fn machines_on_postgres_and_a_bucket_chain_a_survey_as_one_sqlite_process_
         .collect();
     assert!(photos_on_disk.is_empty(), "{photos_on_disk:?}");
     assert!(!folders[0].path().join("trestle.db").exists());
+
+    // The workers' health check, as compose.yaml gives it, on the port the worker listens on.
+    let worker_args = compose.process("worker").args;
+    let listen = &worker_args[worker_args.iter().position(|a| a == "--listen").unwrap() + 1];
+    let port = listen.rsplit_once(':').unwrap().1;
+    let mut check = compose.healthcheck("worker");
+    assert_eq!(check.remove(0), "trestle");
+    let addr = check.iter().position(|a| a == "--addr").unwrap() + 1;
+    assert_eq!(check[addr], format!("127.0.0.1:{port}"));
+    for worker in &workers {
+        check[addr] = worker.base.trim_start_matches("http://").to_string();
+        let status = std::process::Command::new(env!("CARGO_BIN_EXE_trestle"))
+            .args(&check)
+            .status()
+            .unwrap();
+        assert!(status.success(), "{check:?}");
+    }
 }
 
 /// What the claimers saw: each task's claims, and whether two chains tasks of one asset ever

@@ -84,6 +84,10 @@ pub struct Bucket {
     cache_bytes: u64,
 }
 
+/// How a photo being downloaded into the cache is named (`<uuid>.fetch`) until it is whole
+/// and renamed to its hash.
+pub const DOWNLOAD_SUFFIX: &str = ".fetch";
+
 /// An object store's error as the blob store's callers read errors.
 fn io(e: object_store::Error) -> std::io::Error {
     match e {
@@ -190,7 +194,9 @@ impl Bucket {
         if let Some(dir) = dest.parent() {
             tokio::fs::create_dir_all(dir).await?;
         }
-        let tmp = self.cache.join(format!("{}.fetch", uuid::Uuid::new_v4()));
+        let tmp = self
+            .cache
+            .join(format!("{}{DOWNLOAD_SUFFIX}", uuid::Uuid::new_v4()));
         let fetched = async {
             let mut file = tokio::fs::File::create(&tmp).await?;
             let mut hasher = Sha256::new();
@@ -360,16 +366,27 @@ impl BlobStore for Bucket {
             }
         }
         // The photo cache: copies no row names go, and what is left is trimmed to its size
-        // here, off the path that fetches photos.
+        // here, off the path that fetches photos. A download in progress (this machine's
+        // tasks run beside the sweep) is left alone; one older than the grace was cut off.
         let (cache, max) = (self.cache.clone(), self.cache_bytes);
         let referenced = referenced.clone();
         tokio::task::spawn_blocking(move || {
+            let cutoff = std::time::SystemTime::now()
+                .checked_sub(grace)
+                .unwrap_or(std::time::SystemTime::UNIX_EPOCH);
             for path in super::local::walk_files(&cache)? {
                 let name = path
                     .file_name()
                     .and_then(|n| n.to_str())
                     .unwrap_or_default();
-                if !referenced.contains(name) {
+                let gone = if name.ends_with(DOWNLOAD_SUFFIX) {
+                    std::fs::metadata(&path)
+                        .and_then(|m| m.modified())
+                        .is_ok_and(|t| t <= cutoff)
+                } else {
+                    !referenced.contains(name)
+                };
+                if gone {
                     let _ = std::fs::remove_file(&path);
                 }
             }
