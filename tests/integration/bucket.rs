@@ -190,6 +190,32 @@ async fn a_bucket_keeps_blobs_and_machines_share_it() {
     other.sweep(&named, Duration::ZERO).await.unwrap();
     assert!(!downloading.exists(), "a cut-off download stays");
     drop(_gc);
+    // A cache over its size is trimmed, but not of a photo just handed to a task, which opens
+    // it next.
+    let small_dir = tempfile::tempdir().unwrap();
+    let small = Bucket::open_with_keys(&url, small_dir.path(), 1, keys)
+        .await
+        .unwrap();
+    let in_use = small.local_file(Blob::Photo(&sha)).await.unwrap();
+    let _gc = small.gc_guard().await;
+    small
+        .sweep(&named, Duration::from_secs(3600))
+        .await
+        .unwrap();
+    assert!(in_use.path().exists(), "a photo in use was trimmed");
+    let two_minutes_ago = std::time::SystemTime::now() - Duration::from_secs(120);
+    std::fs::File::options()
+        .write(true)
+        .open(in_use.path())
+        .unwrap()
+        .set_modified(two_minutes_ago)
+        .unwrap();
+    small
+        .sweep(&named, Duration::from_secs(3600))
+        .await
+        .unwrap();
+    assert!(!in_use.path().exists(), "the cache kept past its size");
+    drop(_gc);
 
     // Damaged in the bucket: a third machine refuses it and caches nothing.
     let key = format!("trestle/test/photos/{}/{}/{sha}", &sha[..2], &sha[2..4]);

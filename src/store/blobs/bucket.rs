@@ -5,7 +5,8 @@
 //! in a local folder under its data directory: upload spools, resumable uploads in progress,
 //! and `cache/photos`, the photos this machine's decoders read as files. A photo is named by
 //! its hash, so a cached one is never stale; it is checked against the hash as it is fetched,
-//! and each sweep trims the cache to `blobs.cache_bytes`, the longest held out first.
+//! and each sweep trims the cache to `blobs.cache_bytes`, the least recently used first (a
+//! photo handed to a task in the last minute stays).
 
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
@@ -87,6 +88,10 @@ pub struct Bucket {
 /// How a photo being downloaded into the cache is named (`<uuid>.fetch`) until it is whole
 /// and renamed to its hash.
 pub const DOWNLOAD_SUFFIX: &str = ".fetch";
+
+/// A cached photo handed to a task this recently (`local_file` marks it so) is not trimmed:
+/// the task opens it right after.
+const IN_USE: Duration = Duration::from_secs(60);
 
 /// An object store's error as the blob store's callers read errors.
 fn io(e: object_store::Error) -> std::io::Error {
@@ -309,7 +314,14 @@ impl BlobStore for Bucket {
             ));
         };
         let path = self.cached(sha256);
-        if !tokio::fs::try_exists(&path).await? {
+        if tokio::fs::try_exists(&path).await? {
+            // Marked as just used: the cache is trimmed least recently used first, and one
+            // in use is spared.
+            let _ = std::fs::File::options()
+                .write(true)
+                .open(&path)
+                .and_then(|f| f.set_modified(std::time::SystemTime::now()));
+        } else {
             self.fetch(sha256, &path).await?;
         }
         Ok(LocalFile { path })
@@ -390,7 +402,8 @@ impl BlobStore for Bucket {
                     let _ = std::fs::remove_file(&path);
                 }
             }
-            super::local::trim_folder(&cache, max).map(|_| ())
+            let in_use = std::time::SystemTime::now().checked_sub(IN_USE);
+            super::local::trim_folder(&cache, max, in_use).map(|_| ())
         })
         .await
         .map_err(std::io::Error::other)??;

@@ -176,7 +176,7 @@ impl BlobStore for LocalFolder {
     /// Keeps the picture cache under `max_bytes`, dropping the least recently written first.
     async fn trim_pictures(&self, max_bytes: u64) -> std::io::Result<usize> {
         let dir = self.renders.clone();
-        tokio::task::spawn_blocking(move || trim_folder(&dir, max_bytes))
+        tokio::task::spawn_blocking(move || trim_folder(&dir, max_bytes, None))
             .await
             .map_err(std::io::Error::other)?
     }
@@ -297,8 +297,13 @@ impl BlobStore for LocalFolder {
     }
 }
 
-/// Keeps the files under `dir` under `max_bytes` in all, the least recently written first out.
-pub(super) fn trim_folder(dir: &Path, max_bytes: u64) -> std::io::Result<usize> {
+/// Keeps the files under `dir` under `max_bytes` in all, the least recently written first out;
+/// files written at or after `spare_since` (in use) stay whatever the total.
+pub(super) fn trim_folder(
+    dir: &Path,
+    max_bytes: u64,
+    spare_since: Option<SystemTime>,
+) -> std::io::Result<usize> {
     let mut files: Vec<(SystemTime, u64, PathBuf)> = walk_files(dir)?
         .into_iter()
         .filter_map(|p| {
@@ -309,8 +314,8 @@ pub(super) fn trim_folder(dir: &Path, max_bytes: u64) -> std::io::Result<usize> 
     let mut total: u64 = files.iter().map(|f| f.1).sum();
     files.sort();
     let mut removed = 0;
-    for (_, len, path) in files {
-        if total <= max_bytes {
+    for (written, len, path) in files {
+        if total <= max_bytes || spare_since.is_some_and(|t| written >= t) {
             break;
         }
         if std::fs::remove_file(&path).is_ok() {
