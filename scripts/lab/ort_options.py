@@ -98,17 +98,31 @@ def main():
                     help="instead: the models in turn, this many rounds of --runs tiles each, at "
                          "the service's setting (a machine whose speed drifts compares fairly so)")
     args = ap.parse_args()
+    cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")),
+               "unknown CPU")
+    flags = next((l.split(":", 1)[1].split() for l in open("/proc/cpuinfo") if l.startswith("flags")), [])
+    vector = sorted(f for f in flags if f.startswith(("avx512", "amx")) or f in ("avx2", "avx_vnni"))
+    result = {"machine": cpu, "cpu_flags": vector, "cores": os.cpu_count(), "runs": args.runs}
     if args.alternate:
         sessions = {os.path.basename(p): session(p) for p in args.models}
         rounds = {n: [] for n in sessions}
         for _ in range(args.alternate):
             for n, s in sessions.items():
                 rounds[n].append(round(per_tile(s, 1, args.runs), 1))
-        print(json.dumps({n: {"rounds": r, "median": statistics.median(r)} for n, r in rounds.items()}))
-        return
-    cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")),
-               "unknown CPU")
-    result = {"machine": cpu, "cores": os.cpu_count(), "runs": args.runs, "ms_per_tile": {}}
+        result["ms_per_tile_alternating"] = {
+            n: {"rounds": r, "median": statistics.median(r)} for n, r in rounds.items()}
+        print(json.dumps(result["ms_per_tile_alternating"]))
+    else:
+        result["ms_per_tile"] = {}
+        measure_options(args, result)
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(result, f, indent=1)
+            f.write("\n")
+
+
+def measure_options(args, result):
+    """Each setting against the service's, per model file."""
     for path in args.models:
         rows = {}
         base = session(path)
@@ -126,10 +140,6 @@ def main():
         result["ms_per_tile"][os.path.basename(path)] = {k: round(v, 1) for k, v in rows.items()}
         print(os.path.basename(path), json.dumps(result["ms_per_tile"][os.path.basename(path)], indent=1),
               flush=True)
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(result, f, indent=1)
-            f.write("\n")
 
 
 if __name__ == "__main__":
