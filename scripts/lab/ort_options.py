@@ -98,9 +98,9 @@ def main():
                     help="instead: the models in turn, this many rounds of --runs tiles each, at "
                          "the service's setting (a machine whose speed drifts compares fairly so)")
     args = ap.parse_args()
-    cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")),
-               "unknown CPU")
-    flags = next((l.split(":", 1)[1].split() for l in open("/proc/cpuinfo") if l.startswith("flags")), [])
+    cpuinfo = open("/proc/cpuinfo").read().splitlines()
+    cpu = next((l.split(":", 1)[1].strip() for l in cpuinfo if l.startswith("model name")), "unknown CPU")
+    flags = next((l.split(":", 1)[1].split() for l in cpuinfo if l.startswith("flags")), [])
     vector = sorted(f for f in flags if f.startswith(("avx512", "amx")) or f in ("avx2", "avx_vnni"))
     result = {"machine": cpu, "cpu_flags": vector, "cores": os.cpu_count(), "runs": args.runs}
     if args.alternate:

@@ -164,32 +164,31 @@ impl Postgres {
             "trestle_{}",
             self.databases.fetch_add(1, Ordering::SeqCst) + 1
         );
-        let mut createdb = as_owner(&self.bin.join("createdb"));
-        createdb
-            .args([
-                "-h",
-                "127.0.0.1",
-                "-p",
-                &self.port.to_string(),
-                "-U",
-                "postgres",
-            ])
-            .arg(&name);
+        let mut createdb = self.client("createdb");
+        createdb.arg(&name);
         run(createdb, "createdb");
         self.url(&name)
     }
 
-    /// A login role with a password and an empty database it owns (not a superuser), as
-    /// an operator makes for the service; the role's `store.url`.
-    pub fn owned_database(&self, user: &str, password: &str, database: &str) -> String {
-        let mut psql = as_owner(&self.bin.join("psql"));
-        psql.args([
+    /// One of PostgreSQL's client programs, connected to this cluster as its superuser.
+    fn client(&self, program: &str) -> Command {
+        let mut command = as_owner(&self.bin.join(program));
+        command.args([
             "-h",
             "127.0.0.1",
             "-p",
             &self.port.to_string(),
             "-U",
             "postgres",
+        ]);
+        command
+    }
+
+    /// A login role with a password and an empty database it owns (not a superuser), as
+    /// an operator makes for the service; the role's `store.url`.
+    pub fn owned_database(&self, user: &str, password: &str, database: &str) -> String {
+        let mut psql = self.client("psql");
+        psql.args([
             "-v",
             "ON_ERROR_STOP=1",
             "-c",
@@ -198,14 +197,16 @@ impl Postgres {
             &format!("CREATE DATABASE \"{database}\" OWNER \"{user}\""),
         ]);
         run(psql, "psql");
-        format!(
-            "postgres://{user}:{password}@127.0.0.1:{}/{database}",
-            self.port
-        )
+        self.url_as(&format!("{user}:{password}"), database)
     }
 
     pub fn url(&self, database: &str) -> String {
-        format!("postgres://postgres@127.0.0.1:{}/{database}", self.port)
+        self.url_as("postgres", database)
+    }
+
+    /// The `store.url` of `database` for `login` (`user` or `user:password`).
+    fn url_as(&self, login: &str, database: &str) -> String {
+        format!("postgres://{login}@127.0.0.1:{}/{database}", self.port)
     }
 
     fn stop(&self) {

@@ -8,7 +8,7 @@
 use std::collections::HashSet;
 use std::time::Duration;
 
-use trestle::store::blobs::{self, Blob, BlobStore, Bucket, DOWNLOAD_SUFFIX};
+use trestle::store::blobs::{self, Blob, BlobStore, Bucket};
 
 use crate::common::*;
 
@@ -172,12 +172,10 @@ async fn a_bucket_keeps_blobs_and_machines_share_it() {
         .await
         .unwrap();
     assert!(store.exists(Blob::Photo(&sha)).await.unwrap());
-    // A download in progress in machine two's cache (a task fetching a photo as the sweep
-    // runs) survives the sweep; one left older than the grace, by a process that died, goes.
-    let downloading = two
-        .path()
-        .join("cache/photos")
-        .join(format!("{}{DOWNLOAD_SUFFIX}", "0".repeat(32)));
+    // A download in progress on machine two (a task fetching a photo as the sweep runs; it
+    // is spooled among the local folder's temp files) survives the sweep; one left older than
+    // the grace, by a process that died, goes.
+    let downloading = two.path().join("blobs/tmp/download-in-progress.part");
     std::fs::write(&downloading, &photo[..1000]).unwrap();
     let file = other.local_file(Blob::Photo(&sha)).await.unwrap();
     let named = HashSet::from([sha.clone()]);

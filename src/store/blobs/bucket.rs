@@ -17,8 +17,7 @@ use async_trait::async_trait;
 use futures_util::{StreamExt, TryStreamExt};
 use object_store::path::Path as Key;
 use object_store::{ObjectStore, PutPayload, WriteMultipart};
-use sha2::{Digest, Sha256};
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::io::AsyncReadExt;
 use tokio::sync::{OwnedRwLockReadGuard, OwnedRwLockWriteGuard};
 
 use super::{
@@ -84,10 +83,6 @@ pub struct Bucket {
     cache: PathBuf,
     cache_bytes: u64,
 }
-
-/// How a photo being downloaded into the cache is named (`<uuid>.fetch`) until it is whole
-/// and renamed to its hash.
-pub const DOWNLOAD_SUFFIX: &str = ".fetch";
 
 /// A cached photo handed to a task this recently (`local_file` marks it so) is not trimmed:
 /// the task opens it right after.
@@ -189,7 +184,9 @@ impl Bucket {
             .await
     }
 
-    /// Downloads a photo into the cache, checking it against its hash on the way.
+    /// Downloads a photo into the cache, checking it against its hash on the way. It is
+    /// spooled as an upload is (the local folder's temp files, which a sweep spares for the
+    /// grace), so a download in progress is never swept and one cut off is.
     async fn fetch(&self, sha256: &str, dest: &Path) -> std::io::Result<()> {
         let got = self
             .store
@@ -199,33 +196,19 @@ impl Bucket {
         if let Some(dir) = dest.parent() {
             tokio::fs::create_dir_all(dir).await?;
         }
-        let tmp = self
-            .cache
-            .join(format!("{}{DOWNLOAD_SUFFIX}", uuid::Uuid::new_v4()));
-        let fetched = async {
-            let mut file = tokio::fs::File::create(&tmp).await?;
-            let mut hasher = Sha256::new();
-            let mut chunks = got.into_stream();
-            while let Some(chunk) = chunks.next().await {
-                let chunk = chunk.map_err(io)?;
-                hasher.update(&chunk);
-                file.write_all(&chunk).await?;
-            }
-            file.flush().await?;
-            drop(file);
-            if hex::encode(hasher.finalize()) != sha256 {
-                return Err(std::io::Error::new(
-                    std::io::ErrorKind::InvalidData,
-                    format!("photo {sha256} in the bucket does not hash to its name"),
-                ));
-            }
-            tokio::fs::rename(&tmp, dest).await
+        let mut spool = self.local.begin().await?;
+        let mut chunks = got.into_stream();
+        while let Some(chunk) = chunks.next().await {
+            spool.write(&chunk.map_err(io)?).await?;
         }
-        .await;
-        if fetched.is_err() {
-            let _ = tokio::fs::remove_file(&tmp).await;
+        let written = spool.finish().await?;
+        if written.sha256 != sha256 {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::InvalidData,
+                format!("photo {sha256} in the bucket does not hash to its name"),
+            ));
         }
-        fetched
+        tokio::fs::rename(&written.spool, dest).await
     }
 
     /// Whether an object is at `key`.
@@ -378,27 +361,16 @@ impl BlobStore for Bucket {
             }
         }
         // The photo cache: copies no row names go, and what is left is trimmed to its size
-        // here, off the path that fetches photos. A download in progress (this machine's
-        // tasks run beside the sweep) is left alone; one older than the grace was cut off.
+        // here, off the path that fetches photos.
         let (cache, max) = (self.cache.clone(), self.cache_bytes);
         let referenced = referenced.clone();
         tokio::task::spawn_blocking(move || {
-            let cutoff = std::time::SystemTime::now()
-                .checked_sub(grace)
-                .unwrap_or(std::time::SystemTime::UNIX_EPOCH);
             for path in super::local::walk_files(&cache)? {
                 let name = path
                     .file_name()
                     .and_then(|n| n.to_str())
                     .unwrap_or_default();
-                let gone = if name.ends_with(DOWNLOAD_SUFFIX) {
-                    std::fs::metadata(&path)
-                        .and_then(|m| m.modified())
-                        .is_ok_and(|t| t <= cutoff)
-                } else {
-                    !referenced.contains(name)
-                };
-                if gone {
+                if !referenced.contains(name) {
                     let _ = std::fs::remove_file(&path);
                 }
             }

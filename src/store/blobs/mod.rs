@@ -22,7 +22,7 @@ use tokio::io::AsyncWriteExt;
 use tokio::sync::{OwnedRwLockReadGuard, OwnedRwLockWriteGuard};
 use tokio_util::bytes::Bytes;
 
-pub use bucket::{Bucket, BucketUrl, DOWNLOAD_SUFFIX};
+pub use bucket::{Bucket, BucketUrl};
 pub use local::LocalFolder;
 
 /// The blob store `url` names: `s3://bucket/prefix?endpoint=…&region=…` (a shared bucket, with
