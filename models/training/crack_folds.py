@@ -76,6 +76,9 @@ def main():
     ap.add_argument("--held", type=int, default=None,
                     help="write fold K's held-out files to --out instead (for bench-detection --sweep)")
     ap.add_argument("--data", default="../shared/data")
+    ap.add_argument("--last-epoch", action="store_true",
+                    help="choose the threshold at the folds' last epoch only: for a model trained "
+                         "to the end of a longer schedule than the folds' and kept at its last epoch")
     args = ap.parse_args()
     if args.held is not None:
         write_held(args.data, args.held, args.out)
@@ -94,7 +97,8 @@ def main():
                 per_fold.append(statistics.mean(scores(held[s][i])["iou"] for s in SETS))
             table.append({"epoch": e, "threshold": t, "score": statistics.mean(per_fold),
                           "per_fold": per_fold})
-    best = max(table, key=lambda x: (round(x["score"], 6), x["epoch"]))
+    pool = [x for x in table if x["epoch"] == epochs[-1]] if args.last_epoch else table
+    best = max(pool, key=lambda x: (round(x["score"], 6), x["epoch"]))
     e, i = best["epoch"], thresholds.index(best["threshold"])
     at_choice = {}
     for s in SETS:
@@ -131,8 +135,11 @@ def main():
         "recipe": "train_crack.py --fold K (K = 0..4), then crack_folds.py",
         "criterion": "mean over uavcrack, uav75 and cfd of crack IoU on the held-out fold, "
                      "averaged over the folds",
+        "folds": [r[e]["fold"] for r in runs],
         "mix": runs[0][e]["mix"], "epochs": len(epochs),
         "choice": {"epoch": e, "threshold": best["threshold"],
+                   "rule": "best threshold at the last epoch" if args.last_epoch
+                           else "best epoch and threshold",
                    "score": spread(best["per_fold"])},
         "by_epoch": by_epoch,
         "at_choice": at_choice,

@@ -124,6 +124,8 @@ pub struct DetectionBench {
     pub tile_runs: usize,
     pub photo_size: [u32; 2],
     pub photo_s_median: f64,
+    /// Each model's share of the photo: (model name, median seconds of its `detect_image`).
+    pub photo_model_s: Vec<(String, f64)>,
     pub photo_runs: usize,
     pub photo_detections: usize,
     pub peak_rss_mib_before_photo: f64,
@@ -315,6 +317,7 @@ pub fn run(opts: &DetectionBenchOptions) -> anyhow::Result<DetectionBench> {
     let before = super::peak_rss_mib();
     let photo = twelve_megapixels(&opts.data, &opts.work)?;
     let mut photo_s = Vec::new();
+    let mut model_s = vec![Vec::new(); runtime.segmenters.len()];
     let mut photo_size = [0, 0];
     let mut detections = 0;
     // As the detect task does it: the photo read once, every detection model on it in turn.
@@ -322,13 +325,21 @@ pub fn run(opts: &DetectionBenchOptions) -> anyhow::Result<DetectionBench> {
         let started = Instant::now();
         detections = 0;
         let bgr = read_upright(&photo)?;
-        for s in &runtime.segmenters {
+        for (s, times) in runtime.segmenters.iter().zip(&mut model_s) {
+            let model_started = Instant::now();
             let ((w, h), found) = s.detect_image(&bgr, opts.tiling)?;
+            times.push(model_started.elapsed().as_secs_f64());
             photo_size = [w, h];
             detections += found.len();
         }
         photo_s.push(started.elapsed().as_secs_f64());
     }
+    let photo_model_s = runtime
+        .segmenters
+        .iter()
+        .zip(model_s)
+        .map(|(s, times)| (s.name.clone(), median(times)))
+        .collect();
     Ok(DetectionBench {
         model: model_file.to_string(),
         version: segmenter.version.clone(),
@@ -359,6 +370,7 @@ pub fn run(opts: &DetectionBenchOptions) -> anyhow::Result<DetectionBench> {
         tile_runs: opts.tile_runs.max(1),
         photo_size,
         photo_s_median: median(photo_s),
+        photo_model_s,
         photo_runs: opts.photo_runs.max(1),
         photo_detections: detections,
         peak_rss_mib_before_photo: before,
@@ -384,6 +396,17 @@ impl DetectionBench {
             self.photo_s_median,
             self.photo_runs
         );
+        if !self.photo_model_s.is_empty() {
+            let each: Vec<String> = self
+                .photo_model_s
+                .iter()
+                .map(|(name, s)| format!("{name} {s:.2} s"))
+                .collect();
+            s += &format!(
+                "Of that photo, each model's median: {} (the rest is reading the photo).\n\n",
+                each.join(", ")
+            );
+        }
         s += &format!(
             "Peak RSS of the bench process: {:.0} MiB before the 12 MP photo, {:.0} MiB after ({} regions found on it).\n\n",
             self.peak_rss_mib_before_photo, self.peak_rss_mib, self.photo_detections
