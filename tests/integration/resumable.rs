@@ -514,7 +514,8 @@ fn a_real_tus_client_resumes_an_upload_cut_off_mid_file() {
     let resumed = out["resumed_at"].as_u64().unwrap();
     assert!(
         resumed > 3 * 16 * 1024 && resumed <= 3 * 16 * 1024 + 7000,
-        "{out}"
+        "{out}\n{}",
+        server.log_tail()
     );
     assert_eq!(out["final"], photo.len(), "{out}");
     let path = out["url"]
