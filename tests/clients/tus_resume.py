@@ -5,6 +5,7 @@ Prints the upload's URL and the offsets seen, as JSON."""
 import http.client
 import json
 import sys
+import time
 from urllib.parse import urlparse
 
 from tusclient import client as tus
@@ -41,6 +42,20 @@ for name, value in [
 conn.endheaders()
 conn.send(data[first.offset : first.offset + 7000])
 conn.sock.close()
+
+# The app restarts, which takes a moment: the server has to see the cut request before it can
+# keep its bytes. Until it has (up to 5 s), a HEAD answers the offset before them.
+out["probes"] = []
+for _ in range(50):
+    probe = http.client.HTTPConnection(u.hostname, u.port, timeout=10)
+    probe.request("HEAD", u.path, headers={"Authorization": auth["Authorization"], "Tus-Resumable": "1.0.0"})
+    answer = probe.getresponse()
+    offset = int(answer.getheader("Upload-Offset") or 0)
+    out["probes"].append([answer.status, offset])
+    probe.close()
+    if offset > first.offset:
+        break
+    time.sleep(0.1)
 
 # Later, a new client (the app restarted) resumes from the server's offset and finishes.
 resumed = tus.TusClient(endpoint, headers=auth).uploader(
