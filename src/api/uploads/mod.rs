@@ -333,11 +333,8 @@ pub async fn patch(
     let mut cut = None;
     loop {
         let next = tokio::select! {
-            // The body first: bytes that arrived before a new request asked this one to let
-            // go are kept (an unbiased select could take the let-go over bytes already here).
-            biased;
+            biased; // The body first (bytes here are kept), then a new request's let-go.
             next = stream.next() => next,
-            // A new request for the upload: this one's client has gone, or given up on it.
             () = writer.asked_to_let_go() => {
                 cut = Some(Cut::TakenOver);
                 break;
