@@ -1,10 +1,12 @@
 //! Worker loops: claim, run with a heartbeat, record the outcome; stop cleanly on shutdown.
 
 use std::collections::HashMap;
+use std::future::Future;
 use std::panic::AssertUnwindSafe;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use futures_util::future::{Fuse, FusedFuture};
 use futures_util::FutureExt;
 use tokio::task::JoinSet;
 use tokio_util::sync::CancellationToken;
@@ -38,11 +40,22 @@ impl Workers {
     }
 }
 
-enum Outcome {
-    Finished(Result<(), TaskError>),
+enum Outcome<R = Result<(), TaskError>> {
+    Finished(R),
     Canceled,
     LeaseLost,
     Shutdown,
+}
+
+impl<R> Outcome<R> {
+    fn map<S>(self, f: impl FnOnce(R) -> S) -> Outcome<S> {
+        match self {
+            Outcome::Finished(r) => Outcome::Finished(f(r)),
+            Outcome::Canceled => Outcome::Canceled,
+            Outcome::LeaseLost => Outcome::LeaseLost,
+            Outcome::Shutdown => Outcome::Shutdown,
+        }
+    }
 }
 
 pub fn start_workers(app: App, handlers: Vec<Arc<dyn TaskHandler>>) -> Workers {
@@ -135,23 +148,18 @@ async fn run_one(
             handler.run(ctx, &task).await
         })
         .catch_unwind();
-        tokio::pin!(work);
-        let mut beat = tokio::time::interval(Duration::from_millis((lease_ms / 3).max(50) as u64));
-        beat.tick().await;
-        loop {
-            tokio::select! {
-                result = &mut work => break Outcome::Finished(result.unwrap_or_else(|panic| {
-                    Err(TaskError::Transient(format!("the handler panicked: {}", panic_message(panic.as_ref()))))
-                })),
-                _ = beat.tick() => match tasks::heartbeat(&ctx.app.db, task.id, &ctx.owner, lease_ms).await {
-                    Ok(Lease::Held) => {}
-                    Ok(Lease::CancelRequested) => break Outcome::Canceled,
-                    Ok(Lease::Lost) => break Outcome::LeaseLost,
-                    Err(e) => tracing::warn!(parent: &span, error = %e, "heartbeat failed"),
-                },
-                _ = abort.cancelled() => break Outcome::Shutdown,
-            }
-        }
+        let beat = || tasks::heartbeat(&ctx.app.db, task.id, &ctx.owner, lease_ms);
+        let period = Duration::from_millis((lease_ms / 3).max(50) as u64);
+        with_heartbeat(work, period, beat, abort, &span)
+            .await
+            .map(|result| {
+                result.unwrap_or_else(|panic| {
+                    Err(TaskError::Transient(format!(
+                        "the handler panicked: {}",
+                        panic_message(panic.as_ref())
+                    )))
+                })
+            })
     };
     let elapsed = started.elapsed().as_secs_f64();
     let label = match &outcome {
@@ -187,6 +195,47 @@ async fn run_one(
     if let Err(e) = result {
         // The lease runs out and recovery requeues the task.
         tracing::error!(parent: &span, error = %e, "recording the task's outcome failed");
+    }
+}
+
+/// Runs `work` to its end while `beat` renews its lease every `period`, side by side: a beat
+/// that waits for the database (behind the work's own write transaction, as SQLite makes it)
+/// never pauses the work. Awaited in turn, each such beat stopped the work while it held the
+/// write lock, so the beat waited out the busy timeout, failed, and the next one did the same:
+/// a task with many writes in one transaction held the lock for minutes and every other writer
+/// failed with "database is locked" (the crash test's stuck close_graph). One beat is in flight
+/// at a time; the work ends early when a beat finds the lease lost or a cancel asked for, or on
+/// `abort`.
+async fn with_heartbeat<W, B, F>(
+    work: W,
+    period: Duration,
+    mut beat: B,
+    abort: &CancellationToken,
+    span: &tracing::Span,
+) -> Outcome<W::Output>
+where
+    W: Future,
+    B: FnMut() -> F,
+    F: Future<Output = Result<Lease, StoreError>>,
+{
+    tokio::pin!(work);
+    let in_flight = Fuse::terminated();
+    tokio::pin!(in_flight);
+    let mut ticks = tokio::time::interval(period);
+    ticks.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    ticks.tick().await;
+    loop {
+        tokio::select! {
+            result = &mut work => return Outcome::Finished(result),
+            lease = &mut in_flight, if !in_flight.is_terminated() => match lease {
+                Ok(Lease::Held) => {}
+                Ok(Lease::CancelRequested) => return Outcome::Canceled,
+                Ok(Lease::Lost) => return Outcome::LeaseLost,
+                Err(e) => tracing::warn!(parent: span, error = %e, "heartbeat failed"),
+            },
+            _ = ticks.tick(), if in_flight.is_terminated() => in_flight.set(beat().fuse()),
+            _ = abort.cancelled() => return Outcome::Shutdown,
+        }
     }
 }
 
@@ -285,4 +334,71 @@ pub async fn sweep_orphans(
         );
     }
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use std::cell::Cell;
+
+    use super::*;
+
+    /// Work of 20 steps of 10 ms, with beats every 50 ms that each wait 1 s for the database.
+    /// Returns the outcome, when the work ended (virtual time) and how many beats started.
+    async fn run_with_slow_beats() -> (Outcome<u32>, Duration, u32) {
+        let start = tokio::time::Instant::now();
+        let started = Cell::new(0);
+        let work = async {
+            for _ in 0..20 {
+                tokio::time::sleep(Duration::from_millis(10)).await;
+            }
+            7
+        };
+        let beat = || {
+            started.set(started.get() + 1);
+            async move {
+                tokio::time::sleep(Duration::from_secs(1)).await;
+                Ok(Lease::Held)
+            }
+        };
+        let outcome = with_heartbeat(
+            work,
+            Duration::from_millis(50),
+            beat,
+            &CancellationToken::new(),
+            &tracing::Span::none(),
+        )
+        .await;
+        (outcome, start.elapsed(), started.get())
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_slow_heartbeat_never_pauses_the_work() {
+        let (outcome, took, beats) = run_with_slow_beats().await;
+        assert!(matches!(outcome, Outcome::Finished(7)));
+        // 200 ms of work; awaited in turn, the first beat alone would have held it for 1 s.
+        assert!(took < Duration::from_millis(300), "{took:?}");
+        assert_eq!(beats, 1, "one beat in flight at a time");
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_beat_that_finds_the_lease_lost_or_a_cancel_stops_the_work() {
+        let slow = || async {
+            tokio::time::sleep(Duration::from_secs(60)).await;
+        };
+        for (lease, lost) in [(Lease::Lost, true), (Lease::CancelRequested, false)] {
+            let outcome = with_heartbeat(
+                slow(),
+                Duration::from_millis(50),
+                || async move { Ok(lease) },
+                &CancellationToken::new(),
+                &tracing::Span::none(),
+            )
+            .await;
+            match outcome {
+                Outcome::LeaseLost => assert!(lost),
+                Outcome::Canceled => assert!(!lost),
+                _ => panic!("the work ran on after the beat said {lease:?}"),
+            }
+        }
+    }
 }
