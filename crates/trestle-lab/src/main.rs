@@ -172,6 +172,10 @@ enum Command {
         /// these labelled files (validation only: `models/crack-seg.validation.json`).
         #[arg(long)]
         sweep: Option<PathBuf>,
+        /// Instead of the test bench: combine these `--sweep` reports (.json, comma-separated),
+        /// one per held-out fold, and choose the setting over them (`joining::combine`).
+        #[arg(long, value_delimiter = ',')]
+        combine_sweeps: Vec<PathBuf>,
         /// Instead of the test bench: sweep the crack model's coarse-to-fine gate on these
         /// labelled photos larger than a tile (a list like `--sweep`'s, relative to `--data`;
         /// validation photos only for choosing), at each `--coarse-scale` and
@@ -369,11 +373,20 @@ fn main() -> anyhow::Result<()> {
             sets,
             ruler_max_side,
             sweep,
+            combine_sweeps,
             gate_sweep,
             coarse_scale,
             coarse_threshold,
             out,
         } => {
+            if !combine_sweeps.is_empty() {
+                let result = trestle_lab::bench::joining::combine(&combine_sweeps)?;
+                return trestle_lab::bench::write_report(
+                    &result.markdown(),
+                    &result,
+                    out.as_deref(),
+                );
+            }
             let config = Config::load(cli.config.as_deref(), serde_json::json!({}))?;
             log_warnings();
             if !data.exists() {
