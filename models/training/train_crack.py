@@ -23,7 +23,9 @@ Two options, off by default (the shipped model was trained without them; MODEL_C
 run with both): --keep-width keeps a rescaled crack label as wide as the crack, in place of
 marking every pixel a quarter covered, and --dice image takes each crop's own Dice, so crops
 of 1-3 px cracks weigh as much as crops of wide ones. A third, --lovasz, puts the Lovász hinge
-of the crack class, a surrogate of its IoU, in place of the soft Dice.
+of the crack class, a surrogate of its IoU, in place of the soft Dice; and --cldice W weighs
+the clDice loss (the overlap of soft skeletons, which a crack broken into pieces pays for)
+against the soft Dice.
 """
 
 from __future__ import annotations
@@ -48,6 +50,8 @@ CROP = 256
 WEIGHTS = torch.tensor([1.0, 3.0, 1.0])
 MIX = [("uavcrack", 0.40), ("uav75", 0.35), ("cfd", 0.25)]
 THRESHOLDS = [round(0.20 + 0.05 * i, 2) for i in range(15)]  # 0.20 .. 0.90
+# Soft erosions of the clDice skeleton: cracks are 1-10 px wide at the training crops' scale.
+SKELETON_ITERATIONS = 5
 
 
 def parse_mix(text: str) -> list[tuple[str, float]]:
@@ -132,11 +136,39 @@ def lovasz_hinge(logits, labels):
     return torch.dot(F.relu(errors), jaccard)
 
 
-def loss_fn(logits, labels, weights=WEIGHTS, per_image: bool = False, lovasz: bool = False):
+def soft_skeleton(x, iterations: int = SKELETON_ITERATIONS):
+    """The soft skeleton of maps `x` [N, H, W] in [0, 1] (Shit et al., "clDice", CVPR 2021):
+    what each soft erosion removes that its opening does not restore, gathered over
+    `iterations` erosions (3x3 min pooling)."""
+    x = x[:, None]
+    erode = lambda m: -F.max_pool2d(-m, 3, 1, 1)
+    dilate = lambda m: F.max_pool2d(m, 3, 1, 1)
+    skel = F.relu(x - dilate(erode(x)))
+    for _ in range(iterations):
+        x = erode(x)
+        delta = F.relu(x - dilate(erode(x)))
+        skel = skel + F.relu(delta - skel * delta)
+    return skel[:, 0]
+
+
+def cl_dice(p, t):
+    """1 - clDice of the crack probability `p` against the label `t` over the batch: the share
+    of the predicted skeleton inside the label (topology precision) and of the label's skeleton
+    inside the prediction (topology sensitivity), so that a crack broken into pieces costs
+    more than the same pixels missed along its edge."""
+    sp, st = soft_skeleton(p), soft_skeleton(t)
+    precision = ((sp * t).sum() + 1) / (sp.sum() + 1)
+    sensitivity = ((st * p).sum() + 1) / (st.sum() + 1)
+    return 1 - 2 * precision * sensitivity / (precision + sensitivity)
+
+
+def loss_fn(logits, labels, weights=WEIGHTS, per_image: bool = False, lovasz: bool = False,
+            cldice: float = 0.0):
     """Class-weighted cross-entropy plus the soft Dice loss of class 1 (crack, or ruler): over
     the whole batch, or with `per_image` the mean of each crop's own Dice, so that a crop of
     1-3 px cracks counts as much as one of a wide crack. With `lovasz` the Lovász hinge of
-    class 1 takes the place of the Dice."""
+    class 1 takes the place of the Dice. With `cldice` (a weight in [0, 1]) the Dice term is
+    (1 - cldice) Dice + cldice clDice (`cl_dice`)."""
     ce = F.cross_entropy(logits, labels, weight=weights)
     if lovasz:
         return ce + lovasz_hinge(logits, labels)
@@ -145,6 +177,8 @@ def loss_fn(logits, labels, weights=WEIGHTS, per_image: bool = False, lovasz: bo
     dims = (1, 2) if per_image else (0, 1, 2)
     inter = (p * t).sum(dims)
     dice = 1 - (2 * inter + 1) / (p.sum(dims) + t.sum(dims) + 1)
+    if cldice:
+        return ce + (1 - cldice) * dice.mean() + cldice * cl_dice(p, t)
     return ce + dice.mean()
 
 
@@ -165,6 +199,8 @@ def main():
                          "the shipped model is lite1")
     ap.add_argument("--lovasz", action="store_true",
                     help="the Lovász hinge of the crack class in place of the soft Dice")
+    ap.add_argument("--cldice", type=float, default=0.0,
+                    help="weight of the clDice loss (topology) against the soft Dice, 0..1")
     ap.add_argument("--keep-width", action="store_true",
                     help="rescaled labels keep the crack width (see augment)")
     ap.add_argument("--fold", default=None,
@@ -203,7 +239,8 @@ def main():
             y = torch.stack([b[1] for b in batch])
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
                 logits = model(x)
-            loss = loss_fn(logits.float(), y, per_image=args.dice == "image", lovasz=args.lovasz)
+            loss = loss_fn(logits.float(), y, per_image=args.dice == "image", lovasz=args.lovasz,
+                           cldice=args.cldice)
             opt.zero_grad()
             loss.backward()
             opt.step()

@@ -379,13 +379,10 @@ fn main() -> anyhow::Result<()> {
             coarse_threshold,
             out,
         } => {
+            use trestle_lab::bench::{detection, joining, write_report};
             if !combine_sweeps.is_empty() {
-                let result = trestle_lab::bench::joining::combine(&combine_sweeps)?;
-                return trestle_lab::bench::write_report(
-                    &result.markdown(),
-                    &result,
-                    out.as_deref(),
-                );
+                let r = joining::combine(&combine_sweeps)?;
+                return write_report(&r.markdown(), &r, out.as_deref());
             }
             let config = Config::load(cli.config.as_deref(), serde_json::json!({}))?;
             log_warnings();
@@ -395,7 +392,7 @@ fn main() -> anyhow::Result<()> {
                     data.display()
                 );
             }
-            let options = trestle_lab::bench::detection::DetectionBenchOptions {
+            let options = detection::DetectionBenchOptions {
                 data,
                 models: config.models.dir.clone(),
                 onnxruntime: config.models.onnxruntime.clone(),
@@ -418,28 +415,15 @@ fn main() -> anyhow::Result<()> {
                 sets,
             };
             if let Some(files) = sweep {
-                let result = trestle_lab::bench::detection::sweep(&options, &files)?;
-                return trestle_lab::bench::write_report(
-                    &result.markdown(),
-                    &result,
-                    out.as_deref(),
-                );
+                let r = detection::sweep(&options, &files)?;
+                return write_report(&r.markdown(), &r, out.as_deref());
             }
             if let Some(survey) = gate_sweep {
-                let result = trestle_lab::bench::detection::gate_sweep(
-                    &options,
-                    &survey,
-                    &coarse_scale,
-                    &coarse_threshold,
-                )?;
-                return trestle_lab::bench::write_report(
-                    &result.markdown(),
-                    &result,
-                    out.as_deref(),
-                );
+                let r = detection::gate_sweep(&options, &survey, &coarse_scale, &coarse_threshold)?;
+                return write_report(&r.markdown(), &r, out.as_deref());
             }
-            let result = trestle_lab::bench::detection::run(&options)?;
-            trestle_lab::bench::write_report(&result.markdown(), &result, out.as_deref())
+            let r = detection::run(&options)?;
+            write_report(&r.markdown(), &r, out.as_deref())
         }
         Command::Demo {
             data_dir,
