@@ -47,17 +47,6 @@ enum Outcome<R = Result<(), TaskError>> {
     Shutdown,
 }
 
-impl<R> Outcome<R> {
-    fn map<S>(self, f: impl FnOnce(R) -> S) -> Outcome<S> {
-        match self {
-            Outcome::Finished(r) => Outcome::Finished(f(r)),
-            Outcome::Canceled => Outcome::Canceled,
-            Outcome::LeaseLost => Outcome::LeaseLost,
-            Outcome::Shutdown => Outcome::Shutdown,
-        }
-    }
-}
-
 pub fn start_workers(app: App, handlers: Vec<Arc<dyn TaskHandler>>) -> Workers {
     let stop_claiming = CancellationToken::new();
     let abort_running = CancellationToken::new();
@@ -143,23 +132,24 @@ async fn run_one(
     let outcome = {
         // A panicking handler fails its attempt (retried like any transient error) instead of
         // taking the worker loop down with it.
-        let work = AssertUnwindSafe(async {
-            failpoint::hit(failpoint::TASK_RUN).map_err(|e| TaskError::Transient(e.to_string()))?;
-            handler.run(ctx, &task).await
-        })
-        .catch_unwind();
+        let work = async {
+            AssertUnwindSafe(async {
+                failpoint::hit(failpoint::TASK_RUN)
+                    .map_err(|e| TaskError::Transient(e.to_string()))?;
+                handler.run(ctx, &task).await
+            })
+            .catch_unwind()
+            .await
+            .unwrap_or_else(|panic| {
+                Err(TaskError::Transient(format!(
+                    "the handler panicked: {}",
+                    panic_message(panic.as_ref())
+                )))
+            })
+        };
         let beat = || tasks::heartbeat(&ctx.app.db, task.id, &ctx.owner, lease_ms);
         let period = Duration::from_millis((lease_ms / 3).max(50) as u64);
-        with_heartbeat(work, period, beat, abort, &span)
-            .await
-            .map(|result| {
-                result.unwrap_or_else(|panic| {
-                    Err(TaskError::Transient(format!(
-                        "the handler panicked: {}",
-                        panic_message(panic.as_ref())
-                    )))
-                })
-            })
+        with_heartbeat(work, period, beat, abort, &span).await
     };
     let elapsed = started.elapsed().as_secs_f64();
     let label = match &outcome {
