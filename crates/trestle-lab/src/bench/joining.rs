@@ -222,10 +222,9 @@ impl Sweep {
             self.model, self.version, self.files, self.threshold, self.min_area
         );
         s += &format!(
-            "\nChosen on the pooled rows (`joining::choose`): F1 at 2 px within {F1_GIVEN_UP} of the best, merged at most {:.1} % of detections, then the fewest detections per labelled crack: ",
-            MERGED_SHARE * 100.0
+            "\nChosen on the pooled rows {}",
+            describe(self.chosen.as_ref())
         );
-        s += &describe(self.chosen.as_ref());
         for (name, rows) in &self.sets {
             s += &format!("\n## {name}\n\n{}", table(rows));
         }
@@ -241,8 +240,13 @@ fn show_continue(v: Option<f32>) -> String {
     v.map_or("–".to_string(), |v| format!("{v:.2}"))
 }
 
+/// The rule of [`choose`] and the setting it chose, for a report.
 fn describe(chosen: Option<&Setting>) -> String {
-    match chosen {
+    let rule = format!(
+        "(`joining::choose`): F1 at 2 px within {F1_GIVEN_UP} of the best, merged at most {:.1} % of detections, then the fewest detections per labelled crack: ",
+        MERGED_SHARE * 100.0
+    );
+    rule + &match chosen {
         Some(c) => format!(
             "continue {}, join gap {}, branch gap {}.\n",
             show_continue(c.continue_threshold),
@@ -368,10 +372,9 @@ impl Folds {
         let mut s = format!(
             "# Crack hysteresis and joining over held-out folds\n\nSweeps: {}. Each is one fold's model (versions {}) on the photos it never saw. \
              Per setting, the pixel scores are averaged over the folds and the counts summed; columns as in a single sweep's report.\n\n\
-             Chosen (`joining::choose`): F1 at 2 px within {F1_GIVEN_UP} of the best, merged at most {:.1} % of detections, then the fewest detections per labelled crack: {}",
+             Chosen {}",
             self.sweeps.iter().map(|p| format!("`{p}`")).collect::<Vec<_>>().join(", "),
             self.models.iter().map(|v| format!("`{}`", &v[..v.len().min(12)])).collect::<Vec<_>>().join(", "),
-            MERGED_SHARE * 100.0,
             describe(self.chosen.as_ref())
         );
         s += &format!("\n{}", table(&self.rows));
