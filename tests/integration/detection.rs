@@ -582,12 +582,50 @@ fn a_coarse_to_fine_gate_runs_full_resolution_only_where_the_coarse_pass_sees_so
 }
 
 #[test]
-fn a_manifest_with_a_half_set_gate_two_scale_rules_or_half_a_reference_is_refused() {
+fn a_gate_with_a_max_side_runs_both_passes_on_the_scaled_photo() {
+    // Scaled to 600 px the photo is 600×450; the gate's coarse pass is of that at half scale
+    // (300 px), where the bar is red and the 2 px line is gone. So only the bar's tiles of the
+    // 600 px photo run, and the bar comes back in the photo's own pixels.
+    let bgr = bar_and_line(600);
+    let tiling = Tiling {
+        tile: 0,
+        overlap: 32,
+        full_resolution: false,
+    };
+    let models = tempfile::tempdir().unwrap();
+    let runtime = semantic_red(
+        models.path(),
+        "max_side = 600\ncoarse_scale = 0.5\ncoarse_threshold = 0.5\n",
+    );
+    assert!(runtime.ready(), "{:?}", runtime.models);
+    let s = &runtime.segmenters[0];
+    let (gated, run, all) = s.scaled(&bgr, tiling, s.max_side, s.gate).unwrap();
+    assert_eq!((gated.width, gated.height), (1200, 900));
+    assert!(
+        run > 0 && run * 2 < all,
+        "{run} of {all} tiles of the 600 px photo run"
+    );
+    let (ungated, run_all, _) = s.scaled(&bgr, tiling, s.max_side, None).unwrap();
+    assert_eq!(run_all, all);
+    let bar_of = |p: &trestle_vision::detect::Probabilities| {
+        let mut boxes: Vec<[u32; 4]> = s.instances(p).unwrap().iter().map(|f| f.bbox).collect();
+        boxes.sort_unstable();
+        boxes
+    };
+    let (gated, ungated) = (bar_of(&gated), bar_of(&ungated));
+    assert_eq!(ungated.len(), 2, "the line is found at 600 px: {ungated:?}");
+    assert_eq!(gated.len(), 1, "{gated:?}");
+    assert_eq!(gated[0], ungated[0]);
+    let (_, found) = s.detect_image(&bgr, tiling).unwrap();
+    assert_eq!(found.iter().map(|f| f.bbox).collect::<Vec<_>>(), gated);
+}
+
+#[test]
+fn a_manifest_with_a_half_set_gate_or_half_a_reference_is_refused() {
     for extra in [
         "coarse_scale = 0.25\n",
         "coarse_threshold = 0.5\n",
         "coarse_scale = 1.5\ncoarse_threshold = 0.5\n",
-        "coarse_scale = 0.25\ncoarse_threshold = 0.5\nmax_side = 512\n",
         "max_side = 8\n",
         "reference_file = \"semantic-red.onnx\"\n",
         "reference_sha256 = \"00\"\n",

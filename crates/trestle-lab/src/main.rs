@@ -164,10 +164,10 @@ enum Command {
         /// all): on a slow machine the 748 uavcrack tiles take a while.
         #[arg(long, value_delimiter = ',')]
         sets: Vec<String>,
-        /// Score the rulers at each of these long sides (comma-separated; 0: native scale)
-        /// instead of the manifest's own `max_side`.
+        /// Score the rulers at each of these long sides (comma-separated; 0: native scale; with
+        /// `@SCALE:THRESHOLD`, gated coarse to fine) instead of the manifest's own.
         #[arg(long, value_delimiter = ',')]
-        ruler_max_side: Vec<u32>,
+        ruler_max_side: Vec<trestle_lab::bench::detection::RulerPass>,
         /// Instead of the test bench: sweep the crack class's continue threshold and join gap on
         /// these labelled files (validation only: `models/crack-seg.validation.json`).
         #[arg(long)]
@@ -407,10 +407,7 @@ fn main() -> anyhow::Result<()> {
                 work,
                 rulers,
                 ruler_scores,
-                ruler_max_sides: ruler_max_side
-                    .into_iter()
-                    .map(|s| (s > 0).then_some(s))
-                    .collect(),
+                ruler_passes: ruler_max_side,
                 load: config.detection.load_options(1),
                 sets,
             };

@@ -38,6 +38,11 @@ pub struct ModelEntry {
     /// skeleton within this many pixels joins it (a branch; needs a join gap; default none).
     #[serde(default)]
     pub branch_gaps: std::collections::HashMap<String, f64>,
+    /// `semantic`: per class, a detection whose skeleton is shorter than this many pixels
+    /// after joining is dropped (default: none). Short pieces beside a crack are what is
+    /// left of it after joining, or texture; they are counted as cracks of their own.
+    #[serde(default)]
+    pub min_lengths: std::collections::HashMap<String, f64>,
     /// Input normalisation of RGB in [0, 1]: (x - mean) / std, per channel.
     #[serde(default)]
     pub mean: Option<[f32; 3]>,
@@ -56,7 +61,8 @@ pub struct ModelEntry {
     pub max_side: Option<u32>,
     /// `semantic`, coarse to fine: a photo larger than a tile is first run scaled down by this
     /// factor, and at full resolution only on the tiles where that coarse pass reaches
-    /// `coarse_threshold` for a reported class (see `Segmenter::probabilities_gated`).
+    /// `coarse_threshold` for a reported class (see `Segmenter::probabilities_gated`). With
+    /// `max_side`, both passes are of the photo scaled down to it (`Segmenter::scaled`).
     #[serde(default)]
     pub coarse_scale: Option<f32>,
     /// The coarse pass's probability that opens a tile to the full-resolution pass.

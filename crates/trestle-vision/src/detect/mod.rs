@@ -63,6 +63,8 @@ pub struct Reported {
     pub join_gap: Option<f64>,
     /// A fragment whose end points at another's skeleton within this many pixels joins it.
     pub branch_gap: Option<f64>,
+    /// Detections whose skeleton is shorter than this (after joining) are dropped.
+    pub min_length: Option<f64>,
 }
 
 /// A loaded segmentation model: one session per CPU worker, and what the manifest says.
@@ -182,6 +184,7 @@ impl Segmenter {
             };
             let join_gap = gap(&entry.join_gaps, "join gap")?;
             let branch_gap = gap(&entry.branch_gaps, "branch gap")?;
+            let min_length = gap(&entry.min_lengths, "min length")?;
             if branch_gap.is_some() && join_gap.is_none() {
                 return Err(bad(format!(
                     "branch gap of {class:?} without a join gap: joining is off for it"
@@ -194,6 +197,7 @@ impl Segmenter {
                 continue_threshold,
                 join_gap,
                 branch_gap,
+                min_length,
             });
         }
         let max_side = match entry.max_side {
@@ -213,9 +217,6 @@ impl Segmenter {
                     && (0.0..=1.0).contains(&threshold)
                     && task == Task::Semantic =>
             {
-                if max_side.is_some() {
-                    return Err(bad("coarse_scale with max_side: one scale rule at a time".into()));
-                }
                 Some(Gate { scale, threshold })
             }
             _ => {
@@ -264,10 +265,8 @@ impl Segmenter {
         }
         let probabilities = if tiling.full_resolution {
             self.probabilities(bgr, tiling)?
-        } else if let Some(gate) = self.gate {
-            self.probabilities_gated(bgr, tiling, gate)?.0
         } else {
-            self.probabilities_at(bgr, tiling, self.max_side)?
+            self.scaled(bgr, tiling, self.max_side, self.gate)?.0
         };
         Ok((size, self.instances(&probabilities)?))
     }

@@ -13,10 +13,28 @@ impl Segmenter {
         tiling: Tiling,
         max_side: Option<u32>,
     ) -> Result<Probabilities, DetectError> {
+        Ok(self.scaled(bgr, tiling, max_side, None)?.0)
+    }
+
+    /// The model's pass over a photo as its manifest entry asks: scaled down to `max_side`
+    /// (where set and the photo is longer), then coarse to fine by `gate` (where set) over that
+    /// scaled photo, the probabilities scaled back up to the photo. Returns them with the tiles
+    /// run at the pass's own scale, of all.
+    pub fn scaled(
+        &self,
+        bgr: &Mat,
+        tiling: Tiling,
+        max_side: Option<u32>,
+        gate: Option<Gate>,
+    ) -> Result<(Probabilities, usize, usize), DetectError> {
+        let pass = |image: &Mat| match gate {
+            Some(gate) => self.probabilities_gated(image, tiling, gate),
+            None => self.tiled(image, tiling, None),
+        };
         let (width, height) = (bgr.cols(), bgr.rows());
         let long = width.max(height);
         let Some(side) = max_side.filter(|&s| long > s as i32) else {
-            return self.probabilities(bgr, tiling);
+            return pass(bgr);
         };
         let scale = f64::from(side) / f64::from(long);
         let size = opencv::core::Size::new(
@@ -25,7 +43,7 @@ impl Segmenter {
         );
         let mut small = Mat::default();
         imgproc::resize(bgr, &mut small, size, 0.0, 0.0, imgproc::INTER_AREA)?;
-        let reduced = self.probabilities(&small, tiling)?;
+        let (reduced, run, all) = pass(&small)?;
         let full = opencv::core::Size::new(width, height);
         let mut maps = Vec::with_capacity(reduced.maps.len());
         for map in &reduced.maps {
@@ -34,11 +52,12 @@ impl Segmenter {
             imgproc::resize(&m, &mut up, full, 0.0, 0.0, imgproc::INTER_LINEAR)?;
             maps.push(up.data_typed::<f32>()?.to_vec());
         }
-        Ok(Probabilities {
+        let probabilities = Probabilities {
             width: width as u32,
             height: height as u32,
             maps,
-        })
+        };
+        Ok((probabilities, run, all))
     }
 
     /// Runs the model tile by tile over an 8-bit BGR image.
@@ -267,12 +286,21 @@ pub fn found_in(
                 .collect(),
         };
         let regions = regions(&binary, width, height, map, &reported.class, min_area)?;
-        found.extend(match reported.join_gap {
+        let joined = match reported.join_gap {
             Some(gap) => join(regions, gap, reported.branch_gap, (width, height))?,
             None => regions,
-        });
+        };
+        found.extend(long_enough(joined, reported.min_length));
     }
     Ok(found)
+}
+
+/// The detections whose skeleton is at least `min_length` long (all of them without one).
+pub fn long_enough(found: Vec<Found>, min_length: Option<f64>) -> Vec<Found> {
+    match min_length {
+        Some(min) => found.into_iter().filter(|f| f.length_px >= min).collect(),
+        None => found,
+    }
 }
 
 /// Where tiles start along one side: the first at 0, the last flush with the end, evenly spaced

@@ -66,3 +66,50 @@ fn regions_are_split_measured_and_small_ones_dropped() {
     assert!(mask.get(5, 10) && mask.get(44, 10) && !mask.get(45, 10));
     assert!(!f.polygons.is_empty() && f.polygons[0].len() >= 6);
 }
+
+#[test]
+fn short_detections_are_dropped_after_joining_not_before() {
+    // Two 30 px pieces of one horizontal crack, 6 px apart, and a 12 px speck of texture.
+    let (w, h) = (120u32, 40u32);
+    let mut map = vec![0.05f32; (w * h) as usize];
+    for x in (10..40).chain(46..76) {
+        map[(10 * w + x) as usize] = 0.9;
+    }
+    for x in 90..102 {
+        map[(30 * w + x) as usize] = 0.9;
+    }
+    let probabilities = Probabilities {
+        width: w,
+        height: h,
+        maps: vec![map],
+    };
+    let crack = |join_gap: Option<f64>, min_length: Option<f64>| Reported {
+        index: 1,
+        class: "crack".into(),
+        threshold: 0.5,
+        continue_threshold: None,
+        join_gap,
+        branch_gap: None,
+        min_length,
+    };
+    let lengths = |r: Reported| -> Vec<f64> {
+        let mut l: Vec<f64> = found_in(&probabilities, &[r], 5)
+            .unwrap()
+            .iter()
+            .map(|f| f.length_px.round())
+            .collect();
+        l.sort_by(f64::total_cmp);
+        l
+    };
+    assert_eq!(lengths(crack(None, None)).len(), 3);
+    assert_eq!(lengths(crack(Some(10.0), None)).len(), 2);
+    // Each piece is under 40 px; joined, one detection of both skeletons (58 px), which is kept.
+    let kept = lengths(crack(Some(10.0), Some(40.0)));
+    assert_eq!(kept.len(), 1, "{kept:?}");
+    assert!(kept[0] >= 50.0, "{kept:?}");
+    // Without joining every piece is too short.
+    assert!(lengths(crack(None, Some(40.0))).is_empty());
+    // The speck alone goes at 20 px.
+    assert_eq!(lengths(crack(Some(10.0), Some(20.0))).len(), 1);
+    assert_eq!(lengths(crack(Some(10.0), Some(10.0))).len(), 2);
+}

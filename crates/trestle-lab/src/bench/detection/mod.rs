@@ -19,7 +19,7 @@ use crate::eval::{CrackCounts, PixelScores, PixelTally};
 use crate::simulate::source::ListedSet;
 pub use gate::*;
 pub use rulers::*;
-use trestle_vision::detect::{read_upright, Segmenter, Tiling};
+use trestle_vision::detect::{read_upright, Gate, Segmenter, Tiling};
 
 pub struct DetectionBenchOptions {
     /// The real data root (../shared/data); the test files are relative to it.
@@ -37,9 +37,9 @@ pub struct DetectionBenchOptions {
     pub rulers: Option<PathBuf>,
     /// The ruler export's scores.
     pub ruler_scores: PathBuf,
-    /// The long sides the ruler model is scored at (None: native scale), one row each; empty:
-    /// the manifest's own `max_side`.
-    pub ruler_max_sides: Vec<Option<u32>>,
+    /// The passes the ruler model is scored with (`--ruler-max-side`), one row each; empty: the
+    /// manifest's own `max_side` and gate.
+    pub ruler_passes: Vec<RulerPass>,
     /// `detection.execution_provider` and `detection.full_precision`, one session.
     pub load: trestle_vision::runtime::LoadOptions,
     /// The export's test sets scored (empty: all).
@@ -261,10 +261,13 @@ pub fn run(opts: &DetectionBenchOptions) -> anyhow::Result<DetectionBench> {
     })?;
     let ruler = match (&opts.rulers, reporting("ruler")) {
         (Some(dir), Some(model)) => {
-            let sides = if opts.ruler_max_sides.is_empty() {
-                vec![model.max_side]
+            let sides = if opts.ruler_passes.is_empty() {
+                vec![RulerPass {
+                    max_side: model.max_side,
+                    gate: model.gate,
+                }]
             } else {
-                opts.ruler_max_sides.clone()
+                opts.ruler_passes.clone()
             };
             score_rulers(&model, dir, &opts.ruler_scores, &sides, opts)?
         }
@@ -355,12 +358,13 @@ pub fn run(opts: &DetectionBenchOptions) -> anyhow::Result<DetectionBench> {
             .find(|r| r.class == "crack")
             .map(|r| {
                 format!(
-                    "threshold {}, continue threshold {}, join gap {}, branch gap {}",
+                    "threshold {}, continue threshold {}, join gap {}, branch gap {}, shortest {}",
                     r.threshold,
                     r.continue_threshold
                         .map_or("none".into(), |v| format!("{v:.2}")),
                     r.join_gap.map_or("none".into(), |v| format!("{v} px")),
-                    r.branch_gap.map_or("none".into(), |v| format!("{v} px"))
+                    r.branch_gap.map_or("none".into(), |v| format!("{v} px")),
+                    r.min_length.map_or("none".into(), |v| format!("{v} px"))
                 )
             })
             .unwrap_or_default(),
@@ -456,33 +460,7 @@ impl DetectionBench {
                 c.photos
             );
         }
-        if let Some(r) = self.ruler.first() {
-            let py = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.3}"));
-            s += &format!(
-                "\nRuler model {} ({}) on {} rendered photos ({} rulers and gauges; trained and tested on rendered rulers only), through the Rust path, \
-                 at each long side the photos were scaled down to before tiling (`max_side`; native: none):\n\n\
-                 | max_side | ruler IoU | AP50 | recalled at IoU 0.5 | IoU (Python) | AP50 (Python) | scale read | within 5 % | median error | time per photo |\n|---|---|---|---|---|---|---|---|---|---|\n",
-                r.model, r.version, r.images, r.rulers
-            );
-            for r in &self.ruler {
-                s += &format!(
-                    "| {} | {:.3} | {:.3} | {} of {} | {} | {} | {} of {} | {} | {} | {:.0} ms |\n",
-                    r.max_side.map_or("native".to_string(), |m| m.to_string()),
-                    r.iou,
-                    r.ap50,
-                    r.recalled,
-                    r.rulers,
-                    py(r.python_iou),
-                    py(r.python_ap50),
-                    r.scale_read,
-                    r.images,
-                    r.scale_within_5pct,
-                    r.scale_median_error
-                        .map_or("–".to_string(), |e| format!("{:.1} %", e * 100.0)),
-                    r.tile_ms_median
-                );
-            }
-        }
+        s += &ruler_table(&self.ruler);
         s
     }
 }

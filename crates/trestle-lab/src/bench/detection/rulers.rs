@@ -3,6 +3,54 @@
 
 use super::*;
 
+/// How the ruler model runs over a photo: scaled to `max_side` (None: native scale), then
+/// gated coarse to fine (None: every tile).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct RulerPass {
+    pub max_side: Option<u32>,
+    pub gate: Option<Gate>,
+}
+
+impl std::str::FromStr for RulerPass {
+    type Err = String;
+
+    /// `2048` (0: native scale), or `2048@0.5:0.1` with the gate's scale and threshold.
+    fn from_str(s: &str) -> Result<Self, String> {
+        let bad = || format!("{s:?}: a long side in px (0: native), optionally @SCALE:THRESHOLD");
+        let (side, gate) = s.split_once('@').map_or((s, None), |(a, b)| (a, Some(b)));
+        let side: u32 = side.trim().parse().map_err(|_| bad())?;
+        let gate = match gate.map(|g| g.split_once(':')) {
+            None => None,
+            Some(Some((scale, threshold))) => {
+                let scale: f32 = scale.trim().parse().map_err(|_| bad())?;
+                let threshold: f32 = threshold.trim().parse().map_err(|_| bad())?;
+                if !(scale > 0.0 && scale < 1.0 && (0.0..=1.0).contains(&threshold)) {
+                    return Err(bad());
+                }
+                Some(Gate { scale, threshold })
+            }
+            Some(None) => return Err(bad()),
+        };
+        Ok(RulerPass {
+            max_side: (side > 0).then_some(side),
+            gate,
+        })
+    }
+}
+
+impl std::fmt::Display for RulerPass {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.max_side {
+            Some(side) => write!(f, "{side}")?,
+            None => write!(f, "native")?,
+        }
+        match self.gate {
+            Some(g) => write!(f, ", gate {} / {}", g.scale, g.threshold),
+            None => Ok(()),
+        }
+    }
+}
+
 /// The ruler model on its rendered test set, through the Rust path.
 #[derive(Debug, Serialize)]
 pub struct RulerResult {
@@ -10,6 +58,11 @@ pub struct RulerResult {
     pub version: String,
     /// The long side photos were scaled down to before tiling (None: native scale).
     pub max_side: Option<u32>,
+    /// Coarse to fine over that scaled photo: the gate's scale and threshold (None: every tile).
+    pub gate: Option<[f32; 2]>,
+    /// The tiles run over all photos (at the pass's scale), of all there are.
+    pub tiles_run: usize,
+    pub tiles_all: usize,
     pub images: usize,
     pub rulers: usize,
     pub iou: f64,
@@ -105,13 +158,13 @@ pub(crate) fn matched_at_50(
         .collect()
 }
 
-/// The ruler model on a rendered set at each of `sides` (the long side photos are scaled down
-/// to; None: native scale), one result each; every photo and label is read once for all.
+/// The ruler model on a rendered set with each of `sides` (scale and gate), one result each;
+/// every photo and label is read once for all.
 pub(crate) fn score_rulers(
     segmenter: &Segmenter,
     dir: &Path,
     scores: &Path,
-    sides: &[Option<u32>],
+    sides: &[RulerPass],
     opts: &DetectionBenchOptions,
 ) -> anyhow::Result<Vec<RulerResult>> {
     let truth: std::collections::BTreeMap<String, RulerTruth> =
@@ -135,6 +188,7 @@ pub(crate) fn score_rulers(
         ious: Vec<Vec<Vec<f64>>>,
         errors: Vec<f64>,
         ms: Vec<f64>,
+        tiles: (usize, usize),
     }
     let mut runs: Vec<Side> = sides.iter().map(|_| Side::default()).collect();
     let mut total = 0usize;
@@ -150,9 +204,11 @@ pub(crate) fn score_rulers(
             sizes[p[0] as usize] += 1;
         }
         let truth_mask: Vec<u8> = ids.pixels().map(|p| u8::from(p[0] > 0)).collect();
-        for (&max_side, run) in sides.iter().zip(runs.iter_mut()) {
+        for (pass, run) in sides.iter().zip(runs.iter_mut()) {
             let started = Instant::now();
-            let p = segmenter.probabilities_at(&bgr, opts.tiling, max_side)?;
+            let (p, tiles_run, tiles_all) =
+                segmenter.scaled(&bgr, opts.tiling, pass.max_side, pass.gate)?;
+            run.tiles = (run.tiles.0 + tiles_run, run.tiles.1 + tiles_all);
             let (w, h) = (p.width, p.height);
             let found = segmenter.instances(&p)?;
             // Time per photo: read, tiled, regions.
@@ -196,16 +252,20 @@ pub(crate) fn score_rulers(
     Ok(sides
         .iter()
         .zip(runs)
-        .map(|(&max_side, mut run)| {
+        .map(|(pass, mut run)| {
+            let max_side = pass.max_side;
             run.errors.sort_by(f64::total_cmp);
             // The export's figures are of its own test set, at native scale.
             let export = export
                 .as_ref()
-                .filter(|e| e.test_renders == truth.len() && max_side.is_none());
+                .filter(|e| e.test_renders == truth.len() && *pass == RulerPass::default());
             RulerResult {
                 model: segmenter.name.clone(),
                 version: segmenter.version.clone(),
                 max_side,
+                gate: pass.gate.map(|g| [g.scale, g.threshold]),
+                tiles_run: run.tiles.0,
+                tiles_all: run.tiles.1,
                 recalled: recalled(&run.predictions, &run.ious),
                 images: truth.len(),
                 rulers: total,
@@ -220,4 +280,43 @@ pub(crate) fn score_rulers(
             }
         })
         .collect())
+}
+
+/// The ruler rows of a detection report (none without rulers scored).
+pub(crate) fn ruler_table(results: &[RulerResult]) -> String {
+    let Some(r) = results.first() else {
+        return String::new();
+    };
+    let py = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.3}"));
+    let mut s = format!(
+        "\nRuler model {} ({}) on {} rendered photos ({} rulers and gauges; trained and tested on rendered rulers only), through the Rust path, \
+         at each long side the photos were scaled down to before tiling (`max_side`; native: none), and coarse to fine where a gate is given \
+         (its coarse pass of the scaled photo at the gate's scale, the tiles where it reaches the gate's threshold run):\n\n\
+         | max_side | ruler IoU | AP50 | recalled at IoU 0.5 | IoU (Python) | AP50 (Python) | scale read | within 5 % | median error | tiles run | time per photo |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
+        r.model, r.version, r.images, r.rulers
+    );
+    for r in results {
+        let pass = RulerPass {
+            max_side: r.max_side,
+            gate: r.gate.map(|[scale, threshold]| Gate { scale, threshold }),
+        };
+        s += &format!(
+            "| {pass} | {:.3} | {:.3} | {} of {} | {} | {} | {} of {} | {} | {} | {} of {} | {:.0} ms |\n",
+            r.iou,
+            r.ap50,
+            r.recalled,
+            r.rulers,
+            py(r.python_iou),
+            py(r.python_ap50),
+            r.scale_read,
+            r.images,
+            r.scale_within_5pct,
+            r.scale_median_error
+                .map_or("–".to_string(), |e| format!("{:.1} %", e * 100.0)),
+            r.tiles_run,
+            r.tiles_all,
+            r.tile_ms_median
+        );
+    }
+    s
 }

@@ -13,7 +13,12 @@ use serde::{Deserialize, Serialize};
 use super::labels::{read_label, union_of};
 use crate::eval::{CrackCounts, PixelScores, PixelTally};
 use crate::simulate::source::ListedSet;
-use trestle_vision::detect::{found_in, read_upright, Probabilities, Reported, Segmenter, Tiling};
+mod folds;
+pub use folds::{combine, Folds};
+
+use trestle_vision::detect::{
+    found_in, long_enough, read_upright, Found, Probabilities, Reported, Segmenter, Tiling,
+};
 
 /// The settings tried: continue thresholds (None: one threshold) × join gaps in px (None: no
 /// joining) × branch gaps in px (None: ends join ends only; tried only with joining on).
@@ -29,12 +34,17 @@ pub const GAPS: [Option<f64>; 7] = [
 ];
 /// The branch gaps: the join gaps up to 120 px.
 pub const BRANCH_GAPS: &[Option<f64>] = GAPS.split_at(6).0;
+/// The shortest detection kept after joining, skeleton px (None: every one).
+pub const MIN_LENGTHS: [Option<f64>; 4] = [None, Some(20.0), Some(40.0), Some(80.0)];
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Setting {
     pub continue_threshold: Option<f32>,
     pub join_gap: Option<f64>,
     pub branch_gap: Option<f64>,
+    /// Sweeps before this setting existed have none: every detection kept.
+    #[serde(default)]
+    pub min_length: Option<f64>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -96,6 +106,7 @@ fn with(reported: &[Reported], class: &str, s: &Setting) -> Vec<Reported> {
                 r.continue_threshold = s.continue_threshold;
                 r.join_gap = s.join_gap;
                 r.branch_gap = s.branch_gap;
+                r.min_length = s.min_length;
             }
             r
         })
@@ -130,8 +141,21 @@ fn sweep_set(
             maps: vec![p.maps[index].clone()],
         };
         let reported = [segmenter.reported[index].clone()];
+        // The settings that differ only in their shortest detection share one joining.
+        let mut joined: Option<(Setting, Vec<Found>)> = None;
         for (k, s) in settings.iter().enumerate() {
-            let found = found_in(&one, &with(&reported, class, s), segmenter.min_area)?;
+            let base = Setting {
+                min_length: None,
+                ..s.clone()
+            };
+            let all = match joined {
+                Some((ref b, ref all)) if *b == base => all,
+                _ => {
+                    let all = found_in(&one, &with(&reported, class, &base), segmenter.min_area)?;
+                    &joined.insert((base, all)).1
+                }
+            };
+            let found = long_enough(all.clone(), s.min_length);
             tallies[k].add(&union_of(&found, w, h), &truth, w as usize);
             let boxes: Vec<([u32; 4], &[u8])> =
                 found.iter().map(|f| (f.bbox, f.crop.as_slice())).collect();
@@ -151,6 +175,27 @@ fn sweep_set(
         .collect())
 }
 
+/// Every setting swept, in order: continue × join gap × branch gap (with joining on only) ×
+/// shortest length, the lengths of one joining next to each other (they share its detections).
+pub fn settings() -> Vec<Setting> {
+    CONTINUE
+        .iter()
+        .flat_map(|&c| GAPS.iter().map(move |&g| (c, g)))
+        .flat_map(|(c, g)| {
+            let branches: &[Option<f64>] = if g.is_some() { BRANCH_GAPS } else { &[None] };
+            branches.iter().map(move |&b| (c, g, b))
+        })
+        .flat_map(|(c, g, b)| {
+            MIN_LENGTHS.iter().map(move |&m| Setting {
+                continue_threshold: c,
+                join_gap: g,
+                branch_gap: b,
+                min_length: m,
+            })
+        })
+        .collect()
+}
+
 pub fn run(
     segmenter: &Segmenter,
     data: &Path,
@@ -158,18 +203,7 @@ pub fn run(
     tiling: Tiling,
 ) -> anyhow::Result<Sweep> {
     let files: BTreeMap<String, ListedSet> = serde_json::from_slice(&std::fs::read(files_path)?)?;
-    let settings: Vec<Setting> = CONTINUE
-        .iter()
-        .flat_map(|&c| GAPS.iter().map(move |&g| (c, g)))
-        .flat_map(|(c, g)| {
-            let branches: &[Option<f64>] = if g.is_some() { BRANCH_GAPS } else { &[None] };
-            branches.iter().map(move |&b| Setting {
-                continue_threshold: c,
-                join_gap: g,
-                branch_gap: b,
-            })
-        })
-        .collect();
+    let settings = settings();
     let mut sets = BTreeMap::new();
     let mut pooled: Option<Vec<Row>> = None;
     for (name, set) in &files {
@@ -218,15 +252,23 @@ impl Sweep {
              Scored on the union of the detection masks (what the service stores). A labelled crack is a component of the label after a 7x7 dilation holding at least 30 labelled pixels (ARCHITECTURE.md); \
              a detection is on it when it touches that component. *per crack*: detections / labelled cracks; *pieces*: detections on a crack per crack found; \
              *split*: cracks found in 2 or more pieces; *merged*: detections on 2 or more cracks. \
-             *branch gap*: an end that points at another fragment's skeleton this close joins it.\n",
+             *branch gap*: an end that points at another fragment's skeleton this close joins it; \
+             *shortest*: detections whose skeleton is shorter are dropped after joining (each set's table keeps every detection; the pooled one shows every shortest length).\n",
             self.model, self.version, self.files, self.threshold, self.min_area
         );
         s += &format!(
             "\nChosen on the pooled rows {}",
             describe(self.chosen.as_ref())
         );
+        // Each set's rows that keep every detection; the pooled rows (or the only set's) whole.
+        let whole = |name: &str| name == "pooled" || self.sets.len() == 1;
         for (name, rows) in &self.sets {
-            s += &format!("\n## {name}\n\n{}", table(rows));
+            let shown: Vec<Row> = rows
+                .iter()
+                .filter(|r| whole(name) || r.setting.min_length.is_none())
+                .cloned()
+                .collect();
+            s += &format!("\n## {name}\n\n{}", table(&shown));
         }
         s
     }
@@ -248,10 +290,11 @@ fn describe(chosen: Option<&Setting>) -> String {
     );
     rule + &match chosen {
         Some(c) => format!(
-            "continue {}, join gap {}, branch gap {}.\n",
+            "continue {}, join gap {}, branch gap {}, shortest {}.\n",
             show_continue(c.continue_threshold),
             show(c.join_gap),
-            show(c.branch_gap)
+            show(c.branch_gap),
+            show(c.min_length)
         ),
         None => "none.\n".to_string(),
     }
@@ -259,14 +302,15 @@ fn describe(chosen: Option<&Setting>) -> String {
 
 /// One markdown row per setting.
 fn table(rows: &[Row]) -> String {
-    let mut s = "| continue | join gap px | branch gap px | IoU | precision @ 2 px | recall @ 2 px | F1 @ 2 px | labelled | detections | per crack | pieces | found | split | merged | unlabelled | photos missed |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n".to_string();
+    let mut s = "| continue | join gap px | branch gap px | shortest px | IoU | precision @ 2 px | recall @ 2 px | F1 @ 2 px | labelled | detections | per crack | pieces | found | split | merged | unlabelled | photos missed |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n".to_string();
     for r in rows {
         let c = &r.counts;
         s += &format!(
-            "| {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {} | {} | {:.2} | {:.2} | {} | {} | {} | {} | {} |\n",
+            "| {} | {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {} | {} | {:.2} | {:.2} | {} | {} | {} | {} | {} |\n",
             show_continue(r.setting.continue_threshold),
             show(r.setting.join_gap),
             show(r.setting.branch_gap),
+            show(r.setting.min_length),
             r.pixels.iou,
             r.pixels.precision_2px,
             r.pixels.recall_2px,
@@ -285,197 +329,41 @@ fn table(rows: &[Row]) -> String {
     s
 }
 
-/// Sweeps of held-out folds (each fold's model on the photos it never saw; `--sweep` on
-/// `crack_folds.py --held K`) combined as the crack recipe is: per setting, the pixel scores
-/// averaged over the folds and the counts summed; then [`choose`] on the combined rows.
-#[derive(Debug, Serialize)]
-pub struct Folds {
-    pub sweeps: Vec<String>,
-    /// Each fold's model version and files.
-    pub models: Vec<String>,
-    pub files: Vec<String>,
-    /// Per setting, over the folds.
-    pub rows: Vec<Row>,
-    /// Per setting (as `rows`), each fold's F1 at 2 px.
-    pub f1_2px_per_fold: Vec<Vec<f64>>,
-    pub chosen: Option<Setting>,
-}
-
-/// Combines the fold sweeps at `paths` (their pooled rows, or their only set's).
-pub fn combine(paths: &[std::path::PathBuf]) -> anyhow::Result<Folds> {
-    anyhow::ensure!(!paths.is_empty(), "no sweeps to combine");
-    let sweeps = paths
-        .iter()
-        .map(|p| {
-            let sweep: Sweep = serde_json::from_slice(&std::fs::read(p)?)
-                .map_err(|e| anyhow::anyhow!("{}: not a sweep report: {e}", p.display()))?;
-            Ok(sweep)
-        })
-        .collect::<anyhow::Result<Vec<Sweep>>>()?;
-    let fold_rows = sweeps
-        .iter()
-        .zip(paths)
-        .map(|(s, p)| match (s.sets.get("pooled"), s.sets.len()) {
-            (Some(rows), _) => Ok(rows),
-            (None, 1) => Ok(s.sets.values().next().expect("one set")),
-            _ => anyhow::bail!("{}: several sets and no pooled rows", p.display()),
-        })
-        .collect::<anyhow::Result<Vec<&Vec<Row>>>>()?;
-    let mut rows = Vec::new();
-    let mut per_fold = Vec::new();
-    for first in fold_rows[0] {
-        let same = fold_rows
-            .iter()
-            .zip(paths)
-            .map(|(fold, p)| {
-                fold.iter()
-                    .find(|r| r.setting == first.setting)
-                    .ok_or_else(|| {
-                        anyhow::anyhow!("{} lacks the setting {:?}", p.display(), first.setting)
-                    })
-            })
-            .collect::<anyhow::Result<Vec<&Row>>>()?;
-        let n = same.len() as f64;
-        let mean = |f: fn(&PixelScores) -> f64| same.iter().map(|r| f(&r.pixels)).sum::<f64>() / n;
-        let mut counts = CrackCounts::default();
-        for r in &same {
-            counts.merge(&r.counts);
-        }
-        rows.push(Row {
-            setting: first.setting.clone(),
-            pixels: PixelScores {
-                iou: mean(|p| p.iou),
-                accuracy: mean(|p| p.accuracy),
-                pixel_accuracy: mean(|p| p.pixel_accuracy),
-                precision_2px: mean(|p| p.precision_2px),
-                recall_2px: mean(|p| p.recall_2px),
-                f1_2px: mean(|p| p.f1_2px),
-            },
-            counts,
-            tally: PixelTally::default(),
-        });
-        per_fold.push(same.iter().map(|r| r.pixels.f1_2px).collect());
-    }
-    let chosen = choose(&rows).map(|r| r.setting.clone());
-    Ok(Folds {
-        sweeps: paths.iter().map(|p| p.display().to_string()).collect(),
-        models: sweeps.iter().map(|s| s.version.clone()).collect(),
-        files: sweeps.iter().map(|s| s.files.clone()).collect(),
-        rows,
-        f1_2px_per_fold: per_fold,
-        chosen,
-    })
-}
-
-impl Folds {
-    pub fn markdown(&self) -> String {
-        let mut s = format!(
-            "# Crack hysteresis and joining over held-out folds\n\nSweeps: {}. Each is one fold's model (versions {}) on the photos it never saw. \
-             Per setting, the pixel scores are averaged over the folds and the counts summed; columns as in a single sweep's report.\n\n\
-             Chosen {}",
-            self.sweeps.iter().map(|p| format!("`{p}`")).collect::<Vec<_>>().join(", "),
-            self.models.iter().map(|v| format!("`{}`", &v[..v.len().min(12)])).collect::<Vec<_>>().join(", "),
-            describe(self.chosen.as_ref())
-        );
-        s += &format!("\n{}", table(&self.rows));
-        s
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    fn row(join_gap: Option<f64>, f1: f64, detections: usize, merged: usize) -> Row {
-        Row {
-            setting: Setting {
-                continue_threshold: None,
-                join_gap,
-                branch_gap: None,
-            },
-            pixels: PixelScores {
-                iou: f1 / 2.0,
-                accuracy: 0.9,
-                pixel_accuracy: 0.9,
-                precision_2px: f1,
-                recall_2px: f1,
-                f1_2px: f1,
-            },
-            counts: CrackCounts {
-                labelled: 10,
-                detections,
-                merged,
-                ..CrackCounts::default()
-            },
-            tally: PixelTally::default(),
+    #[test]
+    fn every_joining_is_tried_with_every_shortest_length_and_old_sweeps_still_read() {
+        let all = settings();
+        assert_eq!(
+            all.len(),
+            CONTINUE.len() * (1 + 6 * BRANCH_GAPS.len()) * MIN_LENGTHS.len()
+        );
+        for four in all.chunks(MIN_LENGTHS.len()) {
+            let lengths: Vec<Option<f64>> = four.iter().map(|s| s.min_length).collect();
+            assert_eq!(lengths, MIN_LENGTHS);
+            assert!(four
+                .iter()
+                .all(|s| (s.continue_threshold, s.join_gap, s.branch_gap)
+                    == (
+                        four[0].continue_threshold,
+                        four[0].join_gap,
+                        four[0].branch_gap
+                    )));
         }
-    }
-
-    fn write(dir: &Path, name: &str, rows: Vec<Row>) -> std::path::PathBuf {
-        let sweep = Sweep {
-            model: "crack-seg".into(),
-            version: format!("{name}-version"),
-            threshold: 0.6,
-            min_area: 30,
-            files: format!("{name}.json"),
-            sets: BTreeMap::from([("pooled".to_string(), rows)]),
-            chosen: None,
-        };
-        let path = dir.join(format!("{name}.json"));
-        std::fs::write(&path, serde_json::to_vec(&sweep).unwrap()).unwrap();
-        path
-    }
-
-    #[test]
-    fn folds_average_f1_sum_counts_and_choose_over_both() {
-        let dir = tempfile::tempdir().unwrap();
-        // Fold a alone would take the 40 px join (fewest per crack, merges within the cap);
-        // fold b's merges put it over the cap when summed, so the 10 px join is chosen.
-        let a = write(
-            dir.path(),
-            "a",
-            vec![
-                row(None, 0.70, 30, 0),
-                row(Some(10.0), 0.72, 20, 0),
-                row(Some(40.0), 0.72, 12, 0),
-            ],
+        // A sweep written before `min_length` existed reads as keeping every detection.
+        let old: Setting =
+            serde_json::from_str(r#"{"continue_threshold":0.3,"join_gap":40.0,"branch_gap":null}"#)
+                .unwrap();
+        assert_eq!(old.min_length, None);
+        let shown = describe(Some(&Setting {
+            min_length: Some(40.0),
+            ..old
+        }));
+        assert!(
+            shown.contains("join gap 40, branch gap –, shortest 40."),
+            "{shown}"
         );
-        let b = write(
-            dir.path(),
-            "b",
-            vec![
-                row(None, 0.60, 30, 0),
-                row(Some(10.0), 0.625, 20, 0),
-                row(Some(40.0), 0.63, 12, 3),
-            ],
-        );
-        let alone = combine(std::slice::from_ref(&a)).unwrap();
-        assert_eq!(alone.chosen.as_ref().unwrap().join_gap, Some(40.0));
-        let both = combine(&[a, b]).unwrap();
-        let joined = &both.rows[2];
-        assert!((joined.pixels.f1_2px - 0.675).abs() < 1e-9);
-        assert_eq!((joined.counts.detections, joined.counts.merged), (24, 3));
-        assert_eq!(joined.counts.labelled, 20);
-        assert_eq!(both.f1_2px_per_fold[2], vec![0.72, 0.63]);
-        assert_eq!(both.chosen.as_ref().unwrap().join_gap, Some(10.0));
-        assert_eq!(both.models, vec!["a-version", "b-version"]);
-        assert!(both.markdown().contains("join gap 10"));
-    }
-
-    #[test]
-    fn a_fold_without_a_setting_or_not_a_sweep_is_an_error() {
-        let dir = tempfile::tempdir().unwrap();
-        let a = write(
-            dir.path(),
-            "a",
-            vec![row(None, 0.7, 3, 0), row(Some(10.0), 0.7, 2, 0)],
-        );
-        let b = write(dir.path(), "b", vec![row(None, 0.7, 3, 0)]);
-        let err = combine(&[a.clone(), b]).unwrap_err().to_string();
-        assert!(err.contains("lacks the setting"), "{err}");
-        let junk = dir.path().join("junk.json");
-        std::fs::write(&junk, b"{\"rows\": []}").unwrap();
-        let err = combine(&[a, junk]).unwrap_err().to_string();
-        assert!(err.contains("not a sweep report"), "{err}");
     }
 }
