@@ -3,7 +3,11 @@
 //! path. Each photo's probabilities are computed once; every setting then finds its detections
 //! as the service would ([`found_in`]) and is scored on what the service stores: the union of
 //! the detection masks (pixels at 2 px tolerance) and how the detections fall on the labelled
-//! cracks ([`CrackCounts`]). Run it on validation files only: the settings are chosen here.
+//! cracks ([`CrackCounts`]). Each joining is also tried with the detections shorter than a
+//! length dropped after it (`min_lengths`). Run it on validation files only: the settings are
+//! chosen here.
+
+mod folds;
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -13,9 +17,7 @@ use serde::{Deserialize, Serialize};
 use super::labels::{read_label, union_of};
 use crate::eval::{CrackCounts, PixelScores, PixelTally};
 use crate::simulate::source::ListedSet;
-mod folds;
 pub use folds::{combine, Folds};
-
 use trestle_vision::detect::{
     found_in, long_enough, read_upright, Found, Probabilities, Reported, Segmenter, Tiling,
 };
