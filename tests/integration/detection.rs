@@ -55,11 +55,7 @@ fn the_rust_path_reproduces_the_model_card_on_uav75() {
     let python = &export
         .test_of(&segmenter.version)
         .expect("crack-seg.scores.json scores the INT8 model")["uav75"];
-    let tiling = Tiling {
-        tile: 0,
-        overlap: 64,
-        full_resolution: false,
-    };
+    let tiling = tiling(64, false);
     let (rust, _, _) = score_set(&segmenter, &data, files, "crack", tiling).unwrap();
     // Same tiles, same blending, same threshold: only float rounding may differ.
     assert!(
@@ -92,11 +88,7 @@ fn the_quantized_crack_model_agrees_with_its_fp32_reference_on_real_photos() {
         reference.version == export.sha256[..12],
         "the reference is the scored fp32 export"
     );
-    let tiling = Tiling {
-        tile: 0,
-        overlap: 64,
-        full_resolution: false,
-    };
+    let tiling = tiling(64, false);
     let photo =
         trestle_vision::detect::read_upright(&data.join("uav75/val_img/DSC00551.jpg")).unwrap();
     let threshold = shipped.reported[0].threshold;
@@ -234,16 +226,7 @@ async fn one_long_crack_on_a_real_photo_is_one_detection() {
     // The pieces the model's map falls into at one threshold, without joining.
     let segmenter = segmenter(true);
     let bgr = trestle_vision::detect::read_upright(&image).unwrap();
-    let p = segmenter
-        .probabilities(
-            &bgr,
-            Tiling {
-                tile: 0,
-                overlap: 64,
-                full_resolution: false,
-            },
-        )
-        .unwrap();
+    let p = segmenter.probabilities(&bgr, tiling(64, false)).unwrap();
     let mut plain = segmenter.reported.clone();
     for r in &mut plain {
         r.continue_threshold = None;
@@ -483,6 +466,15 @@ fn semantic_red(dir: &std::path::Path, extra: &str) -> trestle_vision::runtime::
     )
 }
 
+/// Tiles of the model's own size, overlapping by `overlap`.
+fn tiling(overlap: u32, full_resolution: bool) -> Tiling {
+    Tiling {
+        tile: 0,
+        overlap,
+        full_resolution,
+    }
+}
+
 /// A 1200×900 grey photo with a red bar 400×60 at (300, 200) and a red line 600×2 from
 /// (300, `line_y`), read as the detect task reads it.
 fn bar_and_line(line_y: u32) -> opencv::core::Mat {
@@ -507,11 +499,7 @@ fn a_model_with_a_max_side_runs_on_the_photo_scaled_down_and_answers_at_full_siz
     // Scaled down to 300 on the long side the line is averaged into the grey around it; the bar
     // is still red.
     let bgr = bar_and_line(600);
-    let tiling = Tiling {
-        tile: 0,
-        overlap: 32,
-        full_resolution: false,
-    };
+    let tiling = tiling(32, false);
     let boxes = |max_side: Option<u32>| {
         let models = tempfile::tempdir().unwrap();
         let side = max_side.map_or(String::new(), |s| format!("max_side = {s}\n"));
@@ -560,11 +548,7 @@ fn a_coarse_to_fine_gate_runs_full_resolution_only_where_the_coarse_pass_sees_so
     let s = &runtime.segmenters[0];
     let gate = s.gate.expect("the manifest's gate");
     assert_eq!(gate.scale, 0.25);
-    let tiling = |full_resolution| Tiling {
-        tile: 0,
-        overlap: 32,
-        full_resolution,
-    };
+    let tiling = |full_resolution| tiling(32, full_resolution);
     let (_, run, all) = s.probabilities_gated(&bgr, tiling(false), gate).unwrap();
     assert!(run > 0 && run * 3 < all, "{run} of {all} tiles run");
     let boxes = |full_resolution| {
@@ -587,11 +571,7 @@ fn a_gate_with_a_max_side_runs_both_passes_on_the_scaled_photo() {
     // (300 px), where the bar is red and the 2 px line is gone. So only the bar's tiles of the
     // 600 px photo run, and the bar comes back in the photo's own pixels.
     let bgr = bar_and_line(600);
-    let tiling = Tiling {
-        tile: 0,
-        overlap: 32,
-        full_resolution: false,
-    };
+    let tiling = tiling(32, false);
     let models = tempfile::tempdir().unwrap();
     let runtime = semantic_red(
         models.path(),

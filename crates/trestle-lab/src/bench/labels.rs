@@ -24,7 +24,11 @@ pub fn read_label(path: &Path, rule: &str) -> anyhow::Result<(u32, u32, Vec<u8>)
 }
 
 /// The union of detections' masks over a `w`×`h` photo, 0/1.
-pub fn union_of(found: &[trestle_vision::detect::Found], w: u32, h: u32) -> Vec<u8> {
+pub fn union_of<'a>(
+    found: impl IntoIterator<Item = &'a trestle_vision::detect::Found>,
+    w: u32,
+    h: u32,
+) -> Vec<u8> {
     let mut out = vec![0u8; (w * h) as usize];
     for f in found {
         let [x0, y0, fw, fh] = f.bbox;

@@ -290,17 +290,18 @@ pub fn found_in(
             Some(gap) => join(regions, gap, reported.branch_gap, (width, height))?,
             None => regions,
         };
-        found.extend(long_enough(joined, reported.min_length));
+        found.extend(
+            joined
+                .into_iter()
+                .filter(|f| long_enough(f, reported.min_length)),
+        );
     }
     Ok(found)
 }
 
-/// The detections whose skeleton is at least `min_length` long (all of them without one).
-pub fn long_enough(found: Vec<Found>, min_length: Option<f64>) -> Vec<Found> {
-    match min_length {
-        Some(min) => found.into_iter().filter(|f| f.length_px >= min).collect(),
-        None => found,
-    }
+/// Whether a detection's skeleton is at least `min_length` long (any is, without one).
+pub fn long_enough(found: &Found, min_length: Option<f64>) -> bool {
+    min_length.is_none_or(|min| found.length_px >= min)
 }
 
 /// Where tiles start along one side: the first at 0, the last flush with the end, evenly spaced

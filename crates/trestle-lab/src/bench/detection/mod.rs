@@ -261,7 +261,7 @@ pub fn run(opts: &DetectionBenchOptions) -> anyhow::Result<DetectionBench> {
     })?;
     let ruler = match (&opts.rulers, reporting("ruler")) {
         (Some(dir), Some(model)) => {
-            let sides = if opts.ruler_passes.is_empty() {
+            let passes = if opts.ruler_passes.is_empty() {
                 vec![RulerPass {
                     max_side: model.max_side,
                     gate: model.gate,
@@ -269,7 +269,7 @@ pub fn run(opts: &DetectionBenchOptions) -> anyhow::Result<DetectionBench> {
             } else {
                 opts.ruler_passes.clone()
             };
-            score_rulers(&model, dir, &opts.ruler_scores, &sides, opts)?
+            score_rulers(&model, dir, &opts.ruler_scores, &passes, opts)?
         }
         (Some(_), None) => anyhow::bail!("--rulers given, but models.toml lists no ruler model"),
         _ => Vec::new(),

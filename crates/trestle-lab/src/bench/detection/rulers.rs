@@ -158,13 +158,13 @@ pub(crate) fn matched_at_50(
         .collect()
 }
 
-/// The ruler model on a rendered set with each of `sides` (scale and gate), one result each;
+/// The ruler model on a rendered set with each of `passes` (scale and gate), one result each;
 /// every photo and label is read once for all.
 pub(crate) fn score_rulers(
     segmenter: &Segmenter,
     dir: &Path,
     scores: &Path,
-    sides: &[RulerPass],
+    passes: &[RulerPass],
     opts: &DetectionBenchOptions,
 ) -> anyhow::Result<Vec<RulerResult>> {
     let truth: std::collections::BTreeMap<String, RulerTruth> =
@@ -182,7 +182,7 @@ pub(crate) fn score_rulers(
         );
     }
     #[derive(Default)]
-    struct Side {
+    struct PassRun {
         tally: PixelTally,
         predictions: Vec<(f64, usize, usize)>,
         ious: Vec<Vec<Vec<f64>>>,
@@ -190,7 +190,7 @@ pub(crate) fn score_rulers(
         ms: Vec<f64>,
         tiles: (usize, usize),
     }
-    let mut runs: Vec<Side> = sides.iter().map(|_| Side::default()).collect();
+    let mut runs: Vec<PassRun> = passes.iter().map(|_| PassRun::default()).collect();
     let mut total = 0usize;
     for (image, (name, t)) in truth.iter().enumerate() {
         let started = Instant::now();
@@ -204,7 +204,7 @@ pub(crate) fn score_rulers(
             sizes[p[0] as usize] += 1;
         }
         let truth_mask: Vec<u8> = ids.pixels().map(|p| u8::from(p[0] > 0)).collect();
-        for (pass, run) in sides.iter().zip(runs.iter_mut()) {
+        for (pass, run) in passes.iter().zip(runs.iter_mut()) {
             let started = Instant::now();
             let (p, tiles_run, tiles_all) =
                 segmenter.scaled(&bgr, opts.tiling, pass.max_side, pass.gate)?;
@@ -249,7 +249,7 @@ pub(crate) fn score_rulers(
             }
         }
     }
-    Ok(sides
+    Ok(passes
         .iter()
         .zip(runs)
         .map(|(pass, mut run)| {

@@ -157,8 +157,11 @@ fn sweep_set(
                     &joined.insert((base, all)).1
                 }
             };
-            let found = long_enough(all.clone(), s.min_length);
-            tallies[k].add(&union_of(&found, w, h), &truth, w as usize);
+            let found: Vec<&Found> = all
+                .iter()
+                .filter(|f| long_enough(f, s.min_length))
+                .collect();
+            tallies[k].add(&union_of(found.iter().copied(), w, h), &truth, w as usize);
             let boxes: Vec<([u32; 4], &[u8])> =
                 found.iter().map(|f| (f.bbox, f.crop.as_slice())).collect();
             counts[k].add(&truth, w as usize, &boxes);
