@@ -25,7 +25,7 @@ import torch
 import crack_data
 import fit
 from crack_eval import Tally, tiled_probability
-from crack_model import ENCODERS, CrackNet
+from crack_model import DECODERS, ENCODERS, CrackNet
 
 THRESHOLDS = [0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9]
 
@@ -63,6 +63,7 @@ def main():
     ap.add_argument("--scores", default="models/crack-seg.scores.json")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--encoder", choices=ENCODERS, default="lite1", help="as trained")
+    ap.add_argument("--decoder", choices=DECODERS, default="full", help="as trained")
     ap.add_argument("--manifest", default=None,
                     help="models.toml: its crack-seg table gets the new sha256 and threshold")
     ap.add_argument("--every", type=int, default=1, help="score every n-th test image (a quick look)")
@@ -73,7 +74,7 @@ def main():
                     help="export and check only (a fold's model), no test scores")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    model = CrackNet(pretrained=False, encoder=args.encoder)
+    model = CrackNet(pretrained=False, encoder=args.encoder, decoder=args.decoder)
     model.load_state_dict(torch.load(args.checkpoint, map_location="cpu"))
     model.eval()
 

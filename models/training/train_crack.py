@@ -25,7 +25,12 @@ marking every pixel a quarter covered, and --dice image takes each crop's own Di
 of 1-3 px cracks weigh as much as crops of wide ones. A third, --lovasz, puts the Lovász hinge
 of the crack class, a surrogate of its IoU, in place of the soft Dice; and --cldice W weighs
 the clDice loss (the overlap of soft skeletons, which a crack broken into pieces pays for)
-against the soft Dice.
+against the soft Dice. --decoder fast trains the cheaper decoder of crack_model.py; with
+--teacher MODEL.onnx (the shipped fp32 crack model, say) each crop is also run through that
+model in ONNX Runtime and --distil W weighs the cross-entropy of the student's softmax against
+the teacher's (pixels weighted by the teacher's class as the labels' are), so that a cheaper
+network learns the shipped one's maps as well as the labels; --init-from-teacher starts the
+student from the teacher's encoder weights (read back from the ONNX file) instead of ImageNet's.
 """
 
 from __future__ import annotations
@@ -43,7 +48,7 @@ import torch.nn.functional as F
 
 import crack_data
 import fit
-from crack_model import ENCODERS, CrackNet
+from crack_model import DECODERS, ENCODERS, CrackNet
 from crack_eval import evaluate
 
 CROP = 256
@@ -182,6 +187,76 @@ def loss_fn(logits, labels, weights=WEIGHTS, per_image: bool = False, lovasz: bo
     return ce + dice.mean()
 
 
+class Teacher:
+    """A trained crack model in ONNX Runtime: its softmax on a batch of crops, one at a time
+    (the shipped export has a batch of one)."""
+
+    def __init__(self, path: str, threads: int):
+        import onnxruntime as ort
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = threads
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        self.session = ort.InferenceSession(path, so)
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        out = [self.session.run(None, {"image": crop[None].numpy()})[0] for crop in x]
+        return torch.from_numpy(np.concatenate(out)).softmax(1)
+
+
+# The batch norm that follows each encoder convolution, in EfficientNet-Lite's naming.
+BN_AFTER = {"_conv_stem": "_bn0", "_expand_conv": "_bn0", "_depthwise_conv": "_bn1",
+            "_project_conv": "_bn2"}
+
+
+def encoder_from_onnx(model, path: str) -> int:
+    """Copies the encoder of an exported crack model (an ONNX file, whose convolutions carry
+    their batch norms folded in) into `model`'s: each convolution gets the folded weights and
+    the batch norm after it becomes the folded bias (scale 1, mean 0, variance 1 - eps), which
+    holds only while those batch norms stay in eval mode (`freeze_encoder_norms`). Returns the
+    number of convolutions copied."""
+    import onnx
+    from onnx import numpy_helper
+    graph = onnx.load(path).graph
+    weights = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
+    modules = dict(model.named_modules())
+    copied = 0
+    for node in graph.node:
+        parts = node.name.strip("/").split("/")
+        if node.op_type != "Conv" or not parts[0].startswith(("_conv_stem", "_blocks")):
+            continue
+        owner = "net" if parts[0] == "_conv_stem" else f"net.{parts[0]}"
+        conv_name = "net._conv_stem" if parts[0] == "_conv_stem" else f"{owner}.{parts[1]}"
+        bn = modules[f"{owner}.{BN_AFTER[conv_name.split('.')[-1]]}"]
+        conv = modules[conv_name]
+        w, b = weights[node.input[1]], weights[node.input[2]]
+        assert tuple(conv.weight.shape) == w.shape, (conv_name, conv.weight.shape, w.shape)
+        with torch.no_grad():
+            conv.weight.copy_(torch.from_numpy(w))
+            bn.weight.fill_(1.0)
+            bn.bias.copy_(torch.from_numpy(b))
+            bn.running_mean.zero_()
+            bn.running_var.fill_(1.0 - bn.eps)
+        copied += 1
+    expected = sum(isinstance(m, torch.nn.Conv2d) for m in model.net.modules())
+    if copied != expected:
+        raise SystemExit(f"{path}: {copied} encoder convolutions copied of {expected}")
+    return copied
+
+
+def freeze_encoder_norms(model):
+    """The encoder's batch norms in eval mode (their statistics kept), the rest as it is."""
+    for m in model.net.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.eval()
+
+
+def distil_loss(logits, teacher, weights=WEIGHTS):
+    """Cross-entropy of the student's softmax against the teacher's, each pixel weighted by
+    the weight of the teacher's most probable class."""
+    w = weights[teacher.argmax(1)]
+    return (-(teacher * logits.log_softmax(1)).sum(1) * w).sum() / w.sum()
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default="../shared/data")
@@ -206,6 +281,13 @@ def main():
     ap.add_argument("--fold", default=None,
                     help="0..4: train on the other folds and score this one; all: every fold")
     ap.add_argument("--mix", default=None, help='shares, e.g. "uavcrack:0.4,uav75:0.35,cfd:0.25"')
+    ap.add_argument("--decoder", choices=DECODERS, default="full",
+                    help="the decoder of crack_model.py (export with the same --decoder)")
+    ap.add_argument("--teacher", default=None, help="an ONNX crack model to distil from")
+    ap.add_argument("--distil", type=float, default=1.0, help="weight of the teacher's term")
+    ap.add_argument("--init-from-teacher", action="store_true",
+                    help="start from the teacher's encoder (same --encoder), its batch norms "
+                         "frozen, in place of the ImageNet weights")
     args = ap.parse_args()
     mix = parse_mix(args.mix) if args.mix else MIX
     torch.set_num_threads(args.threads)
@@ -220,7 +302,14 @@ def main():
         val = {n: held for n, (_, held) in parts.items() if held}
     print({k: len(v) for k, v in train.items()}, {k: len(v) for k, v in val.items()}, flush=True)
 
-    model = CrackNet(encoder=args.encoder).to(memory_format=torch.channels_last)
+    model = CrackNet(encoder=args.encoder, decoder=args.decoder).to(
+        memory_format=torch.channels_last)
+    teacher = Teacher(args.teacher, args.threads) if args.teacher else None
+    if args.init_from_teacher:
+        if not args.teacher:
+            raise SystemExit("--init-from-teacher needs --teacher")
+        print(f"encoder from {args.teacher}: {encoder_from_onnx(model, args.teacher)} "
+              "convolutions", flush=True)
     opt, base = fit.optimiser(model)
     log_path = os.path.join(args.work, "log.jsonl")
     start, best = fit.resume(args.work, model, opt)
@@ -228,6 +317,8 @@ def main():
     for epoch in range(start, args.epochs):
         rng = random.Random(args.seed * 100003 + epoch)
         model.train()
+        if args.init_from_teacher:
+            freeze_encoder_norms(model)
         t0, losses = time.time(), []
         for step in range(args.steps):
             fit.set_rate(opt, base, epoch, epoch * args.steps + step, args.steps, total)
@@ -241,6 +332,8 @@ def main():
                 logits = model(x)
             loss = loss_fn(logits.float(), y, per_image=args.dice == "image", lovasz=args.lovasz,
                            cldice=args.cldice)
+            if teacher is not None:
+                loss = loss + args.distil * distil_loss(logits.float(), teacher(x.contiguous()))
             opt.zero_grad()
             loss.backward()
             opt.step()

@@ -1,0 +1,67 @@
+"""How confident the crack model is on the regions that lie on no labelled crack (issue 19: could
+a region's peak probability, a high seed, drop the spurious ones?). Each photo of a list like
+models/crack-seg.validation.json is run whole (padded to a multiple of 32, mirrored) through
+the model in ONNX Runtime; its regions are the components of the crack probability at or above
+the continue threshold that reach the seed threshold somewhere and hold at least 30 px (the
+service's hysteresis, before joining). Each region is on a labelled crack when it touches one
+(a component of the label after a 7x7 dilation holding at least 30 labelled pixels,
+ARCHITECTURE.md). Prints, for each peak threshold, how many regions a filter on it keeps, on a
+labelled crack and on none.
+
+    /path/to/venv/bin/python scripts/lab/crack_peaks.py models/crack-seg.validation.json \
+        --model models/crack-seg-effnetlite1.onnx
+
+Needs numpy, scipy, Pillow and onnxruntime (the training venv). Validation photos only.
+"""
+import argparse
+import json
+
+import numpy as np
+import onnxruntime as ort
+from PIL import Image
+from scipy import ndimage as ndi
+
+PEAKS = [0.65, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95]
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("files")
+    ap.add_argument("--model", default="models/crack-seg-effnetlite1.onnx")
+    ap.add_argument("--data", default="../shared/data")
+    ap.add_argument("--seed", type=float, default=0.65)
+    ap.add_argument("--low", type=float, default=0.5)
+    args = ap.parse_args()
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 2
+    s = ort.InferenceSession(args.model, so, providers=["CPUExecutionProvider"])
+    square = np.ones((3, 3))
+    rows = []
+    for sets in json.load(open(args.files)).values():
+        for image, label in sets["pairs"]:
+            im = np.asarray(Image.open(f"{args.data}/{image}").convert("RGB"), np.float32) / 255
+            h, w, _ = im.shape
+            x = np.pad(im, ((0, -h % 32), (0, -w % 32), (0, 0)), mode="reflect")
+            logits = s.run(None, {"image": x.transpose(2, 0, 1)[None]})[0][0][:, :h, :w]
+            e = np.exp(logits - logits.max(0))
+            p = (e / e.sum(0))[1]
+            truth = np.asarray(Image.open(f"{args.data}/{label}").convert("L")) >= 128
+            crack, n = ndi.label(ndi.binary_dilation(truth, np.ones((7, 7))), square)
+            big = np.zeros(n + 1, bool)
+            big[1:] = ndi.sum(truth, crack, range(1, n + 1)) >= 30
+            regions, m = ndi.label(p >= args.low, square)
+            for k in range(1, m + 1):
+                r = regions == k
+                if p[r].max() >= args.seed and r.sum() >= 30:
+                    rows.append((float(p[r].max()), bool(big[np.unique(crack[r])].any())))
+    peak = np.array([r[0] for r in rows])
+    on = np.array([r[1] for r in rows])
+    print(f"{len(rows)} regions (seed {args.seed}, continue {args.low})")
+    print("| peak at least | kept | on a labelled crack | on none |\n|---|---|---|---|")
+    for t in PEAKS:
+        k = peak >= t
+        print(f"| {t} | {int(k.sum())} | {int((k & on).sum())} | {int((k & ~on).sum())} |")
+
+
+if __name__ == "__main__":
+    main()
