@@ -111,9 +111,13 @@ def main():
     ap.add_argument("--photo", default=None, help="WxH: also time the tiled path on such a photo")
     ap.add_argument("--photo-runs", type=int, default=3)
     args = ap.parse_args()
-    cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo")
-                if l.startswith("model name")), "unknown CPU")
-    out = {"machine": f"{os.cpu_count()} cores, {cpu}", "models": []}
+    info = open("/proc/cpuinfo").read().splitlines()
+    cpu = next((l.split(":", 1)[1].strip() for l in info if l.startswith("model name")),
+               "unknown CPU")
+    flags = set(next((l.split(":", 1)[1].split() for l in info if l.startswith("flags")), []))
+    isa = [f for f in ("amx_tile", "avx512_vnni", "avx512f", "avx2") if f in flags]
+    out = {"machine": f"{os.cpu_count()} cores, {cpu} ({', '.join(isa) or 'no AVX2'})",
+           "models": []}
     for path in args.models:
         r = profile(path, args.runs, args.tile)
         out["models"].append(r)
