@@ -224,12 +224,11 @@ def encoder_from_onnx(model, path: str) -> int:
         parts = node.name.strip("/").split("/")
         if node.op_type != "Conv" or not parts[0].startswith(("_conv_stem", "_blocks")):
             continue
-        owner = "net" if parts[0] == "_conv_stem" else f"net.{parts[0]}"
-        conv_name = "net._conv_stem" if parts[0] == "_conv_stem" else f"{owner}.{parts[1]}"
-        bn = modules[f"{owner}.{BN_AFTER[conv_name.split('.')[-1]]}"]
-        conv = modules[conv_name]
+        # The stem is net._conv_stem (batch norm net._bn0); a block's is net._blocks.N.KIND.
+        owner, kind = ("net", parts[0]) if parts[0] == "_conv_stem" else (f"net.{parts[0]}", parts[1])
+        conv, bn = modules[f"{owner}.{kind}"], modules[f"{owner}.{BN_AFTER[kind]}"]
         w, b = weights[node.input[1]], weights[node.input[2]]
-        assert tuple(conv.weight.shape) == w.shape, (conv_name, conv.weight.shape, w.shape)
+        assert tuple(conv.weight.shape) == w.shape, (owner, kind, conv.weight.shape, w.shape)
         with torch.no_grad():
             conv.weight.copy_(torch.from_numpy(w))
             bn.weight.fill_(1.0)

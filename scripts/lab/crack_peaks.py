@@ -1,7 +1,7 @@
 """How confident the crack model is on the regions that lie on no labelled crack (issue 19: could
 a region's peak probability, a high seed, drop the spurious ones?). Each photo of a list like
-models/crack-seg.validation.json is run whole (padded to a multiple of 32, mirrored) through
-the model in ONNX Runtime; its regions are the components of the crack probability at or above
+models/crack-seg.validation.json is run through the model in ONNX Runtime with the service's
+tiling (`crack_eval.tiled_probability`), its label read by the list's rule; its regions are the components of the crack probability at or above
 the continue threshold that reach the seed threshold somewhere and hold at least 30 px (the
 service's hysteresis, before joining). Each region is on a labelled crack when it touches one
 (a component of the label after a 7x7 dilation holding at least 30 labelled pixels,
@@ -15,11 +15,17 @@ Needs numpy, scipy, Pillow and onnxruntime (the training venv). Validation photo
 """
 import argparse
 import json
+import os
+import sys
 
 import numpy as np
-import onnxruntime as ort
 from PIL import Image
 from scipy import ndimage as ndi
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..",
+                                "models", "training"))
+from crack_eval import tiled_probability  # noqa: E402
+from quantize_crack import label, session  # noqa: E402
 
 PEAKS = [0.65, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95]
 
@@ -32,20 +38,15 @@ def main():
     ap.add_argument("--seed", type=float, default=0.65)
     ap.add_argument("--low", type=float, default=0.5)
     args = ap.parse_args()
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = 2
-    s = ort.InferenceSession(args.model, so, providers=["CPUExecutionProvider"])
+    s = session(args.model)
+    run = lambda x: s.run(None, {s.get_inputs()[0].name: x})[0]
     square = np.ones((3, 3))
     rows = []
     for sets in json.load(open(args.files)).values():
-        for image, label in sets["pairs"]:
-            im = np.asarray(Image.open(f"{args.data}/{image}").convert("RGB"), np.float32) / 255
-            h, w, _ = im.shape
-            x = np.pad(im, ((0, -h % 32), (0, -w % 32), (0, 0)), mode="reflect")
-            logits = s.run(None, {"image": x.transpose(2, 0, 1)[None]})[0][0][:, :h, :w]
-            e = np.exp(logits - logits.max(0))
-            p = (e / e.sum(0))[1]
-            truth = np.asarray(Image.open(f"{args.data}/{label}").convert("L")) >= 128
+        for image, lab in sets["pairs"]:
+            rgb = np.asarray(Image.open(f"{args.data}/{image}").convert("RGB"))
+            p = tiled_probability(run, rgb)
+            truth = label(f"{args.data}/{lab}", sets["crack"])
             crack, n = ndi.label(ndi.binary_dilation(truth, np.ones((7, 7))), square)
             big = np.zeros(n + 1, bool)
             big[1:] = ndi.sum(truth, crack, range(1, n + 1)) >= 30

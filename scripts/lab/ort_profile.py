@@ -21,7 +21,6 @@ import collections
 import json
 import os
 import statistics
-
 import sys
 import time
 
@@ -44,19 +43,20 @@ def part(node: str) -> str:
     return "decoder"
 
 
-def session(path: str, profiling: bool = False) -> ort.InferenceSession:
+def profiled_session(path: str) -> ort.InferenceSession:
+    """`quantize_crack.session`'s settings (one thread, no spinning) with the profiler on."""
     so = ort.SessionOptions()
     so.intra_op_num_threads = 1
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    if profiling:
-        so.enable_profiling = True
-        so.profile_file_prefix = "/tmp/ort-profile"
+    so.enable_profiling = True
+    so.profile_file_prefix = "/tmp/ort-profile"
     return ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
 
 
 def photo_times(paths: list, width: int, height: int, runs: int) -> dict:
     """Median seconds of the tiled path on one width x height photo, per model, in turn."""
     from crack_eval import tiled_probability
+    from quantize_crack import session
     image = np.random.default_rng(0).integers(0, 256, (height, width, 3), dtype=np.uint8)
     sessions = {p: session(p) for p in paths}
     times = {p: [] for p in paths}
@@ -71,7 +71,7 @@ def photo_times(paths: list, width: int, height: int, runs: int) -> dict:
 
 
 def profile(path: str, runs: int, tile: int) -> dict:
-    s = session(path, profiling=True)
+    s = profiled_session(path)
     x = np.random.default_rng(0).random((1, 3, tile, tile), dtype=np.float32)
     s.run(None, {s.get_inputs()[0].name: x})  # warm-up, left out below
     for _ in range(runs):
@@ -111,12 +111,11 @@ def main():
     ap.add_argument("--photo", default=None, help="WxH: also time the tiled path on such a photo")
     ap.add_argument("--photo-runs", type=int, default=3)
     args = ap.parse_args()
+    from quantize_crack import cpu_name
     info = open("/proc/cpuinfo").read().splitlines()
-    cpu = next((l.split(":", 1)[1].strip() for l in info if l.startswith("model name")),
-               "unknown CPU")
     flags = set(next((l.split(":", 1)[1].split() for l in info if l.startswith("flags")), []))
     isa = [f for f in ("amx_tile", "avx512_vnni", "avx512f", "avx2") if f in flags]
-    out = {"machine": f"{os.cpu_count()} cores, {cpu} ({', '.join(isa) or 'no AVX2'})",
+    out = {"machine": f"{os.cpu_count()} cores, {cpu_name()} ({', '.join(isa) or 'no AVX2'})",
            "models": []}
     for path in args.models:
         r = profile(path, args.runs, args.tile)
